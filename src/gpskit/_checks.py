@@ -1,0 +1,56 @@
+"""Input validation shared by the math layers.
+
+Every check raises ``ValueError`` naming the argument, the expected shape or property and what
+it got. Nothing here clips or repairs input.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+
+def as_array(name: str, value, ndim: int | None = None) -> np.ndarray:
+    """Convert to a float64 array, refusing NaN/inf and a wrong number of dimensions."""
+    arr = np.asarray(value, dtype=np.float64)
+    if ndim is not None and arr.ndim != ndim:
+        raise ValueError(f"{name}: expected a {ndim}-d array, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise ValueError(f"{name}: contains NaN or inf (first at index {tuple(int(i) for i in bad)})")
+    return arr
+
+
+def check_shape(name: str, arr: np.ndarray, shape: Sequence[int | None]) -> None:
+    """Check ``arr.shape`` against ``shape``; ``None`` entries match any size."""
+    ok = arr.ndim == len(shape) and all(s is None or s == a for s, a in zip(shape, arr.shape))
+    if not ok:
+        want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
+        raise ValueError(f"{name}: expected shape {want}, got {list(arr.shape)}")
+
+
+def check_symmetric(name: str, arr: np.ndarray, rtol: float = 1e-6, atol: float = 1e-9) -> None:
+    """Refuse matrices (or stacks of them) that are not symmetric."""
+    diff = np.abs(arr - np.swapaxes(arr, -1, -2))
+    scale = np.abs(arr).max(initial=0.0)
+    if np.any(diff > atol + rtol * scale):
+        idx = np.unravel_index(int(np.argmax(diff)), diff.shape)
+        raise ValueError(
+            f"{name}: not symmetric (largest asymmetry {diff[idx]:.3g} at index {tuple(int(i) for i in idx)})"
+        )
+
+
+def check_pd(name: str, arr: np.ndarray, semi: bool = False) -> None:
+    """Refuse matrices (or stacks) that are not positive (semi-)definite."""
+    check_symmetric(name, arr)
+    mats = arr.reshape((-1,) + arr.shape[-2:])
+    eig = np.linalg.eigvalsh(0.5 * (mats + np.swapaxes(mats, -1, -2)))
+    lo = eig[:, 0]
+    scale = np.maximum(np.abs(eig).max(axis=1), 1e-300)
+    bad = lo < -1e-10 * scale if semi else lo <= 1e-14 * scale
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        where = f" (matrix {np.unravel_index(i, arr.shape[:-2])})" if arr.ndim > 2 else ""
+        kind = "positive semi-definite" if semi else "positive definite"
+        raise ValueError(f"{name}: not {kind}{where}; smallest eigenvalue {lo[i]:.3g}")

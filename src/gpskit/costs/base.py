@@ -1,0 +1,95 @@
+"""The cost interface: values and exact derivatives on state-action trajectories.
+
+A cost maps X [..., T, dX] and U [..., T, dU] to per-step values l [..., T]. ``derivatives``
+returns the value with its first and second derivatives, batched over the same leading axes.
+``quadratic_expansion`` turns these into a :class:`gpskit.types.QuadraticCost` in absolute
+coordinates, averaged over samples.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from gpskit._checks import as_array
+from gpskit.types import QuadraticCost
+
+
+@dataclass(frozen=True, eq=False)
+class CostDerivatives:
+    """Per-step value and derivatives, each batched over leading axes ``...``.
+
+    l [..., T], lx [..., T, dX], lu [..., T, dU], lxx [..., T, dX, dX], luu [..., T, dU, dU],
+    lux [..., T, dU, dX].
+    """
+
+    l: np.ndarray
+    lx: np.ndarray
+    lu: np.ndarray
+    lxx: np.ndarray
+    luu: np.ndarray
+    lux: np.ndarray
+
+    def __add__(self, other: "CostDerivatives") -> "CostDerivatives":
+        return CostDerivatives(self.l + other.l, self.lx + other.lx, self.lu + other.lu,
+                               self.lxx + other.lxx, self.luu + other.luu, self.lux + other.lux)
+
+    def scale(self, w) -> "CostDerivatives":
+        """Multiply by a scalar or by per-step weights ``w`` [T]."""
+        w = np.asarray(w, dtype=float)
+        return CostDerivatives(self.l * w, self.lx * w[..., None], self.lu * w[..., None],
+                               self.lxx * w[..., None, None], self.luu * w[..., None, None],
+                               self.lux * w[..., None, None])
+
+
+class Cost(ABC):
+    """A differentiable per-step cost on (x_t, u_t)."""
+
+    @abstractmethod
+    def derivatives(self, X: np.ndarray, U: np.ndarray) -> CostDerivatives:
+        """Value and exact first/second derivatives at X [..., T, dX], U [..., T, dU]."""
+
+    def evaluate(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Per-step cost [..., T]. Subclasses may override with a cheaper path."""
+        return self.derivatives(X, U).l
+
+    def __add__(self, other: "Cost") -> "Cost":
+        if not isinstance(other, Cost):
+            return NotImplemented
+        from gpskit.costs.combine import CostSum
+
+        return CostSum([self, other])
+
+
+def quadratic_expansion(cost: Cost, X: np.ndarray, U: np.ndarray) -> QuadraticCost:
+    """Second-order expansion of ``cost`` around samples X [N, T, dX], U [N, T, dU].
+
+    The expansion at each sample is written in absolute coordinates
+    (l(z) ≈ ½ zᵀ H z + zᵀ (g − H z₀) + l₀ − gᵀz₀ + ½ z₀ᵀ H z₀) and averaged over the samples, so
+    the result is the mean of the per-sample local models. A single trajectory [T, dX] is allowed.
+    """
+    X = as_array("X", X)
+    U = as_array("U", U)
+    if X.ndim == 2:
+        X, U = X[None], U[None]
+    if X.ndim != 3 or U.ndim != 3 or X.shape[:2] != U.shape[:2]:
+        raise ValueError(f"X, U: expected shapes [N, T, dX] and [N, T, dU], got {list(X.shape)} and {list(U.shape)}")
+    d = cost.derivatives(X, U)
+    dX = X.shape[-1]
+    Z = np.concatenate([X, U], axis=-1)
+    N, T, dZ = Z.shape
+    H = np.empty((N, T, dZ, dZ))
+    H[..., :dX, :dX] = d.lxx
+    H[..., dX:, dX:] = d.luu
+    H[..., dX:, :dX] = d.lux
+    H[..., :dX, dX:] = np.swapaxes(d.lux, -1, -2)
+    # Only the symmetric part of H enters ½ zᵀHz; use it in the linear term too, so the model's
+    # gradient at z₀ is g even when a cost hands back a (slightly) asymmetric lxx or luu.
+    H = 0.5 * (H + np.swapaxes(H, -1, -2))
+    g = np.concatenate([d.lx, d.lu], axis=-1)
+    Hz = np.einsum("ntij,ntj->nti", H, Z)
+    cv = g - Hz
+    cc = d.l - np.einsum("nti,nti->nt", g, Z) + 0.5 * np.einsum("nti,nti->nt", Z, Hz)
+    return QuadraticCost._unchecked(H.mean(axis=0), cv.mean(axis=0), cc.mean(axis=0))

@@ -1,0 +1,192 @@
+"""State costs: distances of selected points to targets, and a plain quadratic in the state."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from gpskit._checks import as_array, check_pd, check_shape
+from gpskit.costs.base import Cost, CostDerivatives
+from gpskit.costs.ramps import _check_nonneg, _check_ramp, _check_xu, _ramp_for, _zeros_derivs
+
+
+def _check_target(name: str, target, dim: int) -> np.ndarray:
+    """A fixed target [dim] or a time-varying one [T, dim]."""
+    tgt = as_array(name, target)
+    if tgt.ndim == 0 and dim == 1:
+        tgt = tgt.reshape(1)
+    if not ((tgt.ndim == 1 and tgt.shape[0] == dim) or (tgt.ndim == 2 and tgt.shape[1] == dim and tgt.shape[0] >= 1)):
+        raise ValueError(f"{name}: expected shape [{dim}] or [T, {dim}], got {list(tgt.shape)}")
+    return tgt
+
+
+def _target_for(name: str, tgt: np.ndarray, T: int) -> np.ndarray:
+    """The target as [dim] or [T, dim], checked against the trajectories' length ``T``."""
+    if tgt.ndim == 2 and tgt.shape[0] != T:
+        raise ValueError(f"{name}: time-varying target has {tgt.shape[0]} steps but the trajectories have T={T}")
+    return tgt
+
+
+def _check_index(name: str, idx, dX: int | None) -> np.ndarray:
+    arr = np.asarray(idx)
+    if arr.ndim == 0:
+        raise ValueError(f"{name}: expected a 1-d array of state indices (e.g. [6, 7]), got {idx!r}; "
+                         "points is a list with one index array per point")
+    if arr.ndim != 1 or arr.size == 0:
+        raise ValueError(f"{name}: expected a non-empty 1-d array of state indices, got shape {arr.shape}")
+    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"{name}: expected integer state indices, got dtype {arr.dtype}")
+    if np.any(arr < 0):
+        raise ValueError(f"{name}: state indices must be >= 0, got {arr.tolist()}")
+    if dX is not None and np.any(arr >= dX):
+        raise ValueError(f"{name}: state indices must be < dX={dX}, got {arr.tolist()}")
+    if np.unique(arr).size != arr.size:
+        raise ValueError(f"{name}: repeated state index in {arr.tolist()}")
+    return arr.astype(np.intp)
+
+
+def _per_point(name: str, value, n: int, positive: bool = False) -> np.ndarray:
+    """A scalar or one value per point, finite and >= 0 (> 0 with ``positive``)."""
+    arr = as_array(name, value)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ValueError(f"{name}: expected a scalar or one value per point ({n}), got shape {list(arr.shape)}")
+    _check_nonneg(name, arr)
+    if positive and np.any(arr == 0):
+        raise ValueError(f"{name}: must be > 0, got {arr.tolist()}")
+    return arr
+
+
+class StateTargetCost(Cost):
+    """Distance of points in the state to their targets, with an L2 and a log term.
+
+    For each point p with state indices ``points[p]`` and target ``targets[p]``
+    (a vector, or [T, dim] for a target that moves with time)::
+
+        d²  = |x[points[p]] − targets[p]|²
+        l_t = ramp_t · Σ_p ( ½ w_l2 d² + ½ w_log log(d² + alpha) )
+
+    The log term rewards getting very close (it is what makes a peg go into a tight hole); its
+    exact Hessian is indefinite within about sqrt(alpha) of the target (smallest eigenvalue near
+    −w_log/(8·alpha)). :meth:`derivatives` returns that exact Hessian by default; with
+    ``gauss_newton=True`` it drops the negative-curvature part of the log term,
+    −w_log·2 r rᵀ/(d²+alpha)², leaving the positive-definite w_l2·I + w_log·I/(d²+alpha).
+    The value and gradient are the same either way. w_l2, w_log and alpha may be given per point.
+    ``dX``, if given, is checked against the indices here and against X in ``derivatives``.
+    The cost does not depend on u.
+    """
+
+    def __init__(self, points: Sequence, targets: Sequence, w_l2=1.0, w_log=1.0, alpha=1e-5,
+                 ramp=None, dX: int | None = None, gauss_newton: bool = False):
+        if dX is not None and (isinstance(dX, bool) or not isinstance(dX, (int, np.integer)) or dX < 1):
+            raise ValueError(f"dX: expected an integer >= 1 or None, got {dX!r}")
+        points = list(points)
+        targets = list(targets)
+        if len(points) == 0:
+            raise ValueError("points: expected at least one point")
+        if len(targets) != len(points):
+            raise ValueError(f"targets: expected one target per point ({len(points)}), got {len(targets)}")
+        self.points = [_check_index(f"points[{p}]", idx, dX) for p, idx in enumerate(points)]
+        self.targets = [_check_target(f"targets[{p}]", tgt, idx.shape[0])
+                        for p, (idx, tgt) in enumerate(zip(self.points, targets))]
+        n = len(self.points)
+        self.w_l2 = _per_point("w_l2", w_l2, n)
+        self.w_log = _per_point("w_log", w_log, n)
+        self.alpha = _per_point("alpha", alpha, n, positive=True)
+        self.ramp = _check_ramp(ramp)
+        self.dX = None if dX is None else int(dX)
+        self.gauss_newton = bool(gauss_newton)
+        self._max_index = max(int(idx.max()) for idx in self.points)
+
+    def __repr__(self) -> str:
+        return (f"StateTargetCost(points={[p.tolist() for p in self.points]}, w_l2={self.w_l2.tolist()}, "
+                f"w_log={self.w_log.tolist()}, alpha={self.alpha.tolist()}, gauss_newton={self.gauss_newton})")
+
+    def _check(self, X, U):
+        X, U = _check_xu(X, U, dX=self.dX)
+        if X.shape[-1] <= self._max_index:
+            raise ValueError(f"X: has dX={X.shape[-1]} but points use state index {self._max_index}")
+        return X, U
+
+    def _residuals(self, X: np.ndarray):
+        T = X.shape[-2]
+        for p, idx in enumerate(self.points):
+            tgt = _target_for(f"targets[{p}]", self.targets[p], T)
+            yield p, idx, X[..., idx] - tgt  # [..., T, dim]
+
+    def evaluate(self, X, U) -> np.ndarray:
+        X, U = self._check(X, U)
+        l = np.zeros(X.shape[:-1])
+        for p, _, r in self._residuals(X):
+            d2 = np.einsum("...i,...i->...", r, r)
+            l += 0.5 * self.w_l2[p] * d2 + 0.5 * self.w_log[p] * np.log(d2 + self.alpha[p])
+        ramp = _ramp_for(self.ramp, X.shape[-2])
+        return l if ramp is None else l * ramp
+
+    def derivatives(self, X, U) -> CostDerivatives:
+        X, U = self._check(X, U)
+        d = _zeros_derivs(X.shape[:-1], X.shape[-1], U.shape[-1])
+        l, lx, lxx = d["l"], d["lx"], d["lxx"]
+        for p, idx, r in self._residuals(X):
+            wl2, wlog, alpha = self.w_l2[p], self.w_log[p], self.alpha[p]
+            d2 = np.einsum("...i,...i->...", r, r)
+            s = d2 + alpha
+            l += 0.5 * wl2 * d2 + 0.5 * wlog * np.log(s)
+            coef = wl2 + wlog / s                                   # [..., T]
+            lx[..., idx] += coef[..., None] * r
+            H = coef[..., None, None] * np.eye(idx.shape[0])
+            if not self.gauss_newton:
+                H = H - (2.0 * wlog / s**2)[..., None, None] * (r[..., :, None] * r[..., None, :])
+            lxx[..., idx[:, None], idx[None, :]] += H
+        out = CostDerivatives(**d)
+        ramp = _ramp_for(self.ramp, X.shape[-2])
+        return out if ramp is None else out.scale(ramp)
+
+
+class StateQuadraticCost(Cost):
+    """``l_t = ramp_t · ½ (x_t − x*_t)ᵀ Q (x_t − x*_t)``.
+
+    Q: [dX, dX] symmetric positive semi-definite; target: [dX] or [T, dX]; ramp: optional [T].
+    """
+
+    def __init__(self, Q, target, ramp=None):
+        Q = as_array("Q", Q, 2)
+        if Q.shape[0] != Q.shape[1] or Q.shape[0] == 0:
+            raise ValueError(f"Q: expected a square matrix [dX, dX], got shape {list(Q.shape)}")
+        check_pd("Q", Q, semi=True)
+        self.Q = 0.5 * (Q + Q.T)
+        self.dX = Q.shape[0]
+        tgt = as_array("target", target)
+        if tgt.ndim == 1:
+            check_shape("target", tgt, (self.dX,))
+        elif tgt.ndim == 2:
+            check_shape("target", tgt, (None, self.dX))
+        else:
+            raise ValueError(f"target: expected shape [{self.dX}] or [T, {self.dX}], got {list(tgt.shape)}")
+        self.target = tgt
+        self.ramp = _check_ramp(ramp)
+
+    def __repr__(self) -> str:
+        return f"StateQuadraticCost(dX={self.dX}, target shape={list(self.target.shape)})"
+
+    def _residual(self, X, U):
+        X, U = _check_xu(X, U, dX=self.dX)
+        return X, U, X - _target_for("target", self.target, X.shape[-2])
+
+    def evaluate(self, X, U) -> np.ndarray:
+        X, U, r = self._residual(X, U)
+        l = 0.5 * np.einsum("...i,ij,...j->...", r, self.Q, r)
+        ramp = _ramp_for(self.ramp, X.shape[-2])
+        return l if ramp is None else l * ramp
+
+    def derivatives(self, X, U) -> CostDerivatives:
+        X, U, r = self._residual(X, U)
+        d = _zeros_derivs(X.shape[:-1], self.dX, U.shape[-1])
+        d["lx"] = r @ self.Q  # Q symmetric
+        d["l"] = 0.5 * np.einsum("...i,...i->...", d["lx"], r)
+        d["lxx"][...] = self.Q
+        out = CostDerivatives(**d)
+        ramp = _ramp_for(self.ramp, X.shape[-2])
+        return out if ramp is None else out.scale(ramp)

@@ -1,0 +1,348 @@
+"""Weighted EM for a full-covariance Gaussian mixture, vectorised over points and components.
+
+Per EM iteration the work is two matrix products over all components at once (one for the
+E-step, one for the M-step's second moments), one batched Cholesky of the K covariances and K
+triangular inversions; everything else is elementwise over [n, K] or [K, D, D].
+
+Numerics: inside ``fit`` the points are shifted by their weighted mean, and second moments are
+accumulated uncentred around that shift, then centred per component (``S_k / n_k - mu_k mu_kᵀ``).
+The rounding this leaves is far below ``reg_covar`` (1e-6 by default), which is added to every
+covariance's diagonal, as in scikit-learn.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+from scipy.linalg import lapack
+
+from gpskit._checks import as_array, check_pd, check_shape
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+_TINY = 10.0 * np.finfo(np.float64).eps
+
+
+# --------------------------------------------------------------------------- parameter checks
+
+
+def check_int(name: str, value, lo: int, hi: int | None = None) -> int:
+    """Return ``value`` as an int in [lo, hi], else raise ``ValueError`` naming ``name``."""
+    ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if ok:
+        value = int(value)
+        ok = value >= lo and (hi is None or value <= hi)
+    if not ok:
+        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        raise ValueError(f"{name}: expected an integer {rng}, got {value!r}")
+    return value
+
+
+def check_float(name: str, value, lo: float, *, strict: bool) -> float:
+    """Return ``value`` as a finite float > lo (strict) or >= lo, else raise ``ValueError``."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if ok:
+        value = float(value)
+        ok = np.isfinite(value) and (value > lo if strict else value >= lo)
+    if not ok:
+        rel = ">" if strict else ">="
+        raise ValueError(f"{name}: expected a finite number {rel} {lo}, got {value!r}")
+    return value
+
+
+# --------------------------------------------------------------------------- the mixture
+
+
+class GaussianMixture:
+    """Full-covariance Gaussian mixture fitted by weighted EM.
+
+    Parameters
+    ----------
+    reg_covar
+        Added to the diagonal of every component covariance after each M-step (> 0).
+    seed
+        Seed of the k-means++ initialisation; every cold start uses ``default_rng(seed)`` afresh,
+        so a fit depends only on its inputs and the previous fit (for a warm start).
+    kmeans_iterations
+        Weighted Lloyd iterations after the k-means++ seeding (they stop early once the
+        assignment no longer changes).
+
+    Attributes
+    ----------
+    weights_, means_, covars_
+        Mixing weights [K], means [K, D], covariances [K, D, D]; ``None`` before a fit.
+    n_iter_, converged_, lower_bound_
+        EM iterations of the last fit, whether it met ``tol``, and its last weighted mean
+        log-likelihood per point.
+    """
+
+    def __init__(self, reg_covar: float = 1e-6, seed: int = 0, kmeans_iterations: int = 20):
+        self.reg_covar = check_float("reg_covar", reg_covar, 0.0, strict=True)
+        self.seed = check_int("seed", seed, 0)
+        self.kmeans_iterations = check_int("kmeans_iterations", kmeans_iterations, 0)
+        self.weights_: np.ndarray | None = None
+        self.means_: np.ndarray | None = None
+        self.covars_: np.ndarray | None = None
+        self.n_iter_ = 0
+        self.converged_ = False
+        self.lower_bound_ = -np.inf
+        self._shift: np.ndarray | None = None
+
+    # ----------------------------------------------------------------- construction / state
+
+    @classmethod
+    def from_params(cls, weights, means, covars, *, shift=None, reg_covar: float = 1e-6,
+                    seed: int = 0) -> "GaussianMixture":
+        """Build a fitted mixture from weights [K] (summing to 1), means [K, D], covars [K, D, D].
+
+        ``shift`` ([D], default: the weighted mean of the means) is the origin the evaluation
+        works around; it changes results only by rounding.
+        """
+        gmm = cls(reg_covar=reg_covar, seed=seed)
+        weights = as_array("weights", weights, 1)
+        K = weights.shape[0]
+        means = as_array("means", means, 2)
+        check_shape("means", means, (K, None))
+        D = means.shape[1]
+        covars = as_array("covars", covars, 3)
+        check_shape("covars", covars, (K, D, D))
+        check_pd("covars", covars)
+        if K < 1 or np.any(weights < 0) or abs(weights.sum() - 1.0) > 1e-8:
+            raise ValueError(f"weights: expected K >= 1 non-negative weights summing to 1, got {weights}")
+        shift = weights @ means if shift is None else as_array("shift", shift, 1)
+        check_shape("shift", shift, (D,))
+        gmm._set_params(weights, means, 0.5 * (covars + np.swapaxes(covars, 1, 2)), shift)
+        return gmm
+
+    def state_dict(self) -> dict:
+        """Parameters and diagnostics as plain arrays and scalars (``np.savez``-able)."""
+        self._require_fitted()
+        return {"reg_covar": self.reg_covar, "seed": self.seed,
+                "kmeans_iterations": self.kmeans_iterations,
+                "weights": self.weights_.copy(), "means": self.means_.copy(),
+                "covars": self.covars_.copy(), "shift": self._shift.copy(),
+                "n_iter": self.n_iter_, "converged": self.converged_,
+                "lower_bound": self.lower_bound_}
+
+    @classmethod
+    def from_state_dict(cls, d) -> "GaussianMixture":
+        """Inverse of :meth:`state_dict`; evaluates bit-for-bit like the saved mixture."""
+        gmm = cls(reg_covar=float(d["reg_covar"]), seed=int(d["seed"]),
+                  kmeans_iterations=int(d["kmeans_iterations"]))
+        weights = as_array("weights", d["weights"], 1)
+        means = as_array("means", d["means"], 2)
+        covars = as_array("covars", d["covars"], 3)
+        shift = as_array("shift", d["shift"], 1)
+        K, D = means.shape
+        check_shape("weights", weights, (K,))
+        check_shape("covars", covars, (K, D, D))
+        check_shape("shift", shift, (D,))
+        gmm._set_params(weights.copy(), means.copy(), covars.copy(), shift.copy())
+        gmm.n_iter_ = int(d["n_iter"])
+        gmm.converged_ = bool(d["converged"])
+        gmm.lower_bound_ = float(d["lower_bound"])
+        return gmm
+
+    @property
+    def fitted(self) -> bool:
+        return self.means_ is not None
+
+    @property
+    def n_components(self) -> int:
+        return 0 if self.means_ is None else self.means_.shape[0]
+
+    @property
+    def dim(self) -> int:
+        return 0 if self.means_ is None else self.means_.shape[1]
+
+    # ----------------------------------------------------------------- fitting
+
+    def fit(self, points, weights=None, n_components: int = 1, max_iter: int = 100,
+            tol: float = 1e-3, warm_start: bool = True) -> "GaussianMixture":
+        """Fit by weighted EM.
+
+        Parameters
+        ----------
+        points
+            [n, D] data.
+        weights
+            [n] non-negative per-point weights (default all 1). A weight of 2 is the same as the
+            point appearing twice (also in the initialisation), a weight of 0 as it being absent.
+        n_components
+            K; at least K points must have positive weight.
+        max_iter, tol
+            EM stops after ``max_iter`` iterations (E-step + M-step) or once the weighted mean
+            log-likelihood per point changes by less than ``tol``.
+        warm_start
+            Start from the current parameters when already fitted with the same K and D;
+            otherwise (or when False) initialise by weighted k-means++ and Lloyd iterations.
+        """
+        X = as_array("points", points, 2)
+        n, D = X.shape
+        K = check_int("n_components", n_components, 1)
+        max_iter = check_int("max_iter", max_iter, 1)
+        tol = check_float("tol", tol, 0.0, strict=False)
+        if weights is None:
+            w = np.ones(n)
+        else:
+            w = as_array("weights", weights, 1)
+            check_shape("weights", w, (n,))
+            if np.any(w < 0):
+                raise ValueError(f"weights: must be non-negative, got minimum {w.min():.3g}")
+        n_pos = int(np.count_nonzero(w > 0))
+        if D < 1 or n_pos < K:
+            raise ValueError(f"points: need at least n_components={K} points with positive weight "
+                             f"and D >= 1, got {n_pos} of shape {list(X.shape)}")
+        w_sum = float(w.sum())
+        shift = (w @ X) / w_sum
+        Xc = X - shift
+        buf = np.empty((n, K * D))
+
+        if warm_start and self.fitted and self.n_components == K and self.dim == D:
+            self._set_params(self.weights_, self.means_, self.covars_, shift)
+        else:
+            labels = self._kmeans(Xc, w, K)
+            resp = np.zeros((n, K))
+            resp[np.arange(n), labels] = 1.0
+            self._m_step(Xc, resp * w[:, None], shift, buf)
+
+        prev = -np.inf
+        self.converged_ = False
+        for it in range(1, max_iter + 1):
+            log_resp, log_p = self._e_step(Xc, buf)
+            ll = float(w @ log_p) / w_sum
+            self._m_step(Xc, np.exp(log_resp) * w[:, None], shift, buf)
+            self.n_iter_, self.lower_bound_ = it, ll
+            if abs(ll - prev) < tol:
+                self.converged_ = True
+                break
+            prev = ll
+        return self
+
+    # ----------------------------------------------------------------- evaluation
+
+    def log_likelihood(self, points) -> np.ndarray:
+        """log p(x) under the mixture for points [n, D]; returns [n]."""
+        return self._e_step(self._centred(points), None)[1]
+
+    def responsibilities(self, points) -> np.ndarray:
+        """Posterior component probabilities p(k | x) for points [n, D]; returns [n, K]."""
+        return np.exp(self._e_step(self._centred(points), None)[0])
+
+    def moments(self, weights_over_components) -> tuple[np.ndarray, np.ndarray]:
+        """Moment-matched Gaussian of the components mixed with the given weights.
+
+        ``weights_over_components`` is [K] or [M, K] (non-negative, each row normalised here);
+        returns mu [D] / [M, D] and sigma [D, D] / [M, D, D] with
+        ``mu = Σ_k w_k mu_k`` and ``sigma = Σ_k w_k (Sigma_k + (mu_k - mu)(mu_k - mu)ᵀ)``.
+        """
+        self._require_fitted()
+        w = as_array("weights_over_components", weights_over_components)
+        if w.ndim not in (1, 2) or w.shape[-1] != self.n_components:
+            raise ValueError(f"weights_over_components: expected shape [K] or [M, K] with "
+                             f"K={self.n_components}, got {list(w.shape)}")
+        single = w.ndim == 1
+        w = np.atleast_2d(w)
+        tot = w.sum(axis=1, keepdims=True)
+        if np.any(w < 0) or np.any(tot <= 0):
+            raise ValueError("weights_over_components: must be non-negative with a positive sum per row")
+        w = w / tot
+        K, D = self.means_.shape
+        mu = w @ self.means_
+        diff = self.means_[None] - mu[:, None]                    # [M, K, D]
+        sigma = (w @ self.covars_.reshape(K, D * D)).reshape(-1, D, D)
+        sigma += np.matmul(np.swapaxes(diff * w[:, :, None], 1, 2), diff)
+        sigma = 0.5 * (sigma + np.swapaxes(sigma, 1, 2))
+        return (mu[0], sigma[0]) if single else (mu, sigma)
+
+    # ----------------------------------------------------------------- internals
+
+    def _require_fitted(self) -> None:
+        if not self.fitted:
+            raise RuntimeError("GaussianMixture: not fitted yet; call fit() or from_params() first")
+
+    def _centred(self, points) -> np.ndarray:
+        self._require_fitted()
+        X = as_array("points", points, 2)
+        check_shape("points", X, (None, self.dim))
+        return X - self._shift
+
+    def _set_params(self, weights, means, covars, shift) -> None:
+        """Store parameters and precompute what the E-step needs (one Cholesky per component)."""
+        K, D = means.shape
+        try:
+            L = np.linalg.cholesky(covars)
+        except np.linalg.LinAlgError:
+            raise np.linalg.LinAlgError(
+                "GaussianMixture: a component covariance is not positive definite; "
+                "increase reg_covar") from None
+        # P_k = L_k^{-T} (upper triangular): (x - mu_k) P_k has identity covariance.
+        prec_chol = np.empty((K, D, D))
+        for k in range(K):
+            inv, info = lapack.dtrtri(L[k], lower=1)
+            if info != 0:
+                raise np.linalg.LinAlgError("GaussianMixture: singular Cholesky factor; increase reg_covar")
+            prec_chol[k] = inv.T
+        self.weights_, self.means_, self.covars_, self._shift = weights, means, covars, shift
+        self._P = np.ascontiguousarray(prec_chol.transpose(1, 0, 2).reshape(D, K * D))
+        self._b = np.einsum("kd,kde->ke", means - shift, prec_chol)  # [K, D]
+        half_logdet = np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+        with np.errstate(divide="ignore"):
+            self._log_norm = np.log(weights) - half_logdet - 0.5 * D * _LOG_2PI  # [K]
+
+    def _e_step(self, Xc: np.ndarray, buf: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Log-responsibilities [n, K] and log p(x) [n] for shifted points Xc [n, D]."""
+        n, D = Xc.shape
+        K = self.n_components
+        Y = np.matmul(Xc, self._P, out=buf[:n] if buf is not None else None).reshape(n, K, D)
+        Y -= self._b
+        log_joint = self._log_norm - 0.5 * np.einsum("nkd,nkd->nk", Y, Y)
+        top = log_joint.max(axis=1, keepdims=True)
+        top[~np.isfinite(top)] = 0.0
+        log_p = np.log(np.exp(log_joint - top).sum(axis=1)) + top[:, 0]
+        return log_joint - log_p[:, None], log_p
+
+    def _m_step(self, Xc: np.ndarray, rw: np.ndarray, shift: np.ndarray, buf: np.ndarray) -> None:
+        """Weighted M-step from responsibility x weight rw [n, K]; updates the parameters."""
+        n, D = Xc.shape
+        K = rw.shape[1]
+        nk = rw.sum(axis=0) + _TINY
+        mu_c = (rw.T @ Xc) / nk[:, None]                          # [K, D], around shift
+        W = buf.reshape(n, K, D)
+        np.multiply(rw[:, :, None], Xc[:, None, :], out=W)
+        second = (Xc.T @ buf).reshape(D, K, D).transpose(1, 0, 2)  # Σ_i rw_ik x_i x_iᵀ
+        covars = second / nk[:, None, None] - mu_c[:, :, None] * mu_c[:, None, :]
+        covars = 0.5 * (covars + np.swapaxes(covars, 1, 2))
+        covars[:, np.arange(D), np.arange(D)] += self.reg_covar
+        self._set_params(nk / nk.sum(), mu_c + shift, covars, shift)
+
+    def _kmeans(self, Xc: np.ndarray, w: np.ndarray, K: int) -> np.ndarray:
+        """Weighted k-means++ seeding then Lloyd iterations; returns labels [n]."""
+        rng = np.random.default_rng(self.seed)
+        sq = np.einsum("nd,nd->n", Xc, Xc)
+
+        def draw(p: np.ndarray) -> int:
+            cdf = np.cumsum(p)
+            return min(int(np.searchsorted(cdf, rng.random() * cdf[-1], side="right")), len(p) - 1)
+
+        centres = np.empty((K, Xc.shape[1]))
+        centres[0] = Xc[draw(w)]
+        d2 = np.maximum(sq - 2.0 * Xc @ centres[0] + centres[0] @ centres[0], 0.0)
+        for c in range(1, K):
+            p = w * d2
+            centres[c] = Xc[draw(p if p.sum() > 0 else w)]
+            d2 = np.minimum(d2, np.maximum(sq - 2.0 * Xc @ centres[c] + centres[c] @ centres[c], 0.0))
+
+        labels = None
+        for _ in range(self.kmeans_iterations + 1):
+            dist = sq[:, None] - 2.0 * Xc @ centres.T + np.einsum("kd,kd->k", centres, centres)
+            new = np.argmin(dist, axis=1)
+            if labels is not None and np.array_equal(new, labels):
+                break
+            labels = new
+            onehot = np.zeros((len(w), K))
+            onehot[np.arange(len(w)), labels] = w
+            mass = onehot.sum(axis=0)
+            filled = mass > 0
+            centres[filled] = (onehot.T @ Xc)[filled] / mass[filled, None]
+        return labels

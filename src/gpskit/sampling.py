@@ -1,0 +1,171 @@
+"""Rollouts and sample batches: serial or process-pool sampling with identical results per seed.
+
+Each rollout draws its exploration noise from ``numpy.random.default_rng(seed)`` before it starts,
+so a (task, controller, condition, seed) quadruple always gives the same trajectory, whichever
+sampler runs it.
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+
+from gpskit.tasks.base import SimulationError, Task
+
+log = logging.getLogger(__name__)
+
+
+class Actor(Protocol):
+    """Anything that maps (t, state, observation, standard-normal noise) to an action."""
+
+    def act(self, t: int, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray: ...
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """One rollout: X [T, dX], U [T, dU], O [T, dO], its metric and its seed."""
+
+    X: np.ndarray
+    U: np.ndarray
+    O: np.ndarray
+    distance: float
+    condition: int
+    seed: int
+
+
+@dataclass(frozen=True, eq=False)
+class SampleBatch:
+    """N rollouts of one condition: X [N, T, dX], U [N, T, dU], O [N, T, dO], distance [N]."""
+
+    X: np.ndarray
+    U: np.ndarray
+    O: np.ndarray
+    distance: np.ndarray
+    condition: int
+    seeds: np.ndarray
+    failed_seeds: tuple[int, ...] = ()
+
+    @property
+    def N(self) -> int:
+        return self.X.shape[0]
+
+    @classmethod
+    def stack(cls, trajs: Sequence[Trajectory], failed_seeds: Sequence[int] = ()) -> "SampleBatch":
+        if not trajs:
+            raise ValueError("trajs: need at least one trajectory")
+        return cls(
+            X=np.stack([t.X for t in trajs]), U=np.stack([t.U for t in trajs]),
+            O=np.stack([t.O for t in trajs]), distance=np.array([t.distance for t in trajs]),
+            condition=trajs[0].condition, seeds=np.array([t.seed for t in trajs]),
+            failed_seeds=tuple(failed_seeds),
+        )
+
+
+def rollout(task: Task, actor, condition: int, seed: int | None, noisy: bool = True,
+            observe: bool = False) -> Trajectory:
+    """Run one episode of ``task`` from ``condition`` under ``actor``.
+
+    ``seed`` fixes the exploration noise (``noisy=False`` or ``seed=None`` runs the mean).
+    If ``observe`` the actor is given the observation instead of the state (policies).
+    Raises :class:`SimulationError` when the simulation goes unstable.
+    """
+    condition = task.check_condition(condition)
+    T, dU = task.T, task.dU
+    noise = np.random.default_rng(seed).standard_normal((T, dU)) if (noisy and seed is not None) else None
+    x, o = task.reset(condition)
+    X = np.empty((T, task.dX))
+    U = np.empty((T, dU))
+    O = np.empty((T, task.dO))
+    for t in range(T):
+        X[t], O[t] = x, o
+        u = actor.act(t, o if observe else x, None if noise is None else noise[t])
+        if not np.all(np.isfinite(u)):
+            raise SimulationError(f"non-finite action at step {t} (condition {condition}, seed {seed})")
+        U[t] = u
+        if t < T - 1:
+            x, o = task.step(u)
+    return Trajectory(X, U, O, float(task.distance(X)), condition, -1 if seed is None else int(seed))
+
+
+def _rollouts_worker(args):
+    task_factory, actor, condition, seeds, noisy, observe = args
+    task = task_factory()
+    try:
+        return [_safe_rollout(task, actor, condition, s, noisy, observe) for s in seeds]
+    finally:
+        task.close()
+
+
+def _safe_rollout(task, actor, condition, seed, noisy, observe):
+    try:
+        return rollout(task, actor, condition, seed, noisy, observe)
+    except SimulationError as err:
+        return err
+
+
+class Sampler:
+    """Draws N rollouts per condition, serially or in a process pool.
+
+    Rollouts whose simulation goes unstable are reported (logged and listed in
+    ``SampleBatch.failed_seeds``) and replaced by rollouts with fresh seeds, up to
+    ``max_failures`` per batch; beyond that a :class:`SimulationError` stops the run.
+    """
+
+    def __init__(self, task_factory: Callable[[], Task], workers: int = 1, max_failures: int = 5):
+        if workers < 1:
+            raise ValueError(f"workers: expected an integer >= 1, got {workers}")
+        self.task_factory = task_factory
+        self.workers = workers
+        self.max_failures = max_failures
+        self._task: Task | None = None
+        self._pool: ProcessPoolExecutor | None = None
+
+    @property
+    def task(self) -> Task:
+        if self._task is None:
+            self._task = self.task_factory()
+        return self._task
+
+    def _run(self, actor, condition, seeds, noisy, observe):
+        if self.workers == 1 or len(seeds) == 1:
+            return [_safe_rollout(self.task, actor, condition, s, noisy, observe) for s in seeds]
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers)
+        chunks = [list(c) for c in np.array_split(np.asarray(seeds), min(self.workers, len(seeds))) if len(c)]
+        jobs = [(self.task_factory, actor, condition, [int(s) for s in c], noisy, observe) for c in chunks]
+        return [r for part in self._pool.map(_rollouts_worker, jobs) for r in part]
+
+    def sample(self, actor, condition: int, seeds: Sequence[int], noisy: bool = True,
+               observe: bool = False) -> SampleBatch:
+        """Rollouts for each seed; unstable ones are replaced by seeds counting up from max(seeds)+1."""
+        seeds = [int(s) for s in seeds]
+        results = self._run(actor, condition, seeds, noisy, observe)
+        good = [r for r in results if isinstance(r, Trajectory)]
+        failed = [(s, r) for s, r in zip(seeds, results) if not isinstance(r, Trajectory)]
+        next_seed = max(seeds) + 1
+        while len(good) < len(seeds):
+            if len(failed) > self.max_failures:
+                raise SimulationError(
+                    f"{len(failed)} rollouts of condition {condition} went unstable "
+                    f"(last: {failed[-1][1]}); stopping")
+            for s, err in failed[-(len(seeds) - len(good)):]:
+                log.warning("rollout seed %d of condition %d went unstable (%s); replacing it with seed %d",
+                            s, condition, err, next_seed)
+            needed = len(seeds) - len(good)
+            new = list(range(next_seed, next_seed + needed))
+            next_seed += needed
+            for s, r in zip(new, self._run(actor, condition, new, noisy, observe)):
+                (good.append(r) if isinstance(r, Trajectory) else failed.append((s, r)))
+        return SampleBatch.stack(good, [s for s, _ in failed])
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+        if self._task is not None:
+            self._task.close()
+            self._task = None

@@ -1,0 +1,64 @@
+"""The task interface the samplers and algorithms see.
+
+A task is an episodic environment with a fixed horizon ``T`` and a set of *conditions* (initial
+states, hole positions, reset seeds). It knows its state, observation, cost and metric; it knows
+nothing of the algorithms that drive it.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    from gpskit.costs.base import Cost
+
+
+class SimulationError(RuntimeError):
+    """The simulation became unstable (NaN/inf state, simulator warnings) during a rollout."""
+
+
+class Task(ABC):
+    """Episodic task with conditions.
+
+    Attributes set by subclasses: ``name``, ``T`` (steps per episode), ``dX`` (state size),
+    ``dU`` (action size), ``dO`` (observation size), ``n_conditions``, ``action_low`` and
+    ``action_high`` ([dU] arrays), ``cost`` (a :class:`gpskit.costs.Cost` on (x, u)).
+    """
+
+    name: str
+    T: int
+    dX: int
+    dU: int
+    dO: int
+    n_conditions: int
+    action_low: np.ndarray
+    action_high: np.ndarray
+    cost: "Cost"
+
+    @abstractmethod
+    def reset(self, condition: int) -> tuple[np.ndarray, np.ndarray]:
+        """Put the system exactly at the start of ``condition``; return (state, observation)."""
+
+    @abstractmethod
+    def step(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Apply action ``u`` (clipped to the action limits by the simulator) for one control
+        step; return (state, observation). Raise :class:`SimulationError` if unstable."""
+
+    @abstractmethod
+    def distance(self, X: np.ndarray) -> np.ndarray:
+        """The task's metric on state trajectories X [..., T, dX]; returns [...]."""
+
+    def x0(self, condition: int) -> np.ndarray:
+        """Initial state of ``condition``."""
+        return self.reset(condition)[0]
+
+    def check_condition(self, condition: int) -> int:
+        if not isinstance(condition, (int, np.integer)) or not 0 <= condition < self.n_conditions:
+            raise ValueError(f"condition: expected an integer in [0, {self.n_conditions - 1}], got {condition!r}")
+        return int(condition)
+
+    def close(self) -> None:
+        """Release resources (renderers, simulators)."""

@@ -1,0 +1,305 @@
+"""A :class:`~gpskit.tasks.base.Task` on the official ``mujoco`` bindings.
+
+The state of a :class:`MujocoTask` is laid out as::
+
+    x = [q (nq), qdot (nv), site positions (n_sites * n_axes), site velocities (n_sites * n_axes)]
+
+where the tracked sites are given by name and ``axes`` picks the world coordinates kept for each
+(``(0, 2)`` for x, z in a planar task, ``(0, 1, 2)`` in 3D). Positions of all sites come first,
+then their velocities in the same order. Index arrays into the state are exposed as ``q_index``,
+``qdot_index``, ``site_pos_index`` and ``site_vel_index`` ([n_sites, n_axes]).
+
+One control step holds the action for ``substeps`` simulator steps. The simulator clips the
+action to the actuators' ``ctrlrange``; an action that is not finite or beyond ``MAX_ACTION``
+(MuJoCo's own bound for a sane control, 1e10) raises :class:`SimulationError`, as does any NaN/inf
+or any MuJoCo warning (bad qpos/qvel/qacc, bad control, full contact or constraint buffers)
+during a step. MuJoCo resets the simulation by itself when its state goes bad; the warning
+counters are how that is detected.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Headless rendering by default; set MUJOCO_GL yourself (before importing gpskit) to override.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from importlib import resources  # noqa: E402
+from typing import Mapping, Sequence  # noqa: E402
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from gpskit.tasks.base import SimulationError, Task  # noqa: E402
+
+#: Largest action magnitude passed to the simulator (MuJoCo calls larger controls bad).
+MAX_ACTION = 1e10
+
+# Warnings that mean the simulation can no longer be trusted (all of MuJoCo's kinds).
+_WARNINGS = {int(getattr(mujoco.mjtWarning, n)): n for n in dir(mujoco.mjtWarning)
+             if n.startswith("mjWARN_")}
+
+_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def load_asset(name: str) -> mujoco.MjModel:
+    """Load ``gpskit/tasks/assets/<name>`` (shipped as package data) into an ``MjModel``."""
+    ref = resources.files("gpskit.tasks").joinpath("assets", name)
+    if not ref.is_file():
+        raise FileNotFoundError(f"no MuJoCo asset named {name!r} in gpskit/tasks/assets")
+    with resources.as_file(ref) as path:
+        return mujoco.MjModel.from_xml_path(str(path))
+
+
+class MujocoTask(Task):
+    """Base class for MuJoCo tasks with torque actuators.
+
+    Parameters
+    ----------
+    model:
+        An ``MjModel`` or the file name of an XML in ``gpskit/tasks/assets``.
+    T:
+        Steps per episode.
+    substeps:
+        Simulator steps per control step (``dt = substeps * model.opt.timestep``).
+    sites:
+        Names of the sites whose world positions and velocities are part of the state.
+    axes:
+        World coordinates kept for each site (0 = x, 1 = y, 2 = z).
+    qpos0, qvel0:
+        Initial joint positions / velocities, one per condition ([n_conditions, nq] and
+        [n_conditions, nv]; ``qvel0`` defaults to rest).
+
+    Subclasses may override :meth:`_configure` (called by :meth:`reset` to change the model for a
+    condition, e.g. move a hole) and :meth:`_observe` (observation from state).
+    """
+
+    def __init__(self, model: mujoco.MjModel | str, *, T: int, substeps: int, sites: Sequence[str],
+                 axes: Sequence[int], qpos0: Sequence[Sequence[float]],
+                 qvel0: Sequence[Sequence[float]] | None = None, name: str | None = None):
+        self.model = load_asset(model) if isinstance(model, str) else model
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        if int(T) < 2:
+            raise ValueError(f"T: expected an integer >= 2, got {T!r}")
+        if int(substeps) < 1:
+            raise ValueError(f"substeps: expected an integer >= 1, got {substeps!r}")
+        self.T = int(T)
+        self.substeps = int(substeps)
+        self.dt = self.substeps * float(m.opt.timestep)
+        self.name = name or getattr(self, "name", m.names.split(b"\0", 1)[0].decode() or "mujoco")
+
+        self.site_names = tuple(sites)
+        self._site_ids = np.array([self._id(mujoco.mjtObj.mjOBJ_SITE, s, "site") for s in self.site_names],
+                                  dtype=int)
+        self.axes = np.asarray(axes, dtype=int)
+        if self.axes.ndim != 1 or not np.all((self.axes >= 0) & (self.axes <= 2)):
+            raise ValueError(f"axes: expected a sequence of 0, 1, 2, got {list(axes)!r}")
+
+        qpos0 = np.atleast_2d(np.asarray(qpos0, dtype=float))
+        if qpos0.shape[1] != m.nq or len(qpos0) < 1:
+            raise ValueError(f"qpos0: expected shape [n_conditions, {m.nq}], got {list(qpos0.shape)}")
+        qvel0 = np.zeros((len(qpos0), m.nv)) if qvel0 is None else np.atleast_2d(np.asarray(qvel0, dtype=float))
+        if qvel0.shape != (len(qpos0), m.nv):
+            raise ValueError(f"qvel0: expected shape [{len(qpos0)}, {m.nv}], got {list(qvel0.shape)}")
+        if not (np.all(np.isfinite(qpos0)) and np.all(np.isfinite(qvel0))):
+            raise ValueError("qpos0, qvel0: contain NaN or inf")
+        self._qpos0, self._qvel0 = qpos0, qvel0
+        self.n_conditions = len(qpos0)
+
+        nq, nv, ns, na = m.nq, m.nv, len(self.site_names), len(self.axes)
+        self.q_index = np.arange(nq)
+        self.qdot_index = nq + np.arange(nv)
+        self.site_pos_index = (nq + nv + np.arange(ns * na)).reshape(ns, na)
+        self.site_vel_index = (nq + nv + ns * na + np.arange(ns * na)).reshape(ns, na)
+        self.dX = nq + nv + 2 * ns * na
+        self.dU = m.nu
+        if np.any(m.actuator_ctrllimited == 0):
+            raise ValueError("model: every actuator needs ctrllimited with a ctrlrange")
+        self.action_low = m.actuator_ctrlrange[:, 0].copy()
+        self.action_high = m.actuator_ctrlrange[:, 1].copy()
+        self._jacp = np.zeros((3, nv))
+        self._warn0 = np.zeros(len(_WARNINGS), dtype=np.int64)
+        self._condition: int | None = None
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self.dO = len(self._observe(self._state()))
+
+    # ------------------------------------------------------------------ helpers
+    def _id(self, objtype, name: str, kind: str) -> int:
+        i = mujoco.mj_name2id(self.model, objtype, name)
+        if i < 0:
+            raise ValueError(f"model has no {kind} named {name!r}")
+        return i
+
+    def _state(self, data: mujoco.MjData | None = None) -> np.ndarray:
+        """State vector of ``data`` (default: the task's own); derived quantities must be current."""
+        m, d = self.model, self.data if data is None else data
+        x = np.empty(self.dX)
+        x[self.q_index] = d.qpos
+        x[self.qdot_index] = d.qvel
+        for i, sid in enumerate(self._site_ids):
+            x[self.site_pos_index[i]] = d.site_xpos[sid][self.axes]
+            mujoco.mj_jacSite(m, d, self._jacp, None, int(sid))
+            x[self.site_vel_index[i]] = (self._jacp @ d.qvel)[self.axes]
+        return x
+
+    def _observe(self, x: np.ndarray) -> np.ndarray:
+        """Observation for state ``x``; the state itself unless a subclass says otherwise."""
+        return x.copy()
+
+    def _configure(self, condition: int) -> None:
+        """Change the model for ``condition`` (called by :meth:`reset` before the state is set)."""
+
+    def _warning_counts(self) -> np.ndarray:
+        return np.array([self.data.warning[k].number for k in _WARNINGS], dtype=np.int64)
+
+    def _check(self, what: str) -> None:
+        d = self.data
+        counts = self._warning_counts()
+        new = counts > self._warn0
+        if np.any(new):
+            names = [n for n, flag in zip(_WARNINGS.values(), new) if flag]
+            infos = [int(d.warning[k].lastinfo) for k, flag in zip(_WARNINGS, new) if flag]
+            raise SimulationError(
+                f"{self.name}: MuJoCo warned {', '.join(f'{n} (index {i})' for n, i in zip(names, infos))} "
+                f"during {what} (condition {self._condition}, time {d.time:.3f}); the simulation is unstable")
+        for field in ("qpos", "qvel", "qacc"):
+            arr = getattr(d, field)
+            if not np.all(np.isfinite(arr)):
+                raise SimulationError(f"{self.name}: non-finite {field} during {what} "
+                                      f"(condition {self._condition}, time {d.time:.3f})")
+
+    # ------------------------------------------------------------------ Task API
+    @property
+    def condition(self) -> int | None:
+        """The condition of the last :meth:`reset` (``None`` before the first)."""
+        return self._condition
+
+    def q0(self, condition: int) -> np.ndarray:
+        """Initial joint positions of ``condition``."""
+        return self._qpos0[self.check_condition(condition)].copy()
+
+    def reset(self, condition: int) -> tuple[np.ndarray, np.ndarray]:
+        condition = self.check_condition(condition)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        self._condition = condition
+        self._configure(condition)
+        d.qpos[:] = self._qpos0[condition]
+        d.qvel[:] = self._qvel0[condition]
+        mujoco.mj_forward(m, d)
+        self._warn0 = self._warning_counts()
+        x = self._state()
+        return x, self._observe(x)
+
+    def step(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        m, d = self.model, self.data
+        u = np.asarray(u, dtype=float)
+        if u.shape != (self.dU,):
+            u = u.reshape(-1)
+            if u.shape != (self.dU,):
+                raise ValueError(f"u: expected shape [{self.dU}], got {list(np.shape(u))}")
+        if not np.all(np.isfinite(u)) or np.any(np.abs(u) > MAX_ACTION):
+            raise SimulationError(f"{self.name}: absurd action {u} (non-finite or beyond {MAX_ACTION:g}) "
+                                  f"at time {d.time:.3f} (condition {self._condition})")
+        d.ctrl[:] = u
+        mujoco.mj_step(m, d, self.substeps)
+        # mj_step leaves positions/velocities of bodies and sites at the start of the last
+        # substep; recompute them (and qacc) at the new state.
+        mujoco.mj_forward(m, d)
+        self._check("step")
+        x = self._state()
+        return x, self._observe(x)
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Current (state, observation) of the simulation."""
+        x = self._state()
+        return x, self._observe(x)
+
+    # ------------------------------------------------------------------ physics state
+    def get_physics_state(self) -> np.ndarray:
+        """The simulator's full integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel,
+        act, controls, applied forces, warm start), a copy. The model (e.g. the hole position)
+        belongs to the condition and is set by :meth:`reset`, not by this state."""
+        m = self.model
+        s = np.empty(mujoco.mj_stateSize(m, _STATE_SPEC))
+        mujoco.mj_getState(m, self.data, s, _STATE_SPEC)
+        return s
+
+    def set_physics_state(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Restore a state from :meth:`get_physics_state`; returns (state, observation).
+
+        Raises :class:`SimulationError` if the restored state is not finite."""
+        m = self.model
+        state = np.asarray(state, dtype=float)
+        n = mujoco.mj_stateSize(m, _STATE_SPEC)
+        if state.shape != (n,):
+            raise ValueError(f"state: expected shape [{n}], got {list(state.shape)}")
+        mujoco.mj_setState(m, self.data, state, _STATE_SPEC)
+        mujoco.mj_forward(m, self.data)
+        self._warn0 = self._warning_counts()
+        self._check("set_physics_state")
+        x = self._state()
+        return x, self._observe(x)
+
+    # ------------------------------------------------------------------ kinematics
+    def forward_kinematics(self, q: np.ndarray, condition: int | None = None) -> np.ndarray:
+        """State at joint positions ``q`` with zero velocity, computed on scratch data (the
+        running simulation is untouched)."""
+        if condition is not None:
+            self._configure(self.check_condition(condition))
+        d = mujoco.MjData(self.model)
+        d.qpos[:] = q
+        mujoco.mj_forward(self.model, d)
+        x = self._state(d)
+        if condition is not None and self._condition is not None:
+            self._configure(self._condition)
+        return x
+
+    def inverse_kinematics(self, targets: Mapping[str, np.ndarray], q_init: np.ndarray,
+                           reg: float = 1e-3, tol: float = 1e-10) -> tuple[np.ndarray, float]:
+        """Joint positions putting each named site at its world-position target (3-vectors, or
+        ``len(axes)``-vectors in the task's coordinates). Solved by ``scipy.optimize.least_squares``
+        from ``q_init``, first with a small pull towards ``q_init`` (weight ``reg``, to choose
+        among redundant solutions), then without it. Returns (q, largest site error)."""
+        from scipy.optimize import least_squares
+
+        m = self.model
+        d = mujoco.MjData(m)
+        ids, tgts, dims = [], [], []
+        for name, tgt in targets.items():
+            tgt = np.asarray(tgt, dtype=float)
+            ids.append(self._id(mujoco.mjtObj.mjOBJ_SITE, name, "site"))
+            dims.append(self.axes if tgt.shape == (len(self.axes),) else np.arange(3))
+            if tgt.shape != (len(dims[-1]),):
+                raise ValueError(f"targets[{name!r}]: expected {len(self.axes)} or 3 coordinates, got {tgt.shape}")
+            tgts.append(tgt)
+        q_init = np.asarray(q_init, dtype=float)
+
+        def residual(q, w):
+            d.qpos[:] = q
+            mujoco.mj_kinematics(m, d)
+            err = [d.site_xpos[i][dim] - t for i, dim, t in zip(ids, dims, tgts)]
+            return np.concatenate(err + [w * (q - q_init)])
+
+        q = least_squares(residual, q_init, args=(reg,), xtol=tol, ftol=tol, gtol=tol).x
+        q = least_squares(residual, q, args=(0.0,), xtol=tol, ftol=tol, gtol=tol).x
+        err = residual(q, 0.0)
+        return q, float(np.abs(err).max()) if err.size else 0.0
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, width: int = 640, height: int = 480, camera: str | int | None = None) -> np.ndarray:
+        """An RGB image [height, width, 3] (uint8) of the current state. ``camera``: a camera
+        name or id from the XML, or ``None`` for the default free camera."""
+        key = (int(width), int(height))
+        r = self._renderers.get(key)
+        if r is None:
+            r = mujoco.Renderer(self.model, height=key[1], width=key[0])
+            self._renderers[key] = r
+        r.update_scene(self.data, camera=-1 if camera is None else camera)
+        return r.render().copy()
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()

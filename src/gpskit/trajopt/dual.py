@@ -1,0 +1,169 @@
+"""The dual search on eta: the KL-constrained trajectory update of LQR-FLM.
+
+Minimise E[l] subject to Σ_t E[KL(p(u|x_t) ‖ p_prev(u|x_t))] ≤ ε. For a multiplier eta the
+Lagrangian's minimiser is the max-entropy LQR solution of ``l/eta − log p_prev``; its KL
+falls as eta grows. The search works on log eta: from the previous eta it steps by decades until
+the bound is bracketed, then narrows the bracket by regula falsi on (log eta, log KL) with the
+Illinois modification, falling back to bisection. Each evaluation is one backward pass, one
+forward pass and one KL. An eta whose Q_uu is not positive definite is counted and treated as
+"eta too small" (the KL term is what makes Q_uu definite), so the search moves up.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from gpskit.trajopt.kl import expected_kl_per_step, neg_log_prob_quadratic
+from gpskit.trajopt.lqr import (_check_pair, backward_sweep, forward_sweep, homogeneous_cost,
+                                homogeneous_dynamics)
+from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class KLUpdate:
+    """Result of :func:`kl_constrained_update`; unpacks as ``controller, eta, kl``.
+
+    converged: the returned KL lies within ``tolerance`` of the bound, or below it with the
+    constraint inactive (eta at ``eta_min``). not_pd: candidate etas whose Q_uu was not positive
+    definite. evaluations: etas tried. message: a one-line account when not converged.
+    """
+
+    controller: LinearGaussianController
+    eta: float
+    kl: float
+    kl_bound: float
+    converged: bool
+    not_pd: int
+    evaluations: int
+    message: str = ""
+
+    def __iter__(self):
+        yield self.controller
+        yield self.eta
+        yield self.kl
+
+
+def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
+                          prev_controller: LinearGaussianController, kl_bound: float, *,
+                          eta0: float = 1.0, tolerance: float = 0.1, eta_min: float = 1e-8,
+                          eta_max: float = 1e16, max_evaluations: int = 40) -> KLUpdate:
+    """Find eta such that the new controller's KL from ``prev_controller`` meets ``kl_bound``.
+
+    Accepts a KL in [(1 − tolerance)·bound, (1 + tolerance)·bound], or any KL below the bound
+    when eta is at ``eta_min`` (the constraint is inactive). If the search ends without either,
+    it returns the evaluated controller with the largest KL not above (1 + tolerance)·bound,
+    with ``converged=False`` and a logged warning saying so; if there is none it raises.
+    ``eta0`` (typically the previous iteration's eta) is where the search starts.
+    """
+    _check_pair(dynamics, cost)
+    if (prev_controller.T, prev_controller.dX, prev_controller.dU) != (dynamics.T, dynamics.dX, dynamics.dU):
+        raise ValueError("prev_controller: shape (T, dX, dU) = "
+                         f"{(prev_controller.T, prev_controller.dX, prev_controller.dU)} does not match the "
+                         f"dynamics {(dynamics.T, dynamics.dX, dynamics.dU)}")
+    if not np.isfinite(kl_bound) or kl_bound <= 0:
+        raise ValueError(f"kl_bound: expected a finite positive number, got {kl_bound!r}")
+    if not 0 < tolerance < 1:
+        raise ValueError(f"tolerance: expected a number in (0, 1), got {tolerance!r}")
+    if not 0 < eta_min < eta_max:
+        raise ValueError(f"eta_min, eta_max: expected 0 < eta_min < eta_max, got {eta_min!r}, {eta_max!r}")
+    if not np.isfinite(eta0) or eta0 <= 0:
+        raise ValueError(f"eta0: expected a finite positive number, got {eta0!r}")
+
+    dX, dU = dynamics.dX, dynamics.dU
+    F = homogeneous_dynamics(dynamics.Fm, dynamics.fv)
+    C_cost = homogeneous_cost(cost.Cm, cost.cv, cost.cc, dX)
+    C_prev = homogeneous_cost(*neg_log_prob_quadratic(prev_controller), dX)
+    prev = prev_controller
+    hi_kl, lo_kl = (1 + tolerance) * kl_bound, (1 - tolerance) * kl_bound
+    results: dict[float, tuple] = {}
+    not_pd = 0
+
+    def kl_at(log_eta: float) -> float:
+        """KL of the controller for eta = exp(log_eta); inf when Q_uu is not PD."""
+        nonlocal not_pd
+        eta = float(np.exp(log_eta))
+        K, k, S, _, fail = backward_sweep(F, C_cost / eta + C_prev, dU)
+        if fail >= 0:
+            not_pd += 1
+            log.debug("eta=%.4g: Q_uu not positive definite at t=%d; raising eta", eta, fail)
+            return np.inf
+        mu, sigma = forward_sweep(K, k, S, dynamics.Fm, dynamics.fv, dynamics.covar,
+                                  dynamics.x0_mean, dynamics.x0_covar)
+        logdet = np.linalg.slogdet(S)[1]
+        kl = float(expected_kl_per_step(K, k, S, prev.K, prev.k, prev.inv_covar, logdet,
+                                        prev.logdet_covar, mu[:, :dX], sigma[:, :dX, :dX]).sum())
+        if not np.isfinite(kl):
+            return np.inf
+        kl = max(kl, 0.0)
+        results[log_eta] = (K, k, S, kl)
+        return kl
+
+    lmin, lmax = np.log(eta_min), np.log(eta_max)
+    decade = np.log(10.0)
+    l = float(np.clip(np.log(eta0), lmin, lmax))
+    kl = kl_at(l)
+    evaluations = 1
+    chosen = None
+    # Bracket: la has KL above the band (or not PD), lb has KL below it.
+    la = lb = None
+    kla = klb = None
+    step = decade
+    while chosen is None and evaluations < max_evaluations:
+        if lo_kl <= kl <= hi_kl:
+            chosen = l
+            break
+        if kl > hi_kl:
+            la, kla = l, kl
+            if lb is None:
+                if l >= lmax:
+                    break
+                l = min(lmax, l + step)
+                step *= 2
+                kl = kl_at(l)
+                evaluations += 1
+                continue
+        else:
+            lb, klb = l, kl
+            if la is None:
+                if l <= lmin:
+                    chosen = l  # constraint inactive
+                    break
+                l = max(lmin, l - step)
+                step *= 2
+                kl = kl_at(l)
+                evaluations += 1
+                continue
+        # Both ends known: regula falsi on log KL where possible, else bisection.
+        if np.isfinite(kla) and kla > 0 and klb > 0:
+            fa, fb = np.log(kla / kl_bound), np.log(klb / kl_bound)
+            frac = float(np.clip(fa / (fa - fb), 0.02, 0.98))
+            l = la + frac * (lb - la)
+        else:
+            l = 0.5 * (la + lb)
+        kl = kl_at(l)
+        evaluations += 1
+        if abs(lb - la) < 1e-9:
+            break
+
+    converged = chosen is not None
+    message = ""
+    if chosen is None:
+        feasible = {le: r for le, r in results.items() if r[3] <= hi_kl}
+        if not feasible:
+            raise ArithmeticError(
+                f"eta search failed: no eta in [{eta_min:.3g}, {eta_max:.3g}] gave a positive-definite "
+                f"Q_uu with KL below {hi_kl:.4g} after {evaluations} evaluations ({not_pd} not PD)")
+        chosen = max(feasible, key=lambda le: feasible[le][3])
+        message = (f"eta search did not meet the KL bound {kl_bound:.4g} within {tolerance:.0%} in "
+                   f"{evaluations} evaluations; using eta={np.exp(chosen):.4g} with KL "
+                   f"{results[chosen][3]:.4g} (below the bound)")
+        log.warning(message)
+    K, k, S, kl = results[chosen]
+    controller = LinearGaussianController._unchecked(K, k, S)
+    return KLUpdate(controller, float(np.exp(chosen)), kl, float(kl_bound), converged, not_pd,
+                    evaluations, message)

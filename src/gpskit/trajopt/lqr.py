@@ -1,0 +1,185 @@
+"""Maximum-entropy LQR backward pass and Gaussian forward pass on linear-Gaussian dynamics.
+
+The backward pass works in homogeneous coordinates ordered ``[u, x, 1]``: the Q-function of a
+step is one symmetric matrix ``Q̄ = C̄_t + F̄_tᵀ V̄_{t+1} F̄_t`` whose blocks give Q_uu, the gains
+``[K_t k_t] = −Q_uu⁻¹ Q̄_{u,[x,1]}`` and the next value ``V̄_t = Q̄_{[x,1],[x,1]} + Q̄_{[x,1],u}[K_t k_t]``.
+That keeps the sequential per-step work to a handful of small matrix products.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import lapack
+
+from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+
+
+_potrf = lapack.dpotrf
+_potrs = lapack.dpotrs
+
+
+class NotPositiveDefiniteError(ArithmeticError):
+    """Q_uu was not positive definite at step ``t`` (smallest eigenvalue ``min_eig``)."""
+
+    def __init__(self, t: int, min_eig: float):
+        super().__init__(
+            f"Q_uu is not positive definite at time step {t} (smallest eigenvalue {min_eig:.3g}); "
+            "the cost is not convex in u there. Add action cost or raise eta.")
+        self.t = t
+        self.min_eig = min_eig
+
+
+def _check_pair(dynamics: LinearGaussianDynamics, cost: QuadraticCost) -> None:
+    dZ = dynamics.dX + dynamics.dU
+    if cost.Cm.shape[0] != dynamics.T or cost.Cm.shape[1] != dZ:
+        raise ValueError(
+            f"cost: expected Cm of shape [T={dynamics.T}, {dZ}, {dZ}] to match the dynamics, "
+            f"got {list(cost.Cm.shape)}")
+
+
+def homogeneous_dynamics(Fm: np.ndarray, fv: np.ndarray) -> np.ndarray:
+    """F̄_t [T-1, dX+1, dU+dX+1] mapping [u; x; 1] to [x'; 1]."""
+    Tm1, dX, dZ = Fm.shape
+    dU = dZ - dX
+    F = np.zeros((Tm1, dX + 1, dU + dX + 1))
+    F[:, :dX, :dU] = Fm[:, :, dX:]
+    F[:, :dX, dU:dU + dX] = Fm[:, :, :dX]
+    F[:, :dX, -1] = fv
+    F[:, dX, -1] = 1.0
+    return F
+
+
+def homogeneous_cost(Cm: np.ndarray, cv: np.ndarray, cc: np.ndarray, dX: int) -> np.ndarray:
+    """C̄ [..., T, dU+dX+1, dU+dX+1] with ½ z̄ᵀ C̄ z̄ = l(z), z̄ = [u; x; 1]."""
+    dZ = Cm.shape[-1]
+    perm = np.r_[dX:dZ, 0:dX]
+    C = np.empty(Cm.shape[:-2] + (dZ + 1, dZ + 1))
+    C[..., :dZ, :dZ] = Cm[..., perm[:, None], perm[None, :]]
+    C[..., :dZ, dZ] = cv[..., perm]
+    C[..., dZ, :dZ] = cv[..., perm]
+    C[..., dZ, dZ] = 2.0 * cc
+    return C
+
+
+def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int):
+    """Max-entropy LQR sweep in homogeneous coordinates.
+
+    F: [T-1, dX+1, dZ+1] homogeneous dynamics, C: [T, dZ+1, dZ+1] homogeneous cost.
+    Returns (K [T,dU,dX], k [T,dU], covar [T,dU,dU], V̄_0 [dX+1,dX+1], fail) where ``fail`` is
+    the time step at which Q_uu was not positive definite (the sweep stops there and the other
+    outputs are None), or -1.
+
+    Per step: one product F̄ᵀV̄F̄, a LAPACK Cholesky of Q_uu and one triangular solve for
+    [Q_uu⁻¹ | Q_uu⁻¹ Q̄_{u,[x,1]}] together.
+    """
+    T = C.shape[0]
+    dXh = C.shape[-1] - dU
+    gains = np.empty((T, dU, dXh))
+    covar = np.empty((T, dU, dU))
+    rhs = np.zeros((dU, dU + dXh), order="F")
+    eye = np.eye(dU)
+    V = None
+    for t in range(T - 1, -1, -1):
+        Q = C[t] if V is None else C[t] + F[t].T @ V @ F[t]
+        chol, info = _potrf(Q[:dU, :dU], lower=1, clean=0)
+        if info != 0:
+            return None, None, None, None, t
+        rhs[:, :dU] = eye
+        rhs[:, dU:] = Q[:dU, dU:]
+        sol, info = _potrs(chol, rhs, lower=1)
+        covar[t] = sol[:, :dU]
+        G = -sol[:, dU:]
+        gains[t] = G
+        V = Q[dU:, dU:] + Q[dU:, :dU] @ G
+        V += V.T
+        V *= 0.5
+    covar += np.swapaxes(covar, 1, 2)
+    covar *= 0.5
+    return gains[..., :-1], gains[..., -1], covar, V, -1
+
+
+def lqr_backward(dynamics: LinearGaussianDynamics, cost: QuadraticCost) -> LinearGaussianController:
+    """Maximum-entropy LQR on ``dynamics`` and ``cost``.
+
+    Returns the controller ``u_t ~ N(K_t x_t + k_t, Q_uu,t⁻¹)`` that minimises the expected
+    cost minus the policy entropy. Raises :class:`NotPositiveDefiniteError` when Q_uu is not
+    positive definite at some step.
+    """
+    _check_pair(dynamics, cost)
+    K, k, covar, _, fail = _lqr(dynamics, cost)
+    if fail >= 0:
+        raise NotPositiveDefiniteError(fail, _quu_min_eig(dynamics, cost, fail))
+    return LinearGaussianController._unchecked(K, k, covar)
+
+
+def cost_to_go(dynamics: LinearGaussianDynamics, cost: QuadraticCost) -> np.ndarray:
+    """Homogeneous value matrix V̄_0 [dX+1, dX+1] of the LQR solution: V(x) = ½ [x;1]ᵀ V̄_0 [x;1]
+    (without the constant contributions of dynamics noise and policy entropy)."""
+    _check_pair(dynamics, cost)
+    _, _, _, V, fail = _lqr(dynamics, cost)
+    if fail >= 0:
+        raise NotPositiveDefiniteError(fail, _quu_min_eig(dynamics, cost, fail))
+    return V
+
+
+def _lqr(dynamics, cost):
+    F = homogeneous_dynamics(dynamics.Fm, dynamics.fv)
+    C = homogeneous_cost(cost.Cm, cost.cv, cost.cc, dynamics.dX)
+    return backward_sweep(F, C, dynamics.dU)
+
+
+def _quu_min_eig(dynamics, cost, t_fail):
+    """Recompute Q_uu at the failing step, for the error message."""
+    F = homogeneous_dynamics(dynamics.Fm, dynamics.fv)
+    C = homogeneous_cost(cost.Cm, cost.cv, cost.cc, dynamics.dX)
+    dU = dynamics.dU
+    Q = C[t_fail]
+    if t_fail < dynamics.T - 1:
+        _, _, _, V, _ = backward_sweep(F[t_fail + 1:], C[t_fail + 1:], dU)
+        Q = Q + F[t_fail].T @ V @ F[t_fail]
+    return float(np.linalg.eigvalsh(Q[:dU, :dU])[0])
+
+
+def forward_sweep(K, k, covar, Fm, fv, dyn_covar, x0_mean, x0_covar):
+    """State-action marginals of one controller on one dynamics model.
+
+    K [T,dU,dX], k [T,dU], covar [T,dU,dU]; returns mu [T,dX+dU], sigma [T,dZ,dZ].
+    The closed-loop matrices A_t = Fx_t + Fu_t K_t, the injected noise Fu_t S_t Fu_tᵀ + W_t and
+    the offsets are formed for all steps at once; the sequential part is the two products of
+    Σ_{t+1} = A_t Σ_t A_tᵀ + N_t and one matrix-vector product per step.
+    """
+    T, dU, dX = K.shape
+    Fx, Fu = Fm[:, :, :dX], Fm[:, :, dX:]
+    A = Fx + Fu @ K[:-1]
+    At = np.ascontiguousarray(np.swapaxes(A, 1, 2))
+    noise = Fu @ covar[:-1] @ np.swapaxes(Fu, 1, 2) + dyn_covar
+    offset = np.einsum("tij,tj->ti", Fu, k[:-1]) + fv
+    mu_x = np.empty((T, dX))
+    sig_x = np.empty((T, dX, dX))
+    mu_x[0] = x0_mean
+    sig_x[0] = x0_covar
+    for t in range(T - 1):
+        mu_x[t + 1] = A[t] @ mu_x[t] + offset[t]
+        sig_x[t + 1] = A[t] @ sig_x[t] @ At[t] + noise[t]
+    sig_x = 0.5 * (sig_x + np.swapaxes(sig_x, 1, 2))
+    SxKt = sig_x @ np.swapaxes(K, 1, 2)
+    mu = np.concatenate([mu_x, np.einsum("tux,tx->tu", K, mu_x) + k], axis=-1)
+    sigma = np.empty((T, dX + dU, dX + dU))
+    sigma[:, :dX, :dX] = sig_x
+    sigma[:, :dX, dX:] = SxKt
+    sigma[:, dX:, :dX] = np.swapaxes(SxKt, 1, 2)
+    sigma[:, dX:, dX:] = K @ SxKt + covar
+    return mu, sigma
+
+
+def forward_pass(controller: LinearGaussianController, dynamics: LinearGaussianDynamics):
+    """Gaussian marginals of z_t = [x_t; u_t] under ``controller`` on ``dynamics``.
+
+    Returns mu [T, dX+dU] and sigma [T, dX+dU, dX+dU].
+    """
+    if (controller.T, controller.dX, controller.dU) != (dynamics.T, dynamics.dX, dynamics.dU):
+        raise ValueError(
+            f"controller: shape (T, dX, dU) = {(controller.T, controller.dX, controller.dU)} does not "
+            f"match dynamics {(dynamics.T, dynamics.dX, dynamics.dU)}")
+    return forward_sweep(controller.K, controller.k, controller.covar, dynamics.Fm, dynamics.fv,
+                         dynamics.covar, dynamics.x0_mean, dynamics.x0_covar)

@@ -1,0 +1,207 @@
+"""The core dataclasses: linear-Gaussian controllers, dynamics and quadratic costs.
+
+Shapes follow the papers: ``T`` time steps, ``dX`` state size, ``dU`` action size.
+All arrays are float64; construction validates shapes, finiteness, symmetry and definiteness
+and raises ``ValueError`` naming the offending field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+
+from gpskit._checks import as_array, check_pd, check_shape, check_symmetric
+
+
+@dataclass(frozen=True, eq=False)
+class LinearGaussianController:
+    """Time-varying linear-Gaussian controller: ``u_t ~ N(K_t x_t + k_t, covar_t)``.
+
+    K: [T, dU, dX], k: [T, dU], covar: [T, dU, dU] (symmetric positive definite).
+    """
+
+    K: np.ndarray
+    k: np.ndarray
+    covar: np.ndarray
+
+    @classmethod
+    def _unchecked(cls, K, k, covar) -> "LinearGaussianController":
+        """Build without validation; for arrays the math layer produced itself."""
+        obj = object.__new__(cls)
+        object.__setattr__(obj, "K", K)
+        object.__setattr__(obj, "k", k)
+        object.__setattr__(obj, "covar", covar)
+        return obj
+
+    def __post_init__(self):
+        K = as_array("K", self.K, 3)
+        T, dU, dX = K.shape
+        k = as_array("k", self.k, 2)
+        check_shape("k", k, (T, dU))
+        covar = as_array("covar", self.covar, 3)
+        check_shape("covar", covar, (T, dU, dU))
+        check_pd("covar", covar)
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "k", k)
+        object.__setattr__(self, "covar", 0.5 * (covar + np.swapaxes(covar, 1, 2)))
+
+    @property
+    def T(self) -> int:
+        return self.K.shape[0]
+
+    @property
+    def dU(self) -> int:
+        return self.K.shape[1]
+
+    @property
+    def dX(self) -> int:
+        return self.K.shape[2]
+
+    @cached_property
+    def chol(self) -> np.ndarray:
+        """Lower Cholesky factors of ``covar``, [T, dU, dU]."""
+        return np.linalg.cholesky(self.covar)
+
+    @cached_property
+    def inv_covar(self) -> np.ndarray:
+        """Precision matrices, [T, dU, dU]."""
+        inv = np.linalg.inv(self.covar)
+        return 0.5 * (inv + np.swapaxes(inv, 1, 2))
+
+    @cached_property
+    def logdet_covar(self) -> np.ndarray:
+        """log det covar_t, [T]."""
+        return 2.0 * np.log(np.diagonal(self.chol, axis1=1, axis2=2)).sum(axis=1)
+
+    def act(self, t: int, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+        """Action at step ``t`` for state ``x``; ``noise`` is a standard-normal draw of size dU."""
+        u = self.K[t] @ x + self.k[t]
+        if noise is not None:
+            u = u + self.chol[t] @ noise
+        return u
+
+    def log_prob(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """log N(u_t | K_t x_t + k_t, covar_t) for X [..., T, dX], U [..., T, dU]; returns [..., T]."""
+        diff = U - (np.einsum("tux,...tx->...tu", self.K, X) + self.k)
+        maha = np.einsum("...tu,tuv,...tv->...t", diff, self.inv_covar, diff)
+        return -0.5 * (maha + self.logdet_covar + self.dU * np.log(2 * np.pi))
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {"K": self.K, "k": self.k, "covar": self.covar}
+
+
+@dataclass(frozen=True, eq=False)
+class LinearGaussianDynamics:
+    """Time-varying linear-Gaussian dynamics ``x_{t+1} ~ N(Fm_t [x_t; u_t] + fv_t, covar_t)``.
+
+    Fm: [T-1, dX, dX+dU], fv: [T-1, dX], covar: [T-1, dX, dX] (symmetric PSD),
+    x0_mean: [dX], x0_covar: [dX, dX] (symmetric PSD).
+    """
+
+    Fm: np.ndarray
+    fv: np.ndarray
+    covar: np.ndarray
+    x0_mean: np.ndarray
+    x0_covar: np.ndarray
+
+    @classmethod
+    def _unchecked(cls, Fm, fv, covar, x0_mean, x0_covar) -> "LinearGaussianDynamics":
+        """Build without validation; for arrays the math layer produced itself."""
+        obj = object.__new__(cls)
+        for name, val in zip(("Fm", "fv", "covar", "x0_mean", "x0_covar"), (Fm, fv, covar, x0_mean, x0_covar)):
+            object.__setattr__(obj, name, val)
+        return obj
+
+    def __post_init__(self):
+        Fm = as_array("Fm", self.Fm, 3)
+        Tm1, dX, dXU = Fm.shape
+        if dXU <= dX:
+            raise ValueError(f"Fm: expected shape [T-1, dX, dX+dU] with dU >= 1, got {list(Fm.shape)}")
+        fv = as_array("fv", self.fv, 2)
+        check_shape("fv", fv, (Tm1, dX))
+        covar = as_array("covar", self.covar, 3)
+        check_shape("covar", covar, (Tm1, dX, dX))
+        check_pd("covar", covar, semi=True)
+        x0_mean = as_array("x0_mean", self.x0_mean, 1)
+        check_shape("x0_mean", x0_mean, (dX,))
+        x0_covar = as_array("x0_covar", self.x0_covar, 2)
+        check_shape("x0_covar", x0_covar, (dX, dX))
+        check_pd("x0_covar", x0_covar, semi=True)
+        object.__setattr__(self, "Fm", Fm)
+        object.__setattr__(self, "fv", fv)
+        object.__setattr__(self, "covar", 0.5 * (covar + np.swapaxes(covar, 1, 2)))
+        object.__setattr__(self, "x0_mean", x0_mean)
+        object.__setattr__(self, "x0_covar", 0.5 * (x0_covar + x0_covar.T))
+
+    @property
+    def T(self) -> int:
+        return self.Fm.shape[0] + 1
+
+    @property
+    def dX(self) -> int:
+        return self.Fm.shape[1]
+
+    @property
+    def dU(self) -> int:
+        return self.Fm.shape[2] - self.Fm.shape[1]
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {"Fm": self.Fm, "fv": self.fv, "covar": self.covar,
+                "x0_mean": self.x0_mean, "x0_covar": self.x0_covar}
+
+
+@dataclass(frozen=True, eq=False)
+class QuadraticCost:
+    """Quadratic cost ``l_t(z) = ½ zᵀ Cm_t z + zᵀ cv_t + cc_t`` with ``z = [x; u]`` (absolute).
+
+    Cm: [T, dX+dU, dX+dU] (symmetric), cv: [T, dX+dU], cc: [T].
+    """
+
+    Cm: np.ndarray
+    cv: np.ndarray
+    cc: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    @classmethod
+    def _unchecked(cls, Cm, cv, cc) -> "QuadraticCost":
+        """Build without validation; for arrays the math layer produced itself."""
+        obj = object.__new__(cls)
+        object.__setattr__(obj, "Cm", Cm)
+        object.__setattr__(obj, "cv", cv)
+        object.__setattr__(obj, "cc", cc)
+        return obj
+
+    def __post_init__(self):
+        Cm = as_array("Cm", self.Cm, 3)
+        T, dZ, dZ2 = Cm.shape
+        if dZ != dZ2:
+            raise ValueError(f"Cm: expected shape [T, dX+dU, dX+dU], got {list(Cm.shape)}")
+        check_symmetric("Cm", Cm)
+        cv = as_array("cv", self.cv, 2)
+        check_shape("cv", cv, (T, dZ))
+        cc = np.zeros(T) if self.cc is None else as_array("cc", self.cc, 1)
+        check_shape("cc", cc, (T,))
+        object.__setattr__(self, "Cm", 0.5 * (Cm + np.swapaxes(Cm, 1, 2)))
+        object.__setattr__(self, "cv", cv)
+        object.__setattr__(self, "cc", cc)
+
+    @property
+    def T(self) -> int:
+        return self.Cm.shape[0]
+
+    def evaluate(self, Z: np.ndarray) -> np.ndarray:
+        """Cost of z-trajectories Z [..., T, dZ]; returns [..., T]."""
+        return 0.5 * np.einsum("...ti,tij,...tj->...t", Z, self.Cm, Z) + np.einsum("...ti,ti->...t", Z, self.cv) + self.cc
+
+    def expected(self, mu: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+        """Expected cost per step under z_t ~ N(mu_t, sigma_t); returns [T]."""
+        return (0.5 * np.einsum("tij,tji->t", self.Cm, sigma)
+                + 0.5 * np.einsum("ti,tij,tj->t", mu, self.Cm, mu)
+                + np.einsum("ti,ti->t", mu, self.cv) + self.cc)
+
+    def __add__(self, other: "QuadraticCost") -> "QuadraticCost":
+        return QuadraticCost._unchecked(self.Cm + other.Cm, self.cv + other.cv, self.cc + other.cc)
+
+    def scale(self, factor: float) -> "QuadraticCost":
+        return QuadraticCost._unchecked(self.Cm * factor, self.cv * factor, self.cc * factor)
