@@ -51,6 +51,10 @@ class Task(ABC):
     def distance(self, X: np.ndarray) -> np.ndarray:
         """The task's metric on state trajectories X [..., T, dX]; returns [...]."""
 
+    def cost_for(self, condition: int) -> "Cost":
+        """The cost of ``condition`` (tasks whose target moves per condition override this)."""
+        return self.cost
+
     def x0(self, condition: int) -> np.ndarray:
         """Initial state of ``condition``."""
         return self.reset(condition)[0]
@@ -59,6 +63,14 @@ class Task(ABC):
         if not isinstance(condition, (int, np.integer)) or not 0 <= condition < self.n_conditions:
             raise ValueError(f"condition: expected an integer in [0, {self.n_conditions - 1}], got {condition!r}")
         return int(condition)
+
+    def trace_index(self) -> np.ndarray:
+        """Two state indices of the point to draw in plots (e.g. the peg tip's x and z)."""
+        return np.arange(2)
+
+    def outline(self) -> list[np.ndarray]:
+        """Polylines [n, 2] of the scene in the plotting plane (walls, hole), for trace plots."""
+        return []
 
     def close(self) -> None:
         """Release resources (renderers, simulators)."""

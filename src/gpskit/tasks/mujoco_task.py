@@ -19,6 +19,7 @@ counters are how that is detected.
 
 from __future__ import annotations
 
+import math
 import os
 
 # Headless rendering by default; set MUJOCO_GL yourself (before importing gpskit) to override.
@@ -40,6 +41,22 @@ _WARNINGS = {int(getattr(mujoco.mjtWarning, n)): n for n in dir(mujoco.mjtWarnin
              if n.startswith("mjWARN_")}
 
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def _check_gl_backend() -> None:
+    """Refuse (instead of letting GLFW abort the process) to render headless with GLFW, which
+    happens when ``mujoco`` was imported before gpskit with ``MUJOCO_GL`` unset."""
+    import platform
+
+    from mujoco.rendering.classic import gl_context
+
+    cls = getattr(gl_context, "GLContext", None)
+    headless = not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    if platform.system() == "Linux" and headless and cls is not None and cls.__module__.startswith("mujoco.glfw"):
+        raise RuntimeError(
+            "rendering: MuJoCo picked its GLFW backend but there is no display; set MUJOCO_GL=egl "
+            "(or osmesa) before mujoco is first imported (gpskit sets it only if mujoco is imported "
+            "after gpskit.tasks.mujoco_task)")
 
 
 def load_asset(name: str) -> mujoco.MjModel:
@@ -90,8 +107,7 @@ class MujocoTask(Task):
         self.name = name or getattr(self, "name", m.names.split(b"\0", 1)[0].decode() or "mujoco")
 
         self.site_names = tuple(sites)
-        self._site_ids = np.array([self._id(mujoco.mjtObj.mjOBJ_SITE, s, "site") for s in self.site_names],
-                                  dtype=int)
+        self._site_ids = [self._id(mujoco.mjtObj.mjOBJ_SITE, s, "site") for s in self.site_names]
         self.axes = np.asarray(axes, dtype=int)
         if self.axes.ndim != 1 or not np.all((self.axes >= 0) & (self.axes <= 2)):
             raise ValueError(f"axes: expected a sequence of 0, 1, 2, got {list(axes)!r}")
@@ -118,7 +134,7 @@ class MujocoTask(Task):
             raise ValueError("model: every actuator needs ctrllimited with a ctrlrange")
         self.action_low = m.actuator_ctrlrange[:, 0].copy()
         self.action_high = m.actuator_ctrlrange[:, 1].copy()
-        self._jacp = np.zeros((3, nv))
+        self._jacp = np.zeros((ns, 3, nv))
         self._warn0 = np.zeros(len(_WARNINGS), dtype=np.int64)
         self._condition: int | None = None
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
@@ -135,12 +151,14 @@ class MujocoTask(Task):
         """State vector of ``data`` (default: the task's own); derived quantities must be current."""
         m, d = self.model, self.data if data is None else data
         x = np.empty(self.dX)
-        x[self.q_index] = d.qpos
-        x[self.qdot_index] = d.qvel
+        nq, nv = m.nq, m.nv
+        x[:nq] = d.qpos
+        x[nq:nq + nv] = d.qvel
+        x[self.site_pos_index] = d.site_xpos[self._site_ids][:, self.axes]
+        jac = self._jacp
         for i, sid in enumerate(self._site_ids):
-            x[self.site_pos_index[i]] = d.site_xpos[sid][self.axes]
-            mujoco.mj_jacSite(m, d, self._jacp, None, int(sid))
-            x[self.site_vel_index[i]] = (self._jacp @ d.qvel)[self.axes]
+            mujoco.mj_jacSite(m, d, jac[i], None, sid)
+        x[self.site_vel_index] = (jac @ d.qvel)[:, self.axes]
         return x
 
     def _observe(self, x: np.ndarray) -> np.ndarray:
@@ -151,23 +169,21 @@ class MujocoTask(Task):
         """Change the model for ``condition`` (called by :meth:`reset` before the state is set)."""
 
     def _warning_counts(self) -> np.ndarray:
-        return np.array([self.data.warning[k].number for k in _WARNINGS], dtype=np.int64)
+        return np.array(self.data.warning.number, dtype=np.int64)  # indexed by mjtWarning
 
     def _check(self, what: str) -> None:
         d = self.data
-        counts = self._warning_counts()
-        new = counts > self._warn0
-        if np.any(new):
-            names = [n for n, flag in zip(_WARNINGS.values(), new) if flag]
-            infos = [int(d.warning[k].lastinfo) for k, flag in zip(_WARNINGS, new) if flag]
+        new = np.flatnonzero(self._warning_counts() > self._warn0)
+        if new.size:
             raise SimulationError(
-                f"{self.name}: MuJoCo warned {', '.join(f'{n} (index {i})' for n, i in zip(names, infos))} "
-                f"during {what} (condition {self._condition}, time {d.time:.3f}); the simulation is unstable")
-        for field in ("qpos", "qvel", "qacc"):
-            arr = getattr(d, field)
-            if not np.all(np.isfinite(arr)):
-                raise SimulationError(f"{self.name}: non-finite {field} during {what} "
-                                      f"(condition {self._condition}, time {d.time:.3f})")
+                f"{self.name}: MuJoCo warned "
+                + ", ".join(f"{_WARNINGS.get(int(k), k)} (index {int(d.warning[int(k)].lastinfo)})" for k in new)
+                + f" during {what} (condition {self._condition}); the simulation is unstable")
+        # A sum is finite unless an entry is NaN/inf (entries beyond 1e10 are warned above).
+        if not math.isfinite(d.qpos.sum() + d.qvel.sum() + d.qacc.sum()):
+            bad = [f for f in ("qpos", "qvel", "qacc") if not np.all(np.isfinite(getattr(d, f)))]
+            raise SimulationError(f"{self.name}: non-finite {', '.join(bad) or 'state'} during {what} "
+                                  f"(condition {self._condition})")
 
     # ------------------------------------------------------------------ Task API
     @property
@@ -199,15 +215,16 @@ class MujocoTask(Task):
             u = u.reshape(-1)
             if u.shape != (self.dU,):
                 raise ValueError(f"u: expected shape [{self.dU}], got {list(np.shape(u))}")
-        if not np.all(np.isfinite(u)) or np.any(np.abs(u) > MAX_ACTION):
+        if not np.abs(u).max() <= MAX_ACTION:  # also false for NaN
             raise SimulationError(f"{self.name}: absurd action {u} (non-finite or beyond {MAX_ACTION:g}) "
                                   f"at time {d.time:.3f} (condition {self._condition})")
+        t0 = d.time
         d.ctrl[:] = u
         mujoco.mj_step(m, d, self.substeps)
         # mj_step leaves positions/velocities of bodies and sites at the start of the last
         # substep; recompute them (and qacc) at the new state.
         mujoco.mj_forward(m, d)
-        self._check("step")
+        self._check(f"the step from time {t0:.3f}")
         x = self._state()
         return x, self._observe(x)
 
@@ -238,7 +255,7 @@ class MujocoTask(Task):
         mujoco.mj_setState(m, self.data, state, _STATE_SPEC)
         mujoco.mj_forward(m, self.data)
         self._warn0 = self._warning_counts()
-        self._check("set_physics_state")
+        self._check(f"set_physics_state (time {self.data.time:.3f})")
         x = self._state()
         return x, self._observe(x)
 
@@ -252,8 +269,8 @@ class MujocoTask(Task):
         d.qpos[:] = q
         mujoco.mj_forward(self.model, d)
         x = self._state(d)
-        if condition is not None and self._condition is not None:
-            self._configure(self._condition)
+        if condition is not None:
+            self._configure(0 if self._condition is None else self._condition)
         return x
 
     def inverse_kinematics(self, targets: Mapping[str, np.ndarray], q_init: np.ndarray,
@@ -287,6 +304,19 @@ class MujocoTask(Task):
         err = residual(q, 0.0)
         return q, float(np.abs(err).max()) if err.size else 0.0
 
+    def mass_matrix(self, q: np.ndarray | None = None) -> np.ndarray:
+        """Joint-space inertia matrix [nv, nv] (armature included) at ``q`` (default: the current
+        configuration); e.g. to shape PD gains, ``Kp = w**2 M``, ``Kd = 2 w M``."""
+        m = self.model
+        d = self.data
+        if q is not None:
+            d = mujoco.MjData(m)
+            d.qpos[:] = q
+            mujoco.mj_forward(m, d)
+        M = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, M)
+        return M
+
     # ------------------------------------------------------------------ rendering
     def render(self, width: int = 640, height: int = 480, camera: str | int | None = None) -> np.ndarray:
         """An RGB image [height, width, 3] (uint8) of the current state. ``camera``: a camera
@@ -294,6 +324,7 @@ class MujocoTask(Task):
         key = (int(width), int(height))
         r = self._renderers.get(key)
         if r is None:
+            _check_gl_backend()
             r = mujoco.Renderer(self.model, height=key[1], width=key[0])
             self._renderers[key] = r
         r.update_scene(self.data, camera=-1 if camera is None else camera)

@@ -38,7 +38,7 @@
 
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.25 0.3 0.35" rgb2="0.3 0.35 0.4" width="256" height="256"/>
-    <material name="table" texture="grid" texrepeat="6 6" reflectance="0.1"/>
+    <material name="table" texture="grid" texrepeat="6 6" reflectance="0"/>
   </asset>
 
   <worldbody>

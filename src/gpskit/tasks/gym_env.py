@@ -1,0 +1,111 @@
+"""A ``gymnasium.Env`` around any gpskit :class:`~gpskit.tasks.base.Task`.
+
+Episodes follow gpskit's rollout exactly: ``reset`` gives x_0; step t applies u_t and returns
+x_{t+1} with reward ``-l_t(x_t, u_t)`` (the task's cost at step t). At the last step (t = T-1)
+the action is scored but not applied (gpskit's trajectories hold T states and T actions), and
+the episode is truncated. So the return of an episode is minus the gpskit trajectory cost.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from gpskit.tasks.base import Task
+
+
+class GymEnv(gym.Env):
+    """``GymEnv(task, condition=None)``.
+
+    ``condition``: the condition every reset starts from; ``None`` draws one uniformly with the
+    env's seeded generator. ``reset(options={"condition": i})`` overrides either for one episode.
+    ``render_mode="rgb_array"`` renders with ``task.render`` where the task has one.
+    Observations are the task's observation (float64); actions are float64 in the task's limits.
+    ``info`` holds the state (``"x"``), the condition, the step and, at the end, the task's
+    metric over the episode (``"distance"``).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(self, task: Task, condition: int | None = None, render_mode: str | None = None,
+                 render_size: tuple[int, int] = (320, 240)):
+        if condition is not None:
+            task.check_condition(condition)
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode: expected None or 'rgb_array', got {render_mode!r}")
+        self.task = task
+        self.condition = condition
+        self.render_mode = render_mode
+        self.render_size = render_size
+        dt = getattr(task, "dt", None)
+        if dt:
+            self.metadata = {**self.metadata, "render_fps": max(1, int(round(1.0 / dt)))}
+        self.action_space = spaces.Box(np.asarray(task.action_low, dtype=np.float64),
+                                       np.asarray(task.action_high, dtype=np.float64), dtype=np.float64)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(task.dO,), dtype=np.float64)
+        self._X = np.zeros((task.T, task.dX))
+        self._U = np.zeros((task.T, task.dU))
+        self._t: int | None = None
+        self._cond: int | None = None
+        self._cost = None
+        self._last_obs = np.zeros(task.dO)
+
+    def _cost_of(self, condition: int):
+        cost_for = getattr(self.task, "cost_for", None)
+        return cost_for(condition) if cost_for is not None else self.task.cost
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        unknown = set(options) - {"condition"}
+        if unknown:
+            raise ValueError(f"options: unknown keys {sorted(unknown)}; allowed: ['condition']")
+        if options.get("condition") is not None:
+            cond = self.task.check_condition(options["condition"])
+        elif self.condition is not None:
+            cond = self.condition
+        else:
+            cond = int(self.np_random.integers(self.task.n_conditions))
+        x, o = self.task.reset(cond)
+        self._cond, self._t = cond, 0
+        self._cost = self._cost_of(cond)
+        self._X[:] = 0.0
+        self._U[:] = 0.0
+        self._X[0] = x
+        self._last_obs = np.array(o, dtype=np.float64)
+        return self._last_obs.copy(), {"x": x.copy(), "condition": cond, "t": 0}
+
+    def step(self, action):
+        if self._t is None:
+            raise RuntimeError("step() called before reset()")
+        if self._t >= self.task.T:
+            raise RuntimeError("step() called after the episode was truncated; call reset()")
+        t = self._t
+        u = np.asarray(action, dtype=np.float64).reshape(self.task.dU)
+        self._U[t] = u
+        # Score (x_t, u_t) with the step-t weights: the cost is defined on whole trajectories.
+        reward = -float(self._cost.evaluate(self._X, self._U)[t])
+        truncated = t == self.task.T - 1
+        if truncated:
+            x, o = self._X[t].copy(), self._last_obs
+        else:
+            x, o = self.task.step(u)
+            self._X[t + 1] = x
+        self._t = t + 1
+        self._last_obs = np.array(o, dtype=np.float64)
+        info = {"x": x.copy(), "condition": self._cond, "t": t + 1}
+        if truncated:
+            info["distance"] = float(self.task.distance(self._X))
+        return self._last_obs.copy(), reward, False, truncated, info
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        w, h = self.render_size
+        return self.task.render(width=w, height=h)
+
+    def close(self):
+        self.task.close()

@@ -1,0 +1,194 @@
+"""Peg insertion in MuJoCo: a planar three-link arm (:class:`Peg2D`) and a seven-joint arm with
+PR2-like kinematics (:class:`Peg3D`), each holding a peg over a hole 0.5 deep with 0.01
+clearance per side. Gravity is off, T = 100 steps of dt = 0.05 (timestep 0.01 x 5 substeps).
+
+State: joint positions, joint velocities, then the world positions of the peg tip and of a point
+0.2 up the peg (x, z in 2D; x, y, z in 3D), then their velocities. Action: joint torques,
+clipped to +-10 by the simulator.
+
+Cost (as in Levine & Abbeel 2014): ``1e-3 * |u|^2 / 2`` plus, on both peg points,
+``10 * d^2 / 2 + log(d^2 + 1e-5) / 2`` where ``d`` is the distance to the point's position with
+the peg fully inserted (tip at the bottom of the hole, peg vertical); the last step counts 10x.
+Metric (:meth:`distance`): distance from the tip to the bottom of the hole at the last step.
+
+Conditions: each is a start configuration and a hole position (``q0`` and ``hole_x`` /
+``hole_xy``; a single value is shared by all conditions). The hole moves by moving the body
+that holds the floor or table; the cost targets move with it, so each condition has its own cost
+(:meth:`cost_for`).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from gpskit.tasks.mujoco_task import MujocoTask
+
+HOLE_DEPTH = 0.5
+#: Distance from the tip up the peg to the second tracked point.
+POINT_OFFSET = 0.2
+
+
+def _broadcast_conditions(name_a: str, a: np.ndarray, name_b: str, b: np.ndarray):
+    if len(a) != len(b):
+        if len(a) == 1:
+            a = np.repeat(a, len(b), axis=0)
+        elif len(b) == 1:
+            b = np.repeat(b, len(a), axis=0)
+        else:
+            raise ValueError(f"{name_a}, {name_b}: expected the same number of conditions (or one of "
+                             f"them single), got {len(a)} and {len(b)}")
+    return a, b
+
+
+class PegTask(MujocoTask):
+    """Common part of the peg tasks: hole placement, targets, cost and metric.
+
+    Subclasses give the XML, the start pose, the hole coordinates in the plane of the floor
+    (``hole_plane``: [n_conditions, n_axes - 1]) and an IK seed for the inserted pose.
+    """
+
+    xml: str
+    tip_site = "tip"
+    point_site = "peg_point"
+    hole_body = "hole"
+
+    def __init__(self, *, q0: np.ndarray, hole_plane: np.ndarray, axes: Sequence[int], T: int,
+                 substeps: int = 5, name: str | None = None):
+        q0 = np.atleast_2d(np.asarray(q0, dtype=float))
+        hole_plane = np.asarray(hole_plane, dtype=float).reshape(-1, len(axes) - 1)
+        if not np.all(np.isfinite(hole_plane)):
+            raise ValueError("hole position: contains NaN or inf")
+        q0, hole_plane = _broadcast_conditions("q0", q0, "hole position", hole_plane)
+        self._hole_plane = hole_plane
+        super().__init__(self.xml, T=T, substeps=substeps, sites=(self.tip_site, self.point_site),
+                         axes=axes, qpos0=q0, name=name)
+        self._hole_bid = self.model.body(self.hole_body).id
+        self._hole_pos_xml = self.model.body_pos[self._hole_bid].copy()
+        # Targets per condition: the points' positions when fully inserted.
+        bottoms = np.array([self.hole_bottom(c) for c in range(self.n_conditions)])
+        up = np.zeros(len(self.axes))
+        up[-1] = POINT_OFFSET
+        self.targets = np.stack([bottoms, bottoms + up], axis=1)  # [n_conditions, 2, n_axes]
+        self.targets.setflags(write=False)
+        self.tip_index = self.site_pos_index[0]
+        self.point_index = self.site_pos_index[1]
+        self._costs: dict[int, object] = {}
+        self._configure(0)
+
+    # -- geometry ------------------------------------------------------------------
+    def hole_position(self, condition: int) -> np.ndarray:
+        """World position (3-vector) of the centre of the hole's mouth for ``condition``."""
+        c = self.check_condition(condition)
+        pos = np.zeros(3)
+        plane_axes = self.axes[:-1]
+        pos[plane_axes] = self._hole_plane[c]
+        return pos
+
+    def hole_bottom(self, condition: int) -> np.ndarray:
+        """Bottom centre of the hole in the task's coordinates (x, z or x, y, z)."""
+        pos = self.hole_position(condition)
+        pos[2] -= HOLE_DEPTH
+        return pos[self.axes]
+
+    def _configure(self, condition: int) -> None:
+        self.model.body_pos[self._hole_bid] = self.hole_position(condition)
+
+    # -- cost and metric -------------------------------------------------------------
+    def cost_for(self, condition: int):
+        """The cost of ``condition`` (targets at its hole)."""
+        from gpskit.costs import ActionCost, StateTargetCost, time_ramp
+
+        c = self.check_condition(condition)
+        if c not in self._costs:
+            ramp = time_ramp("constant", self.T, final_weight=10.0)
+            state_cost = StateTargetCost([self.tip_index, self.point_index], list(self.targets[c]),
+                                         w_l2=10.0, w_log=1.0, alpha=1e-5, ramp=ramp, dX=self.dX)
+            self._costs[c] = ActionCost(np.full(self.dU, 1e-3)) + state_cost
+        return self._costs[c]
+
+    @property
+    def cost(self):
+        """The cost shared by all conditions. Conditions with different holes have different
+        targets: then this raises and :meth:`cost_for` must be used."""
+        if not np.allclose(self._hole_plane, self._hole_plane[0]):
+            raise ValueError(f"{self.name}: the conditions have different hole positions, so no single "
+                             "cost fits them all; use task.cost_for(condition)")
+        return self.cost_for(0)
+
+    def distance(self, X: np.ndarray, condition: int | None = None) -> np.ndarray:
+        """Distance from the peg tip to the bottom of the hole at the last step of X [..., T, dX]
+        (0 fully inserted; above 0.5 with the tip outside the hole). ``condition`` defaults to
+        the one of the last :meth:`reset` (they only differ when the hole moves)."""
+        X = np.asarray(X, dtype=float)
+        if X.ndim < 2 or X.shape[-1] != self.dX:
+            raise ValueError(f"X: expected shape [..., T, {self.dX}], got {list(X.shape)}")
+        c = (self._condition or 0) if condition is None else self.check_condition(condition)
+        return np.linalg.norm(X[..., -1, self.tip_index] - self.targets[c, 0], axis=-1)
+
+    def inserted_pose(self, condition: int = 0) -> np.ndarray:
+        """Joint positions with the peg fully inserted (tip at the hole's bottom, peg vertical),
+        by inverse kinematics; raises if none is found to 1e-6."""
+        c = self.check_condition(condition)
+        q, err = self.inverse_kinematics(
+            {self.tip_site: self.targets[c, 0], self.point_site: self.targets[c, 1]},
+            self._inserted_seed(c))
+        if err > 1e-6:
+            raise RuntimeError(f"{self.name}: no inserted pose found for condition {c} (site error {err:.2g})")
+        return q
+
+    def _inserted_seed(self, condition: int) -> np.ndarray:
+        raise NotImplementedError
+
+
+class Peg2D(PegTask):
+    """Planar peg insertion: 3 hinge joints, 14-d state, 3 torques.
+
+    State indices: q 0-2, qdot 3-5, tip (x, z) 6-7, peg point (x, z) 8-9, tip velocity 10-11,
+    peg point velocity 12-13. Default start q0 = (-0.6, 0.4, 1.3): tip at (1.76, 0.99), 1.67 from
+    the hole bottom (1.0, -0.5), peg tilted 0.47 rad.
+
+    Parameters: ``q0`` one start configuration [3] or one per condition [n, 3]; ``hole_x`` the
+    x of the hole's centre, a float or one per condition; ``T`` steps.
+    """
+
+    name = "peg2d"
+    xml = "peg2d.xml"
+    DEFAULT_Q0 = (-0.6, 0.4, 1.3)
+
+    def __init__(self, q0: Sequence[float] | Sequence[Sequence[float]] = DEFAULT_Q0,
+                 hole_x: float | Sequence[float] = 1.0, T: int = 100):
+        super().__init__(q0=q0, hole_plane=np.reshape(np.asarray(hole_x, dtype=float), (-1, 1)),
+                         axes=(0, 2), T=T)
+
+    def _inserted_seed(self, condition: int) -> np.ndarray:
+        return np.array([0.03, 1.29, 0.25])
+
+
+class Peg3D(PegTask):
+    """Peg insertion with a 7-joint arm (shoulder pan, shoulder lift, upper-arm roll, elbow flex,
+    forearm roll, wrist flex, wrist roll): 26-d state, 7 torques.
+
+    State indices: q 0-6, qdot 7-13, tip (x, y, z) 14-16, peg point (x, y, z) 17-19, tip velocity
+    20-22, peg point velocity 23-25. Shoulder at (0, 0, 1.0); hole at (1.2, 0) by default, its
+    bottom at (1.2, 0, -0.5). Default start q0 = (0.5, -0.8, 0.5, 1.4, 0, 0.6, 0): tip at
+    (0.96, 1.22, 0.67), 1.70 from the hole bottom, peg tilted 0.55 rad.
+
+    Parameters: ``q0`` [7] or [n, 7]; ``hole_xy`` the (x, y) of the hole's centre, one pair or
+    one per condition [n, 2]; ``T`` steps.
+    """
+
+    name = "peg3d"
+    xml = "peg3d.xml"
+    DEFAULT_Q0 = (0.5, -0.8, 0.5, 1.4, 0.0, 0.6, 0.0)
+
+    def __init__(self, q0: Sequence[float] | Sequence[Sequence[float]] = DEFAULT_Q0,
+                 hole_xy: Sequence[float] | Sequence[Sequence[float]] = (1.2, 0.0), T: int = 100):
+        super().__init__(q0=q0, hole_plane=np.reshape(np.asarray(hole_xy, dtype=float), (-1, 2)),
+                         axes=(0, 1, 2), T=T)
+
+    def _inserted_seed(self, condition: int) -> np.ndarray:
+        # Straight-down insertion in the vertical plane through the hole.
+        hx, hy = self._hole_plane[condition]
+        return np.array([np.arctan2(hy, hx), 0.26, 0.0, 0.95, 0.0, 0.37, 0.0])
