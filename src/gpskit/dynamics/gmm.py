@@ -21,6 +21,15 @@ from gpskit._checks import as_array, check_pd, check_shape
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _TINY = 10.0 * np.finfo(np.float64).eps
+_SKIP = 1e-15  # M-step: responsibilities at or below this are treated as 0
+
+
+def _augment(X: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """[X - shift, 1] as a contiguous [n, D+1] array."""
+    Xa = np.empty((X.shape[0], X.shape[1] + 1))
+    np.subtract(X, shift, out=Xa[:, :-1])
+    Xa[:, -1] = 1.0
+    return Xa
 
 
 # --------------------------------------------------------------------------- parameter checks
@@ -195,23 +204,23 @@ class GaussianMixture:
                              f"and D >= 1, got {n_pos} of shape {list(X.shape)}")
         w_sum = float(w.sum())
         shift = (w @ X) / w_sum
-        Xc = X - shift
-        buf = np.empty((n, K * D))
+        Xa = _augment(X, shift)
+        buf = np.empty((n, K * (D + 1)))
 
         if warm_start and self.fitted and self.n_components == K and self.dim == D:
             self._set_params(self.weights_, self.means_, self.covars_, shift)
         else:
-            labels = self._kmeans(Xc, w, K)
+            labels = self._kmeans(Xa[:, :D], w, K)
             resp = np.zeros((n, K))
             resp[np.arange(n), labels] = 1.0
-            self._m_step(Xc, resp * w[:, None], shift, buf)
+            self._m_step(Xa, resp, w, shift, buf)
 
         prev = -np.inf
         self.converged_ = False
         for it in range(1, max_iter + 1):
-            log_resp, log_p = self._e_step(Xc, buf)
+            resp, log_p = self._e_step(Xa, buf)
             ll = float(w @ log_p) / w_sum
-            self._m_step(Xc, np.exp(log_resp) * w[:, None], shift, buf)
+            self._m_step(Xa, resp, w, shift, buf)
             self.n_iter_, self.lower_bound_ = it, ll
             if abs(ll - prev) < tol:
                 self.converged_ = True
@@ -223,11 +232,11 @@ class GaussianMixture:
 
     def log_likelihood(self, points) -> np.ndarray:
         """log p(x) under the mixture for points [n, D]; returns [n]."""
-        return self._e_step(self._centred(points), None)[1]
+        return self._e_step(self._augmented(points), None)[1]
 
     def responsibilities(self, points) -> np.ndarray:
         """Posterior component probabilities p(k | x) for points [n, D]; returns [n, K]."""
-        return np.exp(self._e_step(self._centred(points), None)[0])
+        return self._e_step(self._augmented(points), None)[0]
 
     def moments(self, weights_over_components) -> tuple[np.ndarray, np.ndarray]:
         """Moment-matched Gaussian of the components mixed with the given weights.
@@ -252,7 +261,8 @@ class GaussianMixture:
         diff = self.means_[None] - mu[:, None]                    # [M, K, D]
         sigma = (w @ self.covars_.reshape(K, D * D)).reshape(-1, D, D)
         sigma += np.matmul(np.swapaxes(diff * w[:, :, None], 1, 2), diff)
-        sigma = 0.5 * (sigma + np.swapaxes(sigma, 1, 2))
+        sigma += np.swapaxes(sigma, 1, 2)                           # exact symmetry
+        sigma *= 0.5
         return (mu[0], sigma[0]) if single else (mu, sigma)
 
     # ----------------------------------------------------------------- internals
@@ -261,11 +271,11 @@ class GaussianMixture:
         if not self.fitted:
             raise RuntimeError("GaussianMixture: not fitted yet; call fit() or from_params() first")
 
-    def _centred(self, points) -> np.ndarray:
+    def _augmented(self, points) -> np.ndarray:
         self._require_fitted()
         X = as_array("points", points, 2)
         check_shape("points", X, (None, self.dim))
-        return X - self._shift
+        return _augment(X, self._shift)
 
     def _set_params(self, weights, means, covars, shift) -> None:
         """Store parameters and precompute what the E-step needs (one Cholesky per component)."""
@@ -276,42 +286,60 @@ class GaussianMixture:
             raise np.linalg.LinAlgError(
                 "GaussianMixture: a component covariance is not positive definite; "
                 "increase reg_covar") from None
-        # P_k = L_k^{-T} (upper triangular): (x - mu_k) P_k has identity covariance.
-        prec_chol = np.empty((K, D, D))
+        # P_k = L_k^{-T} (upper triangular): (x - mu_k) P_k has identity covariance. The E-step
+        # multiplies [x - shift, 1] by Pa = [[P_1 .. P_K], [-b_1 .. -b_K]], b_k = (mu_k - shift) P_k.
+        Pa = np.empty((D + 1, K, D))
         for k in range(K):
             inv, info = lapack.dtrtri(L[k], lower=1)
             if info != 0:
                 raise np.linalg.LinAlgError("GaussianMixture: singular Cholesky factor; increase reg_covar")
-            prec_chol[k] = inv.T
+            Pa[:D, k] = inv.T
+        Pa[D] = -np.einsum("kd,dke->ke", means - shift, Pa[:D])
         self.weights_, self.means_, self.covars_, self._shift = weights, means, covars, shift
-        self._P = np.ascontiguousarray(prec_chol.transpose(1, 0, 2).reshape(D, K * D))
-        self._b = np.einsum("kd,kde->ke", means - shift, prec_chol)  # [K, D]
+        self._Pa = Pa.reshape(D + 1, K * D)
         half_logdet = np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
         with np.errstate(divide="ignore"):
             self._log_norm = np.log(weights) - half_logdet - 0.5 * D * _LOG_2PI  # [K]
 
-    def _e_step(self, Xc: np.ndarray, buf: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Log-responsibilities [n, K] and log p(x) [n] for shifted points Xc [n, D]."""
-        n, D = Xc.shape
-        K = self.n_components
-        Y = np.matmul(Xc, self._P, out=buf[:n] if buf is not None else None).reshape(n, K, D)
-        Y -= self._b
-        log_joint = self._log_norm - 0.5 * np.einsum("nkd,nkd->nk", Y, Y)
+    def _e_step(self, Xa: np.ndarray, buf: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Responsibilities [n, K] and log p(x) [n] for augmented points Xa [n, D+1]."""
+        n = Xa.shape[0]
+        K, D = self.n_components, self.dim
+        out = None if buf is None else buf.reshape(-1)[:n * K * D].reshape(n, K * D)
+        Y = np.matmul(Xa, self._Pa, out=out).reshape(n, K, D)
+        log_joint = self._log_norm - 0.5 * np.vecdot(Y, Y)        # log pi_k N(x | mu_k, Sigma_k)
         top = log_joint.max(axis=1, keepdims=True)
         top[~np.isfinite(top)] = 0.0
-        log_p = np.log(np.exp(log_joint - top).sum(axis=1)) + top[:, 0]
-        return log_joint - log_p[:, None], log_p
+        resp = np.exp(log_joint - top)
+        total = resp.sum(axis=1, keepdims=True)
+        resp /= total
+        return resp, np.log(total[:, 0]) + top[:, 0]
 
-    def _m_step(self, Xc: np.ndarray, rw: np.ndarray, shift: np.ndarray, buf: np.ndarray) -> None:
-        """Weighted M-step from responsibility x weight rw [n, K]; updates the parameters."""
-        n, D = Xc.shape
-        K = rw.shape[1]
-        nk = rw.sum(axis=0) + _TINY
-        mu_c = (rw.T @ Xc) / nk[:, None]                          # [K, D], around shift
-        W = buf.reshape(n, K, D)
-        np.multiply(rw[:, :, None], Xc[:, None, :], out=W)
-        second = (Xc.T @ buf).reshape(D, K, D).transpose(1, 0, 2)  # Σ_i rw_ik x_i x_iᵀ
-        covars = second / nk[:, None, None] - mu_c[:, :, None] * mu_c[:, None, :]
+    def _m_step(self, Xa: np.ndarray, resp: np.ndarray, w: np.ndarray, shift: np.ndarray,
+                buf: np.ndarray) -> None:
+        """Weighted M-step from responsibilities [n, K] and point weights [n].
+
+        Uses G_k = Σ_i w_i r_ik [x_i; 1][x_i; 1]ᵀ, which holds n_k, the first and the second
+        moments. Responsibilities at or below ``_SKIP`` (contributions below rounding) are
+        skipped, so a component costs in proportion to the points it owns.
+        """
+        n, D1 = Xa.shape
+        D, K = D1 - 1, resp.shape[1]
+        rw = resp * w[:, None]
+        active = resp > _SKIP
+        if np.count_nonzero(active) > 0.5 * n * K:
+            W = buf.reshape(n, K, D1)
+            np.multiply(rw[:, :, None], Xa[:, None, :], out=W)
+            G = (Xa.T @ buf).reshape(D1, K, D1).transpose(1, 0, 2)
+        else:
+            G = np.empty((K, D1, D1))
+            for k in range(K):
+                idx = np.flatnonzero(active[:, k])
+                A = Xa[idx]
+                G[k] = A.T @ (A * rw[idx, k, None])
+        nk = G[:, D, D] + _TINY
+        mu_c = G[:, :D, D] / nk[:, None]                           # [K, D], around shift
+        covars = G[:, :D, :D] / nk[:, None, None] - mu_c[:, :, None] * mu_c[:, None, :]
         covars = 0.5 * (covars + np.swapaxes(covars, 1, 2))
         covars[:, np.arange(D), np.arange(D)] += self.reg_covar
         self._set_params(nk / nk.sum(), mu_c + shift, covars, shift)

@@ -26,6 +26,8 @@ import numpy as np
 from gpskit.tasks.mujoco_task import MujocoTask
 
 HOLE_DEPTH = 0.5
+#: Half the width of the hole's opening (0.12 wide in both tasks).
+HOLE_HALF_WIDTH = 0.06
 #: Distance from the tip up the peg to the second tracked point.
 POINT_OFFSET = 0.2
 
@@ -94,6 +96,17 @@ class PegTask(MujocoTask):
 
     def _configure(self, condition: int) -> None:
         self.model.body_pos[self._hole_bid] = self.hole_position(condition)
+
+    # -- plots -----------------------------------------------------------------------
+    def trace_index(self) -> np.ndarray:
+        """The tip's x and z (a side view in 3D)."""
+        return self.tip_index[[0, -1]]
+
+    def outline(self, condition: int = 0) -> list[np.ndarray]:
+        """The floor (table top in side view) with the hole, in (x, z)."""
+        x = self.hole_position(condition)[0]
+        w, d = HOLE_HALF_WIDTH, HOLE_DEPTH
+        return [np.array([[x - 1.5, 0], [x - w, 0], [x - w, -d], [x + w, -d], [x + w, 0], [x + 1.5, 0]])]
 
     # -- cost and metric -------------------------------------------------------------
     def cost_for(self, condition: int):

@@ -1,0 +1,75 @@
+"""The interface the runner drives: one algorithm, its state, and the state's arrays."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+
+from gpskit.sampling import SampleBatch
+from gpskit.tasks.base import Task
+from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+
+
+class Algorithm(ABC):
+    """An iterative algorithm over a task's conditions.
+
+    ``actors(state)`` are what the runner samples (one per condition), ``iteration`` turns the
+    batches into the next state and a metrics row, and ``state_arrays``/``load_state`` give a
+    pickle-free round trip of the state, exact to the bit so a resumed run continues as an
+    uninterrupted one would.
+    """
+
+    name: str
+
+    def __init__(self, config: Any, task: Task):
+        self.config = config
+        self.task = task
+
+    @abstractmethod
+    def init_state(self, initial_controllers: list[LinearGaussianController], seed: int) -> Any: ...
+
+    @abstractmethod
+    def actors(self, state) -> list: ...
+
+    def previous_actors(self, state) -> list | None:
+        """The actors that drew the last batch, if the state keeps them (for evaluation)."""
+        return None
+
+    @abstractmethod
+    def iteration(self, state, batches: list[SampleBatch]) -> tuple[Any, dict]: ...
+
+    @abstractmethod
+    def state_arrays(self, state) -> dict: ...
+
+    @abstractmethod
+    def load_state(self, arrays: dict) -> Any: ...
+
+
+def controller_arrays(c: LinearGaussianController | None):
+    return None if c is None else c.to_arrays()
+
+
+def dynamics_arrays(d: LinearGaussianDynamics | None):
+    return None if d is None else d.to_arrays()
+
+
+def cost_arrays(c: QuadraticCost | None):
+    return None if c is None else {"Cm": c.Cm, "cv": c.cv, "cc": c.cc}
+
+
+def controller_from(a: dict | None) -> LinearGaussianController | None:
+    return None if a is None else LinearGaussianController(a["K"], a["k"], a["covar"])
+
+
+def dynamics_from(a: dict | None) -> LinearGaussianDynamics | None:
+    return None if a is None else LinearGaussianDynamics(a["Fm"], a["fv"], a["covar"], a["x0_mean"], a["x0_covar"])
+
+
+def cost_from(a: dict | None) -> QuadraticCost | None:
+    return None if a is None else QuadraticCost(a["Cm"], a["cv"], a["cc"])
+
+
+def scalar(a) -> float:
+    return float(np.asarray(a))

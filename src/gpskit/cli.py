@@ -1,0 +1,184 @@
+"""The ``gpskit`` command: train, resume, eval, plot and video.
+
+Options of ``train`` are generated from the config dataclasses (their field docstrings are the
+help). User errors (unknown task, bad value, missing or corrupt run directory) end in a one-line
+message and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+import typing
+from pathlib import Path
+
+from gpskit.experiment.config import RunConfig, field_docs
+from gpskit.tasks.base import SimulationError
+
+EXIT_USER_ERROR = 2
+
+
+class UserError(Exception):
+    """An error to report in one line (bad input, missing files)."""
+
+
+def _add_dataclass_options(parser: argparse.ArgumentParser, cls, skip=()) -> list[str]:
+    """Add one option per field (flattening nested config dataclasses); returns the dests."""
+    hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
+    dests = []
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        hint = hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            dests += _add_dataclass_options(parser, hint, skip)
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        opt = "--" + f.name.replace("_", "-")
+        helptext = f"{docs.get(f.name, '')} (default: {default})"
+        kw = dict(dest=f.name, default=argparse.SUPPRESS, help=helptext)
+        if typing.get_origin(hint) is typing.Literal:
+            kw.update(choices=list(typing.get_args(hint)))
+        elif hint is bool:
+            kw.update(action=argparse.BooleanOptionalAction)
+        elif hint in (int, float, str):
+            kw.update(type=hint, metavar=hint.__name__.upper())
+        parser.add_argument(opt, **kw)
+        dests.append(f.name)
+    return dests
+
+
+def _build_config(args: argparse.Namespace) -> RunConfig:
+    from gpskit.algorithms.lqr_flm import LQRFLMConfig
+
+    given = vars(args)
+    algo_fields = {f.name for f in dataclasses.fields(LQRFLMConfig)}
+    run_fields = {f.name for f in dataclasses.fields(RunConfig)} - {"lqr_flm"}
+    lqr = LQRFLMConfig(**{k: v for k, v in given.items() if k in algo_fields})
+    return RunConfig(**{k: v for k, v in given.items() if k in run_fields}, lqr_flm=lqr)
+
+
+def _parser() -> argparse.ArgumentParser:
+    from gpskit.tasks.registry import TASKS
+
+    p = argparse.ArgumentParser(prog="gpskit", description="Guided policy search under unknown dynamics.")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    t = sub.add_parser("train", help="train on a task into a new run directory",
+                       description="Train on TASK; writes config.json, metrics.csv, checkpoint.npz, samples/.")
+    t.add_argument("task", choices=sorted(TASKS), metavar="TASK", help=f"one of: {', '.join(sorted(TASKS))}")
+    t.add_argument("--out", type=Path, default=None,
+                   help="run directory (default: runs/TASK-ALGO-PRIOR-seedS)")
+    t.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
+    _add_dataclass_options(t, RunConfig, skip=("task",))
+
+    r = sub.add_parser("resume", help="continue a run from its last checkpoint")
+    r.add_argument("run", type=Path, metavar="RUN")
+    r.add_argument("--iterations", type=int, default=None, help="total iterations (default: the run's)")
+
+    e = sub.add_parser("eval", help="evaluate a run's final controllers; writes RUN/eval.json")
+    e.add_argument("run", type=Path, metavar="RUN")
+    e.add_argument("--samples", type=int, default=10, help="noisy rollouts per condition (default: 10)")
+    e.add_argument("--seed", type=int, default=12345, help="seed of the evaluation noise")
+
+    pl = sub.add_parser("plot", help="draw distance against samples and peg-tip traces")
+    pl.add_argument("runs", type=Path, nargs="+", metavar="RUN")
+    pl.add_argument("--out", type=Path, default=None,
+                    help="figure file for the distance plot (default: RUN/plots/distance.png of the first run)")
+
+    v = sub.add_parser("video", help="render the final controller (MUJOCO_GL=egl by default)")
+    v.add_argument("run", type=Path, metavar="RUN")
+    v.add_argument("--out", type=Path, default=None, help="output .gif or .mp4 (default: RUN/plots/final.gif)")
+    v.add_argument("--condition", type=int, default=0, help="condition to render")
+    v.add_argument("--noisy", action="store_true", help="sample the controller's noise (seed 0)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    for noisy in ("matplotlib", "OpenGL", "PIL"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    try:
+        return _dispatch(args)
+    except KeyboardInterrupt:
+        print("gpskit: interrupted; `gpskit resume RUN` continues from the last finished iteration",
+              file=sys.stderr)
+        return 130
+    except (UserError, ValueError, SimulationError) as err:
+        # ValueError covers bad config values and RunDirError (missing or corrupt run files);
+        # anything else is a bug and keeps its traceback.
+        print(f"gpskit: error: {err}", file=sys.stderr)
+        return EXIT_USER_ERROR
+
+
+def _dispatch(args) -> int:
+    from gpskit.experiment import runner
+
+    progress = None if not args.quiet else False
+    if args.command == "train":
+        out = args.__dict__.pop("out")
+        overwrite = args.__dict__.pop("overwrite")
+        for k in ("command", "quiet"):
+            args.__dict__.pop(k)
+        cfg = _build_config(args)
+        if out is None:
+            out = Path("runs") / f"{cfg.task}-{cfg.algo}-{cfg.lqr_flm.prior}-seed{cfg.seed}"
+        run = runner.Run.create(out, cfg, overwrite=overwrite)
+        rows = run.train(progress=progress)
+        _report(run, rows)
+        return 0
+    if args.command == "resume":
+        run = runner.Run.load(args.run)
+        if args.iterations is not None and args.iterations < 1:
+            raise UserError(f"--iterations: expected an integer >= 1, got {args.iterations}")
+        total = args.iterations or run.cfg.iterations
+        if run.iteration >= total:
+            print(f"{args.run}: already finished {run.iteration} iterations")
+            return 0
+        rows = run.train(iterations=total, progress=progress)
+        _report(run, rows)
+        return 0
+    if args.command == "eval":
+        from gpskit.experiment.evaluate import evaluate_run
+
+        if args.samples < 1:
+            raise UserError(f"--samples: expected an integer >= 1, got {args.samples}")
+        result = evaluate_run(args.run, samples=args.samples, seed=args.seed)
+        print(f"{args.run}: final controller: mean distance {result['mean_distance']:.4f} (noiseless "
+              f"{result['mean_distance_noiseless']:.4f}), inserted {result['success_rate']:.0%}")
+        if "last_sampled" in result:
+            last = result["last_sampled"]
+            print(f"{args.run}: last sampled controller: mean distance {last['mean_distance']:.4f} "
+                  f"(noiseless {last['mean_distance_noiseless']:.4f}), inserted {last['success_rate']:.0%}")
+        print(f"wrote {args.run / 'eval.json'}")
+        return 0
+    if args.command == "plot":
+        from gpskit.plots import plot_runs
+
+        for path in plot_runs(args.runs, args.out):
+            print(f"wrote {path}")
+        return 0
+    if args.command == "video":
+        from gpskit.video import render_run
+
+        path = render_run(args.run, args.out, condition=args.condition, noisy=args.noisy)
+        print(f"wrote {path}")
+        return 0
+    raise UserError(f"unknown command {args.command!r}")
+
+
+def _report(run, rows) -> None:
+    last = rows[-1]
+    print(f"{run.path}: {len(rows)} iterations, {last['samples']} samples, "
+          f"last distance {last['distance']:.4f}, cost {last['cost']:.4g}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

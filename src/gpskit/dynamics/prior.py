@@ -1,0 +1,180 @@
+"""Priors for :func:`gpskit.dynamics.fit_dynamics`: the protocol and a Gaussian-mixture prior.
+
+The GMM prior (Levine & Abbeel 2014; Levine et al. 2016) fits a mixture to the
+``[x_t, u_t, x_{t+1}]`` points of the most recent trajectories. For the points of one step it
+returns the moment-matched Gaussian of the mixture, the components weighted by the mean
+responsibility of those points, as a normal-inverse-Wishart prior.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Protocol, runtime_checkable
+
+import numpy as np
+
+from gpskit._checks import as_array
+from gpskit.dynamics.fit import check_samples, transition_points
+from gpskit.dynamics.gmm import GaussianMixture, check_float, check_int
+
+_STATE_VERSION = 1
+
+
+@runtime_checkable
+class DynamicsPrior(Protocol):
+    """What :func:`~gpskit.dynamics.fit_dynamics` needs from a prior.
+
+    ``niw(XUX)`` gets the points of every step, XUX [T-1, N, D] with D = dX + dU + dX and rows
+    ``[x_t, u_t, x_{t+1}]``, and returns the normal-inverse-Wishart parameters per step:
+    mu0 [T-1, D], Phi [T-1, D, D] (symmetric PSD), m [T-1] and n0 [T-1] (both >= 0; scalars are
+    broadcast). ``fit_dynamics`` then uses ``mu = (m mu0 + N mu_emp)/(m + N)`` and
+    ``Sigma = (Phi + N empcov + N m/(N + m) (mu_emp - mu0)(mu_emp - mu0)ᵀ)/(N + n0)``; so
+    ``Phi = n0 * sigma0`` makes ``Sigma`` a blend of the prior covariance sigma0 (weight n0) and
+    the empirical one (weight N).
+    """
+
+    def niw(self, XUX: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+class GMMPrior:
+    """Gaussian-mixture dynamics prior, refitted on each batch with ``update(X, U)``.
+
+    Parameters
+    ----------
+    max_clusters
+        Upper bound on the number of mixture components K (>= 1).
+    min_points_per_cluster
+        K = clip(n_points // min_points_per_cluster, 1, max_clusters) (>= 1).
+    max_trajectories
+        The buffer keeps the newest this many trajectories (>= 1).
+    strength
+        Pseudo-count of the prior: ``m = n0 = strength`` per step and ``Phi = n0 * sigma0``
+        (> 0). With N samples the fitted covariance is ``(strength sigma0 + N empcov + ...) /
+        (N + strength)``, so the prior fills the directions the few samples do not span while
+        the data dominates where they do; it does not grow with N.
+    em_iterations, em_tol
+        EM stops after this many iterations or when the mean log-likelihood per point changes by
+        less than ``em_tol``.
+    reg_covar
+        Added to each component covariance's diagonal (> 0).
+    seed
+        Seed of the k-means++ initialisation used whenever K changes.
+    """
+
+    def __init__(self, max_clusters: int = 8, min_points_per_cluster: int = 40,
+                 max_trajectories: int = 20, strength: float = 1.0, em_iterations: int = 100,
+                 em_tol: float = 1e-3, reg_covar: float = 1e-6, seed: int = 0):
+        self._configure(max_clusters=max_clusters, min_points_per_cluster=min_points_per_cluster,
+                        max_trajectories=max_trajectories, strength=strength,
+                        em_iterations=em_iterations, em_tol=em_tol, reg_covar=reg_covar, seed=seed)
+        self._buffer = np.zeros((0, 0, 0))     # [n_traj, T-1, D]
+        self._dims = (0, 0)                    # (dX, dU)
+        self._gmm: GaussianMixture | None = None
+
+    def _configure(self, *, max_clusters, min_points_per_cluster, max_trajectories, strength,
+                   em_iterations, em_tol, reg_covar, seed) -> None:
+        self.max_clusters = check_int("max_clusters", max_clusters, 1)
+        self.min_points_per_cluster = check_int("min_points_per_cluster", min_points_per_cluster, 1)
+        self.max_trajectories = check_int("max_trajectories", max_trajectories, 1)
+        self.strength = check_float("strength", strength, 0.0, strict=True)
+        self.em_iterations = check_int("em_iterations", em_iterations, 1)
+        self.em_tol = check_float("em_tol", em_tol, 0.0, strict=False)
+        self.reg_covar = check_float("reg_covar", reg_covar, 0.0, strict=True)
+        self.seed = check_int("seed", seed, 0)
+
+    def _config(self) -> dict:
+        return {"max_clusters": self.max_clusters,
+                "min_points_per_cluster": self.min_points_per_cluster,
+                "max_trajectories": self.max_trajectories, "strength": self.strength,
+                "em_iterations": self.em_iterations, "em_tol": self.em_tol,
+                "reg_covar": self.reg_covar, "seed": self.seed}
+
+    # ----------------------------------------------------------------- properties
+
+    @property
+    def gmm(self) -> GaussianMixture | None:
+        """The fitted mixture (``None`` before the first update)."""
+        return self._gmm
+
+    @property
+    def n_trajectories(self) -> int:
+        return self._buffer.shape[0]
+
+    @property
+    def n_points(self) -> int:
+        return self._buffer.shape[0] * self._buffer.shape[1]
+
+    # ----------------------------------------------------------------- update / niw
+
+    def update(self, X, U) -> "GMMPrior":
+        """Add trajectories X [N, T, dX], U [N, T, dU] to the buffer and refit the mixture.
+
+        T, dX and dU must match earlier updates. K is recomputed from the buffer size; the fit is
+        warm-started from the previous one when K is unchanged.
+        """
+        X, U = check_samples(X, U)
+        pts = transition_points(X, U).transpose(1, 0, 2)           # [N, T-1, D]
+        dims = (X.shape[2], U.shape[2])
+        if self.n_trajectories and (dims != self._dims or pts.shape[1] != self._buffer.shape[1]):
+            raise ValueError(
+                f"X, U: expected T={self._buffer.shape[1] + 1}, dX={self._dims[0]}, dU={self._dims[1]} "
+                f"as in earlier updates, got T={X.shape[1]}, dX={dims[0]}, dU={dims[1]}")
+        buf = pts if not self.n_trajectories else np.concatenate([self._buffer, pts])
+        self._buffer = np.ascontiguousarray(buf[-self.max_trajectories:])
+        self._dims = dims
+        n_points = self.n_points
+        K = int(np.clip(n_points // self.min_points_per_cluster, 1, self.max_clusters))
+        if self._gmm is None:
+            self._gmm = GaussianMixture(reg_covar=self.reg_covar, seed=self.seed)
+        self._gmm.fit(self._buffer.reshape(n_points, -1), n_components=K,
+                      max_iter=self.em_iterations, tol=self.em_tol, warm_start=True)
+        return self
+
+    def niw(self, XUX) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Normal-inverse-Wishart prior per step for points XUX [T-1, N, D] (see DynamicsPrior).
+
+        mu0_t, sigma0_t are the mixture's moments with the components weighted by the mean
+        responsibility of step t's N points; ``m = n0 = strength`` and ``Phi = n0 sigma0``.
+        """
+        if self._gmm is None:
+            raise RuntimeError("GMMPrior.niw: the prior has no data yet; call update(X, U) first")
+        Z = as_array("XUX", XUX, 3)
+        Tm1, N, D = Z.shape
+        if D != self._gmm.dim or N < 1:
+            raise ValueError(f"XUX: expected shape [T-1, N>=1, {self._gmm.dim}] "
+                             f"(dX={self._dims[0]}, dU={self._dims[1]}), got {list(Z.shape)}")
+        resp = self._gmm.responsibilities(Z.reshape(Tm1 * N, D))
+        w = resp.reshape(Tm1, N, -1).mean(axis=1)
+        mu0, sigma0 = self._gmm.moments(w)
+        sigma0 *= self.strength                                     # Phi = n0 * sigma0
+        return mu0, sigma0, np.full(Tm1, self.strength), np.full(Tm1, self.strength)
+
+    # ----------------------------------------------------------------- checkpoints
+
+    def state_dict(self) -> dict:
+        """Configuration, buffer and mixture as plain arrays and scalars (``np.savez``-able)."""
+        d = {"version": _STATE_VERSION, **self._config(), "buffer": self._buffer.copy(),
+             "dX": self._dims[0], "dU": self._dims[1], "fitted": self._gmm is not None}
+        if self._gmm is not None:
+            d.update({f"gmm_{k}": v for k, v in self._gmm.state_dict().items()})
+        return d
+
+    def load_state_dict(self, d: Mapping) -> "GMMPrior":
+        """Restore from :meth:`state_dict` output (a dict, or an ``np.load``-ed .npz)."""
+        def scalar(key):
+            if key not in d:
+                raise ValueError(f"state_dict: missing key {key!r}")
+            return np.asarray(d[key]).item()
+
+        if scalar("version") != _STATE_VERSION:
+            raise ValueError(f"state_dict: version {scalar('version')} is not {_STATE_VERSION}")
+        self._configure(**{k: scalar(k) for k in self._config()})
+        buffer = as_array("buffer", d["buffer"], 3)
+        dims = (int(scalar("dX")), int(scalar("dU")))
+        if buffer.shape[0] and buffer.shape[2] != 2 * dims[0] + dims[1]:
+            raise ValueError(f"state_dict: buffer shape {list(buffer.shape)} does not fit dX, dU = {dims}")
+        gmm = None
+        if bool(scalar("fitted")):
+            gmm = GaussianMixture.from_state_dict(
+                {k[4:]: d[k] for k in d.keys() if k.startswith("gmm_")})
+        self._buffer, self._dims, self._gmm = buffer.copy(), dims, gmm
+        return self

@@ -1,0 +1,111 @@
+"""Run configuration: frozen dataclasses whose field docstrings become ``--help``."""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import typing
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Literal
+
+from gpskit.algorithms.lqr_flm import LQRFLMConfig
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One training run (defaults reproduce the paper's LQR-FLM setting)."""
+
+    task: str = "peg2d"
+    """Task to train on."""
+    algo: Literal["lqr-flm"] = "lqr-flm"
+    """Algorithm."""
+    iterations: int = 20
+    """Iterations to run (each samples every condition once)."""
+    samples: int = 0
+    """Rollouts per condition per iteration; 0 picks the paper's: 5 with the GMM prior, 20 without."""
+    seed: int = 0
+    """Seed of the exploration noise and of the prior's mixture initialisation."""
+    workers: int = 1
+    """Processes that sample in parallel (1: serial)."""
+    init: Literal["pd", "lqr"] = "pd"
+    """Initial controller: PD holding the start pose, or LQR on a double-integrator guess."""
+    init_var: float = 1.0
+    """Initial action variance per joint."""
+    init_kp: float = 2.0
+    """Proportional gain of the initial PD controller."""
+    init_kd: float = 0.5
+    """Derivative gain of the initial PD controller."""
+    lqr_flm: LQRFLMConfig = field(default_factory=LQRFLMConfig)
+    """LQR-FLM settings."""
+
+    def __post_init__(self):
+        from gpskit.tasks.registry import TASKS
+
+        if self.task not in TASKS:
+            raise ValueError(f"task: unknown task {self.task!r}; allowed: {', '.join(sorted(TASKS))}")
+        check_literal(self, "algo")
+        check_literal(self, "init")
+        for name, lo in (("iterations", 1), ("samples", 0), ("workers", 1), ("seed", 0)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
+        for name in ("init_var", "init_kp"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"{name}: expected a positive number, got {v!r}")
+        if not isinstance(self.init_kd, (int, float)) or self.init_kd < 0:
+            raise ValueError(f"init_kd: expected a non-negative number, got {self.init_kd!r}")
+
+    @property
+    def samples_per_iteration(self) -> int:
+        if self.samples:
+            return self.samples
+        return 5 if self.lqr_flm.prior == "gmm" else 20
+
+
+def check_literal(obj, name: str) -> None:
+    hint = typing.get_type_hints(type(obj))[name]
+    allowed = typing.get_args(hint)
+    value = getattr(obj, name)
+    if value not in allowed:
+        raise ValueError(f"{name}: expected one of {', '.join(map(repr, allowed))}, got {value!r}")
+
+
+@lru_cache(maxsize=None)
+def field_docs(cls) -> dict[str, str]:
+    """Attribute docstrings (the string literal after each field) of a dataclass."""
+    try:
+        tree = ast.parse(inspect.getsource(cls))
+    except (OSError, TypeError):
+        return {}
+    body = tree.body[0].body
+    docs = {}
+    for a, b in zip(body, body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr) \
+                and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str):
+            docs[a.target.id] = " ".join(b.value.value.split())
+    return docs
+
+
+def to_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(cls, data: dict):
+    """Rebuild a (nested) config dataclass, refusing unknown keys by name."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{cls.__name__}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown field(s) {', '.join(sorted(unknown))}; "
+                         f"allowed: {', '.join(sorted(names))}")
+    kwargs = {}
+    for k, v in data.items():
+        if dataclasses.is_dataclass(hints[k]):
+            v = from_dict(hints[k], v)
+        kwargs[k] = v
+    return cls(**kwargs)

@@ -1,0 +1,53 @@
+"""Evaluate a run's final controllers on fresh rollouts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from gpskit.experiment.runner import Run, sample_seeds
+from gpskit.experiment.storage import write_json
+from gpskit.sampling import Sampler
+
+INSERTED = 0.1
+
+
+def _evaluate(sampler, actors, samples, seed):
+    per_condition = []
+    for c, actor in enumerate(actors):
+        mean = sampler.sample(actor, c, [0], noisy=False)
+        noisy = sampler.sample(actor, c, sample_seeds(seed, 10**6, c, samples))
+        per_condition.append({"condition": c, "distance_noiseless": float(mean.distance[0]),
+                              "distances": [float(d) for d in noisy.distance]})
+    noiseless = np.array([p["distance_noiseless"] for p in per_condition])
+    noisy = np.concatenate([p["distances"] for p in per_condition])
+    return {
+        "mean_distance": float(noisy.mean()), "mean_distance_noiseless": float(noiseless.mean()),
+        "success_rate": float((noisy < INSERTED).mean()),
+        "success_rate_noiseless": float((noiseless < INSERTED).mean()),
+        "conditions": per_condition,
+    }
+
+
+def evaluate_run(path: Path, samples: int = 10, seed: int = 12345) -> dict:
+    """Roll out each condition's final controller once without noise and ``samples`` times with
+    its noise; writes and returns ``eval.json``.
+
+    The top-level numbers are for the *final* controllers (after the last update, which no
+    training rollout has tried). ``last_sampled`` holds the same numbers for the controllers
+    that drew the last iteration's samples, when the algorithm keeps them, since an update can
+    make things worse and a user should see both.
+    """
+    run = Run.load(path)
+    if run.iteration == 0:
+        raise ValueError(f"{path}: the run has no finished iteration to evaluate")
+    sampler = Sampler(lambda: run.task)
+    result = {"run": str(path), "iterations": run.iteration, "training_samples": run.rows[-1]["samples"],
+              "inserted_threshold": INSERTED, "seed": seed}
+    result.update(_evaluate(sampler, run.algo.actors(run.state), samples, seed))
+    previous = run.algo.previous_actors(run.state)
+    if previous is not None:
+        result["last_sampled"] = _evaluate(sampler, previous, samples, seed)
+    write_json(Path(path) / "eval.json", result)
+    return result

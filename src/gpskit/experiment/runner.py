@@ -1,0 +1,191 @@
+"""The runner: wires a task, a sampler and an algorithm into a run directory.
+
+Layout of a run directory::
+
+    config.json          the RunConfig
+    metrics.csv          one row per finished iteration
+    checkpoint.npz       algorithm state after the last finished iteration (+ the metric rows)
+    samples/iter_0000.npz  the rollouts of each iteration (X, U, distance per condition)
+    plots/               figures drawn by ``gpskit plot``
+
+The checkpoint is the source of truth: it is written (atomically) after the iteration's samples,
+and metrics.csv is rewritten from it. Sampling seeds depend only on (seed, iteration,
+condition), so a resumed run draws exactly the rollouts an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from gpskit.algorithms.base import Algorithm
+from gpskit.experiment.config import RunConfig, from_dict, to_dict
+from gpskit.experiment.storage import (RunDirError, load_npz, read_json, save_npz, write_csv,
+                                       write_json)
+from gpskit.sampling import SampleBatch, Sampler
+from gpskit.tasks.base import Task
+from gpskit.trajopt import init_lqr, init_pd
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT = "checkpoint.npz"
+CONFIG = "config.json"
+METRICS = "metrics.csv"
+
+
+def make_task_factory(cfg: RunConfig) -> Callable[[], Task]:
+    from gpskit.tasks.registry import make_task
+
+    return functools.partial(make_task, cfg.task)
+
+
+def make_algorithm(cfg: RunConfig, task: Task) -> Algorithm:
+    from gpskit.algorithms import ALGORITHMS
+
+    if cfg.algo not in ALGORITHMS:
+        raise ValueError(f"algo: unknown algorithm {cfg.algo!r}; allowed: {', '.join(sorted(ALGORITHMS))}")
+    return ALGORITHMS[cfg.algo](cfg.lqr_flm, task)
+
+
+def initial_controllers(cfg: RunConfig, task: Task):
+    out = []
+    for c in range(task.n_conditions):
+        x0 = task.x0(c)
+        if cfg.init == "pd":
+            out.append(init_pd(x0, task.q_index[:task.dU], task.qdot_index[:task.dU], task.T,
+                               kp=cfg.init_kp, kd=cfg.init_kd, init_var=cfg.init_var))
+        else:
+            out.append(init_lqr(x0, task.q_index[:task.dU], task.qdot_index[:task.dU], task.T,
+                                getattr(task, "dt", 0.05), init_var=cfg.init_var))
+    return out
+
+
+def sample_seeds(seed: int, iteration: int, condition: int, n: int) -> list[int]:
+    """Seeds of the rollouts of one (iteration, condition), independent of everything else."""
+    ss = np.random.SeedSequence([seed, iteration, condition])
+    return [int(s) for s in ss.generate_state(n, dtype=np.uint32)]
+
+
+class Run:
+    """A run directory with its config, algorithm and state."""
+
+    def __init__(self, path: Path, cfg: RunConfig):
+        self.path = Path(path)
+        self.cfg = cfg
+        self.task = make_task_factory(cfg)()
+        self.algo = make_algorithm(cfg, self.task)
+        self.rows: list[dict] = []
+        self.state = None
+
+    # -- creation and loading ------------------------------------------------------------
+    @classmethod
+    def create(cls, path: Path, cfg: RunConfig, overwrite: bool = False) -> "Run":
+        path = Path(path)
+        if (path / CHECKPOINT).exists() and not overwrite:
+            raise RunDirError(f"{path}: already holds a run; use `gpskit resume {path}` or another --out")
+        run = cls(path, cfg)
+        path.mkdir(parents=True, exist_ok=True)
+        write_json(path / CONFIG, to_dict(cfg))
+        run.state = run.algo.init_state(initial_controllers(cfg, run.task), cfg.seed)
+        return run
+
+    @classmethod
+    def load(cls, path: Path) -> "Run":
+        path = Path(path)
+        if not path.is_dir():
+            raise RunDirError(f"{path}: run directory not found")
+        try:
+            cfg = from_dict(RunConfig, read_json(path / CONFIG))
+        except (TypeError, ValueError) as err:
+            if isinstance(err, RunDirError):
+                raise
+            raise RunDirError(f"{path / CONFIG}: not a gpskit run config ({err})") from None
+        run = cls(path, cfg)
+        if (path / CHECKPOINT).exists():
+            arrays, meta = load_npz(path / CHECKPOINT)
+            try:
+                run.state = run.algo.load_state(arrays["state"])
+            except (KeyError, ValueError, TypeError) as err:
+                raise RunDirError(f"{path / CHECKPOINT}: checkpoint does not match the run's config "
+                                  f"({type(err).__name__}: {err})") from None
+            run.rows = meta.get("rows", [])
+        else:
+            run.state = run.algo.init_state(initial_controllers(cfg, run.task), cfg.seed)
+        return run
+
+    @property
+    def iteration(self) -> int:
+        return len(self.rows)
+
+    # -- training ------------------------------------------------------------------------
+    def train(self, iterations: int | None = None, progress: bool | None = None) -> list[dict]:
+        """Run until ``iterations`` (default: the config's) have finished, checkpointing each."""
+        total = self.cfg.iterations if iterations is None else iterations
+        n = self.cfg.samples_per_iteration
+        sampler = Sampler(make_task_factory(self.cfg), workers=self.cfg.workers)
+        show = sys.stderr.isatty() if progress is None else progress
+        try:
+            with _Progress(show, total, self.iteration, self.cfg) as bar:
+                while self.iteration < total:
+                    it = self.iteration
+                    t0 = time.perf_counter()
+                    batches = [sampler.sample(actor, c, sample_seeds(self.cfg.seed, it, c, n))
+                               for c, actor in enumerate(self.algo.actors(self.state))]
+                    t1 = time.perf_counter()
+                    self.state, row = self.algo.iteration(self.state, batches)
+                    t2 = time.perf_counter()
+                    row["failed_rollouts"] = sum(len(b.failed_seeds) for b in batches)
+                    row["time_sampling"] = round(t1 - t0, 4)
+                    row["time_update"] = round(t2 - t1, 4)
+                    self._save_iteration(it, batches, row)
+                    bar.update(row)
+        finally:
+            sampler.close()
+        return self.rows
+
+    def _save_iteration(self, it: int, batches: list[SampleBatch], row: dict) -> None:
+        save_npz(self.path / "samples" / f"iter_{it:04d}.npz",
+                 {f"cond{b.condition}": {"X": b.X, "U": b.U, "distance": b.distance, "seeds": b.seeds}
+                  for b in batches})
+        self.rows.append(row)
+        save_npz(self.path / CHECKPOINT, {"state": self.algo.state_arrays(self.state)},
+                 meta={"rows": self.rows, "iteration": len(self.rows)})
+        write_csv(self.path / METRICS, self.rows)
+
+
+class _Progress:
+    """A rich progress bar per iteration on a terminal; plain log lines otherwise."""
+
+    def __init__(self, show: bool, total: int, done: int, cfg: RunConfig):
+        self.show, self.total, self.done, self.cfg = show, total, done, cfg
+        self._progress = None
+
+    def __enter__(self):
+        if self.show:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                      TimeElapsedColumn(), TextColumn("{task.fields[info]}"))
+            self._progress.start()
+            self._task = self._progress.add_task(f"{self.cfg.task} {self.cfg.algo}", total=self.total,
+                                                 completed=self.done, info="")
+        return self
+
+    def update(self, row: dict) -> None:
+        info = (f"samples {row['samples']}  distance {row['distance']:.3f}  cost {row['cost']:.4g}  "
+                f"KL step {row.get('kl_bound', float('nan')):.3g}  eta {row.get('eta', float('nan')):.3g}")
+        if self._progress is not None:
+            self._progress.update(self._task, advance=1, info=info)
+        else:
+            log.info("iteration %d: %s", row["iteration"], info)
+
+    def __exit__(self, *exc):
+        if self._progress is not None:
+            self._progress.stop()
+        return False

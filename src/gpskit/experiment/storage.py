@@ -1,0 +1,140 @@
+"""Atomic, pickle-free files of a run directory: .npz checkpoints, JSON and CSV.
+
+Every write goes to a temporary file in the same directory and is renamed over the target, so a
+killed run leaves either the old file or the new one, never half of one. Arrays are stored in
+``.npz`` without pickle; nested structures are flattened to ``a/b/c`` keys, and non-array
+metadata travels as a JSON string in the key ``__meta__``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+
+class RunDirError(ValueError):
+    """A run directory or one of its files is missing or unreadable."""
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def write_json(path: Path, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def read_json(path: Path) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise RunDirError(f"{path}: file not found")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise RunDirError(f"{path}: not valid JSON ({err})") from None
+
+
+def flatten(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
+    """{'a': {'b': arr}} -> {'a/b': arr}; None values are dropped."""
+    out: dict[str, np.ndarray] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if value is None:
+            continue
+        if isinstance(value, dict):
+            out.update(flatten(value, name + "/"))
+        else:
+            out[name] = np.asarray(value)
+    return out
+
+
+def unflatten(flat: dict[str, np.ndarray]) -> dict:
+    tree: dict = {}
+    for key, value in flat.items():
+        node = tree
+        parts = key.split("/")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return tree
+
+
+def save_npz(path: Path, arrays: dict, meta: dict | None = None) -> None:
+    """Write a nested dict of arrays (and JSON-able ``meta``) atomically as .npz."""
+    flat = flatten(arrays)
+    if meta is not None:
+        flat["__meta__"] = np.array(json.dumps(meta))
+    buf = io.BytesIO()
+    np.savez(buf, **flat)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_npz(path: Path) -> tuple[dict, dict]:
+    """Read a file written by :func:`save_npz`; returns (nested arrays, meta)."""
+    path = Path(path)
+    if not path.is_file():
+        raise RunDirError(f"{path}: checkpoint not found")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            flat = {k: data[k] for k in data.files}
+    except Exception as err:  # zipfile/ValueError/OSError: all mean a corrupt file
+        raise RunDirError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from None
+    meta = json.loads(str(flat.pop("__meta__"))) if "__meta__" in flat else {}
+    return unflatten(flat), meta
+
+
+def write_csv(path: Path, rows: Iterable[dict]) -> None:
+    rows = list(rows)
+    buf = io.StringIO()
+    if rows:
+        fields = list(rows[0].keys())
+        for r in rows[1:]:
+            fields += [k for k in r if k not in fields]
+        writer = csv.DictWriter(buf, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
+def read_csv(path: Path) -> list[dict]:
+    path = Path(path)
+    if not path.is_file():
+        raise RunDirError(f"{path}: file not found")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    out = []
+    for r in rows:
+        conv = {}
+        for k, v in r.items():
+            try:
+                conv[k] = int(v)
+            except (TypeError, ValueError):
+                try:
+                    conv[k] = float(v)
+                except (TypeError, ValueError):
+                    conv[k] = v
+        out.append(conv)
+    return out

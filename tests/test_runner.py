@@ -1,0 +1,139 @@
+"""Run directories, checkpoints, resume after a kill, and the gpskit command."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gpskit.cli import main
+from gpskit.experiment.config import RunConfig
+from gpskit.experiment.runner import Run
+from gpskit.experiment.storage import RunDirError, load_npz, read_csv
+
+TIMING = ("time_sampling", "time_update")
+
+
+def strip(rows):
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+def test_run_directory_layout(tmp_path):
+    run = Run.create(tmp_path / "r", RunConfig(task="pointmass", iterations=3))
+    rows = run.train(progress=False)
+    d = tmp_path / "r"
+    assert json.loads((d / "config.json").read_text())["task"] == "pointmass"
+    csv_rows = read_csv(d / "metrics.csv")
+    assert [r["iteration"] for r in csv_rows] == [0, 1, 2]
+    assert [r["samples"] for r in csv_rows] == [5, 10, 15]
+    for key in ("iteration", "samples", "distance", "cost"):
+        assert key in csv_rows[0]
+    assert sorted(p.name for p in (d / "samples").iterdir()) == [f"iter_000{i}.npz" for i in range(3)]
+    # Checkpoints load without pickle.
+    arrays, meta = load_npz(d / "checkpoint.npz")
+    assert meta["iteration"] == 3 and len(meta["rows"]) == 3
+    assert rows[-1]["distance"] == pytest.approx(csv_rows[-1]["distance"])
+    with pytest.raises(RunDirError, match="already holds a run"):
+        Run.create(d, RunConfig(task="pointmass"))
+
+
+def test_resume_continues_exactly(tmp_path):
+    full = Run.create(tmp_path / "full", RunConfig(task="pointmass", iterations=6))
+    expected = strip(full.train(progress=False))
+    part = Run.create(tmp_path / "part", RunConfig(task="pointmass", iterations=6))
+    part.train(iterations=3, progress=False)
+    resumed = Run.load(tmp_path / "part")
+    assert resumed.iteration == 3
+    got = strip(resumed.train(progress=False))
+    assert got == expected
+    a, _ = load_npz(tmp_path / "full" / "checkpoint.npz")
+    b, _ = load_npz(tmp_path / "part" / "checkpoint.npz")
+    np.testing.assert_array_equal(a["state"]["cond0"]["controller"]["K"], b["state"]["cond0"]["controller"]["K"])
+
+
+def test_resume_after_kill_matches_uninterrupted(tmp_path):
+    """Kill a real `gpskit train` process mid-run; `gpskit resume` gives identical metrics."""
+    iterations = 40
+    ref = tmp_path / "ref"
+    assert main(["--quiet", "train", "pointmass", "--iterations", str(iterations), "--out", str(ref)]) == 0
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "gpskit.cli", "--quiet", "train", "pointmass",
+                             "--iterations", str(iterations), "--samples", "5", "--out", str(killed)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        if (killed / "metrics.csv").exists() and len(read_csv(killed / "metrics.csv")) >= 3:
+            break
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(Run.load(killed).rows)
+    assert 3 <= done < iterations, "the process was not killed mid-run"
+    assert main(["--quiet", "resume", str(killed)]) == 0
+    assert strip(read_csv(killed / "metrics.csv")) == strip(read_csv(ref / "metrics.csv"))
+
+
+def test_corrupt_or_missing_run_directories(tmp_path, capsys):
+    assert main(["--quiet", "resume", str(tmp_path / "nope")]) == 2
+    assert "run directory not found" in capsys.readouterr().err
+    d = tmp_path / "r"
+    Run.create(d, RunConfig(task="pointmass", iterations=2)).train(progress=False)
+    (d / "checkpoint.npz").write_bytes(b"garbage")
+    assert main(["--quiet", "resume", str(d)]) == 2
+    err = capsys.readouterr().err
+    assert "not a readable checkpoint" in err and "Traceback" not in err
+    (d / "config.json").write_text('{"task": "pointmass", "bogus": 1}')
+    assert main(["--quiet", "eval", str(d)]) == 2
+    assert "unknown field(s) bogus" in capsys.readouterr().err
+
+
+def test_cli_user_errors_are_one_line(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["train", "pegXd"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'pegXd'" in err and "peg2d" in err
+    with pytest.raises(SystemExit):
+        main(["train", "peg2d", "--prior", "maybe"])
+    assert "choose from 'gmm', 'none'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train", "peg2d", "--no-such-option", "1"])
+    assert "unrecognized arguments" in capsys.readouterr().err
+    assert main(["--quiet", "train", "peg2d", "--iterations", "0", "--out", "/tmp/unused-gpskit"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "iterations: expected an integer >= 1" in err
+    assert main(["--quiet", "train", "peg2d", "--kl-step", "-1", "--out", "/tmp/unused-gpskit"]) == 2
+    assert "kl_step: expected a positive number" in capsys.readouterr().err
+
+
+def test_cli_help_documents_options(capsys):
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    out = capsys.readouterr().out
+    for text in ("--prior {gmm,none}", "Dynamics prior", "--samples", "5 with the GMM prior",
+                 "--kl-step", "--seed", "--out", "--adaptive-step"):
+        assert text in out
+
+
+@pytest.mark.slow
+def test_cli_smoke_every_command(tmp_path, capsys):
+    d = tmp_path / "peg"
+    assert main(["--quiet", "train", "peg2d", "--iterations", "2", "--samples", "3", "--out", str(d)]) == 0
+    assert main(["--quiet", "resume", str(d), "--iterations", "3"]) == 0
+    assert len(read_csv(d / "metrics.csv")) == 3
+    assert main(["--quiet", "eval", str(d), "--samples", "2"]) == 0
+    ev = json.loads((d / "eval.json").read_text())
+    assert len(ev["conditions"][0]["distances"]) == 2 and 0 <= ev["success_rate"] <= 1
+    assert main(["--quiet", "plot", str(d)]) == 0
+    assert (d / "plots" / "distance.png").stat().st_size > 10_000
+    assert (d / "plots" / "traces.png").stat().st_size > 10_000
+    assert main(["--quiet", "video", str(d), "--out", str(d / "v.gif")]) == 0
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(d / "v.gif")
+    assert len(frames) == 100 and frames[0].std() > 1  # not a blank image
