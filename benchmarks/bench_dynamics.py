@@ -53,11 +53,13 @@ def run(repeats: int = 50, T: int = 100, dX: int = 26, dU: int = 7,
     results: dict[str, tuple[float, float]] = {}
     Xp, Up = synthetic_batch(20, T, dX, dU, seed=1)
     prior = GMMPrior()
-    results["GMMPrior.update (20 traj, cold)"] = timeit(lambda: GMMPrior().update(Xp, Up), max(3, repeats // 10))
+    cold = lambda: GMMPrior().update(Xp, Up)
+    results["GMMPrior.update (20 traj, cold)"] = timeit(cold, max(3, repeats // 10))
     prior.update(Xp, Up)
     X, U = synthetic_batch(max(Ns), T, dX, dU, seed=2)
     for N in Ns:
-        results[f"fit_dynamics N={N}, prior"] = timeit(lambda: fit_dynamics(X[:N], U[:N], prior=prior), repeats)
+        with_prior = lambda: fit_dynamics(X[:N], U[:N], prior=prior)
+        results[f"fit_dynamics N={N}, prior"] = timeit(with_prior, repeats)
         results[f"fit_dynamics N={N}, no prior"] = timeit(lambda: fit_dynamics(X[:N], U[:N]), repeats)
 
     gmm = prior.gmm

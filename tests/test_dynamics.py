@@ -282,3 +282,16 @@ def test_gmm_prior_rejects_bad_use():
     bad[0, 0, 0] = np.nan
     with pytest.raises(ValueError, match="X: contains NaN"):
         prior.update(bad, U)
+
+
+def test_benchmark_script_smoke():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_dynamics.py"
+    spec = importlib.util.spec_from_file_location("bench_dynamics", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    results = bench.run(repeats=1, T=10, dX=3, dU=2, Ns=(2,))
+    assert "fit_dynamics N=2, prior" in results
+    assert all(np.isfinite(v).all() for v in results.values())

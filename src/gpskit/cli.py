@@ -24,41 +24,54 @@ class UserError(Exception):
     """An error to report in one line (bad input, missing files)."""
 
 
-def _add_dataclass_options(parser: argparse.ArgumentParser, cls, skip=()) -> list[str]:
-    """Add one option per field (flattening nested config dataclasses); returns the dests."""
+#: Nested config fields whose options take no prefix (the main algorithm's).
+FLAT = ("lqr_flm",)
+
+
+def _add_dataclass_options(parser, cls, skip=(), prefix: str = "", opt_prefix: str = "") -> None:
+    """Add one option per field. Nested config dataclasses become ``--field.option`` (or plain
+    ``--option`` for the fields in FLAT); dests are dotted paths into the config."""
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
-    dests = []
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
         hint = hints[f.name]
         if dataclasses.is_dataclass(hint):
-            dests += _add_dataclass_options(parser, hint, skip)
+            group = parser.add_argument_group(docs.get(f.name, f.name))
+            nested_opt = opt_prefix if f.name in FLAT else f"{opt_prefix}{f.name}."
+            _add_dataclass_options(group, hint, skip, f"{prefix}{f.name}.", nested_opt)
             continue
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        opt = "--" + f.name.replace("_", "-")
+        opt = "--" + (opt_prefix + f.name).replace("_", "-")
         helptext = f"{docs.get(f.name, '')} (default: {default})"
-        kw = dict(dest=f.name, default=argparse.SUPPRESS, help=helptext)
+        kw = dict(dest=prefix + f.name, default=argparse.SUPPRESS, help=helptext)
         if typing.get_origin(hint) is typing.Literal:
             kw.update(choices=list(typing.get_args(hint)))
         elif hint is bool:
             kw.update(action=argparse.BooleanOptionalAction)
         elif hint in (int, float, str):
             kw.update(type=hint, metavar=hint.__name__.upper())
+        if f.name == "algo" and not prefix:
+            from gpskit.algorithms import ALGORITHMS
+
+            kw.update(choices=sorted(ALGORITHMS), metavar=None)
         parser.add_argument(opt, **kw)
-        dests.append(f.name)
-    return dests
+
+
+def _build(cls, given: dict, prefix: str = ""):
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]):
+            kwargs[f.name] = _build(hints[f.name], given, f"{prefix}{f.name}.")
+        elif prefix + f.name in given:
+            kwargs[f.name] = given[prefix + f.name]
+    return cls(**kwargs)
 
 
 def _build_config(args: argparse.Namespace) -> RunConfig:
-    from gpskit.algorithms.lqr_flm import LQRFLMConfig
-
-    given = vars(args)
-    algo_fields = {f.name for f in dataclasses.fields(LQRFLMConfig)}
-    run_fields = {f.name for f in dataclasses.fields(RunConfig)} - {"lqr_flm"}
-    lqr = LQRFLMConfig(**{k: v for k, v in given.items() if k in algo_fields})
-    return RunConfig(**{k: v for k, v in given.items() if k in run_fields}, lqr_flm=lqr)
+    return _build(RunConfig, vars(args))
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -72,7 +85,7 @@ def _parser() -> argparse.ArgumentParser:
                        description="Train on TASK; writes config.json, metrics.csv, checkpoint.npz, samples/.")
     t.add_argument("task", choices=sorted(TASKS), metavar="TASK", help=f"one of: {', '.join(sorted(TASKS))}")
     t.add_argument("--out", type=Path, default=None,
-                   help="run directory (default: runs/TASK-ALGO-PRIOR-seedS)")
+                   help="run directory (default: runs/TASK-ALGO-seedS)")
     t.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
     _add_dataclass_options(t, RunConfig, skip=("task",))
 
@@ -129,7 +142,7 @@ def _dispatch(args) -> int:
             args.__dict__.pop(k)
         cfg = _build_config(args)
         if out is None:
-            out = Path("runs") / f"{cfg.task}-{cfg.algo}-{cfg.lqr_flm.prior}-seed{cfg.seed}"
+            out = Path("runs") / f"{cfg.task}-{cfg.algo}-seed{cfg.seed}"
         run = runner.Run.create(out, cfg, overwrite=overwrite)
         rows = run.train(progress=progress)
         _report(run, rows)

@@ -22,10 +22,17 @@ class Algorithm(ABC):
     """
 
     name: str
+    #: The RunConfig field that holds this algorithm's settings.
+    config_field: str
 
     def __init__(self, config: Any, task: Task):
         self.config = config
         self.task = task
+
+    @staticmethod
+    def default_samples(config) -> int:
+        """Rollouts per condition per iteration when the run does not set them."""
+        return 5
 
     @abstractmethod
     def init_state(self, initial_controllers: list[LinearGaussianController], seed: int) -> Any: ...

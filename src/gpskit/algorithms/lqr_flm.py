@@ -175,6 +175,12 @@ class LQRFLM(Algorithm):
     """Runner adapter for LQR-FLM: samples each condition's linear-Gaussian controller."""
 
     name = "lqr-flm"
+    config_field = "lqr_flm"
+
+    @staticmethod
+    def default_samples(config: LQRFLMConfig) -> int:
+        """The paper's: 5 with the GMM prior, 20 without."""
+        return 5 if config.prior == "gmm" else 20
 
     def init_state(self, initial_controllers, seed):
         return init_state(self.config, initial_controllers, seed)

@@ -1,13 +1,18 @@
 """Weighted EM for a full-covariance Gaussian mixture, vectorised over points and components.
 
-Per EM iteration the work is two matrix products over all components at once (one for the
-E-step, one for the M-step's second moments), one batched Cholesky of the K covariances and K
-triangular inversions; everything else is elementwise over [n, K] or [K, D, D].
+Per EM iteration: the E-step is one matrix product of the shifted, augmented points
+``[x - shift, 1]`` [n, D+1] with all K whitening maps ``[[L_k^{-T}], [-(mu_k - shift) L_k^{-T}]]``
+stacked side by side [D+1, K*D], then a row-wise sum of squares and a log-sum-exp over K. The
+M-step accumulates ``G_k = Σ_i w_i r_ik [x_i; 1][x_i; 1]ᵀ`` (mass, first and second moments at
+once), either as one product over all components (when many responsibilities are non-negligible)
+or per component over only the points whose responsibility exceeds 1e-15 (their contributions
+below that are under rounding). Then one batched Cholesky of the K covariances and K triangular
+inversions prepare the next E-step.
 
-Numerics: inside ``fit`` the points are shifted by their weighted mean, and second moments are
-accumulated uncentred around that shift, then centred per component (``S_k / n_k - mu_k mu_kᵀ``).
-The rounding this leaves is far below ``reg_covar`` (1e-6 by default), which is added to every
-covariance's diagonal, as in scikit-learn.
+Numerics: second moments are accumulated uncentred around the weighted mean of the points and
+centred per component (``G_k / n_k - mu_k mu_kᵀ``); the rounding this leaves, about 1e-16 times
+the squared distance of the points from that mean, is far below ``reg_covar`` (1e-6 by default,
+added to every covariance's diagonal as in scikit-learn) for data of moderate scale.
 """
 
 from __future__ import annotations
@@ -81,8 +86,8 @@ class GaussianMixture:
     weights_, means_, covars_
         Mixing weights [K], means [K, D], covariances [K, D, D]; ``None`` before a fit.
     n_iter_, converged_, lower_bound_
-        EM iterations of the last fit, whether it met ``tol``, and its last weighted mean
-        log-likelihood per point.
+        EM iterations of the last fit, whether it met ``tol``, and the weighted mean
+        log-likelihood per point at the start of its last iteration (as in scikit-learn).
     """
 
     def __init__(self, reg_covar: float = 1e-6, seed: int = 0, kmeans_iterations: int = 20):

@@ -159,7 +159,8 @@ class GMMPrior:
         return d
 
     def load_state_dict(self, d: Mapping) -> "GMMPrior":
-        """Restore from :meth:`state_dict` output (a dict, or an ``np.load``-ed .npz)."""
+        """Restore configuration, buffer and mixture from :meth:`state_dict` output (a dict, or an
+        ``np.load``-ed .npz); the configuration given to the constructor is replaced."""
         def scalar(key):
             if key not in d:
                 raise ValueError(f"state_dict: missing key {key!r}")

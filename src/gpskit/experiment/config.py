@@ -19,8 +19,8 @@ class RunConfig:
 
     task: str = "peg2d"
     """Task to train on."""
-    algo: Literal["lqr-flm"] = "lqr-flm"
-    """Algorithm."""
+    algo: str = "lqr-flm"
+    """Algorithm (see `gpskit.algorithms.ALGORITHMS`)."""
     iterations: int = 20
     """Iterations to run (each samples every condition once)."""
     samples: int = 0
@@ -38,14 +38,16 @@ class RunConfig:
     init_kd: float = 0.5
     """Derivative gain of the initial PD controller."""
     lqr_flm: LQRFLMConfig = field(default_factory=LQRFLMConfig)
-    """LQR-FLM settings."""
+    """LQR-FLM settings (its options are given without a prefix: --prior, --kl-step, ...)."""
 
     def __post_init__(self):
+        from gpskit.algorithms import ALGORITHMS
         from gpskit.tasks.registry import TASKS
 
         if self.task not in TASKS:
             raise ValueError(f"task: unknown task {self.task!r}; allowed: {', '.join(sorted(TASKS))}")
-        check_literal(self, "algo")
+        if self.algo not in ALGORITHMS:
+            raise ValueError(f"algo: unknown algorithm {self.algo!r}; allowed: {', '.join(sorted(ALGORITHMS))}")
         check_literal(self, "init")
         for name, lo in (("iterations", 1), ("samples", 0), ("workers", 1), ("seed", 0)):
             v = getattr(self, name)
@@ -59,10 +61,19 @@ class RunConfig:
             raise ValueError(f"init_kd: expected a non-negative number, got {self.init_kd!r}")
 
     @property
+    def algo_config(self):
+        """The settings of the chosen algorithm (the RunConfig field its class names)."""
+        from gpskit.algorithms import ALGORITHMS
+
+        return getattr(self, ALGORITHMS[self.algo].config_field)
+
+    @property
     def samples_per_iteration(self) -> int:
         if self.samples:
             return self.samples
-        return 5 if self.lqr_flm.prior == "gmm" else 20
+        from gpskit.algorithms import ALGORITHMS
+
+        return ALGORITHMS[self.algo].default_samples(self.algo_config)
 
 
 def check_literal(obj, name: str) -> None:

@@ -50,7 +50,7 @@ def make_algorithm(cfg: RunConfig, task: Task) -> Algorithm:
 
     if cfg.algo not in ALGORITHMS:
         raise ValueError(f"algo: unknown algorithm {cfg.algo!r}; allowed: {', '.join(sorted(ALGORITHMS))}")
-    return ALGORITHMS[cfg.algo](cfg.lqr_flm, task)
+    return ALGORITHMS[cfg.algo](cfg.algo_config, task)
 
 
 def initial_controllers(cfg: RunConfig, task: Task):
