@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from gpskit.trajopt.kl import expected_kl_per_step, neg_log_prob_quadratic
-from gpskit.trajopt.lqr import (_check_pair, backward_sweep, forward_sweep, homogeneous_cost,
-                                homogeneous_dynamics)
+from gpskit.trajopt.lqr import (_check_pair, backward_sweep, homogeneous_cost, homogeneous_dynamics,
+                                state_marginals)
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
 log = logging.getLogger(__name__)
@@ -92,11 +92,11 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
             not_pd += 1
             log.debug("eta=%.4g: Q_uu not positive definite at t=%d; raising eta", eta, fail)
             return np.inf
-        mu, sigma = forward_sweep(K, k, S, dynamics.Fm, dynamics.fv, dynamics.covar,
-                                  dynamics.x0_mean, dynamics.x0_covar)
+        mu_x, sig_x = state_marginals(K, k, S, dynamics.Fm, dynamics.fv, dynamics.covar,
+                                      dynamics.x0_mean, dynamics.x0_covar)
         logdet = np.linalg.slogdet(S)[1]
         kl = float(expected_kl_per_step(K, k, S, prev.K, prev.k, prev.inv_covar, logdet,
-                                        prev.logdet_covar, mu[:, :dX], sigma[:, :dX, :dX]).sum())
+                                        prev.logdet_covar, mu_x, sig_x).sum())
         if not np.isfinite(kl):
             return np.inf
         kl = max(kl, 0.0)

@@ -140,10 +140,9 @@ def _quu_min_eig(dynamics, cost, t_fail):
     return float(np.linalg.eigvalsh(Q[:dU, :dU])[0])
 
 
-def forward_sweep(K, k, covar, Fm, fv, dyn_covar, x0_mean, x0_covar):
-    """State-action marginals of one controller on one dynamics model.
+def state_marginals(K, k, covar, Fm, fv, dyn_covar, x0_mean, x0_covar):
+    """State marginals x_t ~ N(mu_x [T,dX], sig_x [T,dX,dX]) of one controller on one model.
 
-    K [T,dU,dX], k [T,dU], covar [T,dU,dU]; returns mu [T,dX+dU], sigma [T,dZ,dZ].
     The closed-loop matrices A_t = Fx_t + Fu_t K_t, the injected noise Fu_t S_t Fu_tᵀ + W_t and
     the offsets are formed for all steps at once; the sequential part is the two products of
     Σ_{t+1} = A_t Σ_t A_tᵀ + N_t and one matrix-vector product per step.
@@ -161,7 +160,15 @@ def forward_sweep(K, k, covar, Fm, fv, dyn_covar, x0_mean, x0_covar):
     for t in range(T - 1):
         mu_x[t + 1] = A[t] @ mu_x[t] + offset[t]
         sig_x[t + 1] = A[t] @ sig_x[t] @ At[t] + noise[t]
-    sig_x = 0.5 * (sig_x + np.swapaxes(sig_x, 1, 2))
+    sig_x += np.swapaxes(sig_x, 1, 2)
+    sig_x *= 0.5
+    return mu_x, sig_x
+
+
+def forward_sweep(K, k, covar, Fm, fv, dyn_covar, x0_mean, x0_covar):
+    """State-action marginals: mu [T, dX+dU], sigma [T, dX+dU, dX+dU]."""
+    T, dU, dX = K.shape
+    mu_x, sig_x = state_marginals(K, k, covar, Fm, fv, dyn_covar, x0_mean, x0_covar)
     SxKt = sig_x @ np.swapaxes(K, 1, 2)
     mu = np.concatenate([mu_x, np.einsum("tux,tx->tu", K, mu_x) + k], axis=-1)
     sigma = np.empty((T, dX + dU, dX + dU))
