@@ -28,7 +28,9 @@ class RunConfig:
     seed: int = 0
     """Seed of the exploration noise and of the prior's mixture initialisation."""
     workers: int = 1
-    """Processes that sample in parallel (1: serial)."""
+    """Parallel samplers: processes (1: serial) or Ray tasks."""
+    sampler: Literal["local", "ray"] = "local"
+    """Where rollouts run: this machine (serial or a process pool), or Ray (gpskit[ray])."""
     init: Literal["pd", "lqr"] = "pd"
     """Initial controller: PD holding the start pose, or LQR on a double-integrator guess."""
     init_var: float = 1.0
@@ -49,6 +51,7 @@ class RunConfig:
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo: unknown algorithm {self.algo!r}; allowed: {', '.join(sorted(ALGORITHMS))}")
         check_literal(self, "init")
+        check_literal(self, "sampler")
         for name, lo in (("iterations", 1), ("samples", 0), ("workers", 1), ("seed", 0)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:

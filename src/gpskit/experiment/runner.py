@@ -66,6 +66,14 @@ def initial_controllers(cfg: RunConfig, task: Task):
     return out
 
 
+def make_sampler(cfg: RunConfig) -> Sampler:
+    if cfg.sampler == "ray":
+        from gpskit.sampling_ray import RaySampler
+
+        return RaySampler(make_task_factory(cfg), workers=cfg.workers)
+    return Sampler(make_task_factory(cfg), workers=cfg.workers)
+
+
 def sample_seeds(seed: int, iteration: int, condition: int, n: int) -> list[int]:
     """Seeds of the rollouts of one (iteration, condition), independent of everything else."""
     ss = np.random.SeedSequence([seed, iteration, condition])
@@ -128,7 +136,7 @@ class Run:
         """Run until ``iterations`` (default: the config's) have finished, checkpointing each."""
         total = self.cfg.iterations if iterations is None else iterations
         n = self.cfg.samples_per_iteration
-        sampler = Sampler(make_task_factory(self.cfg), workers=self.cfg.workers)
+        sampler = make_sampler(self.cfg)
         show = sys.stderr.isatty() if progress is None else progress
         try:
             with _Progress(show, total, self.iteration, self.cfg) as bar:
