@@ -138,6 +138,7 @@ def test_moments():
     ref_sigma = sum(w[k] * (covars[k] + np.outer(means[k] - ref_mu, means[k] - ref_mu)) for k in range(K))
     np.testing.assert_allclose(mu, ref_mu, atol=1e-14)
     np.testing.assert_allclose(sigma, ref_sigma, atol=1e-14)
+    np.testing.assert_array_equal(sigma, sigma.T)
     mus, sigmas = gmm.moments(np.stack([w, [1.0, 0, 0]]))
     np.testing.assert_allclose(mus[0], ref_mu, atol=1e-14)
     np.testing.assert_allclose(sigmas[1], covars[0], atol=1e-14)

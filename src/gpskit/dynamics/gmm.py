@@ -266,8 +266,8 @@ class GaussianMixture:
         diff = self.means_[None] - mu[:, None]                    # [M, K, D]
         sigma = (w @ self.covars_.reshape(K, D * D)).reshape(-1, D, D)
         sigma += np.matmul(np.swapaxes(diff * w[:, :, None], 1, 2), diff)
-        sigma += np.swapaxes(sigma, 1, 2)                           # exact symmetry
-        sigma *= 0.5
+        iu, ju = np.triu_indices(D, 1)
+        sigma[:, ju, iu] = sigma[:, iu, ju]                         # exactly symmetric
         return (mu[0], sigma[0]) if single else (mu, sigma)
 
     # ----------------------------------------------------------------- internals
