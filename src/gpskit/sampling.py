@@ -143,24 +143,23 @@ class Sampler:
                observe: bool = False) -> SampleBatch:
         """Rollouts for each seed; unstable ones are replaced by seeds counting up from max(seeds)+1."""
         seeds = [int(s) for s in seeds]
-        results = self._run(actor, condition, seeds, noisy, observe)
-        good = [r for r in results if isinstance(r, Trajectory)]
-        failed = [(s, r) for s, r in zip(seeds, results) if not isinstance(r, Trajectory)]
-        next_seed = max(seeds) + 1
-        while len(good) < len(seeds):
-            if len(failed) > self.max_failures:
-                raise SimulationError(
-                    f"{len(failed)} rollouts of condition {condition} went unstable "
-                    f"(last: {failed[-1][1]}); stopping")
-            for s, err in failed[-(len(seeds) - len(good)):]:
-                log.warning("rollout seed %d of condition %d went unstable (%s); replacing it with seed %d",
-                            s, condition, err, next_seed)
-            needed = len(seeds) - len(good)
-            new = list(range(next_seed, next_seed + needed))
-            next_seed += needed
-            for s, r in zip(new, self._run(actor, condition, new, noisy, observe)):
-                (good.append(r) if isinstance(r, Trajectory) else failed.append((s, r)))
-        return SampleBatch.stack(good, [s for s, _ in failed])
+        good: list[Trajectory] = []
+        failed: list[int] = []
+        pending, next_seed = seeds, max(seeds) + 1
+        while pending:
+            for s, r in zip(pending, self._run(actor, condition, pending, noisy, observe)):
+                if isinstance(r, Trajectory):
+                    good.append(r)
+                    continue
+                failed.append(s)
+                log.warning("rollout seed %d of condition %d went unstable (%s)", s, condition, r)
+                if len(failed) > self.max_failures:
+                    raise SimulationError(f"{len(failed)} rollouts of condition {condition} went unstable "
+                                          f"(last: {r}); stopping")
+            need = len(seeds) - len(good)
+            pending = list(range(next_seed, next_seed + need))
+            next_seed += need
+        return SampleBatch.stack(good, failed)
 
     def close(self) -> None:
         if self._pool is not None:
