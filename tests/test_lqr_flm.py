@@ -68,3 +68,22 @@ def test_lqr_flm_config_refuses_bad_values():
     with pytest.raises(ValueError, match="batches, costs"):
         task, state, _ = run_toy("gmm", 5, iterations=1)
         iteration(LQRFLMConfig(), state, [], [])
+
+
+def test_failed_eta_search_keeps_controller_and_is_reported(monkeypatch, caplog):
+    import gpskit.algorithms.lqr_flm as lqr_flm
+    from gpskit.trajopt import EtaSearchError
+
+    task, state, _ = run_toy("gmm", 5, iterations=2)
+    before = state.conditions[0]
+
+    def fail(*args, **kwargs):
+        raise EtaSearchError("eta search failed: no eta (test)")
+
+    monkeypatch.setattr(lqr_flm, "kl_constrained_update", fail)
+    batch = Sampler(PointMass).sample(before.controller, 0, [1, 2, 3, 4, 5])
+    after, row = iteration(LQRFLMConfig(), state, [batch], [task.cost])
+    assert after.conditions[0].controller is before.controller
+    assert row["update_failed"] == 1 and row["kl_converged"] is False and row["kl"] == 0.0
+    assert after.conditions[0].step_mult < before.step_mult
+    assert "keeping the current controller" in caplog.text

@@ -269,3 +269,16 @@ def test_dataclasses_refuse_bad_input():
                                np.tile(np.eye(dX), (T - 1, 1, 1)), np.zeros(dX), -np.eye(dX))
     with pytest.raises(ValueError, match="cv: expected shape"):
         QuadraticCost(np.zeros((T, 5, 5)), np.zeros((T, 4)))
+
+
+def test_kl_constrained_update_raises_eta_search_error_when_no_eta_works():
+    from gpskit.trajopt import EtaSearchError
+
+    rng = np.random.default_rng(10)
+    T, dX, dU = 6, 3, 2
+    dyn = random_dynamics(rng, T, dX, dU)
+    cost = random_cost(rng, T, dX, dU)
+    Cm = cost.Cm.copy()
+    Cm[-1, dX:, dX:] = -1e30 * np.eye(dU)   # concave beyond what eta_max can damp
+    with pytest.raises(EtaSearchError, match="no eta"):
+        kl_constrained_update(dyn, QuadraticCost(Cm, cost.cv, cost.cc), random_controller(rng, T, dX, dU), 1.0)

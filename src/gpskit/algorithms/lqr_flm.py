@@ -9,6 +9,7 @@ dataclass and the sample batches; nothing here touches a simulator or a file.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -19,8 +20,10 @@ from gpskit.algorithms.base import (Algorithm, controller_arrays, controller_fro
 from gpskit.costs import Cost, quadratic_expansion
 from gpskit.dynamics import GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
-from gpskit.trajopt import StepAdaptation, expected_cost, kl_constrained_update
+from gpskit.trajopt import EtaSearchError, StepAdaptation, expected_cost, kl_constrained_update
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -128,12 +131,23 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
         actual = expected_cost(cs.controller, dyn, qc)
         step_mult = adapt.update(step_mult, prev_est, predicted, actual)
     bound = config.kl_step * batch.X.shape[1] * step_mult
-    result = kl_constrained_update(dyn, qc, cs.controller, bound, eta0=cs.eta,
-                                   tolerance=config.kl_tolerance)
+    try:
+        result = kl_constrained_update(dyn, qc, cs.controller, bound, eta0=cs.eta,
+                                       tolerance=config.kl_tolerance)
+    except EtaSearchError as err:
+        # Keep the controller (a zero step) and shrink the next step; the next batch refits.
+        log.warning("condition %d: %s; keeping the current controller and narrowing the step",
+                    batch.condition, err)
+        step_mult = max(config.min_step_mult, 0.1 * step_mult)
+        new = ConditionState(controller=cs.controller, step_mult=step_mult, eta=cs.eta,
+                             prev_controller=cs.controller, prev_dynamics=dyn, prev_cost=qc)
+        info = {"kl": 0.0, "kl_bound": bound, "eta": cs.eta, "step_mult": step_mult,
+                "not_pd": 0, "kl_converged": False, "update_failed": True}
+        return new, info
     new = ConditionState(controller=result.controller, step_mult=step_mult, eta=result.eta,
                          prev_controller=cs.controller, prev_dynamics=dyn, prev_cost=qc)
     info = {"kl": result.kl, "kl_bound": bound, "eta": result.eta, "step_mult": step_mult,
-            "not_pd": result.not_pd, "kl_converged": result.converged}
+            "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": False}
     return new, info
 
 
@@ -165,6 +179,7 @@ def iteration(config: LQRFLMConfig, state: LQRFLMState, batches: list[SampleBatc
         "step_mult": float(np.mean([i["step_mult"] for i in infos])),
         "not_pd": int(sum(i["not_pd"] for i in infos)),
         "kl_converged": bool(all(i["kl_converged"] for i in infos)),
+        "update_failed": int(sum(i["update_failed"] for i in infos)),
     }
     new_state = replace(state, iteration=state.iteration + 1, samples=state.samples + n,
                         conditions=new_conditions)

@@ -1,11 +1,11 @@
 """Trajectory optimisation on linear-Gaussian models: LQR passes, KL terms, the eta dual."""
 
-from gpskit.trajopt.dual import KLUpdate, kl_constrained_update
+from gpskit.trajopt.dual import EtaSearchError, KLUpdate, kl_constrained_update
 from gpskit.trajopt.init import init_lqr, init_pd
 from gpskit.trajopt.kl import kl_augmented_cost, trajectory_kl
 from gpskit.trajopt.lqr import NotPositiveDefiniteError, cost_to_go, forward_pass, lqr_backward
 from gpskit.trajopt.step import StepAdaptation, expected_cost
 
-__all__ = ["KLUpdate", "kl_constrained_update", "init_lqr", "init_pd", "kl_augmented_cost",
+__all__ = ["EtaSearchError", "KLUpdate", "kl_constrained_update", "init_lqr", "init_pd", "kl_augmented_cost",
            "trajectory_kl", "NotPositiveDefiniteError", "cost_to_go", "forward_pass", "lqr_backward",
            "StepAdaptation", "expected_cost"]

@@ -24,6 +24,15 @@ from gpskit.types import LinearGaussianController, LinearGaussianDynamics, Quadr
 log = logging.getLogger(__name__)
 
 
+class EtaSearchError(ArithmeticError):
+    """No eta gave a positive-definite Q_uu with a KL within the bound.
+
+    Seen when fitted dynamics are strongly expansive in directions the samples barely span
+    (e.g. peg points that are functions of the joint angles): the value function then grows
+    backwards in time faster than any eta can damp, and Q_uu fails for every eta.
+    """
+
+
 @dataclass(frozen=True, eq=False)
 class KLUpdate:
     """Result of :func:`kl_constrained_update`; unpacks as ``controller, eta, kl``.
@@ -57,7 +66,8 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     Accepts a KL in [(1 − tolerance)·bound, (1 + tolerance)·bound], or any KL below the bound
     when eta is at ``eta_min`` (the constraint is inactive). If the search ends without either,
     it returns the evaluated controller with the largest KL not above (1 + tolerance)·bound,
-    with ``converged=False`` and a logged warning saying so; if there is none it raises.
+    with ``converged=False`` and a logged warning saying so; if there is none it raises
+    :class:`EtaSearchError`.
     ``eta0`` (typically the previous iteration's eta) is where the search starts.
     """
     _check_pair(dynamics, cost)
@@ -155,7 +165,7 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     if chosen is None:
         feasible = {le: r for le, r in results.items() if r[3] <= hi_kl}
         if not feasible:
-            raise ArithmeticError(
+            raise EtaSearchError(
                 f"eta search failed: no eta in [{eta_min:.3g}, {eta_max:.3g}] gave a positive-definite "
                 f"Q_uu with KL below {hi_kl:.4g} after {evaluations} evaluations ({not_pd} not PD)")
         chosen = max(feasible, key=lambda le: feasible[le][3])
