@@ -44,7 +44,8 @@ def _add_dataclass_options(parser, cls, skip=(), prefix: str = "", opt_prefix: s
             continue
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         opt = "--" + (opt_prefix + f.name).replace("_", "-")
-        helptext = f"{docs.get(f.name, '')} (default: {default})"
+        # argparse %-formats help strings: escape the docstrings' own percent signs.
+        helptext = f"{docs.get(f.name, '')} (default: {default})".replace("%", "%%")
         kw = dict(dest=prefix + f.name, default=argparse.SUPPRESS, help=helptext)
         if typing.get_origin(hint) is typing.Literal:
             kw.update(choices=list(typing.get_args(hint)))
@@ -97,6 +98,11 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("run", type=Path, metavar="RUN")
     e.add_argument("--samples", type=int, default=10, help="noisy rollouts per condition (default: 10)")
     e.add_argument("--seed", type=int, default=12345, help="seed of the evaluation noise")
+    e.add_argument("--holes", type=int, default=None, metavar="K",
+                   help="also run the policy on K hole positions drawn uniformly from the task's region "
+                        "(hole2d, hole3d); draws RUN/plots/policy_holes.png")
+    e.add_argument("--policy", type=Path, default=None, metavar="FILE",
+                   help="evaluate this policy file (.safetensors) on the run's task instead of the run's policy")
 
     pl = sub.add_parser("plot", help="draw distance against samples and peg-tip traces")
     pl.add_argument("runs", type=Path, nargs="+", metavar="RUN")
@@ -108,6 +114,14 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--out", type=Path, default=None, help="output .gif or .mp4 (default: RUN/plots/final.gif)")
     v.add_argument("--condition", type=int, default=0, help="condition to render")
     v.add_argument("--noisy", action="store_true", help="sample the controller's noise (seed 0)")
+
+    from gpskit.experiment.compare import add_arguments as _compare_arguments
+
+    c = sub.add_parser("compare", help="compare algorithms over seeds on a sample budget (the paper's figure)",
+                       description="Run each method for --seeds seeds on --budget real samples; writes "
+                                   "OUT/comparison.csv, summary.md, comparison.png and one run directory per "
+                                   "(method, seed) under OUT/runs/.")
+    _compare_arguments(c)
     return p
 
 
@@ -163,13 +177,22 @@ def _dispatch(args) -> int:
 
         if args.samples < 1:
             raise UserError(f"--samples: expected an integer >= 1, got {args.samples}")
-        result = evaluate_run(args.run, samples=args.samples, seed=args.seed)
+        if args.holes is not None and args.holes < 1:
+            raise UserError(f"--holes: expected an integer >= 1, got {args.holes}")
+        result = evaluate_run(args.run, samples=args.samples, seed=args.seed, holes=args.holes,
+                              policy=args.policy)
         print(f"{args.run}: final controller: mean distance {result['mean_distance']:.4f} (noiseless "
               f"{result['mean_distance_noiseless']:.4f}), inserted {result['success_rate']:.0%}")
         if "last_sampled" in result:
             last = result["last_sampled"]
             print(f"{args.run}: last sampled controller: mean distance {last['mean_distance']:.4f} "
                   f"(noiseless {last['mean_distance_noiseless']:.4f}), inserted {last['success_rate']:.0%}")
+        for key, what in (("policy", "policy on the run's conditions"), ("holes", "policy on held-out holes")):
+            if key in result:
+                p = result[key]
+                print(f"{args.run}: {what}: inserted {p['success_rate']:.0%} (mean distance "
+                      f"{p['mean_distance']:.4f}); with its noise {p['success_rate_noisy']:.0%} "
+                      f"({p['mean_distance_noisy']:.4f})")
         print(f"wrote {args.run / 'eval.json'}")
         return 0
     if args.command == "plot":
@@ -178,6 +201,10 @@ def _dispatch(args) -> int:
         for path in plot_runs(args.runs, args.out):
             print(f"wrote {path}")
         return 0
+    if args.command == "compare":
+        from gpskit.experiment.compare import main as compare_main
+
+        return compare_main(args)
     if args.command == "video":
         from gpskit.video import render_run
 

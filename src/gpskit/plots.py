@@ -71,6 +71,74 @@ def plot_traces(task, traces: Sequence[tuple[str, np.ndarray]], path: Path, titl
     return path
 
 
+def plot_policy_holes(task, mean_X: np.ndarray, noisy_X: Sequence[np.ndarray], distances: np.ndarray,
+                      path: Path, title: str = "", max_panels: int = 8, threshold: float = 0.1) -> Path:
+    """Peg-tip traces of a policy on several hole positions (the paper's Figure 2, bottom).
+
+    ``task`` has one condition per hole; mean_X [K, T, dX] are the noiseless rollouts, noisy_X
+    one [n, T, dX] per hole. Up to ``max_panels`` holes (spread over the region, in order of
+    position) get a panel: the side view (tip x, z) over the surface with that condition's hole,
+    the noiseless trace bold, the noisy ones thin. A task with a y coordinate of the hole (3D)
+    gets a second row: the top view (tip x, y) near the table with the hole's square opening.
+    """
+    plt = _pyplot()
+    K = len(mean_X)
+    holes = np.asarray(getattr(task, "holes", np.zeros((K, 1))))
+    order = np.lexsort(holes.T[::-1])
+    picks = order[np.unique(np.linspace(0, K - 1, min(K, max_panels)).round().astype(int))]
+    top = holes.shape[1] > 1
+    idx = task.trace_index()
+    cols = min(4, len(picks))
+    rows = -(-len(picks) // cols)
+    per = 2 if top else 1
+    fig, axes = plt.subplots(per * rows, cols, figsize=(3.0 * cols, (5.6 if top else 3.0) * rows), squeeze=False)
+    for ax in axes.ravel():
+        ax.set_visible(False)
+    for j, c in enumerate(picks):
+        r0, col = per * (j // cols), j % cols
+        ax = axes[r0, col]
+        ax.set_visible(True)
+        for line in task.outline(int(c)):
+            ax.plot(line[:, 0], line[:, 1], color="0.3", lw=1.2)
+        for x in noisy_X[c]:
+            ax.plot(x[:, idx[0]], x[:, idx[1]], color="tab:blue", lw=0.5, alpha=0.35)
+        ok = distances[c] < threshold
+        ax.plot(mean_X[c, :, idx[0]], mean_X[c, :, idx[1]], color="tab:green" if ok else "tab:red", lw=1.4)
+        hx = holes[c, 0]
+        ax.set_xlim(hx - 0.5, hx + 0.9)
+        ax.set_ylim(-0.6, 1.1)
+        ax.set_aspect("equal")
+        ax.set_title(f"hole {', '.join(f'{h:.2f}' for h in holes[c])}\n"
+                     f"{'in' if ok else 'out'} (d={distances[c]:.2f})", fontsize=8)
+        ax.tick_params(labelsize=7)
+        if top:
+            ax = axes[r0 + 1, col]
+            ax.set_visible(True)
+            tip = np.asarray(task.tip_index)
+            w = 0.06
+            ax.plot(holes[c, 0] + np.array([-w, w, w, -w, -w]), holes[c, 1] + np.array([-w, -w, w, w, -w]),
+                    color="0.3", lw=1.2)
+            near = lambda X: X[..., tip[2]] < 0.05  # noqa: E731  (on or below the table top)
+            for x in noisy_X[c]:
+                ax.plot(np.where(near(x), x[:, tip[0]], np.nan), x[:, tip[1]], color="tab:blue", lw=0.5, alpha=0.35)
+            xm = mean_X[c]
+            ax.plot(np.where(near(xm), xm[:, tip[0]], np.nan), xm[:, tip[1]], color="tab:green" if ok else "tab:red",
+                    lw=1.4)
+            ax.set_xlim(holes[c, 0] - 0.25, holes[c, 0] + 0.25)
+            ax.set_ylim(holes[c, 1] - 0.25, holes[c, 1] + 0.25)
+            ax.set_aspect("equal")
+            ax.set_title("top view (tip at the table)", fontsize=7)
+            ax.tick_params(labelsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
     """`gpskit plot`: one distance figure over all runs, and each run's trace figure."""
     from gpskit.experiment.runner import Run

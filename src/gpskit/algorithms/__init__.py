@@ -2,7 +2,18 @@
 
 from gpskit.algorithms.base import Algorithm
 from gpskit.algorithms.lqr_flm import LQRFLM, LQRFLMConfig, LQRFLMState
+from gpskit.algorithms.gps import GPS, GPSConfig
+from gpskit.algorithms.mdgps import MDGPS, MDGPSConfig
 
-ALGORITHMS: dict[str, type[Algorithm]] = {"lqr-flm": LQRFLM}
+from gpskit.algorithms.reps import REPS, REPSConfig, REPSSynthetic, REPSSyntheticConfig
+from gpskit.algorithms.rwr import RWR, RWRConfig
+from gpskit.algorithms.cem import CEM, CEMConfig
+from gpskit.algorithms.pilco import PILCO, PILCOConfig
+from gpskit.algorithms.ilqg import ILQG, ILQGConfig
 
-__all__ = ["ALGORITHMS", "Algorithm", "LQRFLM", "LQRFLMConfig", "LQRFLMState"]
+ALGORITHMS: dict[str, type[Algorithm]] = {"lqr-flm": LQRFLM, "gps": GPS, "mdgps": MDGPS}
+ALGORITHMS.update({"reps": REPS, "reps-synthetic": REPSSynthetic, "rwr": RWR, "cem": CEM,
+                   "pilco": PILCO, "ilqg": ILQG})
+
+__all__ = ["ALGORITHMS", "Algorithm", "LQRFLM", "LQRFLMConfig", "LQRFLMState", "GPS", "GPSConfig", "MDGPS",
+           "MDGPSConfig"]

@@ -10,7 +10,14 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Literal
 
+from gpskit.algorithms.gps import GPSConfig
 from gpskit.algorithms.lqr_flm import LQRFLMConfig
+from gpskit.algorithms.mdgps import MDGPSConfig
+from gpskit.algorithms.cem import CEMConfig
+from gpskit.algorithms.ilqg import ILQGConfig
+from gpskit.algorithms.pilco import PILCOConfig
+from gpskit.algorithms.reps import REPSConfig, REPSSyntheticConfig
+from gpskit.algorithms.rwr import RWRConfig
 
 
 @dataclass(frozen=True)
@@ -41,6 +48,22 @@ class RunConfig:
     """Derivative gain of the initial PD controller."""
     lqr_flm: LQRFLMConfig = field(default_factory=LQRFLMConfig)
     """LQR-FLM settings (its options are given without a prefix: --prior, --kl-step, ...)."""
+    gps: GPSConfig = field(default_factory=GPSConfig)
+    """GPS settings (--algo gps; options --gps.kl-step, --gps.lambda-step, ...)."""
+    mdgps: MDGPSConfig = field(default_factory=MDGPSConfig)
+    """MDGPS settings (--algo mdgps; options --mdgps.kl-step, --mdgps.linearization, ...)."""
+    reps: REPSConfig = field(default_factory=REPSConfig)
+    """REPS settings (--algo reps; options --reps.epsilon, --reps.weighting, ...)."""
+    reps_synthetic: REPSSyntheticConfig = field(default_factory=REPSSyntheticConfig)
+    """REPS with synthetic samples (--algo reps-synthetic; --reps-synthetic.synthetic, ...)."""
+    rwr: RWRConfig = field(default_factory=RWRConfig)
+    """RWR settings (--algo rwr; options --rwr.temperature, ...)."""
+    cem: CEMConfig = field(default_factory=CEMConfig)
+    """CEM settings (--algo cem; options --cem.elite-fraction, --cem.extra-noise, ...)."""
+    pilco: PILCOConfig = field(default_factory=PILCOConfig)
+    """PILCO settings (--algo pilco; options --pilco.inducing, --pilco.cost-width, ...)."""
+    ilqg: ILQGConfig = field(default_factory=ILQGConfig)
+    """iLQG with the true dynamics (--algo ilqg; options --ilqg.fd-eps, ...)."""
 
     def __post_init__(self):
         from gpskit.algorithms import ALGORITHMS
@@ -89,13 +112,17 @@ def check_literal(obj, name: str) -> None:
 
 @lru_cache(maxsize=None)
 def field_docs(cls) -> dict[str, str]:
-    """Attribute docstrings (the string literal after each field) of a dataclass."""
+    """Attribute docstrings (the string literal after each field) of a dataclass, including
+    those of the dataclasses it inherits from (a subclass's own docstring wins)."""
+    docs = {}
+    for base in reversed(cls.__mro__[1:]):
+        if dataclasses.is_dataclass(base):
+            docs.update(field_docs(base))
     try:
         tree = ast.parse(inspect.getsource(cls))
     except (OSError, TypeError):
-        return {}
+        return docs
     body = tree.body[0].body
-    docs = {}
     for a, b in zip(body, body[1:]):
         if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr) \
                 and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str):

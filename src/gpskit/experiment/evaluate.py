@@ -30,7 +30,8 @@ def _evaluate(sampler, actors, samples, seed):
     }
 
 
-def evaluate_run(path: Path, samples: int = 10, seed: int = 12345) -> dict:
+def evaluate_run(path: Path, samples: int = 10, seed: int = 12345, holes: int | None = None,
+                 policy: Path | None = None) -> dict:
     """Roll out each condition's final controller once without noise and ``samples`` times with
     its noise; writes and returns ``eval.json``.
 
@@ -38,6 +39,10 @@ def evaluate_run(path: Path, samples: int = 10, seed: int = 12345) -> dict:
     training rollout has tried). ``last_sampled`` holds the same numbers for the controllers
     that drew the last iteration's samples, when the algorithm keeps them, since an update can
     make things worse and a user should see both.
+
+    Runs whose algorithm learns a policy (gps, mdgps), or any run given a ``policy`` file, also
+    get the policy's numbers (``policy``: on the run's conditions; with ``holes`` = K, ``holes``:
+    on K held-out hole positions); see :func:`gpskit.experiment.policy_eval.evaluate_policy`.
     """
     run = Run.load(path)
     if run.iteration == 0:
@@ -49,5 +54,11 @@ def evaluate_run(path: Path, samples: int = 10, seed: int = 12345) -> dict:
     previous = run.algo.previous_actors(run.state)
     if previous is not None:
         result["last_sampled"] = _evaluate(sampler, previous, samples, seed)
+    from gpskit.algorithms.gps import PolicyAlgorithm
+
+    if policy is not None or holes is not None or isinstance(run.algo, PolicyAlgorithm):
+        from gpskit.experiment.policy_eval import evaluate_policy
+
+        result.update(evaluate_policy(run, samples, seed, holes=holes, policy_path=policy))
     write_json(Path(path) / "eval.json", result)
     return result

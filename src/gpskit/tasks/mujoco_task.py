@@ -317,6 +317,60 @@ class MujocoTask(Task):
         mujoco.mj_fullM(m, d, M)
         return M
 
+    # ------------------------------------------------------------------ linearisation
+    def linearize_step(self, u: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Jacobians of one control step from the current simulation state under action ``u``
+        (for reference methods that may use the true dynamics, e.g. iLQG).
+
+        Returns ``(Fx [dX, dX], Fu [dX, dU], x_next [dX])``: the next task state is
+        ``x_next + Fx dx + Fu du`` to first order. A perturbation ``dx`` of the task state acts
+        through its joint positions and velocities (the site coordinates are functions of those,
+        so their columns of ``Fx`` are zero). Each of the ``substeps`` simulator steps is
+        linearised by ``mujoco.mjd_transitionFD`` (centred differences, step ``eps``) and the
+        Jacobians are chained; the map from (qpos, qvel) to the task state at the next step is
+        differenced centrally on scratch data. The simulation is left exactly as it was. Needs
+        nq == nv (hinge and slide joints) and no actuator activations.
+        """
+        m, d = self.model, self.data
+        if m.nq != m.nv or m.na:
+            raise ValueError(f"{self.name}: linearize_step needs nq == nv and no activations "
+                             f"(got nq={m.nq}, nv={m.nv}, na={m.na})")
+        u = np.asarray(u, dtype=float).reshape(-1)
+        if u.shape != (self.dU,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"u: expected {self.dU} finite numbers, got {u!r}")
+        saved, warn0 = self.get_physics_state(), self._warn0.copy()
+        nv, n = m.nv, 2 * m.nv
+        A_tot, B_tot = np.eye(n), np.zeros((n, self.dU))
+        A, B = np.zeros((n, n)), np.zeros((n, self.dU))
+        try:
+            d.ctrl[:] = u
+            for _ in range(self.substeps):
+                mujoco.mjd_transitionFD(m, d, eps, True, A, B, None, None)
+                A_tot = A @ A_tot
+                B_tot = A @ B_tot + B
+                mujoco.mj_step(m, d)
+            mujoco.mj_forward(m, d)
+            self._check("linearize_step")
+            x_next = self._state()
+            qpos, qvel = d.qpos.copy(), d.qvel.copy()
+        finally:
+            self.set_physics_state(saved)
+            self._warn0 = warn0
+        scratch = mujoco.MjData(m)
+        G = np.empty((self.dX, n))
+        h = 1e-6
+        for j in range(n):
+            cols = []
+            for sign in (1.0, -1.0):
+                scratch.qpos[:], scratch.qvel[:] = qpos, qvel
+                (scratch.qpos if j < nv else scratch.qvel)[j % nv] += sign * h
+                mujoco.mj_forward(m, scratch)
+                cols.append(self._state(scratch))
+            G[:, j] = (cols[0] - cols[1]) / (2 * h)
+        Fx = np.zeros((self.dX, self.dX))
+        Fx[:, np.concatenate([self.q_index, self.qdot_index])] = G @ A_tot
+        return Fx, G @ B_tot, x_next
+
     # ------------------------------------------------------------------ rendering
     def render(self, width: int = 640, height: int = 480, camera: str | int | None = None) -> np.ndarray:
         """An RGB image [height, width, 3] (uint8) of the current state. ``camera``: a camera

@@ -15,6 +15,10 @@ TASKS: dict[str, str] = {
     "peg2d": "gpskit.tasks.peg:Peg2D",
     "peg3d": "gpskit.tasks.peg:Peg3D",
     "pointmass": "gpskit.tasks.toy:PointMass",
+    "hole2d": "gpskit.tasks.hole:Hole2D",
+    "hole3d": "gpskit.tasks.hole:Hole3D",
+    "peg2d-starts": "gpskit.tasks.starts:Peg2DStarts",
+    "peg3d-starts": "gpskit.tasks.starts:Peg3DStarts",
 }
 
 

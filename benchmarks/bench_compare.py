@@ -1,0 +1,92 @@
+"""The paper's comparison on peg2d and peg3d through `gpskit compare` (docs/comparison.md).
+
+Runs, per task, LQR-FLM (5 samples with the GMM prior, 20 without), REPS, REPS with synthetic
+samples, RWR, CEM (20 and 100 samples per iteration, each with a sweep of its main
+hyperparameter on held-out seeds), PILCO (5 samples, sweep of the inducing points and the cost
+width at a smaller budget, one seed) and the iLQG reference with the true model, 3 seeds at 400 real samples, and copies the
+figures to docs/figures/compare_TASK.png. PILCO on peg3d does not fit a 2-core machine at that
+budget (about 5-6 minutes per iteration, 80 iterations per seed); ``--pilco-peg3d-budget`` and
+``--pilco-peg3d-seeds`` set what it runs there (default: 25 samples, 1 seed, no sweep: the settings the peg2d sweep
+chose).
+
+    python benchmarks/bench_compare.py                       # both tasks, everything (hours)
+    python benchmarks/bench_compare.py --tasks peg2d --no-pilco --out /tmp/cmp
+
+Finished (method, seed) runs in ``--out`` are reused, so an interrupted benchmark continues where
+it stopped. Each run's wall time is in ``OUT/TASK/runs.csv``.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import shutil  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SWEEPS = ["reps.epsilon=0.5,1,2", "reps-synthetic.epsilon=0.5,1,2", "reps-synthetic.dynamics_prior=none,gmm",
+          "rwr.temperature=0.05,0.1,0.3", "cem.elite_fraction=0.1,0.2,0.4"]
+BASE_ALGOS = "lqr-flm,lqr-flm:prior=none,reps,reps-synthetic,rwr,cem,ilqg"
+
+
+def pilco_spec(task: str, out: Path) -> str:
+    """PILCO on peg3d uses what the peg2d sweep chose (there is no time for a sweep on peg3d)."""
+    chosen = out / "peg2d" / "chosen.json"
+    if task != "peg3d" or not chosen.exists():
+        return "pilco"
+    settings = json.loads(chosen.read_text()).get("pilco@5", {})
+    return "pilco" + "".join(f":{k}={v}" for k, v in sorted(settings.items()))
+
+
+def command(task: str, out: Path, pilco: bool, args) -> list[str]:
+    algos = BASE_ALGOS + ("," + pilco_spec(task, out) if pilco else "")
+    argv = ["--quiet", "compare", task, "--algos", algos, "--seeds", "3", "--budget", "400",
+            "--out", str(out / task), "--sweep-seeds", "2"]
+    for s in SWEEPS:
+        argv += ["--sweep", s]
+    if pilco and task == "peg2d":
+        argv += ["--sweep", "pilco.inducing=25,50", "--sweep", "pilco.cost_width=0.5,1.0",
+                 "--sweep-budget", "pilco=100", "--sweep-seeds", "pilco=1"]
+    if pilco and task == "peg3d":
+        argv += ["--budget", f"pilco={args.pilco_peg3d_budget}", "--seeds", f"pilco={args.pilco_peg3d_seeds}"]
+    return argv
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--tasks", nargs="+", default=["peg2d", "peg3d"])
+    p.add_argument("--out", type=Path, default=ROOT / "runs" / "compare")
+    p.add_argument("--no-pilco", action="store_true", help="leave PILCO out (the slow part)")
+    p.add_argument("--pilco-peg3d-budget", type=int, default=25)
+    p.add_argument("--pilco-peg3d-seeds", type=int, default=1)
+    p.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures")
+    args = p.parse_args(argv)
+
+    import torch
+
+    torch.set_num_threads(1)
+    from gpskit.cli import main as gpskit
+
+    for task in args.tasks:
+        cmd = command(task, args.out, not args.no_pilco, args)
+        print("gpskit " + " ".join(cmd), flush=True)
+        t0 = time.perf_counter()
+        code = gpskit(cmd)
+        if code:
+            return code
+        print(f"{task}: {time.perf_counter() - t0:.0f} s", flush=True)
+        args.figures.mkdir(parents=True, exist_ok=True)
+        shutil.copy(args.out / task / "comparison.png", args.figures / f"compare_{task}.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,371 @@
+"""Shared machinery of the episodic baselines (REPS, RWR, CEM): sample weights and the weighted
+maximum-likelihood refit of a time-varying linear-Gaussian controller.
+
+All three baselines work on the controller class of LQR-FLM, ``u_t ~ N(K_t x_t + k_t, S_t)``,
+explore with its action noise (the runner samples it like any controller) and differ only in how
+they turn the sampled costs into weights on the samples:
+
+* **episodic** weights: one weight per rollout from its total cost ``Σ_t l_t``; every time step's
+  refit uses the same weights (the trajectory-level formulation of REPS/RWR/CEM);
+* **per-step** weights: at step ``t`` the weight of rollout ``i`` comes from its cost-to-go
+  ``Σ_{s >= t} l_s`` (as in PI² and per-step REPS), so each step's refit sees which samples did
+  well from there on. Each step has its own temperature (REPS) or elite set (CEM).
+
+The refit (:func:`weighted_refit`) is, at each step, a weighted linear regression of ``u_t`` on
+``[x_t; 1]`` with a conjugate prior centred at the previous controller:
+
+    Θ = (Σ_i W_i u_i x̄_iᵀ + Θ_old P)(Σ_i W_i x̄_i x̄_iᵀ + P)⁻¹,   x̄_i = [x_i − m_t; 1]
+
+with ``W_i = n_eff w_i`` (the weights normalised to sum to one and scaled to the effective sample
+size ``n_eff = 1 / Σ w_i²``), ``m_t`` the unweighted mean state, ``Θ_old`` the previous
+``[K_t, K_t m_t + k_t]`` and ``P = ν · blockdiag(Σ_x + δ I, 1)``: ``ν`` pseudo-samples of the
+previous controller (``prior_strength``) at states spread like the sampled ones (``Σ_x`` their
+unweighted covariance) plus ``δ`` (``state_ridge``) in every direction. This is what keeps the fit
+well posed when the samples are fewer than the ``dX + 1`` parameters per action (20 samples
+against 27 on peg3d, and all samples share x_0 at t = 0): the gains in directions the samples do
+not span stay at their previous values instead of being set to zero or to noise. The covariance is
+the weighted residual covariance shrunk towards the previous one with the same strength,
+``S = (Σ_i W_i r_i r_iᵀ + ν S_old) / (n_eff + ν)``, with eigenvalues floored at ``min_var``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+
+from gpskit.algorithms.base import Algorithm, controller_arrays, controller_from, scalar
+from gpskit.sampling import SampleBatch
+from gpskit.types import LinearGaussianController
+
+Weighting = Literal["episodic", "per-step"]
+
+
+# ---------------------------------------------------------------------------------- weights
+def _check_costs(costs) -> np.ndarray:
+    c = np.asarray(costs, dtype=np.float64)
+    if c.ndim < 1 or c.shape[-1] < 1:
+        raise ValueError(f"costs: expected an array [..., N] with N >= 1, got shape {list(c.shape)}")
+    if not np.all(np.isfinite(c)):
+        raise ValueError("costs: contain NaN or inf")
+    return c
+
+
+def kl_to_uniform(w: np.ndarray) -> np.ndarray:
+    """KL(w ‖ uniform) = Σ_i w_i log(N w_i) of normalised weights w [..., N]; returns [...]."""
+    w = np.asarray(w, dtype=np.float64)
+    N = w.shape[-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(w > 0, w * np.log(N * w), 0.0)
+    return terms.sum(axis=-1)
+
+
+def effective_samples(w: np.ndarray) -> np.ndarray:
+    """n_eff = 1 / Σ w_i² of normalised weights [..., N]."""
+    return 1.0 / np.sum(np.asarray(w) ** 2, axis=-1)
+
+
+def _softmin(c: np.ndarray, eta: np.ndarray) -> np.ndarray:
+    """softmax(−c/η) along the last axis (c already shifted so that its minimum is 0)."""
+    a = -c / eta[..., None]
+    a -= a.max(axis=-1, keepdims=True)
+    e = np.exp(a)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+@dataclass(frozen=True)
+class REPSWeights:
+    """REPS weights [..., N], their temperatures η [...] (in the costs' units), the KL of the
+    weights to the uniform distribution [...] and the dual value [...]."""
+
+    w: np.ndarray
+    eta: np.ndarray
+    kl: np.ndarray
+    dual: np.ndarray
+
+
+def reps_weights(costs, epsilon: float, iterations: int = 100) -> REPSWeights:
+    """REPS weights of samples with ``costs`` [..., N] under the KL bound ``epsilon``.
+
+    The new distribution over the samples is p_i ∝ exp(−c_i/η) (the old one is uniform over the
+    samples, which were drawn from it); η minimises the convex dual
+    ``g(η) = η ε + η log( (1/N) Σ_i exp(−c_i/η) )``, whose derivative is ``ε − KL(p_η ‖ uniform)``.
+    The minimum is found by bisection on log η (every leading index at once) on the sign of
+    that derivative, so at the solution KL(p ‖ uniform) = ε to within the bisection's precision,
+    and never above it: the returned η is the upper end of the final bracket. When no η meets
+    the bound (ε >= the KL of putting all weight on the best samples, e.g. ε >= log N) the
+    smallest η of the search, 1e-8 times the cost range, is used, and when all costs are equal
+    the weights are uniform (η = inf).
+    """
+    c = _check_costs(costs)
+    if not (np.isfinite(epsilon) and epsilon > 0):
+        raise ValueError(f"epsilon: expected a positive number, got {epsilon!r}")
+    c = c - c.min(axis=-1, keepdims=True)
+    span = c.max(axis=-1)
+    flat = span <= 0
+    scale = np.where(flat, 1.0, span)
+    cn = c / scale[..., None]
+    lo = np.full(span.shape, np.log(1e-8))      # KL(lo) >= eps  (too small a temperature)
+    hi = np.full(span.shape, np.log(1e8))       # KL(hi) <  eps
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        kl = kl_to_uniform(_softmin(cn, np.exp(mid)))
+        over = kl > epsilon
+        lo = np.where(over, mid, lo)
+        hi = np.where(over, hi, mid)
+    eta_n = np.exp(hi)
+    w = _softmin(cn, eta_n)
+    w = np.where(flat[..., None], 1.0 / c.shape[-1], w)
+    eta = np.where(flat, np.inf, eta_n * scale)
+    kl = kl_to_uniform(w)
+    with np.errstate(over="ignore"):
+        a = -cn / eta_n[..., None]
+        amax = a.max(axis=-1)
+        logmean = amax + np.log(np.mean(np.exp(a - amax[..., None]), axis=-1))
+    dual = np.where(flat, 0.0, eta_n * scale * (epsilon + logmean))
+    return REPSWeights(w, eta, kl, dual)
+
+
+def rwr_weights(costs, temperature: float) -> np.ndarray:
+    """Reward-weighted regression weights: ``w_i ∝ exp(−(c_i − min c) / (τ (max c − min c)))``,
+    normalised to sum to one along the last axis.
+
+    Dividing by the cost range makes the temperature ``τ`` scale-free: the best sample weighs
+    ``exp(1/τ)`` times the worst. Equal costs give uniform weights."""
+    c = _check_costs(costs)
+    if not (np.isfinite(temperature) and temperature > 0):
+        raise ValueError(f"temperature: expected a positive number, got {temperature!r}")
+    c = c - c.min(axis=-1, keepdims=True)
+    span = c.max(axis=-1, keepdims=True)
+    e = np.exp(-c / (temperature * np.where(span > 0, span, 1.0)))
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def cem_weights(costs, elite_fraction: float) -> np.ndarray:
+    """Cross-entropy weights: ``1/n_e`` on the ``n_e = max(1, round(ρ N))`` lowest costs, 0
+    elsewhere (ties broken by sample order, so the result is deterministic)."""
+    c = _check_costs(costs)
+    if not (0 < elite_fraction <= 1):
+        raise ValueError(f"elite_fraction: expected a number in (0, 1], got {elite_fraction!r}")
+    N = c.shape[-1]
+    n_e = max(1, int(round(elite_fraction * N)))
+    order = np.argsort(c, axis=-1, kind="stable")
+    w = np.zeros_like(c)
+    np.put_along_axis(w, order[..., :n_e], 1.0 / n_e, axis=-1)
+    return w
+
+
+def costs_to_go(step_costs: np.ndarray) -> np.ndarray:
+    """Σ_{s >= t} l_s of per-step costs [N, T]; returns [N, T]."""
+    return np.cumsum(step_costs[:, ::-1], axis=1)[:, ::-1]
+
+
+def weight_costs(step_costs: np.ndarray, weighting: str) -> np.ndarray:
+    """The costs the weights are computed from: [1, N] (episodic: totals) or [T, N] (per-step:
+    costs-to-go), from per-step costs [N, T]."""
+    if weighting == "episodic":
+        return step_costs.sum(axis=1)[None, :]
+    if weighting == "per-step":
+        return np.ascontiguousarray(costs_to_go(step_costs).T)
+    raise ValueError(f"weighting: expected 'episodic' or 'per-step', got {weighting!r}")
+
+
+# ---------------------------------------------------------------------------------- refit
+def weighted_refit(prev: LinearGaussianController, X: np.ndarray, U: np.ndarray, w: np.ndarray,
+                   prior_strength: float = 1.0, state_ridge: float = 1e-4,
+                   min_var: float = 1e-6) -> LinearGaussianController:
+    """Weighted maximum-likelihood refit of ``prev`` to samples X [N, T, dX], U [N, T, dU] with
+    normalised weights ``w`` [N] (episodic) or [T, N] (per step); see the module docstring for
+    the prior. All steps are solved at once with batched ``numpy.linalg``."""
+    X = np.asarray(X, dtype=np.float64)
+    U = np.asarray(U, dtype=np.float64)
+    N, T, dX = X.shape
+    dU = U.shape[2]
+    if (prev.T, prev.dX, prev.dU) != (T, dX, dU):
+        raise ValueError(f"X, U: shapes {list(X.shape)}, {list(U.shape)} do not match the controller "
+                         f"(T, dX, dU) = {(prev.T, prev.dX, prev.dU)}")
+    w = np.asarray(w, dtype=np.float64)
+    if w.ndim == 1:
+        w = np.broadcast_to(w, (T, N))
+    if w.shape != (T, N) or np.any(w < 0) or not np.allclose(w.sum(axis=1), 1.0):
+        raise ValueError(f"w: expected non-negative weights [N] or [T, N] summing to one, got shape "
+                         f"{list(w.shape)}")
+    nu = float(prior_strength)
+    n_eff = effective_samples(w)                                # [T]
+    W = w * n_eff[:, None]                                      # [T, N]
+    Xt = np.ascontiguousarray(X.transpose(1, 0, 2))             # [T, N, dX]
+    Ut = np.ascontiguousarray(U.transpose(1, 0, 2))             # [T, N, dU]
+    m = Xt.mean(axis=1)                                         # [T, dX]
+    Xc = Xt - m[:, None]
+    Xh = np.concatenate([Xc, np.ones((T, N, 1))], axis=2)       # [T, N, dX+1]
+    Sx = np.einsum("tni,tnj->tij", Xc, Xc) / N
+    P = np.zeros((T, dX + 1, dX + 1))
+    P[:, :dX, :dX] = nu * (Sx + state_ridge * np.eye(dX))
+    P[:, dX, dX] = nu
+    if nu == 0:
+        P[:, :dX, :dX] += 1e-12 * np.eye(dX)
+    theta_old = np.concatenate([prev.K, (np.einsum("tux,tx->tu", prev.K, m) + prev.k)[..., None]], axis=2)
+    WX = Xh * W[..., None]
+    A = np.einsum("tni,tnj->tij", WX, Xh) + P                   # [T, dX+1, dX+1]
+    B = np.einsum("tnu,tnj->tuj", Ut, WX) + theta_old @ P       # [T, dU, dX+1]
+    theta = np.swapaxes(np.linalg.solve(A, np.swapaxes(B, 1, 2)), 1, 2)
+    K = np.ascontiguousarray(theta[:, :, :dX])
+    k = theta[:, :, dX] - np.einsum("tux,tx->tu", K, m)
+    R = Ut - np.einsum("tuj,tnj->tnu", theta, Xh)               # residuals [T, N, dU]
+    S = (np.einsum("tn,tnu,tnv->tuv", W, R, R) + nu * prev.covar) / (n_eff + nu)[:, None, None]
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    evals, evecs = np.linalg.eigh(S)
+    evals = np.maximum(evals, min_var)
+    S = np.einsum("tij,tj,tkj->tik", evecs, evals, evecs)
+    return LinearGaussianController(K, k, S)
+
+
+# ---------------------------------------------------------------------------------- config
+@dataclass(frozen=True)
+class EpisodicConfig:
+    """Settings shared by the episodic baselines (the weighted refit)."""
+
+    weighting: Weighting = "episodic"
+    """Sample weights from each rollout's total cost (episodic, the original formulation and the
+    better of the two on peg2d) or, at each step, from its cost-to-go (per-step)."""
+    prior_strength: float = 2.0
+    """Pseudo-samples of the previous controller in the refit (keeps K, k, covar well posed with
+    fewer samples than parameters)."""
+    state_ridge: float = 1e-4
+    """Variance added in every state direction to the prior's state spread (gains in directions
+    no sample spans stay at their previous values)."""
+    min_var: float = 1e-6
+    """Floor on the eigenvalues of the refitted action covariance."""
+
+    def __post_init__(self):
+        check_literal_value(self, "weighting", ("episodic", "per-step"))
+        check_number(self, "prior_strength", lo=0.0)
+        check_number(self, "state_ridge", lo=0.0, strict=True)
+        check_number(self, "min_var", lo=0.0, strict=True)
+
+
+def check_number(cfg, name: str, lo: float | None = None, hi: float | None = None,
+                 strict: bool = False, strict_hi: bool = False) -> None:
+    """Refuse a non-numeric or out-of-range field by name."""
+    v = getattr(cfg, name)
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+        raise ValueError(f"{name}: expected a finite number, got {v!r}")
+    if lo is not None and (v <= lo if strict else v < lo):
+        raise ValueError(f"{name}: expected a number {'>' if strict else '>='} {lo}, got {v!r}")
+    if hi is not None and (v >= hi if strict_hi else v > hi):
+        raise ValueError(f"{name}: expected a number {'<' if strict_hi else '<='} {hi}, got {v!r}")
+
+
+def check_int(cfg, name: str, lo: int = 0) -> None:
+    v = getattr(cfg, name)
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
+
+
+def check_literal_value(cfg, name: str, allowed) -> None:
+    v = getattr(cfg, name)
+    if v not in allowed:
+        raise ValueError(f"{name}: expected one of {', '.join(map(repr, allowed))}, got {v!r}")
+
+
+# ---------------------------------------------------------------------------------- algorithm
+@dataclass(eq=False)
+class EpisodicState:
+    """State of an episodic baseline: the controller to sample next per condition, the ones that
+    drew the last batch, and the counters. ``extra`` holds per-algorithm arrays (by name) that
+    are checkpointed as they are."""
+
+    iteration: int
+    samples: int
+    seed: int
+    controllers: list[LinearGaussianController]
+    prev_controllers: list[LinearGaussianController | None] = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+    priors: list = field(default_factory=list)
+    """Per-condition dynamics priors (reps-synthetic with the GMM prior), updated in place."""
+
+
+class EpisodicAlgorithm(Algorithm):
+    """Runner adapter shared by REPS, RWR and CEM: sample each condition's controller, weight the
+    samples (:meth:`weights`), refit (:func:`weighted_refit`), then :meth:`post_refit`."""
+
+    @staticmethod
+    def default_samples(config) -> int:
+        """20 rollouts per iteration (the paper also runs these baselines with 100)."""
+        return 20
+
+    def init_state(self, initial_controllers, seed):
+        if not initial_controllers:
+            raise ValueError("controllers: need one initial controller per condition, got none")
+        return EpisodicState(0, 0, int(seed), list(initial_controllers),
+                             [None] * len(initial_controllers))
+
+    def actors(self, state: EpisodicState):
+        return list(state.controllers)
+
+    def previous_actors(self, state: EpisodicState):
+        if any(c is None for c in state.prev_controllers):
+            return None
+        return list(state.prev_controllers)
+
+    # hooks ------------------------------------------------------------------------------
+    def weights(self, costs: np.ndarray) -> tuple[np.ndarray, dict]:
+        """Normalised weights [B, N] from costs [B, N] (B = 1 episodic, T per step) and
+        diagnostics (scalars)."""
+        raise NotImplementedError
+
+    def refit_data(self, state: EpisodicState, condition: int, batch: SampleBatch, step_costs: np.ndarray):
+        """(X, U, per-step costs) the weights and the refit use; the real samples by default."""
+        return batch.X, batch.U, step_costs
+
+    def post_refit(self, controller: LinearGaussianController, state: EpisodicState) -> LinearGaussianController:
+        return controller
+
+    # --------------------------------------------------------------------------------------
+    def iteration(self, state: EpisodicState, batches: list[SampleBatch]):
+        if len(batches) != len(state.controllers):
+            raise ValueError(f"batches: expected one per condition ({len(state.controllers)}), got {len(batches)}")
+        cfg = self.config
+        new, infos, totals = [], [], []
+        for c, (ctrl, batch) in enumerate(zip(state.controllers, batches)):
+            cost = self.task.cost_for(batch.condition)
+            step_costs = cost.evaluate(batch.X, batch.U)            # [N, T]
+            totals.append(step_costs.sum(axis=1))
+            X, U, sc = self.refit_data(state, c, batch, step_costs)
+            wc = weight_costs(sc, cfg.weighting)
+            w, info = self.weights(wc)
+            info["n_eff"] = float(np.mean(effective_samples(w)))
+            w_fit = w[0] if w.shape[0] == 1 else w
+            refit = weighted_refit(ctrl, X, U, w_fit, cfg.prior_strength, cfg.state_ridge, cfg.min_var)
+            new.append(self.post_refit(refit, state))
+            infos.append(info)
+        n = sum(b.N for b in batches)
+        metrics = {
+            "iteration": state.iteration,
+            "samples": state.samples + n,
+            "distance": float(np.mean(np.concatenate([b.distance for b in batches]))),
+            "cost": float(np.concatenate(totals).mean()),
+        }
+        for key in infos[0]:
+            metrics[key] = float(np.mean([i[key] for i in infos]))
+        new_state = replace(state, iteration=state.iteration + 1, samples=state.samples + n,
+                            controllers=new, prev_controllers=list(state.controllers))
+        return new_state, metrics
+
+    def state_arrays(self, state: EpisodicState) -> dict:
+        out = {"iteration": state.iteration, "samples": state.samples, "seed": state.seed}
+        for i, (c, p) in enumerate(zip(state.controllers, state.prev_controllers)):
+            out[f"cond{i}"] = {"controller": controller_arrays(c), "prev_controller": controller_arrays(p)}
+        if state.extra:
+            out["extra"] = state.extra
+        return out
+
+    def load_state(self, arrays: dict) -> EpisodicState:
+        n = sum(1 for k in arrays if k.startswith("cond"))
+        if n == 0:
+            raise KeyError("cond0")
+        ctrls = [controller_from(arrays[f"cond{i}"]["controller"]) for i in range(n)]
+        prev = [controller_from(arrays[f"cond{i}"].get("prev_controller")) for i in range(n)]
+        return EpisodicState(int(arrays["iteration"]), int(arrays["samples"]), int(scalar(arrays["seed"])),
+                             ctrls, prev, dict(arrays.get("extra", {})))

@@ -1,0 +1,633 @@
+"""Guided policy search under unknown dynamics (Levine & Abbeel 2014, Section 4).
+
+The problem ``min_{theta, p} Σ_i E_{p_i}[l_i]  s.t.  p_i(u_t|x_t) = pi_theta(u_t|o_t)`` is
+relaxed into a Lagrangian with one multiplier lambda_{i,t} per condition i and time step t on the
+divergence between the policy and the local trajectory distribution, and solved by alternating,
+once per iteration (or ``inner_iterations`` times on the same samples):
+
+1. **Trajectory step** for each condition, on dynamics fitted to its samples (GMM prior as in
+   LQR-FLM)::
+
+       min_p  Σ_t E_p[l_t] + lambda_t E_{p(x_t)}[KL(p(u|x_t) ‖ pī_t(u|x_t))]
+       s.t.   Σ_t E_{p(x_t)}[KL(p(u|x_t) ‖ p_prev(u|x_t))] ≤ epsilon
+
+   where ``pī`` is the policy linearised around the samples (:func:`linearize_policy`) and
+   ``p_prev`` the controller that drew them. With the step multiplier eta the Lagrangian is
+   ``Σ_t E_p[l_t − lambda_t log pī_t − eta log p_prev] − (lambda_t + eta) H(p_t)``: a maximum-
+   entropy LQR with a time-varying entropy weight w_t = lambda_t + eta, whose gains are the usual
+   ones for that cost and whose covariance is ``w_t Q_uu⁻¹``. eta is found by a bracketing search
+   on log eta so that the KL to p_prev meets epsilon = kl_step · T · step_mult (as LQR-FLM,
+   including the adaptive step multiplier).
+2. **Policy step**: supervised learning of the policy on every condition's sample observations,
+   the targets being the new controllers' mean actions at the sample states, each point weighted
+   by lambda_{i,t} times the controller's precision covar_t⁻¹ (:func:`gpskit.policies.fit_policy`;
+   this minimises Σ lambda_t E[KL(pi ‖ p)]; the policy covariance comes out in closed form).
+3. **Dual step**: lambda_{i,t} ← clip(lambda_{i,t} + lambda_step · (D_{i,t} − kl_target)) with
+   D_{i,t} = E_{x_t}[KL(pi(u|o_t) ‖ p_i(u|x_t))] estimated on the samples: gradient ascent on the
+   dual, so the multipliers grow where policy and trajectory still disagree.
+
+The trajectory optimiser sees the full state x; the policy sees the task's observation
+o = x[observation_index] (all of x unless the task says otherwise; the hole tasks drop the hole).
+The runner samples the local controllers; :meth:`GPS.policy` is what evaluation runs (on
+observations).
+"""
+
+from __future__ import annotations
+
+import logging
+import typing
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+
+from gpskit.algorithms.base import (Algorithm, controller_arrays, controller_from, cost_arrays, cost_from,
+                                    dynamics_arrays, dynamics_from, scalar)
+from gpskit.costs import quadratic_expansion
+from gpskit.dynamics import GMMPrior, fit_dynamics
+from gpskit.sampling import SampleBatch
+from gpskit.trajopt import StepAdaptation, expected_cost
+from gpskit.trajopt.kl import expected_kl_per_step, neg_log_prob_quadratic
+from gpskit.trajopt.lqr import backward_sweep, forward_sweep, homogeneous_cost, homogeneous_dynamics
+from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+
+if typing.TYPE_CHECKING:  # torch is imported only when a policy is built
+    from gpskit.policies import GaussianPolicy, PolicySpec
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- config
+
+def _check_positive(cfg, names):
+    for name in names:
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+            raise ValueError(f"{name}: expected a positive number, got {v!r}")
+
+
+def _check_ints(cfg, names_lo):
+    for name, lo in names_lo:
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
+
+
+def _check_common(cfg) -> None:
+    """Checks of the fields GPSConfig and MDGPSConfig share."""
+    _check_positive(cfg, ("kl_step", "min_step_mult", "max_step_mult", "init_eta", "prior_strength", "lr",
+                          "init_var"))
+    if cfg.min_step_mult > cfg.max_step_mult:
+        raise ValueError(f"min_step_mult: must not exceed max_step_mult ({cfg.max_step_mult}), got {cfg.min_step_mult}")
+    if not 0 < cfg.kl_tolerance < 1:
+        raise ValueError(f"kl_tolerance: expected a number in (0, 1), got {cfg.kl_tolerance!r}")
+    for name in ("regularization", "weight_decay"):
+        if getattr(cfg, name) < 0:
+            raise ValueError(f"{name}: expected a non-negative number, got {getattr(cfg, name)!r}")
+    for name in ("prior", "activation"):
+        allowed = typing.get_args(typing.get_type_hints(type(cfg))[name])
+        if getattr(cfg, name) not in allowed:
+            raise ValueError(f"{name}: expected one of {', '.join(map(repr, allowed))}, got {getattr(cfg, name)!r}")
+    _check_ints(cfg, (("prior_max_clusters", 1), ("prior_min_points", 1), ("prior_max_trajectories", 1),
+                      ("hidden_layers", 0), ("hidden_units", 1), ("epochs", 1), ("batch_size", 1)))
+
+
+@dataclass(frozen=True)
+class GPSConfig:
+    """Settings of guided policy search (trajectory step as LQR-FLM, plus the policy and the dual)."""
+
+    kl_step: float = 0.2
+    """Base KL bound of the trajectory step per time step; the bound is kl_step · T · step_mult."""
+    adaptive_step: bool = True
+    """Adapt step_mult from the predicted against the actual improvement of the controllers' cost."""
+    min_step_mult: float = 0.01
+    """Lower clip of the step multiplier."""
+    max_step_mult: float = 10.0
+    """Upper clip of the step multiplier."""
+    kl_tolerance: float = 0.1
+    """Relative tolerance of the eta search on the KL bound."""
+    init_eta: float = 1.0
+    """Where the first eta search starts (later ones start from the previous eta)."""
+    regularization: float = 1e-6
+    """Ridge added to the [x, u] block when fitting dynamics."""
+    prior: Literal["gmm", "none"] = "gmm"
+    """Dynamics prior per condition: a Gaussian mixture over recent transitions, or none."""
+    prior_max_clusters: int = 8
+    """Most mixture components of the dynamics prior."""
+    prior_min_points: int = 40
+    """Fewest transitions per mixture component."""
+    prior_max_trajectories: int = 20
+    """Trajectories kept in the dynamics prior's buffer (newest first)."""
+    prior_strength: float = 1.0
+    """Strength of the normal-inverse-Wishart dynamics prior."""
+    hidden_layers: int = 1
+    """Hidden layers of the policy's mean network (0: a linear policy)."""
+    hidden_units: int = 40
+    """Units per hidden layer."""
+    activation: Literal["softplus", "relu", "tanh"] = "softplus"
+    """Nonlinearity of the hidden layers (the paper: soft-plus)."""
+    epochs: int = 100
+    """Passes over the training points per policy step."""
+    batch_size: int = 256
+    """Minibatch size of the policy step."""
+    lr: float = 1e-3
+    """Adam step size of the policy step."""
+    weight_decay: float = 0.0
+    """L2 weight decay of the policy step."""
+    init_var: float = 1.0
+    """Initial policy covariance (times I), before the first fit sets it."""
+    init_lambda: float = 1.0
+    """Initial Lagrange multiplier lambda_t of every condition and step (chosen on hole2d)."""
+    lambda_step: float = 2.0
+    """Dual gradient step: lambda_t += lambda_step · (KL_t − kl_target) (chosen on hole2d)."""
+    kl_target: float = 0.0
+    """KL per step at which lambda_t stops growing (0: the exact constraint pi = p)."""
+    lambda_min: float = 1e-6
+    """Lower clip of lambda_t."""
+    lambda_max: float = 1e4
+    """Upper clip of lambda_t."""
+    inner_iterations: int = 1
+    """Trajectory/policy/dual rounds per iteration on the same samples."""
+    clip_targets: bool = True
+    """Clip the controllers' mean actions to the action limits when training the policy on them
+    and when measuring the policy-trajectory KL."""
+    sample_policy: bool = False
+    """Sample the policy (on observations) instead of the local controllers after the first iteration."""
+
+    def __post_init__(self):
+        _check_common(self)
+        _check_positive(self, ("init_lambda", "lambda_step", "lambda_min", "lambda_max"))
+        if self.kl_target < 0:
+            raise ValueError(f"kl_target: expected a non-negative number, got {self.kl_target!r}")
+        if not self.lambda_min <= self.init_lambda <= self.lambda_max:
+            raise ValueError(f"init_lambda: expected a value in [lambda_min, lambda_max] = "
+                             f"[{self.lambda_min}, {self.lambda_max}], got {self.init_lambda}")
+        _check_ints(self, (("inner_iterations", 1),))
+
+
+def make_dynamics_prior(cfg, seed: int) -> GMMPrior | None:
+    if cfg.prior == "none":
+        return None
+    return GMMPrior(max_clusters=cfg.prior_max_clusters, min_points_per_cluster=cfg.prior_min_points,
+                    max_trajectories=cfg.prior_max_trajectories, strength=cfg.prior_strength, seed=seed)
+
+
+# ----------------------------------------------------------------------------- task helpers
+
+def observation_index(task) -> np.ndarray:
+    """State indices of the task's observation (``o = x[index]``).
+
+    Tasks whose observation is part of the state say so with an ``observation_index`` attribute;
+    otherwise the observation must be the state itself (checked on the first condition)."""
+    idx = getattr(task, "observation_index", None)
+    if idx is not None:
+        return np.asarray(idx, dtype=int)
+    if task.dO == task.dX:
+        x, o = task.reset(0)
+        if np.array_equal(x, o):
+            return np.arange(task.dX)
+    raise ValueError(f"{task.name}: the policy's observation must be a selection of the state; the task gives "
+                     f"no observation_index and its observation (size {task.dO}) is not its state (size {task.dX})")
+
+
+def observation_names(task) -> list[str]:
+    """Names of the task's observation entries (the layout a policy is checked against)."""
+    names = getattr(task, "observation_names", None)
+    if names is not None:
+        return list(names)
+    from gpskit.tasks.peg import PegTask
+
+    if isinstance(task, PegTask) and task.dO == task.dX:
+        from gpskit.tasks.hole import peg_state_names
+
+        return peg_state_names(task)
+    return [f"o{i}" for i in range(task.dO)]
+
+
+def policy_spec(cfg, task) -> "PolicySpec":
+    from gpskit.policies import PolicySpec
+
+    return PolicySpec(dO=task.dO, dU=task.dU, hidden_layers=cfg.hidden_layers, hidden_units=cfg.hidden_units,
+                      activation=cfg.activation, obs_names=tuple(observation_names(task)), task=task.name)
+
+
+def check_policy_for(policy: GaussianPolicy, cfg, task) -> None:
+    """Refuse a policy whose architecture, observation layout or task does not fit ``cfg``/``task``."""
+    from gpskit.policies import check_layout
+
+    spec = policy.spec
+    check_layout(spec, observation_names(task), task.name)
+    want = policy_spec(cfg, task)
+    for name in ("dU", "hidden_layers", "hidden_units", "activation"):
+        if getattr(spec, name) != getattr(want, name):
+            raise ValueError(f"policy: {name} is {getattr(spec, name)!r} in the checkpoint but "
+                             f"{getattr(want, name)!r} in the config")
+
+
+def torch_seed(seed: int, *keys: int) -> int:
+    """A torch seed for one policy fit, from the run seed and (iteration, round, ...)."""
+    return int(np.random.SeedSequence([int(seed), *map(int, keys)]).generate_state(1, dtype=np.uint64)[0] >> 1)
+
+
+# ----------------------------------------------------------------------------- the math
+
+@dataclass(frozen=True, eq=False)
+class PolicyKLUpdate:
+    """Result of :func:`policy_constrained_update` (unpacks as ``controller, eta, kl``)."""
+
+    controller: LinearGaussianController
+    eta: float
+    kl: float
+    kl_bound: float
+    converged: bool
+    not_pd: int
+    evaluations: int
+    message: str = ""
+
+    def __iter__(self):
+        yield self.controller
+        yield self.eta
+        yield self.kl
+
+
+def policy_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
+                              prev_controller: LinearGaussianController,
+                              policy_lin: LinearGaussianController, lam, kl_bound: float, *,
+                              eta0: float = 1.0, tolerance: float = 0.1, eta_min: float = 1e-8,
+                              eta_max: float = 1e16, max_evaluations: int = 50) -> PolicyKLUpdate:
+    """The GPS trajectory step: minimise Σ_t E[l_t] + lam_t E[KL(p ‖ policy_lin)] subject to
+    Σ_t E[KL(p ‖ prev_controller)] ≤ kl_bound (KLs under p's state marginals).
+
+    For a multiplier eta the minimiser is the max-entropy LQR of the cost
+    ``l − lam_t log policy_lin − eta log prev`` with entropy weight ``lam_t + eta`` at step t; eta
+    is searched in log space (bracketing by decades, then regula falsi on log KL with bisection as
+    the fallback) until the KL lies within ``tolerance`` of the bound, or is below it at
+    ``eta_min``. An eta whose Q_uu is not positive definite counts as too small. If the search
+    ends otherwise, the evaluated controller with the largest KL not above the band is returned
+    with ``converged=False`` and a warning; if there is none (even ``eta_max`` moves too far,
+    which stiff fitted contact dynamics can cause), the previous controller itself (the limit
+    eta -> inf, KL 0) is returned, also with ``converged=False`` and a warning.
+    With lam = 0 this is exactly :func:`gpskit.trajopt.kl_constrained_update`.
+    """
+    dX, dU, T = dynamics.dX, dynamics.dU, dynamics.T
+    lam = np.broadcast_to(np.asarray(lam, dtype=np.float64), (T,))
+    if np.any(lam < 0) or not np.all(np.isfinite(lam)):
+        raise ValueError("lam: expected finite non-negative multipliers")
+    for name, c in (("prev_controller", prev_controller), ("policy_lin", policy_lin)):
+        if (c.T, c.dX, c.dU) != (T, dX, dU):
+            raise ValueError(f"{name}: shape (T, dX, dU) = {(c.T, c.dX, c.dU)} does not match the dynamics "
+                             f"{(T, dX, dU)}")
+    if not np.isfinite(kl_bound) or kl_bound <= 0:
+        raise ValueError(f"kl_bound: expected a finite positive number, got {kl_bound!r}")
+    F = homogeneous_dynamics(dynamics.Fm, dynamics.fv)
+    C_cost = homogeneous_cost(cost.Cm, cost.cv, cost.cc, dX)
+    C_prev = homogeneous_cost(*neg_log_prob_quadratic(prev_controller), dX)
+    C_pol = homogeneous_cost(*neg_log_prob_quadratic(policy_lin), dX)
+    C_base = C_cost + lam[:, None, None] * C_pol
+    prev = prev_controller
+    hi, lo = (1 + tolerance) * kl_bound, (1 - tolerance) * kl_bound
+    results: dict[float, tuple] = {}
+    not_pd = 0
+
+    def kl_at(le: float) -> float:
+        nonlocal not_pd
+        eta = float(np.exp(le))
+        K, k, S, _, fail = backward_sweep(F, C_base + eta * C_prev, dU)
+        if fail >= 0:
+            not_pd += 1
+            return np.inf
+        S = S * (lam + eta)[:, None, None]
+        mu, sigma = forward_sweep(K, k, S, dynamics.Fm, dynamics.fv, dynamics.covar,
+                                  dynamics.x0_mean, dynamics.x0_covar)
+        logdet = np.linalg.slogdet(S)[1]
+        kl = float(expected_kl_per_step(K, k, S, prev.K, prev.k, prev.inv_covar, logdet, prev.logdet_covar,
+                                        mu[:, :dX], sigma[:, :dX, :dX]).sum())
+        if not np.isfinite(kl):
+            return np.inf
+        kl = max(kl, 0.0)
+        results[le] = (K, k, S, kl)
+        return kl
+
+    lmin, lmax = np.log(eta_min), np.log(eta_max)
+    le = float(np.clip(np.log(eta0), lmin, lmax))
+    kl = kl_at(le)
+    n_eval = 1
+    chosen = None
+    la = lb = None            # la: KL above the band (or not PD); lb: KL below it
+    kla = klb = None
+    step = np.log(10.0)
+    while n_eval < max_evaluations:
+        if lo <= kl <= hi:
+            chosen = le
+            break
+        if kl > hi:
+            la, kla = le, kl
+            if lb is None:
+                if le >= lmax:
+                    break
+                le = min(lmax, le + step)
+                step *= 2
+                kl, n_eval = kl_at(le), n_eval + 1
+                continue
+        else:
+            lb, klb = le, kl
+            if la is None:
+                if le <= lmin:
+                    chosen = le
+                    break
+                le = max(lmin, le - step)
+                step *= 2
+                kl, n_eval = kl_at(le), n_eval + 1
+                continue
+        if abs(lb - la) < 1e-9:
+            break
+        if np.isfinite(kla) and kla > 0 and klb > 0:
+            fa, fb = np.log(kla / kl_bound), np.log(klb / kl_bound)
+            le = la + float(np.clip(fa / (fa - fb), 0.05, 0.95)) * (lb - la)
+        else:
+            le = 0.5 * (la + lb)
+        kl, n_eval = kl_at(le), n_eval + 1
+    converged = chosen is not None
+    message = ""
+    if chosen is None:
+        feasible = {e: r for e, r in results.items() if r[3] <= hi}
+        if not feasible:
+            # Even the largest eta moves too far (fitted dynamics stiff enough that the value
+            # function outgrows eta's weight): the limit eta -> inf is the previous controller.
+            message = (f"GPS trajectory step: no eta in [{eta_min:.3g}, {eta_max:.3g}] gave a KL below "
+                       f"{hi:.4g} after {n_eval} evaluations ({not_pd} not PD); keeping the previous controller")
+            log.warning(message)
+            # eta0 (not eta_max) is handed on, so the next search starts where this one did.
+            return PolicyKLUpdate(prev_controller, float(eta0), 0.0, float(kl_bound), False, not_pd, n_eval,
+                                  message)
+        chosen = max(feasible, key=lambda e: feasible[e][3])
+        message = (f"GPS trajectory step did not meet the KL bound {kl_bound:.4g} within {tolerance:.0%} in "
+                   f"{n_eval} evaluations; using eta={np.exp(chosen):.4g} with KL {results[chosen][3]:.4g}")
+        log.warning(message)
+    K, k, S, kl = results[chosen]
+    return PolicyKLUpdate(LinearGaussianController._unchecked(K, k, S), float(np.exp(chosen)), kl,
+                          float(kl_bound), converged, not_pd, n_eval, message)
+
+
+def policy_trajectory_kl(policy: GaussianPolicy, controller: LinearGaussianController, X, O,
+                         limits=None) -> np.ndarray:
+    """D_t = mean over samples of KL(pi(u|o_it) ‖ p(u|x_it)) for X [N, T, dX], O [N, T, dO]; returns [T].
+
+    ``limits`` = (low, high): the controller's means are clipped to the action limits first (as
+    the policy's training targets are)."""
+    mu = policy.mean(O)                                          # [N, T, dU]
+    m = np.einsum("tux,ntx->ntu", controller.K, X) + controller.k
+    if limits is not None:
+        m = np.clip(m, limits[0], limits[1])
+    P = controller.inv_covar                                     # [T, dU, dU]
+    d = m - mu
+    maha = np.einsum("ntu,tuv,ntv->nt", d, P, d).mean(axis=0)
+    trace = np.einsum("tuv,vu->t", P, policy.covariance)
+    return 0.5 * (trace + maha - policy.dU + controller.logdet_covar - policy.logdet_covar)
+
+
+def dual_update(lam, kl, step: float, target: float = 0.0, lo: float = 1e-6, hi: float = 1e4) -> np.ndarray:
+    """One dual gradient-ascent step: ``clip(lam + step · (kl − target), lo, hi)`` (elementwise)."""
+    return np.clip(np.asarray(lam, dtype=np.float64) + step * (np.asarray(kl, dtype=np.float64) - target), lo, hi)
+
+
+def policy_training_set(batches, controllers, weights=None, limits=None):
+    """Stack observations, teacher means and precisions over conditions: the policy step's data.
+
+    ``weights``: one [T] array per condition (e.g. lambda) or None; ``limits`` = (low, high)
+    clips the teacher means to the action limits (what the simulator would execute), so that a
+    linear controller's extrapolation at an outlying sample (a mean of ±150 where the motors
+    give ±10) cannot dominate the fit. Returns O [M, dO], U [M, dU], P [M, dU, dU], w [M] with
+    M = Σ_i N_i T."""
+    from gpskit.policies import teacher_targets
+
+    Os, Us, Ps, ws = [], [], [], []
+    for i, (b, c) in enumerate(zip(batches, controllers)):
+        m, P = teacher_targets(c.K, c.k, c.covar, b.X)
+        if limits is not None:
+            m = np.clip(m, limits[0], limits[1])
+        Os.append(b.O.reshape(-1, b.O.shape[-1]))
+        Us.append(m.reshape(-1, m.shape[-1]))
+        Ps.append(P.reshape(-1, *P.shape[-2:]))
+        w = np.ones(b.X.shape[1]) if weights is None else np.asarray(weights[i], dtype=np.float64)
+        ws.append(np.broadcast_to(w, b.X.shape[:2]).reshape(-1))
+    return np.concatenate(Os), np.concatenate(Us), np.concatenate(Ps), np.concatenate(ws)
+
+
+def train_policy(cfg, policy: GaussianPolicy, batches, controllers, weights, seed: int, limits=None):
+    from gpskit.policies import fit_policy
+
+    O, U, P, w = policy_training_set(batches, controllers, weights, limits)
+    return fit_policy(policy, O, U, P, w, epochs=cfg.epochs, batch_size=cfg.batch_size, lr=cfg.lr,
+                      weight_decay=cfg.weight_decay, seed=seed)
+
+
+def batch_metrics(state, batches, costs) -> dict:
+    n = sum(b.N for b in batches)
+    total = np.concatenate([c.evaluate(b.X, b.U).sum(axis=1) for b, c in zip(batches, costs)])
+    return {"iteration": state.iteration, "samples": state.samples + n,
+            "distance": float(np.mean(np.concatenate([b.distance for b in batches]))),
+            "cost": float(total.mean())}
+
+
+# ----------------------------------------------------------------------------- state
+
+@dataclass(frozen=True, eq=False)
+class GPSCondition:
+    """Per-condition state: the controller to sample next, lambda [T] and what the last update used."""
+
+    controller: LinearGaussianController
+    lam: np.ndarray
+    step_mult: float = 1.0
+    eta: float = 1.0
+    prev_controller: LinearGaussianController | None = None
+    prev_dynamics: LinearGaussianDynamics | None = None
+    prev_cost: QuadraticCost | None = None
+
+
+@dataclass(eq=False)
+class GPSState:
+    """Algorithm state; ``priors`` and ``policy`` are updated in place by :meth:`GPS.iteration`."""
+
+    iteration: int
+    samples: int
+    seed: int
+    conditions: list[GPSCondition]
+    policy: GaussianPolicy
+    priors: list[GMMPrior | None] = field(default_factory=list)
+
+
+class ObservationActor:
+    """A policy as an actor on full states: ``act(t, x, noise) = policy.act(t, x[obs_index], noise)``
+    (for samplers that hand actors the state)."""
+
+    def __init__(self, policy: GaussianPolicy, obs_index):
+        self.policy = policy
+        self.obs_index = np.asarray(obs_index, dtype=int)
+
+    def act(self, t: int, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+        return self.policy.act(t, x[self.obs_index], noise)
+
+
+class PolicyAlgorithm(Algorithm):
+    """An algorithm that trains a policy on observations besides its local controllers.
+
+    ``policy(state)`` is the actor that evaluation runs with ``observe=True``."""
+
+    def policy(self, state) -> GaussianPolicy:
+        return state.policy
+
+    def new_policy(self, seed: int) -> GaussianPolicy:
+        from gpskit.policies import GaussianPolicy
+
+        return GaussianPolicy(policy_spec(self.config, self.task), seed=seed, init_var=self.config.init_var)
+
+    def check_batches(self, state, batches: list[SampleBatch]) -> None:
+        if len(batches) != len(state.conditions):
+            raise ValueError(f"batches: expected one per condition ({len(state.conditions)}), got {len(batches)}")
+        for b in batches:
+            if b.O.shape[-1] != state.policy.dO:
+                raise ValueError(f"batch of condition {b.condition}: observations of size {b.O.shape[-1]}, the "
+                                 f"policy takes {state.policy.dO}")
+
+    def limits(self):
+        """Action limits for the policy's targets (None unless ``clip_targets``)."""
+        if getattr(self.config, "clip_targets", False):
+            return (np.asarray(self.task.action_low, dtype=float), np.asarray(self.task.action_high, dtype=float))
+        return None
+
+    def previous_actors(self, state):
+        """The local controllers that drew the last batch (None if the policy drew it)."""
+        if any(cs.prev_controller is None for cs in state.conditions):
+            return None
+        if getattr(self.config, "sample_policy", False) and state.iteration > 1:
+            return None
+        return [cs.prev_controller for cs in state.conditions]
+
+    def actors(self, state):
+        """What the runner samples: the local controllers, or (with ``sample_policy``, after the
+        first iteration) the policy itself, acting on each state's observation."""
+        if getattr(self.config, "sample_policy", False) and state.iteration > 0:
+            return [ObservationActor(state.policy, self.obs_index)] * len(state.conditions)
+        return [cs.controller for cs in state.conditions]
+
+    def _load_policy(self, arrays) -> GaussianPolicy:
+        from gpskit.policies import GaussianPolicy
+
+        policy = GaussianPolicy.from_arrays(arrays)
+        check_policy_for(policy, self.config, self.task)
+        return policy
+
+
+class GPS(PolicyAlgorithm):
+    """Guided policy search with per-step Lagrange multipliers (see the module docstring)."""
+
+    name = "gps"
+    config_field = "gps"
+
+    def __init__(self, config: GPSConfig, task):
+        super().__init__(config, task)
+        self.obs_index = observation_index(task)
+
+    def init_state(self, initial_controllers, seed):
+        if not initial_controllers:
+            raise ValueError("controllers: need one initial controller per condition, got none")
+        T = initial_controllers[0].T
+        conds = [GPSCondition(c, np.full(T, self.config.init_lambda), eta=self.config.init_eta)
+                 for c in initial_controllers]
+        priors = [make_dynamics_prior(self.config, seed + i) for i in range(len(conds))]
+        return GPSState(0, 0, int(seed), conds, self.new_policy(seed), priors)
+
+    def iteration(self, state: GPSState, batches: list[SampleBatch]):
+        from gpskit.policies import linearize_policy
+
+        cfg = self.config
+        self.check_batches(state, batches)
+        costs = [self.task.cost_for(b.condition) for b in batches]
+        policy = state.policy
+        T = batches[0].X.shape[1]
+        dyns, qcs, bounds, mults = [], [], [], []
+        for cs, b, prior, cost in zip(state.conditions, batches, state.priors, costs):
+            if prior is not None:
+                prior.update(b.X, b.U)
+            dyn = fit_dynamics(b.X, b.U, prior=prior, regularization=cfg.regularization)
+            qc = quadratic_expansion(cost, b.X, b.U)
+            mult = cs.step_mult
+            if cfg.adaptive_step and cs.prev_dynamics is not None:
+                adapt = StepAdaptation(mult_min=cfg.min_step_mult, mult_max=cfg.max_step_mult)
+                mult = adapt.update(mult, expected_cost(cs.prev_controller, cs.prev_dynamics, cs.prev_cost),
+                                    expected_cost(cs.controller, cs.prev_dynamics, cs.prev_cost),
+                                    expected_cost(cs.controller, dyn, qc))
+            dyns.append(dyn), qcs.append(qc), mults.append(mult), bounds.append(cfg.kl_step * T * mult)
+        sampled = [cs.controller for cs in state.conditions]
+        if state.iteration == 0:
+            # Catch the fresh policy up with the initial controllers before it guides them.
+            train_policy(cfg, policy, batches, sampled, None, torch_seed(state.seed, 0, 0, 1), self.limits())
+        lams = [cs.lam.copy() for cs in state.conditions]
+        etas = [cs.eta for cs in state.conditions]
+        before = [policy_trajectory_kl(policy, c, b.X, b.O, self.limits()) for c, b in zip(sampled, batches)]
+        for r in range(cfg.inner_iterations):
+            updates = []
+            for i, (cs, b) in enumerate(zip(state.conditions, batches)):
+                lin = linearize_policy(policy, b.X, b.O, self.obs_index)
+                upd = policy_constrained_update(dyns[i], qcs[i], cs.controller, lin, lams[i], bounds[i],
+                                                eta0=etas[i], tolerance=cfg.kl_tolerance)
+                updates.append(upd)
+                etas[i] = upd.eta
+            new = [u.controller for u in updates]
+            fit = train_policy(cfg, policy, batches, new, lams, torch_seed(state.seed, state.iteration, r, 2),
+                               self.limits())
+            kls = [policy_trajectory_kl(policy, c, b.X, b.O, self.limits()) for c, b in zip(new, batches)]
+            lams = [dual_update(l, d, cfg.lambda_step, cfg.kl_target, cfg.lambda_min, cfg.lambda_max)
+                    for l, d in zip(lams, kls)]
+        conds = [GPSCondition(u.controller, lams[i], mults[i], u.eta, cs.controller, dyns[i], qcs[i])
+                 for i, (cs, u) in enumerate(zip(state.conditions, updates))]
+        row = batch_metrics(state, batches, costs)
+        row.update({
+            "kl": float(np.mean([u.kl for u in updates])), "kl_bound": float(np.mean(bounds)),
+            "eta": float(np.mean([u.eta for u in updates])), "step_mult": float(np.mean(mults)),
+            "not_pd": int(sum(u.not_pd for u in updates)),
+            "kl_converged": bool(all(u.converged for u in updates)),
+            "policy_kl_before": float(np.mean([d.mean() for d in before])),
+            "policy_kl": float(np.mean([d.mean() for d in kls])),
+            "lambda": float(np.mean([l.mean() for l in lams])),
+            "policy_loss": fit.loss_after,
+        })
+        n = sum(b.N for b in batches)
+        return replace(state, iteration=state.iteration + 1, samples=state.samples + n, conditions=conds), row
+
+    # -- checkpoints -------------------------------------------------------------------
+    def state_arrays(self, state: GPSState) -> dict:
+        out = {"iteration": state.iteration, "samples": state.samples, "seed": state.seed,
+               "policy": state.policy.to_arrays()}
+        for i, cs in enumerate(state.conditions):
+            out[f"cond{i}"] = {
+                "controller": controller_arrays(cs.controller), "lam": cs.lam, "step_mult": cs.step_mult,
+                "eta": cs.eta, "prev_controller": controller_arrays(cs.prev_controller),
+                "prev_dynamics": dynamics_arrays(cs.prev_dynamics), "prev_cost": cost_arrays(cs.prev_cost)}
+        for i, prior in enumerate(state.priors):
+            if prior is not None:
+                out[f"prior{i}"] = prior.state_dict()
+        return out
+
+    def load_state(self, arrays: dict) -> GPSState:
+        n = sum(1 for k in arrays if k.startswith("cond"))
+        conds, priors = [], []
+        for i in range(n):
+            a = arrays[f"cond{i}"]
+            conds.append(GPSCondition(
+                controller=controller_from(a["controller"]), lam=np.array(a["lam"], dtype=np.float64),
+                step_mult=scalar(a["step_mult"]), eta=scalar(a["eta"]),
+                prev_controller=controller_from(a.get("prev_controller")),
+                prev_dynamics=dynamics_from(a.get("prev_dynamics")), prev_cost=cost_from(a.get("prev_cost"))))
+            prior = make_dynamics_prior(self.config, 0)
+            if prior is not None and f"prior{i}" in arrays:
+                prior.load_state_dict(arrays[f"prior{i}"])
+            priors.append(prior)
+        return GPSState(int(arrays["iteration"]), int(arrays["samples"]), int(arrays["seed"]), conds,
+                        self._load_policy(arrays["policy"]), priors)
+
+
+__all__ = ["GPS", "GPSConfig", "GPSState", "GPSCondition", "PolicyAlgorithm", "policy_constrained_update",
+           "policy_trajectory_kl", "dual_update", "observation_index", "observation_names", "policy_spec",
+           "check_policy_for", "make_dynamics_prior", "train_policy", "policy_training_set", "torch_seed"]

@@ -1,0 +1,277 @@
+"""Mirror-descent guided policy search (Montgomery & Levine 2016), on samples of the local controllers.
+
+One iteration, given N samples per condition drawn from the local controllers p_i:
+
+1. fit each condition's dynamics (GMM prior, as LQR-FLM) and expand its cost;
+2. linearise the policy around each condition's samples: a per-step linear-Gaussian fit
+   ``pī_i(u|x)`` of the policy's mean actions on the states, with a Gaussian-mixture prior over the
+   (x, mu(o)) pairs of recent samples of all conditions (:func:`fit_policy_linearization`), or the
+   policy's Jacobians (``linearization="jacobian"``);
+3. **C-step**: ``p_i ← argmin E[l_i] s.t. Σ_t E[KL(p_i ‖ pī_i)] ≤ epsilon_i`` with
+   :func:`gpskit.trajopt.kl_constrained_update` (the bound is kl_step · T · step_mult_i);
+4. **S-step**: supervised learning of the policy on all conditions' samples, the targets the
+   new controllers' mean actions, weighted by their precisions (:func:`fit_policy`).
+
+The step multiplier of each condition is adapted (when ``adaptive_step``) from the improvement
+of the *policy*: with the previous iteration's models, the previous linearised policy's expected
+cost against the cost the previous C-step predicted for its controller, and the new linearised
+policy's cost under the new models (actual), by :class:`gpskit.trajopt.StepAdaptation`.
+On the first iteration the fresh policy is first fitted to the initial controllers.
+"""
+
+from __future__ import annotations
+
+import logging
+import typing
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+
+from gpskit.algorithms.base import (controller_arrays, controller_from, cost_arrays, cost_from, dynamics_arrays,
+                                    dynamics_from, scalar)
+from gpskit.algorithms.gps import (PolicyAlgorithm, _check_common, _check_ints, _check_positive, batch_metrics,
+                                   make_dynamics_prior, observation_index, policy_trajectory_kl, torch_seed,
+                                   train_policy)
+from gpskit.costs import quadratic_expansion
+from gpskit.dynamics import GMMPrior, fit_dynamics
+from gpskit.sampling import SampleBatch
+from gpskit.trajopt import KLUpdate, StepAdaptation, expected_cost, kl_constrained_update
+from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+
+if typing.TYPE_CHECKING:
+    from gpskit.policies import GaussianPolicy, PolicyPrior
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MDGPSConfig:
+    """Settings of mirror-descent GPS (C-step as LQR-FLM but against the linearised policy)."""
+
+    kl_step: float = 0.2
+    """Base KL bound of the C-step per time step; the bound is kl_step · T · step_mult."""
+    adaptive_step: bool = True
+    """Adapt step_mult from the predicted against the actual improvement of the policy."""
+    min_step_mult: float = 0.01
+    """Lower clip of the step multiplier."""
+    max_step_mult: float = 2.0
+    """Upper clip of the step multiplier (larger C-steps let the controllers go where the policy
+    has no data)."""
+    kl_tolerance: float = 0.1
+    """Relative tolerance of the eta search on the KL bound."""
+    init_eta: float = 1.0
+    """Where the first eta search starts (later ones start from the previous eta)."""
+    regularization: float = 1e-6
+    """Ridge added to the [x, u] block when fitting dynamics and the policy linearisation."""
+    prior: Literal["gmm", "none"] = "gmm"
+    """Dynamics prior per condition: a Gaussian mixture over recent transitions, or none."""
+    prior_max_clusters: int = 8
+    """Most mixture components of the dynamics prior."""
+    prior_min_points: int = 40
+    """Fewest transitions per mixture component."""
+    prior_max_trajectories: int = 20
+    """Trajectories kept in the dynamics prior's buffer (newest first)."""
+    prior_strength: float = 1.0
+    """Strength of the normal-inverse-Wishart dynamics prior."""
+    hidden_layers: int = 1
+    """Hidden layers of the policy's mean network (0: a linear policy)."""
+    hidden_units: int = 40
+    """Units per hidden layer."""
+    activation: Literal["softplus", "relu", "tanh"] = "softplus"
+    """Nonlinearity of the hidden layers (the paper: soft-plus)."""
+    epochs: int = 100
+    """Passes over the training points per S-step."""
+    batch_size: int = 256
+    """Minibatch size of the S-step."""
+    lr: float = 1e-3
+    """Adam step size of the S-step."""
+    weight_decay: float = 0.0
+    """L2 weight decay of the S-step."""
+    init_var: float = 1.0
+    """Initial policy covariance (times I), before the first fit sets it."""
+    linearization: Literal["gmm", "jacobian"] = "gmm"
+    """Policy linearisation: regression on the samples with a GMM prior, or the policy's Jacobians."""
+    policy_prior_max_clusters: int = 20
+    """Most mixture components of the policy-linearisation prior."""
+    policy_prior_min_points: int = 40
+    """Fewest (x, u) points per component of the policy-linearisation prior."""
+    policy_prior_max_trajectories: int = 40
+    """Trajectories (of all conditions) kept in the policy-linearisation prior's buffer."""
+    policy_prior_strength: float = 1.0
+    """Strength of the normal-inverse-Wishart policy-linearisation prior."""
+    clip_targets: bool = True
+    """Clip the controllers' mean actions to the action limits when training the policy on them."""
+    sample_policy: bool = False
+    """Sample the policy (on observations) instead of the local controllers after the first
+    iteration (on-policy MDGPS: the dynamics, the linearisation and the S-step's data all come
+    from the policy's own state distribution)."""
+
+    def __post_init__(self):
+        _check_common(self)
+        allowed = typing.get_args(typing.get_type_hints(type(self))["linearization"])
+        if self.linearization not in allowed:
+            raise ValueError(f"linearization: expected one of {', '.join(map(repr, allowed))}, "
+                             f"got {self.linearization!r}")
+        _check_ints(self, (("policy_prior_max_clusters", 1), ("policy_prior_min_points", 1),
+                           ("policy_prior_max_trajectories", 1)))
+        _check_positive(self, ("policy_prior_strength",))
+
+    def make_policy_prior(self, seed: int) -> "PolicyPrior | None":
+        if self.linearization != "gmm":
+            return None
+        from gpskit.policies import PolicyPrior
+
+        return PolicyPrior(max_clusters=self.policy_prior_max_clusters,
+                           min_points_per_cluster=self.policy_prior_min_points,
+                           max_trajectories=self.policy_prior_max_trajectories,
+                           strength=self.policy_prior_strength, seed=seed)
+
+
+@dataclass(frozen=True, eq=False)
+class MDGPSCondition:
+    """Per-condition state: the controller to sample next and what the last update used
+    (``prev_policy_lin``: the policy linearisation the last C-step was constrained to)."""
+
+    controller: LinearGaussianController
+    step_mult: float = 1.0
+    eta: float = 1.0
+    prev_controller: LinearGaussianController | None = None
+    prev_dynamics: LinearGaussianDynamics | None = None
+    prev_cost: QuadraticCost | None = None
+    prev_policy_lin: LinearGaussianController | None = None
+
+
+@dataclass(eq=False)
+class MDGPSState:
+    """Algorithm state; ``priors``, ``policy_prior`` and ``policy`` are updated in place."""
+
+    iteration: int
+    samples: int
+    seed: int
+    conditions: list[MDGPSCondition]
+    policy: "GaussianPolicy"
+    priors: list[GMMPrior | None] = field(default_factory=list)
+    policy_prior: "PolicyPrior | None" = None
+
+
+class MDGPS(PolicyAlgorithm):
+    """Mirror-descent guided policy search (see the module docstring)."""
+
+    name = "mdgps"
+    config_field = "mdgps"
+
+    def __init__(self, config: MDGPSConfig, task):
+        super().__init__(config, task)
+        self.obs_index = observation_index(task)
+
+    def init_state(self, initial_controllers, seed):
+        if not initial_controllers:
+            raise ValueError("controllers: need one initial controller per condition, got none")
+        conds = [MDGPSCondition(c, eta=self.config.init_eta) for c in initial_controllers]
+        priors = [make_dynamics_prior(self.config, seed + i) for i in range(len(conds))]
+        return MDGPSState(0, 0, int(seed), conds, self.new_policy(seed), priors,
+                          self.config.make_policy_prior(seed))
+
+    def linearize(self, state: MDGPSState, batches) -> list[LinearGaussianController]:
+        """The policy's linear-Gaussian approximation around each condition's samples."""
+        from gpskit.policies import fit_policy_linearization, linearize_policy
+
+        policy = state.policy
+        if self.config.linearization == "jacobian":
+            return [linearize_policy(policy, b.X, b.O, self.obs_index) for b in batches]
+        means = [policy.mean(b.O) for b in batches]
+        state.policy_prior.update(np.concatenate([b.X for b in batches]), np.concatenate(means))
+        return [fit_policy_linearization(b.X, m, policy.covariance, prior=state.policy_prior,
+                                         regularization=self.config.regularization)
+                for b, m in zip(batches, means)]
+
+    def iteration(self, state: MDGPSState, batches: list[SampleBatch]):
+        cfg = self.config
+        self.check_batches(state, batches)
+        costs = [self.task.cost_for(b.condition) for b in batches]
+        policy = state.policy
+        T = batches[0].X.shape[1]
+        sampled = [cs.controller for cs in state.conditions]
+        if state.iteration == 0:
+            train_policy(cfg, policy, batches, sampled, None, torch_seed(state.seed, 0, 0, 1), self.limits())
+        lins = self.linearize(state, batches)
+        updates, conds, mults, bounds = [], [], [], []
+        for cs, b, prior, cost, lin in zip(state.conditions, batches, state.priors, costs, lins):
+            if prior is not None:
+                prior.update(b.X, b.U)
+            dyn = fit_dynamics(b.X, b.U, prior=prior, regularization=cfg.regularization)
+            qc = quadratic_expansion(cost, b.X, b.U)
+            mult = cs.step_mult
+            if cfg.adaptive_step and cs.prev_dynamics is not None:
+                adapt = StepAdaptation(mult_min=cfg.min_step_mult, mult_max=cfg.max_step_mult)
+                mult = adapt.update(mult, expected_cost(cs.prev_policy_lin, cs.prev_dynamics, cs.prev_cost),
+                                    expected_cost(cs.controller, cs.prev_dynamics, cs.prev_cost),
+                                    expected_cost(lin, dyn, qc))
+            bound = cfg.kl_step * T * mult
+            try:
+                upd = kl_constrained_update(dyn, qc, lin, bound, eta0=cs.eta, tolerance=cfg.kl_tolerance)
+            except ArithmeticError as err:
+                # Even the largest eta moves too far (stiff fitted contact dynamics): take the limit
+                # eta -> inf, the linearised policy itself.
+                log.warning("condition %d: %s; using the linearised policy as the controller", b.condition, err)
+                upd = KLUpdate(lin, cs.eta, 0.0, bound, False, 0, 0, str(err))
+            updates.append(upd), mults.append(mult), bounds.append(bound)
+            conds.append(MDGPSCondition(upd.controller, mult, upd.eta, cs.controller, dyn, qc, lin))
+        new = [u.controller for u in updates]
+        lim = self.limits()
+        before = [policy_trajectory_kl(policy, c, b.X, b.O, lim) for c, b in zip(new, batches)]
+        fit = train_policy(cfg, policy, batches, new, None, torch_seed(state.seed, state.iteration, 0, 2), lim)
+        after = [policy_trajectory_kl(policy, c, b.X, b.O, lim) for c, b in zip(new, batches)]
+        row = batch_metrics(state, batches, costs)
+        row.update({
+            "kl": float(np.mean([u.kl for u in updates])), "kl_bound": float(np.mean(bounds)),
+            "eta": float(np.mean([u.eta for u in updates])), "step_mult": float(np.mean(mults)),
+            "not_pd": int(sum(u.not_pd for u in updates)),
+            "kl_converged": bool(all(u.converged for u in updates)),
+            "policy_kl_before": float(np.mean([d.mean() for d in before])),
+            "policy_kl": float(np.mean([d.mean() for d in after])),
+            "policy_loss": fit.loss_after,
+        })
+        n = sum(b.N for b in batches)
+        return replace(state, iteration=state.iteration + 1, samples=state.samples + n, conditions=conds), row
+
+    # -- checkpoints -------------------------------------------------------------------
+    def state_arrays(self, state: MDGPSState) -> dict:
+        out = {"iteration": state.iteration, "samples": state.samples, "seed": state.seed,
+               "policy": state.policy.to_arrays()}
+        for i, cs in enumerate(state.conditions):
+            out[f"cond{i}"] = {
+                "controller": controller_arrays(cs.controller), "step_mult": cs.step_mult, "eta": cs.eta,
+                "prev_controller": controller_arrays(cs.prev_controller),
+                "prev_dynamics": dynamics_arrays(cs.prev_dynamics), "prev_cost": cost_arrays(cs.prev_cost),
+                "prev_policy_lin": controller_arrays(cs.prev_policy_lin)}
+        for i, prior in enumerate(state.priors):
+            if prior is not None:
+                out[f"prior{i}"] = prior.state_dict()
+        if state.policy_prior is not None:
+            out["policy_prior"] = state.policy_prior.state_dict()
+        return out
+
+    def load_state(self, arrays: dict) -> MDGPSState:
+        n = sum(1 for k in arrays if k.startswith("cond"))
+        conds, priors = [], []
+        for i in range(n):
+            a = arrays[f"cond{i}"]
+            conds.append(MDGPSCondition(
+                controller=controller_from(a["controller"]), step_mult=scalar(a["step_mult"]), eta=scalar(a["eta"]),
+                prev_controller=controller_from(a.get("prev_controller")),
+                prev_dynamics=dynamics_from(a.get("prev_dynamics")), prev_cost=cost_from(a.get("prev_cost")),
+                prev_policy_lin=controller_from(a.get("prev_policy_lin"))))
+            prior = make_dynamics_prior(self.config, 0)
+            if prior is not None and f"prior{i}" in arrays:
+                prior.load_state_dict(arrays[f"prior{i}"])
+            priors.append(prior)
+        policy_prior = self.config.make_policy_prior(0)
+        if policy_prior is not None and "policy_prior" in arrays:
+            policy_prior.load_state_dict(arrays["policy_prior"])
+        return MDGPSState(int(arrays["iteration"]), int(arrays["samples"]), int(arrays["seed"]), conds,
+                          self._load_policy(arrays["policy"]), priors, policy_prior)
+
+
+__all__ = ["MDGPS", "MDGPSConfig", "MDGPSState", "MDGPSCondition"]

@@ -1,0 +1,220 @@
+"""PILCO (Deisenroth & Rasmussen 2011) with Gaussian-process dynamics, in PyTorch.
+
+One iteration per condition:
+
+1. append the batch to the condition's data and form transitions: inputs ``z = [x_t; u_t]``,
+   targets ``Δ_t = x_{t+1} − x_t``;
+2. fit one GP per output dimension (squared-exponential ARD kernel, signal and noise variance) by
+   maximising the evidence (:func:`fit_hyperparameters`), warm-started from the last iteration;
+3. condition a sparse GP on the data (:func:`posterior`);
+4. propagate the state distribution through the GP and the policy by analytic moment matching
+   (:func:`moment_match`, :func:`propagate`) and minimise the expected saturating cost over the
+   policy's parameters with L-BFGS on autodiff gradients (:func:`optimise_policy`).
+
+What is ours and what differs from the original (the MATLAB ``pilcoV0.9``), each a simplification
+made to keep the method tractable on two CPU cores and comparable to the other baselines:
+
+* **policy**: the time-varying linear controller class of the other methods,
+  ``u_t = K_t x_t + k_t + ε``, ``ε ~ N(0, S)`` with ``S`` fixed (the initial controller's covariance,
+  or ``action_var``), started from the same PD controller. PILCO's own policies are
+  time-invariant (linear or RBF) and deterministic and pass through a sin squashing to respect the
+  torque limits; here there is no squashing (the simulator clips at ±10, which the model does not
+  know), and the exploration noise stays because five deterministic rollouts from one start state
+  would be identical. The noise enters the moment matching exactly (u is Gaussian given x).
+* **sparse GP**: the posterior is the deterministic training conditional (DTC, "projected
+  process") on ``inducing`` inducing inputs drawn at random from the data (the original optimises
+  FITC pseudo-inputs), conditioned on at most ``max_data`` transitions drawn at random (newest
+  iteration always included); with fewer transitions than inducing inputs it is the full GP.
+* **hyperparameters**: the exact log evidence of a random subset of ``hyp_points`` transitions
+  per iteration (the original uses all data or FITC's evidence), with the original's penalty that
+  keeps log length-scales and the signal-to-noise ratio in a sane range (``(log(x/bound))^30``)
+  and a noise floor of 1e-3 standard deviations.
+* **moment matching**: the exact mean, covariance and input-output covariance of the GP's
+  prediction at a Gaussian input (the formulas of Deisenroth's thesis, §2.3, with the DTC
+  ``β`` and ``Kzz⁻¹ − Σ`` in place of the full GP's), including the GP noise in the predicted
+  covariance. Written in log space and batched over output pairs (a ≤ b); inputs and outputs are
+  standardised.
+* **cost**: the saturating cost ``1 − exp(−|p − p*|² / (2 w²))`` summed over the target points of
+  the task's cost (every :class:`~gpskit.costs.StateTargetCost`, e.g. the peg tip and the point up
+  the peg, at their inserted positions), weighted in time by that cost's ramp (×10 at the last
+  step), plus an optional ``action_weight · ½|u|²``; its expectation under a Gaussian is closed form.
+* **gradients**: PyTorch autodiff through the whole propagation (the original derives them by
+  hand); L-BFGS with a fixed budget of ``policy_iterations`` instead of ``minimize``'s 150 line
+  searches.
+* **data**: one model and data set per condition (the hole moves with the condition, and it is
+  not in the state).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from gpskit.algorithms.base import Algorithm, controller_arrays, controller_from
+from gpskit.algorithms.episodic import check_int, check_number
+from gpskit.sampling import SampleBatch
+from gpskit.types import LinearGaussianController
+
+
+@dataclass(frozen=True, eq=False)
+class GPHyper:
+    """Hyperparameters of E independent GPs in standardised coordinates: log length-scales
+    [E, D], log signal std [E], log noise std [E]."""
+
+    log_ell: np.ndarray
+    log_sf: np.ndarray
+    log_sn: np.ndarray
+
+    def to_arrays(self) -> dict:
+        return {"log_ell": self.log_ell, "log_sf": self.log_sf, "log_sn": self.log_sn}
+
+
+@dataclass(frozen=True)
+class PILCOConfig:
+    """Settings of PILCO (GP dynamics, moment matching, policy gradients by autodiff)."""
+
+    inducing: int = 50
+    """Inducing inputs of the sparse GP (drawn from the data); the full GP below that many points."""
+    max_data: int = 3000
+    """Most transitions the sparse GP is conditioned on (a random subset; the newest batch always)."""
+    hyp_points: int = 300
+    """Transitions (a random subset) whose exact evidence the hyperparameters maximise."""
+    hyp_iterations: int = 50
+    """L-BFGS iterations of the evidence maximisation per PILCO iteration (warm-started)."""
+    policy_iterations: int = 20
+    """L-BFGS iterations of the policy optimisation per PILCO iteration."""
+    cost_width: float = 1.0
+    """Width w of the saturating cost 1 − exp(−d²/(2w²)) on the target points. (0.25 saturates on
+    the peg tasks: the start is 1.7 from the target and the rollouts' saturating cost stayed at
+    99.5 % of its maximum over 20 iterations, leaving no signal.)"""
+    action_weight: float = 0.0
+    """Weight of ½|u|² added to the saturating cost."""
+    action_var: float = 0.0
+    """Exploration variance per action dimension of the sampled controller (0: keep the initial
+    controller's covariance)."""
+
+    def __post_init__(self):
+        for name, lo in (("inducing", 1), ("max_data", 1), ("hyp_points", 2), ("hyp_iterations", 0),
+                         ("policy_iterations", 1)):
+            check_int(self, name, lo=lo)
+        check_number(self, "cost_width", lo=0.0, strict=True)
+        check_number(self, "action_weight", lo=0.0)
+        check_number(self, "action_var", lo=0.0)
+
+
+@dataclass(eq=False)
+class PILCOState:
+    iteration: int
+    samples: int
+    seed: int
+    controllers: list[LinearGaussianController]
+    prev_controllers: list[LinearGaussianController | None]
+    data_X: list[np.ndarray | None]     # per condition [n_rollouts, T, dX]
+    data_U: list[np.ndarray | None]
+    hyper: list[GPHyper | None]
+
+
+def transitions(X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """GP inputs [x_t, u_t] and targets x_{t+1} − x_t of rollouts X [N, T, dX], U [N, T, dU]."""
+    Zin = np.concatenate([X[:, :-1], U[:, :-1]], axis=-1).reshape(-1, X.shape[2] + U.shape[2])
+    Y = (X[:, 1:] - X[:, :-1]).reshape(-1, X.shape[2])
+    return Zin, Y
+
+
+class PILCO(Algorithm):
+    """Runner adapter for PILCO on time-varying linear-Gaussian controllers."""
+
+    name = "pilco"
+    config_field = "pilco"
+
+    @staticmethod
+    def default_samples(config) -> int:
+        """5 rollouts per iteration (the paper's setting for PILCO)."""
+        return 5
+
+    def init_state(self, initial_controllers, seed):
+        if not initial_controllers:
+            raise ValueError("controllers: need one initial controller per condition, got none")
+        ctrls = [self._with_noise(c) for c in initial_controllers]
+        n = len(ctrls)
+        return PILCOState(0, 0, int(seed), ctrls, [None] * n, [None] * n, [None] * n, [None] * n)
+
+    def _with_noise(self, c: LinearGaussianController) -> LinearGaussianController:
+        if self.config.action_var <= 0:
+            return c
+        return LinearGaussianController(c.K, c.k, np.tile(self.config.action_var * np.eye(c.dU), (c.T, 1, 1)))
+
+    def actors(self, state: PILCOState):
+        return list(state.controllers)
+
+    def previous_actors(self, state: PILCOState):
+        if any(c is None for c in state.prev_controllers):
+            return None
+        return list(state.prev_controllers)
+
+    def iteration(self, state: PILCOState, batches: list[SampleBatch]):
+        if len(batches) != len(state.controllers):
+            raise ValueError(f"batches: expected one per condition ({len(state.controllers)}), got {len(batches)}")
+        from gpskit.algorithms.pilco.gp import fit_model, optimise_policy, saturating_cost_for
+
+        cfg = self.config
+        new, hypers, dX_list, dU_list, infos, totals = [], [], [], [], [], []
+        for c, (ctrl, batch) in enumerate(zip(state.controllers, batches)):
+            X = batch.X if state.data_X[c] is None else np.concatenate([state.data_X[c], batch.X])
+            U = batch.U if state.data_U[c] is None else np.concatenate([state.data_U[c], batch.U])
+            dX_list.append(X)
+            dU_list.append(U)
+            task_cost = self.task.cost_for(batch.condition)
+            totals.append(task_cost.evaluate(batch.X, batch.U).sum(axis=1))
+            rng = np.random.default_rng(np.random.SeedSequence([state.seed, state.iteration, c, 2]))
+            t0 = time.perf_counter()
+            gp, hyp, nle = fit_model(X, U, batch.N, cfg, rng, state.hyper[c])
+            t1 = time.perf_counter()
+            sat = saturating_cost_for(task_cost, cfg.cost_width, cfg.action_weight, T=X.shape[1])
+            x0 = X[:, 0]
+            x0_cov = np.cov(x0.T, bias=True).reshape(X.shape[2], X.shape[2]) + 1e-8 * np.eye(X.shape[2])
+            K, k, before, after = optimise_policy(gp, ctrl, x0.mean(axis=0), x0_cov, sat, cfg.policy_iterations)
+            t2 = time.perf_counter()
+            new.append(LinearGaussianController(K, k, ctrl.covar))
+            hypers.append(hyp)
+            infos.append({"gp_nle": nle, "predicted_before": before, "predicted_after": after,
+                          "time_gp": t1 - t0, "time_policy": t2 - t1,
+                          "actual_saturating": float(sat.value(batch.X, batch.U).sum(axis=1).mean())})
+        n = sum(b.N for b in batches)
+        metrics = {
+            "iteration": state.iteration, "samples": state.samples + n,
+            "distance": float(np.mean(np.concatenate([b.distance for b in batches]))),
+            "cost": float(np.concatenate(totals).mean()),
+        }
+        for key in infos[0]:
+            metrics[key] = float(np.mean([i[key] for i in infos]))
+        return replace(state, iteration=state.iteration + 1, samples=state.samples + n, controllers=new,
+                       prev_controllers=list(state.controllers), data_X=dX_list, data_U=dU_list,
+                       hyper=hypers), metrics
+
+    def state_arrays(self, state: PILCOState) -> dict:
+        out = {"iteration": state.iteration, "samples": state.samples, "seed": state.seed}
+        for i in range(len(state.controllers)):
+            out[f"cond{i}"] = {
+                "controller": controller_arrays(state.controllers[i]),
+                "prev_controller": controller_arrays(state.prev_controllers[i]),
+                "X": state.data_X[i], "U": state.data_U[i],
+                "hyper": None if state.hyper[i] is None else state.hyper[i].to_arrays(),
+            }
+        return out
+
+    def load_state(self, arrays: dict) -> PILCOState:
+        n = sum(1 for k in arrays if k.startswith("cond"))
+        if n == 0:
+            raise KeyError("cond0")
+        conds = [arrays[f"cond{i}"] for i in range(n)]
+        hyper = [None if "hyper" not in a else GPHyper(np.asarray(a["hyper"]["log_ell"]),
+                                                       np.asarray(a["hyper"]["log_sf"]),
+                                                       np.asarray(a["hyper"]["log_sn"])) for a in conds]
+        return PILCOState(int(arrays["iteration"]), int(arrays["samples"]), int(np.asarray(arrays["seed"])),
+                          [controller_from(a["controller"]) for a in conds],
+                          [controller_from(a.get("prev_controller")) for a in conds],
+                          [None if "X" not in a else np.asarray(a["X"]) for a in conds],
+                          [None if "U" not in a else np.asarray(a["U"]) for a in conds], hyper)

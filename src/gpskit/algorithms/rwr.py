@@ -1,0 +1,41 @@
+"""Reward-weighted regression (Peters & Schaal 2007) over time-varying linear-Gaussian controllers.
+
+Weights are the exponentiated, normalised negative costs
+``w_i ∝ exp(−(c_i − min c) / (τ (max c − min c)))`` (:func:`~gpskit.algorithms.episodic.rwr_weights`):
+dividing by the cost range of the batch makes the temperature ``τ`` independent of the cost's
+scale (the original transforms rewards with a fixed exponential, whose scale must be tuned per
+task). The refit is the weighted maximum-likelihood fit with a prior at the previous controller
+shared with REPS and CEM (see :mod:`gpskit.algorithms.episodic`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from gpskit.algorithms.episodic import EpisodicAlgorithm, EpisodicConfig, check_number, rwr_weights
+
+
+@dataclass(frozen=True)
+class RWRConfig(EpisodicConfig):
+    """Settings of RWR (reward-weighted regression)."""
+
+    temperature: float = 0.1
+    """Temperature as a fraction of the batch's cost range: the best sample weighs exp(1/τ)
+    times the worst."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        check_number(self, "temperature", lo=0.0, strict=True)
+
+
+class RWR(EpisodicAlgorithm):
+    """RWR: exponentiated, normalised weights, then the weighted ML refit."""
+
+    name = "rwr"
+    config_field = "rwr"
+
+    def weights(self, costs):
+        from gpskit.algorithms.episodic import kl_to_uniform
+
+        w = rwr_weights(costs, self.config.temperature)
+        return w, {"kl": float(kl_to_uniform(w).mean())}

@@ -1,0 +1,92 @@
+"""Evaluate a learned policy: on the run's conditions and on held-out hole positions.
+
+The policy acts on observations (``rollout(..., observe=True)``), never on the full state, so a
+policy evaluated on a hole task does not know where the hole is. Used by
+:func:`gpskit.experiment.evaluate.evaluate_run` (``gpskit eval RUN [--holes K] [--policy FILE]``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from gpskit.sampling import Sampler
+
+INSERTED = 0.1
+POLICY_FILE = "policy.safetensors"
+
+
+def run_policy(run, policy_path: Path | None = None):
+    """The policy to evaluate: from ``policy_path`` (checked against the run's task), or the
+    run's own (the algorithm must have one)."""
+    from gpskit.algorithms.gps import PolicyAlgorithm, observation_names
+    from gpskit.policies import GaussianPolicy, check_layout
+
+    if policy_path is not None:
+        policy = GaussianPolicy.load(policy_path)
+        check_layout(policy.spec, observation_names(run.task), run.task.name)
+        if policy.dU != run.task.dU:
+            raise ValueError(f"{policy_path}: the policy has {policy.dU} actions, task {run.task.name!r} {run.task.dU}")
+        return policy
+    if not isinstance(run.algo, PolicyAlgorithm):
+        raise ValueError(f"{run.path}: algorithm {run.cfg.algo!r} learns no policy (use --algo gps or mdgps, "
+                         "or give --policy FILE)")
+    return run.algo.policy(run.state)
+
+
+def _rollouts(task, policy, samples: int, seed: int):
+    """Per condition one noiseless rollout and ``samples`` noisy ones (observations only)."""
+    from gpskit.experiment.runner import sample_seeds
+
+    sampler = Sampler(lambda: task)
+    mean_X, mean_d, noisy_X, noisy_d = [], [], [], []
+    for c in range(task.n_conditions):
+        m = sampler.sample(policy, c, [0], noisy=False, observe=True)
+        n = sampler.sample(policy, c, sample_seeds(seed, 2 * 10**6, c, samples), observe=True)
+        mean_X.append(m.X[0]), mean_d.append(float(m.distance[0]))
+        noisy_X.append(n.X), noisy_d.append([float(d) for d in n.distance])
+    return np.array(mean_X), np.array(mean_d), noisy_X, np.array(noisy_d)
+
+
+def _summary(mean_d, noisy_d) -> dict:
+    return {"success_rate": float((mean_d < INSERTED).mean()), "mean_distance": float(mean_d.mean()),
+            "success_rate_noisy": float((noisy_d < INSERTED).mean()),
+            "mean_distance_noisy": float(noisy_d.mean()),
+            "distances": [float(d) for d in mean_d], "distances_noisy": noisy_d.tolist()}
+
+
+def evaluate_policy(run, samples: int = 10, seed: int = 12345, holes: int | None = None,
+                    policy_path: Path | None = None, plot: bool = True) -> dict:
+    """The ``policy`` section (the run's conditions) and, with ``holes``, the ``holes`` section
+    (K positions drawn uniformly from the task's region with ``default_rng(seed)``: the mean
+    policy's success rate, final distance < 0.1, its mean distance, the same with the policy's
+    noise over ``samples`` rollouts per position, and the positions). Also draws
+    ``plots/policy_holes.png`` and, for the run's own policy, writes ``policy.safetensors``."""
+    policy = run_policy(run, policy_path)
+    path = Path(run.path)
+    out: dict = {"policy_source": str(policy_path) if policy_path else str(path / POLICY_FILE)}
+    mean_X, mean_d, _, noisy_d = _rollouts(run.task, policy, samples, seed)
+    out["policy"] = _summary(mean_d, noisy_d)
+    if holes is not None:
+        task = run.task
+        if not hasattr(task, "sample_holes"):
+            raise ValueError(f"--holes: task {task.name!r} has no hole region to draw from (use hole2d or hole3d)")
+        if not isinstance(holes, int) or holes < 1:
+            raise ValueError(f"--holes: expected an integer >= 1, got {holes!r}")
+        positions = task.sample_holes(holes, np.random.default_rng(seed))
+        held_out = task.with_holes(positions)
+        try:
+            hX, hd, hnX, hnd = _rollouts(held_out, policy, samples, seed)
+            section = {"positions": positions.tolist(), "K": holes, **_summary(hd, hnd)}
+            out["holes"] = section
+            if plot:
+                from gpskit.plots import plot_policy_holes
+
+                out["holes"]["figure"] = str(plot_policy_holes(held_out, hX, hnX, hd, path / "plots" / "policy_holes.png",
+                                                               title=f"{path.name}: policy on held-out holes"))
+        finally:
+            held_out.close()
+    if policy_path is None:
+        policy.save(path / POLICY_FILE)
+    return out

@@ -1,0 +1,143 @@
+"""Supervised training of a :class:`GaussianPolicy` on linear-Gaussian teachers.
+
+The guided-policy-search projection minimises, over the policy ``pi = N(mu_theta(o), Sigma)``,
+
+    Σ_i w_i KL(pi(u | o_i) ‖ p_i(u | x_i)),   p_i(u | x_i) = N(m_i, C_i)
+
+over training points i (a sample's state x_i and observation o_i at one step, the teacher's
+mean action m_i = K_t x_i + k_t and covariance C_i = covar_t, a weight w_i such as lambda_t).
+With P_i = C_i⁻¹ that is, up to constants,
+
+    ½ Σ_i w_i [(mu_theta(o_i) − m_i)ᵀ P_i (mu_theta(o_i) − m_i) + tr(P_i Sigma) − log det Sigma].
+
+The mean is trained by precision-weighted least squares (Adam on minibatches); the covariance
+term is minimised in closed form by ``Sigma = (Σ_i w_i P_i / Σ_i w_i)⁻¹``. Training is
+deterministic: minibatches come from a torch generator seeded with ``seed``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from gpskit.policies.gaussian import DTYPE, GaussianPolicy, PolicyError
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """loss_before / loss_after: mean weighted Mahalanobis term ``w (mu − m)ᵀ P (mu − m)`` over
+    the points (weights normalised to mean 1) before and after training; steps: Adam steps."""
+
+    loss_before: float
+    loss_after: float
+    steps: int
+
+
+def _check(policy: GaussianPolicy, O, U, P, w):
+    O = np.asarray(O, dtype=np.float64).reshape(-1, policy.dO)
+    M = O.shape[0]
+    U = np.asarray(U, dtype=np.float64).reshape(-1, policy.dU)
+    P = np.asarray(P, dtype=np.float64).reshape(-1, policy.dU, policy.dU)
+    if U.shape[0] != M or P.shape[0] != M:
+        raise PolicyError(f"fit: expected as many target actions and precisions as observations ({M}), "
+                          f"got {U.shape[0]} and {P.shape[0]}")
+    w = np.ones(M) if w is None else np.asarray(w, dtype=np.float64).reshape(-1)
+    if w.shape != (M,) or np.any(w < 0) or not w.sum() > 0:
+        raise PolicyError(f"fit: expected {M} non-negative weights with a positive sum")
+    for name, a in (("observations", O), ("targets", U), ("precisions", P), ("weights", w)):
+        if not np.all(np.isfinite(a)):
+            raise PolicyError(f"fit: {name} contain NaN or inf")
+    return O, U, P, w / w.mean()
+
+
+def weighted_loss(policy: GaussianPolicy, O, U, P, w=None) -> float:
+    """Mean of ``w_i (mu(o_i) − m_i)ᵀ P_i (mu(o_i) − m_i)`` (weights normalised to mean 1)."""
+    O, U, P, w = _check(policy, O, U, P, w)
+    d = policy.mean(O) - U
+    return float(np.mean(w * np.einsum("mi,mij,mj->m", d, P, d)))
+
+
+def fit_policy(policy: GaussianPolicy, O, U, P, w=None, *, epochs: int = 100, batch_size: int = 256,
+               lr: float = 1e-3, weight_decay: float = 0.0, seed: int = 0,
+               update_normalization: bool = True, fit_covariance: bool = True) -> FitResult:
+    """Train ``policy`` in place on observations O [M, dO], teacher means U [M, dU], teacher
+    precisions P [M, dU, dU] and weights w [M] (default 1).
+
+    ``update_normalization``: set the observation/action normalisation from this data first
+    (function-preserving when the policy already has one; see
+    :meth:`GaussianPolicy.set_normalization`). Each epoch visits every point once in a fresh
+    random order. The optimiser (Adam) starts afresh on every call, so a policy's future depends
+    only on its weights: checkpoints need no optimiser state.
+    """
+    O, U, P, w = _check(policy, O, U, P, w)
+    for name, v, lo in (("epochs", epochs, 0), ("batch_size", batch_size, 1)):
+        if not isinstance(v, (int, np.integer)) or v < lo:
+            raise PolicyError(f"{name}: expected an integer >= {lo}, got {v!r}")
+    if update_normalization or not policy.is_normalized:
+        policy.set_normalization(O, U)
+    M = O.shape[0]
+    # Scale the loss to O(1) by the mean precision so that Adam's step size means the same thing
+    # whatever the teachers' noise level (this does not change the minimiser).
+    scale = float(np.mean(w * np.trace(P, axis1=1, axis2=2)) / policy.dU)
+    tO = torch.from_numpy(O)
+    tU = torch.from_numpy(U)
+    tP = torch.from_numpy(P / scale)
+    tw = torch.from_numpy(w)
+    before = weighted_loss(policy, O, U, P, w)
+    gen = torch.Generator().manual_seed(int(seed) % (2**63))
+    opt = _Adam(list(policy.net.parameters()), lr=lr, weight_decay=weight_decay)
+    steps = 0
+    policy.train()
+    for _ in range(int(epochs)):
+        order = torch.randperm(M, generator=gen)
+        for start in range(0, M, batch_size):
+            idx = order[start:start + batch_size]
+            d = policy(tO[idx]) - tU[idx]
+            loss = (tw[idx] * torch.einsum("mi,mij,mj->m", d, tP[idx], d)).mean()
+            opt.step(torch.autograd.grad(loss, opt.params))
+            steps += 1
+    policy.eval()
+    if fit_covariance:
+        policy.set_covariance(np.linalg.inv(np.einsum("m,mij->ij", w, P) / w.sum()))
+    return FitResult(before, weighted_loss(policy, O, U, P, w), steps)
+
+
+class _Adam:
+    """Adam (Kingma & Ba 2015) with L2 weight decay added to the gradient, on a list of tensors.
+
+    Written out here (a dozen lines) rather than ``torch.optim.Adam`` because the latter imports
+    torch's compiler stack on first use, several seconds per process for nothing this needs.
+    """
+
+    def __init__(self, params, lr: float, weight_decay: float = 0.0, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.params, self.lr, self.wd, self.betas, self.eps = params, float(lr), float(weight_decay), betas, eps
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+        self.t = 0
+
+    @torch.no_grad()
+    def step(self, grads) -> None:
+        b1, b2 = self.betas
+        self.t += 1
+        c1, c2 = 1 - b1 ** self.t, 1 - b2 ** self.t
+        for p, g, m, v in zip(self.params, grads, self.m, self.v):
+            if self.wd:
+                g = g + self.wd * p
+            m.mul_(b1).add_(g, alpha=1 - b1)
+            v.mul_(b2).addcmul_(g, g, value=1 - b2)
+            p.addcdiv_(m, (v / c2).sqrt_().add_(self.eps), value=-self.lr / c1)
+
+
+def teacher_targets(K, k, covar, X):
+    """Teacher means and precisions at states X [N, T, dX] of a controller K [T, dU, dX], k [T, dU],
+    covar [T, dU, dU]: returns means [N, T, dU] and precisions [N, T, dU, dU] (broadcast)."""
+    X = np.asarray(X, dtype=np.float64)
+    m = np.einsum("tux,ntx->ntu", K, X) + k
+    inv = np.linalg.inv(covar)
+    inv = 0.5 * (inv + np.swapaxes(inv, 1, 2))
+    return m, np.broadcast_to(inv, X.shape[:1] + inv.shape)
+
+
+__all__ = ["FitResult", "fit_policy", "weighted_loss", "teacher_targets", "DTYPE"]

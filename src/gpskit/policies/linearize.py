@@ -1,0 +1,180 @@
+"""Time-varying linear-Gaussian approximations of a policy around sample trajectories.
+
+The trajectory optimiser works with linear-Gaussian controllers on the full state x; the policy
+acts on an observation o = x[obs_index]. Two ways to approximate ``pi(u|o(x))`` by
+``N(K_t x + k_t, S_t)`` per time step:
+
+* :func:`linearize_policy` (used by GPS): the mean of the policy's Jacobians at the samples of
+  step t, chained through the observation map, and ``k_t`` such that the linear model passes
+  through the mean of the policy's mean actions at the mean state; ``S_t`` = the policy's
+  covariance.
+* :func:`fit_policy_linearization` (used by MDGPS): a regression of the policy's mean actions on
+  the states of step t, i.e. a joint Gaussian over ``[x_t; mu(o_t)]`` conditioned on x_t, with an
+  optional normal-inverse-Wishart prior from :class:`PolicyPrior` (a Gaussian mixture over the
+  (x, mu) pairs of recent samples of all conditions) so that N samples fewer than dX still give a
+  well-posed fit; ``S_t`` = the policy's covariance plus the regression's residual covariance.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from gpskit._checks import as_array
+from gpskit.dynamics.fit import condition
+from gpskit.dynamics.gmm import GaussianMixture, check_float, check_int
+from gpskit.policies.gaussian import GaussianPolicy, PolicyError
+from gpskit.types import LinearGaussianController
+
+_STATE_VERSION = 1
+
+
+def _check_XO(policy: GaussianPolicy, X, O, obs_index):
+    X = as_array("X", X, 3)
+    O = as_array("O", O, 3)
+    if O.shape[:2] != X.shape[:2] or O.shape[2] != policy.dO:
+        raise PolicyError(f"O: expected shape [{X.shape[0]}, {X.shape[1]}, {policy.dO}], got {list(O.shape)}")
+    idx = np.asarray(obs_index, dtype=int)
+    if idx.shape != (policy.dO,) or idx.min() < 0 or idx.max() >= X.shape[2]:
+        raise PolicyError(f"obs_index: expected {policy.dO} state indices in [0, {X.shape[2] - 1}]")
+    return X, O, idx
+
+
+def linearize_policy(policy: GaussianPolicy, X, O, obs_index) -> LinearGaussianController:
+    """Jacobian linearisation of ``policy`` around samples X [N, T, dX] with observations
+    O [N, T, dO] = X[..., obs_index]: K_t = mean_i J(o_it) S, k_t = mean_i mu(o_it) − K_t mean_i x_it,
+    covar_t = the policy's covariance (S is the selection matrix of obs_index)."""
+    X, O, idx = _check_XO(policy, X, O, obs_index)
+    N, T, dX = X.shape
+    mu, J = policy.jacobian(O)                                  # [N,T,dU], [N,T,dU,dO]
+    K = np.zeros((T, policy.dU, dX))
+    np.add.at(K, (slice(None), slice(None), idx), J.mean(axis=0))
+    k = mu.mean(axis=0) - np.einsum("tux,tx->tu", K, X.mean(axis=0))
+    covar = np.broadcast_to(policy.covariance, (T, policy.dU, policy.dU)).copy()
+    return LinearGaussianController._unchecked(K, k, covar)
+
+
+class PolicyPrior:
+    """Gaussian-mixture prior over (x, mu(o)) pairs for :func:`fit_policy_linearization`.
+
+    ``update(X, U)`` adds trajectories (states X [N, T, dX], policy mean actions U [N, T, dU]; all
+    conditions may share one prior) to a buffer of the newest ``max_trajectories`` and refits the
+    mixture (K = clip(points // min_points_per_cluster, 1, max_clusters), warm-started).
+    ``niw(XU)`` returns, per step, the mixture's moments with the components weighted by the mean
+    responsibility of that step's points, as a normal-inverse-Wishart prior of pseudo-count
+    ``strength``.
+    """
+
+    def __init__(self, max_clusters: int = 20, min_points_per_cluster: int = 40, max_trajectories: int = 40,
+                 strength: float = 1.0, em_iterations: int = 100, em_tol: float = 1e-3,
+                 reg_covar: float = 1e-6, seed: int = 0):
+        self.max_clusters = check_int("max_clusters", max_clusters, 1)
+        self.min_points_per_cluster = check_int("min_points_per_cluster", min_points_per_cluster, 1)
+        self.max_trajectories = check_int("max_trajectories", max_trajectories, 1)
+        self.strength = check_float("strength", strength, 0.0, strict=True)
+        self.em_iterations = check_int("em_iterations", em_iterations, 1)
+        self.em_tol = check_float("em_tol", em_tol, 0.0, strict=False)
+        self.reg_covar = check_float("reg_covar", reg_covar, 0.0, strict=True)
+        self.seed = check_int("seed", seed, 0)
+        self._buffer = np.zeros((0, 0, 0))            # [n_traj, T, D]
+        self._gmm: GaussianMixture | None = None
+
+    @property
+    def n_trajectories(self) -> int:
+        return self._buffer.shape[0]
+
+    def update(self, X, U) -> "PolicyPrior":
+        X = as_array("X", X, 3)
+        U = as_array("U", U, 3)
+        if U.shape[:2] != X.shape[:2]:
+            raise ValueError(f"U: expected shape [{X.shape[0]}, {X.shape[1]}, dU], got {list(U.shape)}")
+        pts = np.concatenate([X, U], axis=2)
+        if self.n_trajectories and pts.shape[1:] != self._buffer.shape[1:]:
+            raise ValueError(f"X, U: expected [*, {self._buffer.shape[1]}, D={self._buffer.shape[2]}] as in "
+                             f"earlier updates, got {list(pts.shape)}")
+        buf = pts if not self.n_trajectories else np.concatenate([self._buffer, pts])
+        self._buffer = np.ascontiguousarray(buf[-self.max_trajectories:])
+        n = self._buffer.shape[0] * self._buffer.shape[1]
+        K = int(np.clip(n // self.min_points_per_cluster, 1, self.max_clusters))
+        if self._gmm is None:
+            self._gmm = GaussianMixture(reg_covar=self.reg_covar, seed=self.seed)
+        self._gmm.fit(self._buffer.reshape(n, -1), n_components=K, max_iter=self.em_iterations,
+                      tol=self.em_tol, warm_start=True)
+        return self
+
+    def niw(self, XU) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """NIW parameters (mu0 [T, D], Phi [T, D, D], m [T], n0 [T]) for points XU [T, N, D]."""
+        if self._gmm is None:
+            raise RuntimeError("PolicyPrior.niw: the prior has no data yet; call update(X, U) first")
+        Z = as_array("XU", XU, 3)
+        T, N, D = Z.shape
+        if D != self._gmm.dim:
+            raise ValueError(f"XU: expected points of dimension {self._gmm.dim}, got {D}")
+        resp = self._gmm.responsibilities(Z.reshape(T * N, D)).reshape(T, N, -1).mean(axis=1)
+        mu0, sigma0 = self._gmm.moments(resp)
+        return mu0, sigma0 * self.strength, np.full(T, self.strength), np.full(T, self.strength)
+
+    def state_dict(self) -> dict:
+        d = {"version": _STATE_VERSION, "max_clusters": self.max_clusters,
+             "min_points_per_cluster": self.min_points_per_cluster, "max_trajectories": self.max_trajectories,
+             "strength": self.strength, "em_iterations": self.em_iterations, "em_tol": self.em_tol,
+             "reg_covar": self.reg_covar, "seed": self.seed, "buffer": self._buffer.copy(),
+             "fitted": self._gmm is not None}
+        if self._gmm is not None:
+            d.update({f"gmm_{k}": v for k, v in self._gmm.state_dict().items()})
+        return d
+
+    def load_state_dict(self, d: Mapping) -> "PolicyPrior":
+        def scalar(key):
+            if key not in d:
+                raise ValueError(f"policy prior state: missing key {key!r}")
+            return np.asarray(d[key]).item()
+
+        if scalar("version") != _STATE_VERSION:
+            raise ValueError(f"policy prior state: version {scalar('version')} is not {_STATE_VERSION}")
+        self.__init__(**{k: scalar(k) for k in ("max_clusters", "min_points_per_cluster", "max_trajectories",
+                                                "strength", "em_iterations", "em_tol", "reg_covar", "seed")})
+        self._buffer = np.asarray(d["buffer"], dtype=np.float64).copy()
+        if self._buffer.ndim != 3:
+            self._buffer = np.zeros((0, 0, 0))
+        if bool(scalar("fitted")):
+            self._gmm = GaussianMixture.from_state_dict({k[4:]: d[k] for k in d.keys() if k.startswith("gmm_")})
+        return self
+
+
+def fit_policy_linearization(X, U, policy_covar, prior: PolicyPrior | None = None,
+                             regularization: float = 1e-6) -> LinearGaussianController:
+    """Per-step linear-Gaussian fit ``u ~ N(K_t x + k_t, covar_t)`` to states X [N, T, dX] and the
+    policy's mean actions U [N, T, dU] there.
+
+    As :func:`gpskit.dynamics.fit_dynamics` does for dynamics: per step a joint Gaussian over
+    [x; u] (empirical, blended with the prior's NIW parameters when given) is conditioned on x
+    (``regularization`` added to the x block). ``covar_t`` = the conditional covariance plus
+    ``policy_covar`` [dU, dU].
+    """
+    X = as_array("X", X, 3)
+    U = as_array("U", U, 3)
+    N, T, dX = X.shape
+    dU = U.shape[2]
+    if U.shape[:2] != (N, T):
+        raise ValueError(f"U: expected shape [{N}, {T}, dU], got {list(U.shape)}")
+    policy_covar = as_array("policy_covar", policy_covar, 2)
+    if policy_covar.shape != (dU, dU):
+        raise ValueError(f"policy_covar: expected shape [{dU}, {dU}], got {list(policy_covar.shape)}")
+    Z = np.concatenate([X, U], axis=2).transpose(1, 0, 2)         # [T, N, D]
+    mu_emp = Z.mean(axis=1)
+    diff = Z - mu_emp[:, None]
+    S = np.matmul(np.swapaxes(diff, 1, 2), diff)                  # [T, D, D]
+    if prior is None:
+        mu, sigma = mu_emp, S / N
+    else:
+        mu0, Phi, m, n0 = prior.niw(Z)
+        mu = (m[:, None] * mu0 + N * mu_emp) / (m + N)[:, None]
+        d = (mu_emp - mu0) * np.sqrt(N * m / (N + m))[:, None]
+        sigma = (S + Phi + d[:, :, None] * d[:, None, :]) / (N + n0)[:, None, None]
+    K, k, cond_cov = condition(mu, sigma, dX, regularization)
+    covar = cond_cov + policy_covar
+    # The conditional covariance is PSD up to rounding; keep the result exactly symmetric.
+    covar = 0.5 * (covar + np.swapaxes(covar, 1, 2))
+    return LinearGaussianController._unchecked(K, k, covar)

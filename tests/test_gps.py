@@ -1,0 +1,270 @@
+"""GPS and MDGPS: the trajectory step with the policy term, the dual update, a toy run, the hole
+tasks' observation, checkpoints and resume, the CLI and bad input."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from helpers import random_controller, random_cost, random_dynamics
+
+from gpskit.algorithms.gps import (GPS, GPSConfig, dual_update, policy_constrained_update, policy_trajectory_kl)
+from gpskit.algorithms.mdgps import MDGPSConfig
+from gpskit.cli import main
+from gpskit.experiment.runner import Run, sample_seeds
+from gpskit.experiment.storage import RunDirError, load_npz, read_csv, save_npz
+from gpskit.policies import GaussianPolicy
+from gpskit.sampling import Sampler, rollout
+from gpskit.tasks.hole import Hole2D, Hole3D
+from gpskit.tasks.toy import PointMass
+from gpskit.trajopt import forward_pass, init_pd, kl_constrained_update, trajectory_kl
+
+torch.set_num_threads(1)
+TIMING = ("time_sampling", "time_update")
+SMALL = ["--gps.epochs", "5", "--gps.hidden-units", "8"]
+SMALL_MD = ["--mdgps.epochs", "5", "--mdgps.hidden-units", "8"]
+
+
+def test_dual_update_moves_lambda_towards_the_constraint():
+    lam = np.array([1.0, 1.0, 1.0, 1e-6])
+    kl = np.array([2.0, 0.5, 0.0, 0.0])
+    new = dual_update(lam, kl, step=0.5)
+    # Gradient ascent on the dual: the gradient is the KL, so lambda grows where policy and
+    # trajectory disagree, in proportion, and stays where they agree.
+    np.testing.assert_allclose(new, [2.0, 1.25, 1.0, 1e-6])
+    # With a KL target lambda falls where the KL is below it, never below the clip.
+    new = dual_update(lam, kl, step=0.5, target=1.0, lo=0.1)
+    np.testing.assert_allclose(new, [1.5, 0.75, 0.5, 0.1])
+
+
+def test_trajectory_step_with_the_policy_term():
+    rng = np.random.default_rng(0)
+    T, dX, dU = 12, 4, 2
+    dyn, prev = random_dynamics(rng, T, dX, dU), random_controller(rng, T, dX, dU)
+    cost, pol = random_cost(rng, T, dX, dU), random_controller(rng, T, dX, dU)
+    bound = 3.0
+    # lambda = 0 is exactly the LQR-FLM update.
+    ref = kl_constrained_update(dyn, cost, prev, bound)
+    got = policy_constrained_update(dyn, cost, prev, pol, 0.0, bound)
+    np.testing.assert_allclose(got.controller.K, ref.controller.K, atol=1e-10)
+    np.testing.assert_allclose(got.controller.covar, ref.controller.covar, atol=1e-10)
+    # Larger multipliers pull the new controller towards the policy while the step bound holds.
+    kls = []
+    for lam in (0.0, 1.0, 10.0, 100.0):
+        upd = policy_constrained_update(dyn, cost, prev, pol, lam, bound)
+        assert upd.converged and upd.kl <= 1.1 * bound
+        mu, sigma = forward_pass(upd.controller, dyn)
+        kls.append(trajectory_kl(upd.controller, pol, mu, sigma))
+    assert all(a > b for a, b in zip(kls, kls[1:])), kls
+    # A huge multiplier makes the new controller (nearly) the linearised policy's projection: its
+    # covariance tends to the policy's.
+    upd = policy_constrained_update(dyn, cost, prev, pol, 1e6, 1e3)
+    np.testing.assert_allclose(upd.controller.covar, pol.covar, rtol=1e-3)
+
+
+def toy_gps(iterations, seed=0, **kw):
+    task = PointMass(T=30, starts=((1.0, -0.8), (-0.9, 0.7), (0.5, 0.9)))
+    cfg = GPSConfig(epochs=20, hidden_units=20, **kw)
+    algo = GPS(cfg, task)
+    ctrls = [init_pd(task.x0(c), task.q_index, task.qdot_index, task.T) for c in range(task.n_conditions)]
+    state = algo.init_state(ctrls, seed)
+    sampler = Sampler(lambda: task)
+    rows = []
+    for it in range(iterations):
+        batches = [sampler.sample(a, c, sample_seeds(seed, it, c, 5)) for c, a in enumerate(algo.actors(state))]
+        state, row = algo.iteration(state, batches)
+        rows.append(row)
+    return task, algo, state, rows
+
+
+def test_gps_policy_trajectory_kl_falls_on_the_toy_task():
+    task, algo, state, rows = toy_gps(8, init_lambda=0.1, lambda_step=1.0)
+    kl = [r["policy_kl"] for r in rows]
+    lam = [r["lambda"] for r in rows]
+    # The multipliers only grow (the exact constraint), and the policy-trajectory KL after the
+    # policy step falls: the last iterations are well below the first ones.
+    assert all(b >= a for a, b in zip(lam, lam[1:]))
+    assert np.mean(kl[-2:]) < 0.5 * np.mean(kl[1:3]), kl
+    # Meanwhile the controllers learn the task: the samples end much closer to the target.
+    assert rows[-1]["distance"] < 0.5 * rows[0]["distance"]
+    # And the policy (on observations) does what the controllers do.
+    d = [rollout(task, state.policy, c, None, noisy=False, observe=True).distance for c in range(3)]
+    assert np.mean(d) < 0.5 * rows[0]["distance"]
+    # policy_trajectory_kl is a KL: zero for the policy against itself made linear-Gaussian.
+    b = Sampler(lambda: task).sample(state.conditions[0].controller, 0, [1, 2])
+    from gpskit.policies import linearize_policy
+
+    lin = linearize_policy(state.policy, b.X, b.O, np.arange(4))
+    assert policy_trajectory_kl(state.policy, lin, b.X, b.O).min() > -1e-9
+
+
+def test_hole_tasks_hide_the_hole_from_the_policy():
+    for cls, n in ((Hole2D, 1), (Hole3D, 2)):
+        task = cls()
+        assert task.n_conditions == 4 and len(task.hole_index) == n
+        assert task.dX == task.dO + n
+        assert not any("hole" in name for name in task.observation_names)
+        assert all(np.isin(task.hole_index, task.observation_index, invert=True))
+        # The state says which hole it is; the observation, identical for every hole, does not.
+        x0 = [task.reset(c) for c in range(4)]
+        assert len({tuple(x[task.hole_index]) for x, _ in x0}) == 4
+        assert all(np.array_equal(o, x0[0][1]) for _, o in x0)
+
+        class Spy:
+            inputs = []
+
+            def act(self, t, o, noise=None):
+                self.inputs.append(np.array(o))
+                return np.zeros(task.dU)
+
+        spy = Spy()
+        traj = rollout(task, spy, 1, None, noisy=False, observe=True)
+        assert {len(o) for o in spy.inputs} == {task.dO}
+        np.testing.assert_array_equal(np.array(spy.inputs), traj.X[:len(spy.inputs), task.observation_index])
+        # A policy for the task is built on the observation layout, without the hole.
+        algo = GPS(GPSConfig(), task)
+        policy = algo.new_policy(0)
+        assert policy.dO == task.dO and policy.spec.obs_names == tuple(task.observation_names)
+        task.close()
+
+
+def test_held_out_holes_are_drawn_from_the_region():
+    t2 = Hole2D()
+    h = t2.sample_holes(200, 0)
+    assert h.shape == (200, 1) and t2.in_region(h).all()
+    assert h.min() < 0.82 and h.max() > 1.18
+    t3 = Hole3D()
+    h3 = t3.sample_holes(300, 1)
+    r = np.linalg.norm(h3 - np.array([1.2, 0.0]), axis=1)
+    assert r.max() <= 0.1 and (r > 0.07).mean() > 0.3   # uniform on the disc, not bunched at its centre
+    assert not np.isin(h, np.array(Hole2D.TRAIN_HOLES)).any()
+    held = t2.with_holes(h[:3])
+    assert held.n_conditions == 3 and np.array_equal(held.holes, h[:3])
+    np.testing.assert_array_equal(held.q0(0), t2.q0(0))
+    with pytest.raises(ValueError, match="holes: expected shape"):
+        Hole3D(holes=[1.0, 2.0, 3.0])
+
+
+def test_gps_and_mdgps_configs_refuse_bad_values():
+    with pytest.raises(ValueError, match="lambda_step"):
+        GPSConfig(lambda_step=-1.0)
+    with pytest.raises(ValueError, match="init_lambda"):
+        GPSConfig(init_lambda=1e9)
+    with pytest.raises(ValueError, match="activation"):
+        GPSConfig(activation="sigmoid")
+    with pytest.raises(ValueError, match="linearization"):
+        MDGPSConfig(linearization="exact")
+    with pytest.raises(ValueError, match="hidden_layers"):
+        MDGPSConfig(hidden_layers=-1)
+
+
+def strip(rows):
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+@pytest.mark.parametrize("algo, small", [("gps", SMALL), ("mdgps", SMALL_MD)])
+def test_cli_smoke_and_exact_resume(tmp_path, algo, small, capsys):
+    full, part = tmp_path / "full", tmp_path / "part"
+    args = ["--quiet", "train", "pointmass", "--algo", algo, "--samples", "3"] + small
+    assert main(args + ["--iterations", "3", "--out", str(full)]) == 0
+    # Stop after 2 iterations, then resume to 3: the same metrics and the same policy weights.
+    assert main(args + ["--iterations", "2", "--out", str(part)]) == 0
+    assert main(["--quiet", "resume", str(part), "--iterations", "3"]) == 0
+    a, b = read_csv(full / "metrics.csv"), read_csv(part / "metrics.csv")
+    assert strip(a) == strip(b) and len(a) == 3
+    assert "policy_kl" in a[0]
+    sa, _ = load_npz(full / "checkpoint.npz")
+    sb, _ = load_npz(part / "checkpoint.npz")
+    for k, v in sa["state"]["policy"].items():
+        np.testing.assert_array_equal(v, sb["state"]["policy"][k])
+    # eval: the policy's numbers, and the policy as a standalone file that acts like the run's.
+    assert main(["--quiet", "eval", str(full), "--samples", "2"]) == 0
+    ev = json.loads((full / "eval.json").read_text())
+    assert 0.0 <= ev["policy"]["success_rate"] <= 1.0 and len(ev["policy"]["distances"]) == 1
+    run = Run.load(full)
+    policy = GaussianPolicy.load(full / "policy.safetensors")
+    o = np.array([0.3, -0.2, 0.1, 0.0])
+    np.testing.assert_array_equal(policy.act(0, o), run.algo.policy(run.state).act(0, o))
+    assert main(["--quiet", "eval", str(full), "--policy", str(full / "policy.safetensors")]) == 0
+
+
+def test_cli_bad_input(tmp_path, capsys):
+    run = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--algo", "gps", "--iterations", "1", "--samples", "2",
+                 "--out", str(run)] + SMALL) == 0
+    capsys.readouterr()
+    # A file that is not a policy.
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"\x00" * 64)
+    assert main(["--quiet", "eval", str(run), "--policy", str(junk)]) == 2
+    assert "not a gpskit policy" in capsys.readouterr().err
+    # A policy for another task.
+    other = GaussianPolicy(GPS(GPSConfig(), Hole2D()).new_policy(0).spec)
+    other.save(tmp_path / "hole2d.safetensors")
+    assert main(["--quiet", "eval", str(run), "--policy", str(tmp_path / "hole2d.safetensors")]) == 2
+    assert "trained on task 'hole2d', not 'pointmass'" in capsys.readouterr().err
+    # --holes on a task without a hole region, and a run that learns no policy.
+    assert main(["--quiet", "eval", str(run), "--holes", "3"]) == 2
+    assert "no hole region" in capsys.readouterr().err
+    flm = tmp_path / "flm"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(flm)]) == 0
+    assert main(["--quiet", "eval", str(flm), "--holes", "2"]) == 2
+    assert "learns no policy" in capsys.readouterr().err
+    # A checkpoint whose policy has another observation layout than the task gives.
+    arrays, meta = load_npz(run / "checkpoint.npz")
+    spec = json.loads(str(arrays["state"]["policy"]["spec"]))
+    spec["obs_names"] = ["p0", "p1", "v0", "hole_x"]
+    arrays["state"]["policy"]["spec"] = np.array(json.dumps(spec))
+    save_npz(run / "checkpoint.npz", arrays, meta)
+    with pytest.raises(RunDirError, match="observation layout mismatch"):
+        Run.load(run)
+    assert main(["--quiet", "eval", str(run)]) == 2
+    assert "observation layout mismatch" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo, small", [("gps", SMALL), ("mdgps", SMALL_MD)])
+def test_cli_hole2d_smoke(tmp_path, algo, small):
+    run = tmp_path / "h"
+    assert main(["--quiet", "train", "hole2d", "--algo", algo, "--iterations", "1", "--samples", "2",
+                 "--out", str(run)] + small) == 0
+    assert main(["--quiet", "eval", str(run), "--holes", "2", "--samples", "1"]) == 0
+    ev = json.loads((run / "eval.json").read_text())
+    assert len(ev["holes"]["positions"]) == 2 and Path(ev["holes"]["figure"]).is_file()
+    assert Hole2D().in_region(np.array(ev["holes"]["positions"])).all()
+
+
+def test_trajectory_step_keeps_the_previous_controller_when_no_eta_fits(caplog):
+    """Explosive fitted dynamics (gain 2.5 per step over 40 steps): the value function outgrows
+    any eta up to 1e16, so the step cannot meet a small bound; the previous controller (the limit
+    eta -> inf) is kept with a warning instead of stopping the run."""
+    rng = np.random.default_rng(3)
+    T, dX, dU = 40, 3, 2
+    base = random_dynamics(rng, T, dX, dU)
+    Fm = base.Fm.copy()
+    Fm[:, :, :dX] = 2.5 * np.eye(dX)
+    from gpskit.types import LinearGaussianDynamics
+
+    dyn = LinearGaussianDynamics(Fm, base.fv, base.covar, base.x0_mean, base.x0_covar)
+    prev, pol = random_controller(rng, T, dX, dU), random_controller(rng, T, dX, dU)
+    upd = policy_constrained_update(dyn, random_cost(rng, T, dX, dU), prev, pol, 1.0, 1e-3)
+    assert not upd.converged and upd.controller is prev and upd.kl == 0.0
+    assert "keeping the previous controller" in caplog.text
+
+
+def test_policy_targets_are_clipped_to_the_action_limits():
+    from gpskit.algorithms.gps import policy_training_set
+    from gpskit.sampling import SampleBatch
+    from gpskit.types import LinearGaussianController
+
+    T, dX, dU, N = 3, 2, 1, 2
+    K = np.full((T, dU, dX), 100.0)
+    ctrl = LinearGaussianController(K, np.zeros((T, dU)), np.ones((T, dU, dU)))
+    X = np.ones((N, T, dX))
+    b = SampleBatch(X, np.zeros((N, T, dU)), X.copy(), np.zeros(N), 0, np.arange(N))
+    _, U, _, _ = policy_training_set([b], [ctrl])
+    assert U.max() == 200.0
+    _, U, _, _ = policy_training_set([b], [ctrl], limits=(np.array([-10.0]), np.array([10.0])))
+    assert U.max() == 10.0

@@ -1,0 +1,165 @@
+"""PILCO: the GP, moment matching against Monte Carlo, the expected saturating cost, and learning
+on the linear-quadratic toy."""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from gpskit.algorithms.pilco import PILCO, PILCOConfig  # noqa: E402
+from gpskit.algorithms.pilco.gp import (Standardizer, _noise_std, fit_hyperparameters, moment_match,  # noqa: E402
+                                        posterior, propagate, saturating_cost_for)
+from gpskit.experiment.runner import sample_seeds  # noqa: E402
+from gpskit.experiment.storage import load_npz, save_npz  # noqa: E402
+from gpskit.sampling import Sampler, rollout  # noqa: E402
+from lq_toy import LinearToy  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def smooth(Z):
+    return np.stack([np.sin(Z[:, 0]) + 0.5 * Z[:, 1] * Z[:, 2], np.cos(Z[:, 1]) * Z[:, 0]], axis=1)
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    Z = rng.uniform(-2, 2, (200, 3))
+    Y = smooth(Z) + 0.01 * rng.standard_normal((200, 2))
+    std = Standardizer.fit(Z, Y)
+    Zn, Yn = (Z - std.in_mean) / std.in_std, (Y - std.out_mean) / std.out_std
+    hyp, nle = fit_hyperparameters(Zn, Yn, None, iterations=60)
+    return Zn, Yn, std, hyp, nle
+
+
+def test_gp_predicts_a_known_smooth_function(fitted):
+    """200 noisy samples of a smooth 3-D -> 2-D function: the full GP and the 50-point sparse GP
+    predict it on held-out points inside the data to 0.05 (outputs range over about ±3), the
+    fitted noise is near the true 0.01, and the predicted std covers the errors."""
+    Zn, Yn, std, hyp, nle = fitted
+    assert nle < -2.0                     # evidence improved well beyond a constant fit (~1.4)
+    noise = (np.exp(hyp.log_sn) + 1e-3) * std.out_std
+    assert np.all((noise > 0.003) & (noise < 0.03))
+    rng = np.random.default_rng(1)
+    Zt = rng.uniform(-1.5, 1.5, (500, 3))
+    for inducing, tol in ((1000, 0.03), (50, 0.05)):
+        gp = posterior(Zn, Yn, hyp, std, inducing, np.random.default_rng(2))
+        mean, var = gp.predict(Zt)
+        err = np.abs(mean - smooth(Zt))
+        assert err.max() < tol, (inducing, err.max())
+        assert np.mean(err <= 3 * np.sqrt(var) + 0.03) > 0.95
+
+
+@pytest.mark.parametrize("inducing", [1000, 50], ids=["full", "sparse"])
+def test_moment_matching_agrees_with_monte_carlo(fitted, inducing):
+    """Mean, covariance and input-output covariance of the GP's prediction at a Gaussian input,
+    against 60 000 Monte-Carlo samples through the same GP (inputs drawn, then outputs from the
+    GP's predictive distribution with its noise): within 0.01 (the Monte-Carlo error is ~0.002)."""
+    Zn, Yn, std, hyp, _ = fitted
+    gp = posterior(Zn, Yn, hyp, std, inducing, np.random.default_rng(2))
+    rng = np.random.default_rng(3)
+    m = np.array([0.3, -0.2, 0.5])
+    A = rng.standard_normal((3, 3))
+    S = 0.1 * A @ A.T + 0.05 * np.eye(3)
+    M, Sd, C = (t.numpy() for t in moment_match(gp, torch.tensor(m), torch.tensor(S)))
+    z = rng.multivariate_normal(m, S, 60_000)
+    mean, var = gp.predict(z)
+    noise = (_noise_std(gp.log_sn).numpy() ** 2) * std.out_std ** 2
+    d = mean + np.sqrt(var + noise) * rng.standard_normal(mean.shape)
+    np.testing.assert_allclose(M, d.mean(axis=0), atol=0.01)
+    np.testing.assert_allclose(Sd, np.cov(d.T), atol=0.01)
+    np.testing.assert_allclose(C, (z - z.mean(0)).T @ (d - d.mean(0)) / len(d), atol=0.01)
+    assert np.abs(Sd - np.cov(d.T)).max() < 0.05 * np.abs(Sd).max()
+
+
+def test_expected_saturating_cost_matches_sampling():
+    task = LinearToy()
+    sat = saturating_cost_for(task.cost, width=0.5, T=task.T)
+    rng = np.random.default_rng(0)
+    m = np.array([0.4, -0.3, 0.2, 0.1])
+    A = rng.standard_normal((4, 4))
+    S = 0.05 * A @ A.T
+    x = rng.multivariate_normal(m, S, 100_000)
+    X = np.broadcast_to(x[:, None, :], (len(x), task.T, 4))
+    mc = sat.value(X, np.zeros((len(x), task.T, 2)))[:, -1].mean()
+    exact = float(sat.expected(task.T - 1, torch.tensor(m), torch.tensor(S)))
+    assert sat.ramp[-1] == 10.0          # the last step counts 10x: values up to 10
+    assert exact == pytest.approx(mc, abs=0.05)   # Monte-Carlo error about 0.015
+
+
+def test_propagation_matches_rollouts_on_a_learned_linear_model():
+    """The GP fitted to rollouts of the (linear) toy predicts the state distribution of the same
+    controller: the propagated mean final position is within 0.05 of the sampled one."""
+    task = LinearToy()
+    ctrl = task.initial_controller(var=0.2)
+    batch = Sampler(LinearToy).sample(ctrl, 0, range(10))
+    from gpskit.algorithms.pilco.gp import fit_model
+
+    gp, _, _ = fit_model(batch.X, batch.U, 10, PILCOConfig(hyp_points=190, hyp_iterations=40),
+                         np.random.default_rng(0), None)
+    sat = saturating_cost_for(task.cost, 0.5, T=task.T)
+    with torch.no_grad():
+        _, mu, cov = propagate(gp, torch.tensor(ctrl.K), torch.tensor(ctrl.k), torch.tensor(ctrl.covar),
+                               torch.tensor(task.start), 1e-8 * torch.eye(4, dtype=torch.float64), sat,
+                               return_path=True)
+    ref = Sampler(LinearToy).sample(ctrl, 0, range(100, 400))
+    np.testing.assert_allclose(mu.numpy()[-1, :2], ref.X[:, -1, :2].mean(axis=0), atol=0.05)
+    np.testing.assert_allclose(np.sqrt(np.diagonal(cov.numpy()[-1])[:2]), ref.X[:, -1, :2].std(axis=0),
+                               rtol=0.35)
+
+
+SMALL = PILCOConfig(hyp_points=100, hyp_iterations=15, policy_iterations=6, cost_width=0.5)
+
+
+def run_pilco(cfg, iterations, seed=0):
+    task = LinearToy()
+    algo = PILCO(cfg, task)
+    state = algo.init_state([task.initial_controller()], seed)
+    sampler = Sampler(LinearToy)
+    rows = []
+    for it in range(iterations):
+        batch = sampler.sample(algo.actors(state)[0], 0, sample_seeds(seed, it, 0, 5))
+        state, row = algo.iteration(state, [batch])
+        rows.append(row)
+    return task, algo, state, rows
+
+
+def test_pilco_lowers_cost_of_linear_quadratic_toy(tmp_path):
+    """Budget: 3 iterations of 5 samples. The PD controller costs 29.0 noiseless (the LQR optimum
+    is 6.0); PILCO must bring the noiseless cost of its controller below 60 % of that (measured
+    about 11 with these settings), and the model's predicted cost must fall during the
+    optimisation. The state checkpoints (data, hyperparameters) and continues exactly."""
+    task, algo, state, rows = run_pilco(SMALL, 3)
+    traj = rollout(task, algo.actors(state)[0], 0, None, noisy=False)
+    assert float(task.cost.evaluate(traj.X, traj.U).sum()) < 0.6 * 29.0
+    assert rows[-1]["cost"] < 0.6 * rows[0]["cost"]
+    assert all(r["predicted_after"] < r["predicted_before"] for r in rows)
+    assert rows[-1]["samples"] == 15
+    save_npz(tmp_path / "c.npz", {"state": algo.state_arrays(state)})
+    arrays, _ = load_npz(tmp_path / "c.npz")
+    loaded = algo.load_state(arrays["state"])
+    assert loaded.data_X[0].shape == (15, task.T, 4)
+    np.testing.assert_array_equal(loaded.hyper[0].log_ell, state.hyper[0].log_ell)
+    batch = Sampler(LinearToy).sample(algo.actors(state)[0], 0, sample_seeds(0, 3, 0, 5))
+    _, r1 = algo.iteration(state, [batch])
+    _, r2 = algo.iteration(loaded, [batch])
+    timing = ("time_gp", "time_policy")
+    assert {k: v for k, v in r1.items() if k not in timing} == {k: v for k, v in r2.items() if k not in timing}
+
+
+def test_pilco_config_refuses_bad_values():
+    with pytest.raises(ValueError, match="inducing"):
+        PILCOConfig(inducing=0)
+    with pytest.raises(ValueError, match="cost_width"):
+        PILCOConfig(cost_width=-1.0)
+    with pytest.raises(ValueError, match="StateTargetCost"):
+        from gpskit.costs import ActionCost
+
+        saturating_cost_for(ActionCost(1.0), 0.5)
