@@ -47,6 +47,7 @@ from gpskit.costs import quadratic_expansion
 from gpskit.dynamics import GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
 from gpskit.trajopt import StepAdaptation, expected_cost
+from gpskit.trajopt.dual import search_log_eta
 from gpskit.trajopt.kl import expected_kl_per_step, neg_log_prob_quadratic
 from gpskit.trajopt.lqr import backward_sweep, forward_sweep, homogeneous_cost, homogeneous_dynamics
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
@@ -285,7 +286,7 @@ def policy_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticC
     C_pol = homogeneous_cost(*neg_log_prob_quadratic(policy_lin), dX)
     C_base = C_cost + lam[:, None, None] * C_pol
     prev = prev_controller
-    hi, lo = (1 + tolerance) * kl_bound, (1 - tolerance) * kl_bound
+    hi = (1 + tolerance) * kl_bound
     results: dict[float, tuple] = {}
     not_pd = 0
 
@@ -308,59 +309,20 @@ def policy_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticC
         results[le] = (K, k, S, kl)
         return kl
 
-    lmin, lmax = np.log(eta_min), np.log(eta_max)
-    le = float(np.clip(np.log(eta0), lmin, lmax))
-    kl = kl_at(le)
-    n_eval = 1
-    chosen = None
-    la = lb = None            # la: KL above the band (or not PD); lb: KL below it
-    kla = klb = None
-    step = np.log(10.0)
-    while n_eval < max_evaluations:
-        if lo <= kl <= hi:
-            chosen = le
-            break
-        if kl > hi:
-            la, kla = le, kl
-            if lb is None:
-                if le >= lmax:
-                    break
-                le = min(lmax, le + step)
-                step *= 2
-                kl, n_eval = kl_at(le), n_eval + 1
-                continue
-        else:
-            lb, klb = le, kl
-            if la is None:
-                if le <= lmin:
-                    chosen = le
-                    break
-                le = max(lmin, le - step)
-                step *= 2
-                kl, n_eval = kl_at(le), n_eval + 1
-                continue
-        if abs(lb - la) < 1e-9:
-            break
-        if np.isfinite(kla) and kla > 0 and klb > 0:
-            fa, fb = np.log(kla / kl_bound), np.log(klb / kl_bound)
-            le = la + float(np.clip(fa / (fa - fb), 0.05, 0.95)) * (lb - la)
-        else:
-            le = 0.5 * (la + lb)
-        kl, n_eval = kl_at(le), n_eval + 1
-    converged = chosen is not None
+    chosen, converged, n_eval = search_log_eta(
+        kl_at, kl_bound, eta0=eta0, tolerance=tolerance, eta_min=eta_min, eta_max=eta_max,
+        max_evaluations=max_evaluations)
     message = ""
     if chosen is None:
-        feasible = {e: r for e, r in results.items() if r[3] <= hi}
-        if not feasible:
-            # Even the largest eta moves too far (fitted dynamics stiff enough that the value
-            # function outgrows eta's weight): the limit eta -> inf is the previous controller.
-            message = (f"GPS trajectory step: no eta in [{eta_min:.3g}, {eta_max:.3g}] gave a KL below "
-                       f"{hi:.4g} after {n_eval} evaluations ({not_pd} not PD); keeping the previous controller")
-            log.warning(message)
-            # eta0 (not eta_max) is handed on, so the next search starts where this one did.
-            return PolicyKLUpdate(prev_controller, float(eta0), 0.0, float(kl_bound), False, not_pd, n_eval,
-                                  message)
-        chosen = max(feasible, key=lambda e: feasible[e][3])
+        # Even the largest eta moves too far (fitted dynamics stiff enough that the value
+        # function outgrows eta's weight): the limit eta -> inf is the previous controller.
+        message = (f"GPS trajectory step: no eta in [{eta_min:.3g}, {eta_max:.3g}] gave a KL below "
+                   f"{hi:.4g} after {n_eval} evaluations ({not_pd} not PD); keeping the previous controller")
+        log.warning(message)
+        # eta0 (not eta_max) is handed on, so the next search starts where this one did.
+        return PolicyKLUpdate(prev_controller, float(eta0), 0.0, float(kl_bound), False, not_pd, n_eval,
+                              message)
+    if not converged:
         message = (f"GPS trajectory step did not meet the KL bound {kl_bound:.4g} within {tolerance:.0%} in "
                    f"{n_eval} evaluations; using eta={np.exp(chosen):.4g} with KL {results[chosen][3]:.4g}")
         log.warning(message)

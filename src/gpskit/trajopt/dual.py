@@ -89,7 +89,7 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     C_cost = homogeneous_cost(cost.Cm, cost.cv, cost.cc, dX)
     C_prev = homogeneous_cost(*neg_log_prob_quadratic(prev_controller), dX)
     prev = prev_controller
-    hi_kl, lo_kl = (1 + tolerance) * kl_bound, (1 - tolerance) * kl_bound
+    hi_kl = (1 + tolerance) * kl_bound
     results: dict[float, tuple] = {}
     not_pd = 0
 
@@ -113,62 +113,15 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
         results[log_eta] = (K, k, S, kl)
         return kl
 
-    lmin, lmax = np.log(eta_min), np.log(eta_max)
-    decade = np.log(10.0)
-    l = float(np.clip(np.log(eta0), lmin, lmax))
-    kl = kl_at(l)
-    evaluations = 1
-    chosen = None
-    # Bracket: la has KL above the band (or not PD), lb has KL below it.
-    la = lb = None
-    kla = klb = None
-    step = decade
-    while chosen is None and evaluations < max_evaluations:
-        if lo_kl <= kl <= hi_kl:
-            chosen = l
-            break
-        if kl > hi_kl:
-            la, kla = l, kl
-            if lb is None:
-                if l >= lmax:
-                    break
-                l = min(lmax, l + step)
-                step *= 2
-                kl = kl_at(l)
-                evaluations += 1
-                continue
-        else:
-            lb, klb = l, kl
-            if la is None:
-                if l <= lmin:
-                    chosen = l  # constraint inactive
-                    break
-                l = max(lmin, l - step)
-                step *= 2
-                kl = kl_at(l)
-                evaluations += 1
-                continue
-        # Both ends known: regula falsi on log KL where possible, else bisection.
-        if np.isfinite(kla) and kla > 0 and klb > 0:
-            fa, fb = np.log(kla / kl_bound), np.log(klb / kl_bound)
-            frac = float(np.clip(fa / (fa - fb), 0.02, 0.98))
-            l = la + frac * (lb - la)
-        else:
-            l = 0.5 * (la + lb)
-        kl = kl_at(l)
-        evaluations += 1
-        if abs(lb - la) < 1e-9:
-            break
-
-    converged = chosen is not None
+    chosen, converged, evaluations = search_log_eta(
+        kl_at, kl_bound, eta0=eta0, tolerance=tolerance, eta_min=eta_min, eta_max=eta_max,
+        max_evaluations=max_evaluations)
     message = ""
     if chosen is None:
-        feasible = {le: r for le, r in results.items() if r[3] <= hi_kl}
-        if not feasible:
-            raise EtaSearchError(
-                f"eta search failed: no eta in [{eta_min:.3g}, {eta_max:.3g}] gave a positive-definite "
-                f"Q_uu with KL below {hi_kl:.4g} after {evaluations} evaluations ({not_pd} not PD)")
-        chosen = max(feasible, key=lambda le: feasible[le][3])
+        raise EtaSearchError(
+            f"eta search failed: no eta in [{eta_min:.3g}, {eta_max:.3g}] gave a positive-definite "
+            f"Q_uu with KL below {hi_kl:.4g} after {evaluations} evaluations ({not_pd} not PD)")
+    if not converged:
         message = (f"eta search did not meet the KL bound {kl_bound:.4g} within {tolerance:.0%} in "
                    f"{evaluations} evaluations; using eta={np.exp(chosen):.4g} with KL "
                    f"{results[chosen][3]:.4g} (below the bound)")
@@ -177,3 +130,67 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     controller = LinearGaussianController._unchecked(K, k, S)
     return KLUpdate(controller, float(np.exp(chosen)), kl, float(kl_bound), converged, not_pd,
                     evaluations, message)
+
+
+def search_log_eta(kl_at, kl_bound: float, *, eta0: float, tolerance: float, eta_min: float,
+                   eta_max: float, max_evaluations: int):
+    """The search on log eta shared by the KL-constrained updates.
+
+    ``kl_at(log_eta)`` returns the KL of the controller for that eta (inf when its Q_uu is not
+    positive definite); the KL must fall as eta grows. From ``eta0`` the search steps by decades
+    (doubling the step) until the band [(1 − tolerance), (1 + tolerance)]·bound is bracketed,
+    then narrows the bracket by regula falsi on (log eta, log KL), bisecting when an end is not
+    PD. Returns ``(log_eta, converged, evaluations)``: converged when the KL is in the band, or
+    below it at ``eta_min`` (constraint inactive); otherwise the evaluated eta with the largest
+    KL not above the band, or None when there is none.
+    """
+    hi_kl, lo_kl = (1 + tolerance) * kl_bound, (1 - tolerance) * kl_bound
+    lmin, lmax = np.log(eta_min), np.log(eta_max)
+    evaluated: dict[float, float] = {}
+
+    def f(le: float) -> float:
+        value = kl_at(le)
+        if np.isfinite(value):
+            evaluated[le] = value
+        return value
+
+    l = float(np.clip(np.log(eta0), lmin, lmax))
+    kl = f(l)
+    evaluations = 1
+    la = lb = kla = klb = None          # la: KL above the band (or not PD); lb: below it
+    step = np.log(10.0)
+    while evaluations < max_evaluations:
+        if lo_kl <= kl <= hi_kl:
+            return l, True, evaluations
+        if kl > hi_kl:
+            la, kla = l, kl
+            if lb is None:
+                if l >= lmax:
+                    break
+                l = min(lmax, l + step)
+                step *= 2
+                kl, evaluations = f(l), evaluations + 1
+                continue
+        else:
+            lb, klb = l, kl
+            if la is None:
+                if l <= lmin:
+                    return l, True, evaluations      # constraint inactive
+                l = max(lmin, l - step)
+                step *= 2
+                kl, evaluations = f(l), evaluations + 1
+                continue
+        if abs(lb - la) < 1e-9:
+            break
+        if np.isfinite(kla) and kla > 0 and klb > 0:
+            fa, fb = np.log(kla / kl_bound), np.log(klb / kl_bound)
+            l = la + float(np.clip(fa / (fa - fb), 0.02, 0.98)) * (lb - la)
+        else:
+            l = 0.5 * (la + lb)
+        kl, evaluations = f(l), evaluations + 1
+    if lo_kl <= kl <= hi_kl:
+        return l, True, evaluations
+    feasible = [le for le, v in evaluated.items() if v <= hi_kl]
+    if not feasible:
+        return None, False, evaluations
+    return max(feasible, key=evaluated.__getitem__), False, evaluations
