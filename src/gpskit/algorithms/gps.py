@@ -47,7 +47,7 @@ from gpskit.costs import quadratic_expansion
 from gpskit.dynamics import GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
 from gpskit.trajopt import StepAdaptation, expected_cost
-from gpskit.trajopt.dual import search_log_eta
+from gpskit.trajopt.dual import KLUpdate, search_log_eta
 from gpskit.trajopt.kl import expected_kl_per_step, neg_log_prob_quadratic
 from gpskit.trajopt.lqr import backward_sweep, forward_sweep, homogeneous_cost, homogeneous_dynamics
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
@@ -232,30 +232,11 @@ def torch_seed(seed: int, *keys: int) -> int:
 
 # ----------------------------------------------------------------------------- the math
 
-@dataclass(frozen=True, eq=False)
-class PolicyKLUpdate:
-    """Result of :func:`policy_constrained_update` (unpacks as ``controller, eta, kl``)."""
-
-    controller: LinearGaussianController
-    eta: float
-    kl: float
-    kl_bound: float
-    converged: bool
-    not_pd: int
-    evaluations: int
-    message: str = ""
-
-    def __iter__(self):
-        yield self.controller
-        yield self.eta
-        yield self.kl
-
-
 def policy_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                               prev_controller: LinearGaussianController,
                               policy_lin: LinearGaussianController, lam, kl_bound: float, *,
                               eta0: float = 1.0, tolerance: float = 0.1, eta_min: float = 1e-8,
-                              eta_max: float = 1e16, max_evaluations: int = 50) -> PolicyKLUpdate:
+                              eta_max: float = 1e16, max_evaluations: int = 50) -> KLUpdate:
     """The GPS trajectory step: minimise Σ_t E[l_t] + lam_t E[KL(p ‖ policy_lin)] subject to
     Σ_t E[KL(p ‖ prev_controller)] ≤ kl_bound (KLs under p's state marginals).
 
@@ -320,14 +301,14 @@ def policy_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticC
                    f"{hi:.4g} after {n_eval} evaluations ({not_pd} not PD); keeping the previous controller")
         log.warning(message)
         # eta0 (not eta_max) is handed on, so the next search starts where this one did.
-        return PolicyKLUpdate(prev_controller, float(eta0), 0.0, float(kl_bound), False, not_pd, n_eval,
+        return KLUpdate(prev_controller, float(eta0), 0.0, float(kl_bound), False, not_pd, n_eval,
                               message)
     if not converged:
         message = (f"GPS trajectory step did not meet the KL bound {kl_bound:.4g} within {tolerance:.0%} in "
                    f"{n_eval} evaluations; using eta={np.exp(chosen):.4g} with KL {results[chosen][3]:.4g}")
         log.warning(message)
     K, k, S, kl = results[chosen]
-    return PolicyKLUpdate(LinearGaussianController._unchecked(K, k, S), float(np.exp(chosen)), kl,
+    return KLUpdate(LinearGaussianController._unchecked(K, k, S), float(np.exp(chosen)), kl,
                           float(kl_bound), converged, not_pd, n_eval, message)
 
 
