@@ -3,9 +3,10 @@ the expected saturating cost and the policy optimisation. See :mod:`gpskit.algor
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
-from dataclasses import dataclass
 
 from gpskit.algorithms.pilco.algorithm import GPHyper, PILCOConfig, transitions
 from gpskit.types import LinearGaussianController
@@ -138,7 +139,6 @@ def posterior(Zn: np.ndarray, Yn: np.ndarray, hyp: GPHyper, std: Standardizer, i
     le, lf, ln = (torch.as_tensor(a, dtype=DT) for a in (hyp.log_ell, hyp.log_sf, hyp.log_sn))
     Zt, Yt = torch.as_tensor(Zn, dtype=DT), torch.as_tensor(Yn, dtype=DT)
     sn2 = _noise_std(ln) ** 2
-    E = Yn.shape[1]
     if n <= inducing:
         K = se_kernel(Zt, Zt, le, lf) + sn2[:, None, None] * torch.eye(n, dtype=DT)
         L = torch.linalg.cholesky(K)
@@ -158,7 +158,6 @@ def posterior(Zn: np.ndarray, Yn: np.ndarray, hyp: GPHyper, std: Standardizer, i
     beta = (torch.cholesky_solve(Kzx @ Yt.T[:, :, None], LA))[..., 0] / sn2[:, None]
     iK = torch.cholesky_inverse(Lz) - Sigma
     iK = 0.5 * (iK + iK.transpose(1, 2))
-    del E
     return GPPosterior(Zu, beta, iK, le, lf, ln, std)
 
 
@@ -369,7 +368,6 @@ def optimise_policy(gp: GPPosterior, controller: LinearGaussianController, x0_me
     except (FloatingPointError, torch.linalg.LinAlgError, RuntimeError):
         pass  # keep the best parameters evaluated so far
     return best[1], best[2], before, best[0]
-
 
 
 def fit_model(X: np.ndarray, U: np.ndarray, newest: int, config: PILCOConfig, rng: np.random.Generator,
