@@ -17,6 +17,17 @@ def _pyplot():
     return plt
 
 
+def save_figure(fig, path: Path) -> Path:
+    """Lay out, write (creating the folder) and close ``fig``; returns the path."""
+    plt = _pyplot()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_distance(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path: Path, title: str = "") -> Path:
     """curves: (label, samples [n], distance [n]) or (label, samples [n], distance [seeds, n]).
 
@@ -39,12 +50,7 @@ def plot_distance(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path: Pa
         ax.set_title(title)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_traces(task, traces: Sequence[tuple[str, np.ndarray]], path: Path, title: str = "") -> Path:
@@ -63,12 +69,7 @@ def plot_traces(task, traces: Sequence[tuple[str, np.ndarray]], path: Path, titl
         ax.set_aspect("equal")
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_policy_holes(task, mean_X: np.ndarray, noisy_X: Sequence[np.ndarray], distances: np.ndarray,
@@ -131,12 +132,7 @@ def plot_policy_holes(task, mean_X: np.ndarray, noisy_X: Sequence[np.ndarray], d
             ax.tick_params(labelsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:

@@ -505,7 +505,7 @@ def summary_markdown(summary: list[dict], spec: CompareSpec | None = None) -> st
 def plot_comparison(rows: list[dict], path: Path, title: str = "") -> Path:
     """Mean (line) and min-max over seeds (band) of distance against real samples per method,
     iLQG (true dynamics) as a horizontal line at its final distance, and the 0.5 / 0.1 lines."""
-    from gpskit.plots import _pyplot
+    from gpskit.plots import _pyplot, save_figure
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(9.5, 4.8))
@@ -532,12 +532,7 @@ def plot_comparison(rows: list[dict], path: Path, title: str = "") -> Path:
         ax.set_title(title)
     ax.legend(fontsize=7.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # ------------------------------------------------------------------------------------ CLI
