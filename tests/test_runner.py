@@ -58,7 +58,7 @@ def test_resume_continues_exactly(tmp_path):
 
 def test_resume_after_kill_matches_uninterrupted(tmp_path):
     """Kill a real `gpskit train` process mid-run; `gpskit resume` gives identical metrics."""
-    iterations = 40
+    iterations = 120  # about 4 s of training, so the kill lands mid-run even on a loaded machine
     ref = tmp_path / "ref"
     assert main(["--quiet", "train", "pointmass", "--iterations", str(iterations), "--out", str(ref)]) == 0
     killed = tmp_path / "killed"
