@@ -158,13 +158,70 @@ def test_gps_and_mdgps_configs_refuse_bad_values():
         MDGPSConfig(linearization="exact")
     with pytest.raises(ValueError, match="hidden_layers"):
         MDGPSConfig(hidden_layers=-1)
+    with pytest.raises(ValueError, match="policy_samples"):
+        MDGPSConfig(policy_samples=-1)
+    with pytest.raises(ValueError, match="augment_scale"):
+        MDGPSConfig(augment=2, augment_scale=0.0)
+    with pytest.raises(ValueError, match="policy_samples: must be 0 with sample_policy"):
+        MDGPSConfig(policy_samples=2, sample_policy=True)
+
+
+def test_mdgps_policy_samples_are_rollouts_of_the_policy_on_observations(tmp_path, monkeypatch):
+    """DAgger-style extra rollouts: drawn by the policy of the iteration (on observations, seeded
+    apart from the controllers' rollouts), saved beside them, counted as real samples, and part
+    of the S-step's training set."""
+    run_dir = tmp_path / "r"
+    assert main(["--quiet", "train", "hole2d", "--algo", "mdgps", "--iterations", "1", "--samples", "2",
+                 "--mdgps.policy-samples", "3", "--out", str(run_dir)] + SMALL_MD) == 0
+    run = Run.load(run_dir)
+    policy_1 = GaussianPolicy.from_arrays(run.algo.policy(run.state).to_arrays())
+    # Iteration 0 has no extra rollouts (the policy is not fitted yet).
+    arrays0, _ = load_npz(run_dir / "samples" / "iter_0000.npz")
+    assert sorted(arrays0) == [f"cond{c}" for c in range(4)]
+    assert main(["--quiet", "resume", str(run_dir), "--iterations", "2"]) == 0
+    arrays1, _ = load_npz(run_dir / "samples" / "iter_0001.npz")
+    assert sorted(k for k in arrays1 if k.startswith("extra")) == [f"extra{c}" for c in range(4)]
+    task = Hole2D()
+    for c in range(4):
+        e = arrays1[f"extra{c}"]
+        assert e["X"].shape == (3, task.T, task.dX)
+        assert list(e["seeds"]) == sample_seeds(0, 1, c, 3, stream=1) != sample_seeds(0, 1, c, 3)
+        # The same rollout replayed with the policy after iteration 0, acting on observations.
+        tr = rollout(task, policy_1, c, int(e["seeds"][0]), observe=True)
+        np.testing.assert_allclose(tr.X, e["X"][0], atol=1e-12)
+        assert (tr.X[:, task.hole_index] == task.holes[c]).all()
+    rows = read_csv(run_dir / "metrics.csv")
+    assert [r["samples"] for r in rows] == [8, 8 + 8 + 12]
+    assert rows[1]["policy_distance"] >= 0.0
+    # The S-step's training set: per condition the controllers' samples and the extra rollouts,
+    # labelled by the new local controller.
+    import gpskit.algorithms.mdgps as mdgps_module
+
+    seen = {}
+
+    def capture(cfg, policy, batches, controllers, weights, seed, limits=None):
+        seen["batches"], seen["teachers"] = batches, controllers
+        return real_train(cfg, policy, batches, controllers, weights, seed, limits)
+
+    real_train = mdgps_module.train_policy
+    monkeypatch.setattr(mdgps_module, "train_policy", capture)
+    run = Run.load(run_dir)
+    run.train(3, progress=False)
+    arrays2, _ = load_npz(run_dir / "samples" / "iter_0002.npz")
+    assert len(seen["batches"]) == 4
+    for c in range(4):
+        np.testing.assert_array_equal(seen["batches"][c].X, np.concatenate([arrays2[f"cond{c}"]["X"],
+                                                                            arrays2[f"extra{c}"]["X"]]))
+        assert seen["teachers"][c] is run.state.conditions[c].controller
 
 
 def strip(rows):
     return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
 
 
-@pytest.mark.parametrize("algo, small", [("gps", SMALL), ("mdgps", SMALL_MD)])
+@pytest.mark.parametrize("algo, small", [("gps", SMALL), ("mdgps", SMALL_MD),
+                                         ("mdgps", SMALL_MD + ["--mdgps.policy-samples", "2",
+                                                               "--mdgps.augment", "2"])])
 def test_cli_smoke_and_exact_resume(tmp_path, algo, small, capsys):
     full, part = tmp_path / "full", tmp_path / "part"
     args = ["--quiet", "train", "pointmass", "--algo", algo, "--samples", "3"] + small

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from gpskit.policies import (GaussianPolicy, PolicyError, PolicyPrior, PolicySpec, check_layout, fit_policy,
-                             fit_policy_linearization, linearize_policy, teacher_targets, weighted_loss)
+                             fit_policy_linearization, linearize_policy, perturbed_states, teacher_targets,
+                             weighted_loss)
 
 torch.set_num_threads(1)
 
@@ -209,3 +210,47 @@ def test_fit_refuses_bad_input():
         fit_policy(p, np.full((5, 2), np.nan), np.zeros((5, 1)), np.ones((5, 1, 1)))
     with pytest.raises(PolicyError, match="non-negative weights"):
         weighted_loss(p, np.zeros((5, 2)), np.zeros((5, 1)), np.ones((5, 1, 1)), -np.ones(5))
+
+
+def test_perturbed_states_move_only_the_given_entries_by_their_spread():
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((6, 5, 4)) * np.array([1.0, 0.1, 3.0, 2.0])
+    Xa = perturbed_states(X, [0, 1], 400, 0.5, np.random.default_rng(1))
+    assert Xa.shape == (401 * 6, 5, 4)
+    np.testing.assert_array_equal(Xa[:6], X)                      # the states themselves first
+    d = (Xa[6:].reshape(400, 6, 5, 4) - X)
+    np.testing.assert_array_equal(d[..., 2:], 0.0)                # entries outside the index stay
+    # Monte-Carlo: the perturbation's std is 0.5 x the per-step spread of the rollouts.
+    ratio = d[..., :2].std(axis=(0, 1)) / (0.5 * X[..., :2].std(axis=0))
+    assert np.all(np.abs(ratio - 1) < 0.1)
+    with pytest.raises(ValueError, match="copies"):
+        perturbed_states(X, [0], -1, 1.0, rng)
+    with pytest.raises(ValueError, match="scale"):
+        perturbed_states(X, [0], 2, 0.0, rng)
+
+
+def test_perturbed_states_teach_the_policy_the_teachers_gains():
+    """Five rollouts close together along a curve, labelled by a linear controller with strong
+    feedback: at the S-step's default budget the fitted policy's Jacobian falls far short of
+    the gains; with perturbed copies of the states it comes much closer."""
+    rng = np.random.default_rng(0)
+    N, T, dU = 5, 100, 3
+    t = np.arange(T) / T
+    curve = np.stack([np.cos(3 * t), np.sin(3 * t), t, 0.5 * t, t**2, np.cos(5 * t), np.sin(2 * t),
+                      np.ones(T)], axis=1)                      # the last entry is not observed
+    X = curve + 0.02 * rng.standard_normal((N, T, 8))
+    X[..., -1] = 1.0
+    obs = np.arange(7)
+    K = 5 * rng.standard_normal((dU, 8))
+    Kt, kt = np.tile(K, (T, 1, 1)), -curve @ K.T + np.sin(4 * t)[:, None]
+    C = np.tile(0.1 * np.eye(dU), (T, 1, 1))
+    errors = []
+    for copies in (0, 4):
+        Xa = perturbed_states(X, obs, copies, 1.0, np.random.default_rng(1))
+        m, P = teacher_targets(Kt, kt, C, Xa)
+        policy = GaussianPolicy(PolicySpec(7, dU, hidden_layers=1, hidden_units=40), seed=0)
+        fit_policy(policy, Xa[..., obs], m, P, epochs=100, seed=0)
+        J = linearize_policy(policy, X, X[..., obs], obs).K[:, :, obs]
+        errors.append(np.linalg.norm(J - K[:, obs], axis=(1, 2)).mean() / np.linalg.norm(K[:, obs]))
+    plain, augmented = errors
+    assert plain > 0.9 and augmented < 0.8 * plain

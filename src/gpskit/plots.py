@@ -157,7 +157,7 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
         traces = []
         for it in picks:
             arrays, _ = load_npz(p / "samples" / f"iter_{it:04d}.npz")
-            X = np.concatenate([arrays[k]["X"] for k in sorted(arrays)])
+            X = np.concatenate([arrays[k]["X"] for k in sorted(arrays) if k.startswith("cond")])
             traces.append((f"iteration {it} ({rows[it]['samples']} samples)", X))
         written.append(plot_traces(run.task, traces, p / "plots" / "traces.png", title=p.name))
     return written

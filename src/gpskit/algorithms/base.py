@@ -40,6 +40,12 @@ class Algorithm(ABC):
     @abstractmethod
     def actors(self, state) -> list: ...
 
+    def extra_actors(self, state) -> tuple[list, int] | None:
+        """Actors (one per condition) and a number of rollouts each that the runner samples
+        besides ``actors`` and hands to ``iteration(state, batches, extra=...)``; None (the
+        default) for none."""
+        return None
+
     def previous_actors(self, state) -> list | None:
         """The actors that drew the last batch, if the state keeps them (for evaluation)."""
         return None

@@ -30,9 +30,9 @@ import numpy as np
 
 from gpskit.algorithms.base import (controller_arrays, controller_from, cost_arrays, cost_from, dynamics_arrays,
                                     dynamics_from, scalar)
-from gpskit.algorithms.gps import (PolicyAlgorithm, _check_common, _check_ints, _check_positive, batch_metrics,
-                                   make_dynamics_prior, observation_index, policy_trajectory_kl, torch_seed,
-                                   train_policy)
+from gpskit.algorithms.gps import (ObservationActor, PolicyAlgorithm, _check_common, _check_ints, _check_positive,
+                                   batch_metrics, make_dynamics_prior, observation_index, policy_trajectory_kl,
+                                   torch_seed, train_policy)
 from gpskit.costs import quadratic_expansion
 from gpskit.dynamics import GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
@@ -106,16 +106,31 @@ class MDGPSConfig:
     """Sample the policy (on observations) instead of the local controllers after the first
     iteration (on-policy MDGPS: the dynamics, the linearisation and the S-step's data all come
     from the policy's own state distribution)."""
+    policy_samples: int = 0
+    """Rollouts of the policy (on observations) per condition per iteration besides the
+    controllers', from the second iteration on (DAgger-style): the S-step also trains on the
+    states they visit, labelled by the condition's new local controller, and the dynamics prior
+    sees their transitions. They count as real samples."""
+    augment: int = 0
+    """Perturbed copies of each S-step state (observed entries only, each perturbed by
+    ``augment_scale`` times its spread over the condition's rollouts at that step), labelled by
+    the controllers: teaches the policy the controllers' feedback gains, not only their means."""
+    augment_scale: float = 1.0
+    """Size of the S-step's state perturbations, in units of the per-step spread of the samples."""
 
     def __post_init__(self):
         _check_common(self)
+        _check_ints(self, (("policy_samples", 0), ("augment", 0)))
+        if self.sample_policy and self.policy_samples:
+            raise ValueError(f"policy_samples: must be 0 with sample_policy = true (the policy is then "
+                             f"sampled already), got {self.policy_samples}")
         allowed = typing.get_args(typing.get_type_hints(type(self))["linearization"])
         if self.linearization not in allowed:
             raise ValueError(f"linearization: expected one of {', '.join(map(repr, allowed))}, "
                              f"got {self.linearization!r}")
         _check_ints(self, (("policy_prior_max_clusters", 1), ("policy_prior_min_points", 1),
                            ("policy_prior_max_trajectories", 1)))
-        _check_positive(self, ("policy_prior_strength",))
+        _check_positive(self, ("policy_prior_strength", "augment_scale"))
 
     def make_policy_prior(self, seed: int) -> "PolicyPrior | None":
         if self.linearization != "gmm":
@@ -140,6 +155,14 @@ class MDGPSCondition:
     prev_dynamics: LinearGaussianDynamics | None = None
     prev_cost: QuadraticCost | None = None
     prev_policy_lin: LinearGaussianController | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class _Points:
+    """States and observations of some rollouts: what the S-step's training set needs of a batch."""
+
+    X: np.ndarray
+    O: np.ndarray
 
 
 @dataclass(eq=False)
@@ -186,9 +209,23 @@ class MDGPS(PolicyAlgorithm):
                                          regularization=self.config.regularization)
                 for b, m in zip(batches, means)]
 
-    def iteration(self, state: MDGPSState, batches: list[SampleBatch]):
+    def _augment(self, pts: "_Points", rng: np.random.Generator) -> "_Points":
+        from gpskit.policies.fit import perturbed_states
+
+        X = perturbed_states(pts.X, self.obs_index, self.config.augment, self.config.augment_scale, rng)
+        return _Points(X, X[..., self.obs_index])
+
+    def extra_actors(self, state: MDGPSState):
+        """The policy, ``policy_samples`` rollouts per condition, once it has been fitted."""
+        if self.config.policy_samples == 0 or state.iteration == 0:
+            return None
+        return [ObservationActor(state.policy, self.obs_index)] * len(state.conditions), self.config.policy_samples
+
+    def iteration(self, state: MDGPSState, batches: list[SampleBatch], extra: list[SampleBatch] | None = None):
         cfg = self.config
         self.check_batches(state, batches)
+        if extra is not None:
+            self.check_batches(state, extra)
         costs = [self.task.cost_for(b.condition) for b in batches]
         policy = state.policy
         T = batches[0].X.shape[1]
@@ -199,7 +236,11 @@ class MDGPS(PolicyAlgorithm):
         updates, conds, mults, bounds = [], [], [], []
         for cs, b, prior, cost, lin in zip(state.conditions, batches, state.priors, costs, lins):
             if prior is not None:
-                prior.update(b.X, b.U)
+                if extra is not None:
+                    e = extra[b.condition]
+                    prior.update(np.concatenate([b.X, e.X]), np.concatenate([b.U, e.U]))
+                else:
+                    prior.update(b.X, b.U)
             dyn = fit_dynamics(b.X, b.U, prior=prior, regularization=cfg.regularization)
             qc = quadratic_expansion(cost, b.X, b.U)
             mult = cs.step_mult
@@ -221,9 +262,18 @@ class MDGPS(PolicyAlgorithm):
         new = [u.controller for u in updates]
         lim = self.limits()
         before = [policy_trajectory_kl(policy, c, b.X, b.O, lim) for c, b in zip(new, batches)]
-        fit = train_policy(cfg, policy, batches, new, None, torch_seed(state.seed, state.iteration, 0, 2), lim)
+        points = [_Points(b.X, b.O) for b in batches]
+        if extra is not None:
+            points = [_Points(np.concatenate([p.X, e.X]), np.concatenate([p.O, e.O])) for p, e in zip(points, extra)]
+        if cfg.augment:
+            rng = np.random.default_rng(torch_seed(state.seed, state.iteration, 0, 3))
+            points = [self._augment(p, rng) for p in points]
+        fit = train_policy(cfg, policy, points, new, None, torch_seed(state.seed, state.iteration, 0, 2), lim)
         after = [policy_trajectory_kl(policy, c, b.X, b.O, lim) for c, b in zip(new, batches)]
         row = batch_metrics(state, batches, costs)
+        if extra is not None:
+            row["samples"] += sum(e.N for e in extra)
+            row["policy_distance"] = float(np.mean(np.concatenate([e.distance for e in extra])))
         row.update({
             "kl": float(np.mean([u.kl for u in updates])), "kl_bound": float(np.mean(bounds)),
             "eta": float(np.mean([u.eta for u in updates])), "step_mult": float(np.mean(mults)),
@@ -233,8 +283,7 @@ class MDGPS(PolicyAlgorithm):
             "policy_kl": float(np.mean([d.mean() for d in after])),
             "policy_loss": fit.loss_after,
         })
-        n = sum(b.N for b in batches)
-        return replace(state, iteration=state.iteration + 1, samples=state.samples + n, conditions=conds), row
+        return replace(state, iteration=state.iteration + 1, samples=row["samples"], conditions=conds), row
 
     # -- checkpoints -------------------------------------------------------------------
     def state_arrays(self, state: MDGPSState) -> dict:

@@ -5,7 +5,8 @@ Layout of a run directory::
     config.json          the RunConfig
     metrics.csv          one row per finished iteration
     checkpoint.npz       algorithm state after the last finished iteration (+ the metric rows)
-    samples/iter_0000.npz  the rollouts of each iteration (X, U, distance per condition)
+    samples/iter_0000.npz  the rollouts of each iteration (X, U, distance per condition; an
+                         algorithm's extra rollouts, e.g. MDGPS's policy_samples, as extra<c>)
     plots/               figures drawn by ``gpskit plot``
 
 The checkpoint is the source of truth: it is written (atomically) after the iteration's samples,
@@ -74,9 +75,10 @@ def make_sampler(cfg: RunConfig) -> Sampler:
     return Sampler(make_task_factory(cfg), workers=cfg.workers)
 
 
-def sample_seeds(seed: int, iteration: int, condition: int, n: int) -> list[int]:
-    """Seeds of the rollouts of one (iteration, condition), independent of everything else."""
-    ss = np.random.SeedSequence([seed, iteration, condition])
+def sample_seeds(seed: int, iteration: int, condition: int, n: int, stream: int = 0) -> list[int]:
+    """Seeds of the rollouts of one (iteration, condition), independent of everything else.
+    ``stream`` 1 seeds an algorithm's extra rollouts (:meth:`Algorithm.extra_actors`)."""
+    ss = np.random.SeedSequence([seed, iteration, condition] + ([stream] if stream else []))
     return [int(s) for s in ss.generate_state(n, dtype=np.uint32)]
 
 
@@ -145,22 +147,35 @@ class Run:
                     t0 = time.perf_counter()
                     batches = [sampler.sample(actor, c, sample_seeds(self.cfg.seed, it, c, n))
                                for c, actor in enumerate(self.algo.actors(self.state))]
+                    extra_plan = self.algo.extra_actors(self.state)
+                    extra = None
+                    if extra_plan is not None:
+                        actors, m = extra_plan
+                        extra = [sampler.sample(actor, c, sample_seeds(self.cfg.seed, it, c, m, stream=1))
+                                 for c, actor in enumerate(actors)]
                     t1 = time.perf_counter()
-                    self.state, row = self.algo.iteration(self.state, batches)
+                    if extra is None:
+                        self.state, row = self.algo.iteration(self.state, batches)
+                    else:
+                        self.state, row = self.algo.iteration(self.state, batches, extra=extra)
                     t2 = time.perf_counter()
-                    row["failed_rollouts"] = sum(len(b.failed_seeds) for b in batches)
+                    row["failed_rollouts"] = sum(len(b.failed_seeds) for b in batches + (extra or []))
                     row["time_sampling"] = round(t1 - t0, 4)
                     row["time_update"] = round(t2 - t1, 4)
-                    self._save_iteration(it, batches, row)
+                    self._save_iteration(it, batches, row, extra)
                     bar.update(row)
         finally:
             sampler.close()
         return self.rows
 
-    def _save_iteration(self, it: int, batches: list[SampleBatch], row: dict) -> None:
-        save_npz(self.path / "samples" / f"iter_{it:04d}.npz",
-                 {f"cond{b.condition}": {"X": b.X, "U": b.U, "distance": b.distance, "seeds": b.seeds}
-                  for b in batches})
+    def _save_iteration(self, it: int, batches: list[SampleBatch], row: dict,
+                        extra: list[SampleBatch] | None = None) -> None:
+        def arrays(b):
+            return {"X": b.X, "U": b.U, "distance": b.distance, "seeds": b.seeds}
+
+        content = {f"cond{b.condition}": arrays(b) for b in batches}
+        content.update({f"extra{b.condition}": arrays(b) for b in extra or []})
+        save_npz(self.path / "samples" / f"iter_{it:04d}.npz", content)
         self.rows.append(row)
         save_npz(self.path / CHECKPOINT, {"state": self.algo.state_arrays(self.state)},
                  meta={"rows": self.rows, "iteration": len(self.rows)})

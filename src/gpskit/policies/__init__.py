@@ -4,11 +4,11 @@ Pure PyTorch and numpy; the only files this package touches are policy files in
 :meth:`GaussianPolicy.save` / :meth:`GaussianPolicy.load`.
 """
 
-from gpskit.policies.fit import FitResult, fit_policy, teacher_targets, weighted_loss
+from gpskit.policies.fit import FitResult, fit_policy, perturbed_states, teacher_targets, weighted_loss
 from gpskit.policies.gaussian import (ACTIVATIONS, POLICY_FORMAT, GaussianPolicy, PolicyError, PolicySpec,
                                       check_layout)
 from gpskit.policies.linearize import PolicyPrior, fit_policy_linearization, linearize_policy
 
 __all__ = ["ACTIVATIONS", "POLICY_FORMAT", "GaussianPolicy", "PolicyError", "PolicySpec", "check_layout",
-           "FitResult", "fit_policy", "teacher_targets", "weighted_loss", "PolicyPrior",
+           "FitResult", "fit_policy", "perturbed_states", "teacher_targets", "weighted_loss", "PolicyPrior",
            "fit_policy_linearization", "linearize_policy"]

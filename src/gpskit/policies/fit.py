@@ -130,6 +130,29 @@ class _Adam:
             p.addcdiv_(m, (v / c2).sqrt_().add_(self.eps), value=-self.lr / c1)
 
 
+def perturbed_states(X, index, copies: int, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """X [N, T, dX] followed by ``copies`` perturbed copies of it, [(1 + copies) N, T, dX].
+
+    Only the entries ``index`` are perturbed (e.g. the observed ones: entries the policy cannot
+    see must not move the teacher's label), each by Gaussian noise of ``scale`` times its
+    standard deviation over the N rollouts at that step. Labelled by a linear teacher, the
+    copies show the policy the teacher's feedback gains, which a few nearby rollouts leave
+    under-determined (the fitted policy's Jacobian comes out far smaller than the teacher's K).
+    """
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 3:
+        raise ValueError(f"X: expected shape [N, T, dX], got {list(X.shape)}")
+    if isinstance(copies, bool) or not isinstance(copies, (int, np.integer)) or copies < 0:
+        raise ValueError(f"copies: expected an integer >= 0, got {copies!r}")
+    if not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale: expected a positive number, got {scale!r}")
+    mask = np.zeros(X.shape[-1])
+    mask[np.asarray(index, dtype=int)] = 1.0
+    spread = X.std(axis=0) * mask * scale                      # [T, dX]
+    noise = rng.standard_normal((int(copies),) + X.shape) * spread
+    return np.concatenate([X[None], X[None] + noise]).reshape(-1, *X.shape[1:])
+
+
 def teacher_targets(K, k, covar, X):
     """Teacher means and precisions at states X [N, T, dX] of a controller K [T, dU, dX], k [T, dU],
     covar [T, dU, dU]: returns means [N, T, dU] and precisions [N, T, dU, dU] (broadcast)."""
@@ -140,4 +163,4 @@ def teacher_targets(K, k, covar, X):
     return m, np.broadcast_to(inv, X.shape[:1] + inv.shape)
 
 
-__all__ = ["FitResult", "fit_policy", "weighted_loss", "teacher_targets", "DTYPE"]
+__all__ = ["FitResult", "fit_policy", "weighted_loss", "teacher_targets", "perturbed_states", "DTYPE"]
