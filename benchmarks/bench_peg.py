@@ -245,7 +245,7 @@ def draw_figures(results: list[dict], out: Path, fig_dir: Path) -> dict[str, lis
         traces = []
         for it in its:
             arrays, _ = load_npz(path / "samples" / f"iter_{it:04d}.npz")
-            X = np.concatenate([arrays[k]["X"] for k in sorted(arrays)])
+            X = np.concatenate([arrays[k]["X"] for k in sorted(arrays) if k.startswith("cond")])
             traces.append((f"iteration {it} ({pick['samples'][it]} samples)", X))
         t = make_task(task)
         try:

@@ -12,7 +12,9 @@ the controller it produced, both under the fitted models, with its KL bound in n
 ``distill``: fit a fresh policy (MDGPSConfig's defaults, ``--epochs``, ``--augment``) once to the
 final local controllers of a finished run (e.g. LQR-FLM on peg3d-starts, whose controllers
 insert), on the states of its last ``--last`` iterations, then roll the policy's mean and each
-controller's mean out on every condition and print the final distances.
+controller's mean out on every condition and print the final distances. With ``--augment`` the
+perturbations' spread is taken over all the ``--last`` iterations' rollouts of a condition
+together (MDGPS takes it per iteration; the same for ``--last 1``).
 """
 
 from __future__ import annotations

@@ -9,7 +9,8 @@ import pytest
 from gpskit.algorithms import ALGORITHMS
 from gpskit.algorithms.reps import REPS
 from gpskit.cli import main
-from gpskit.experiment.compare import Method, parse_methods, samples_to, summarize
+from gpskit.experiment.compare import (CompareError, CompareSpec, Method, parse_methods, run_config, samples_to,
+                                       summarize)
 from gpskit.experiment.storage import read_csv
 
 
@@ -156,3 +157,11 @@ def test_compare_bad_input_is_one_line_exit_2(tmp_path, capsys, args, message):
     assert code == 2
     assert message in err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_comparison_refuses_methods_whose_rollouts_the_budget_does_not_count():
+    spec = CompareSpec(task="pointmass", methods=[])
+    method = parse_methods("mdgps@5:policy_samples=2")[0]
+    with pytest.raises(CompareError, match="policy_samples: must be 0 in a comparison"):
+        run_config(spec, method, 0, 400)
+    assert run_config(spec, parse_methods("mdgps@5")[0], 0, 400).iterations == 80

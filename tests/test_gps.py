@@ -160,6 +160,8 @@ def test_gps_and_mdgps_configs_refuse_bad_values():
         MDGPSConfig(hidden_layers=-1)
     with pytest.raises(ValueError, match="policy_samples"):
         MDGPSConfig(policy_samples=-1)
+    with pytest.raises(ValueError, match="augment"):
+        MDGPSConfig(augment=-1)
     with pytest.raises(ValueError, match="augment_scale"):
         MDGPSConfig(augment=2, augment_scale=0.0)
     with pytest.raises(ValueError, match="policy_samples: must be 0 with sample_policy"):
@@ -192,7 +194,10 @@ def test_mdgps_policy_samples_are_rollouts_of_the_policy_on_observations(tmp_pat
         assert (tr.X[:, task.hole_index] == task.holes[c]).all()
     rows = read_csv(run_dir / "metrics.csv")
     assert [r["samples"] for r in rows] == [8, 8 + 8 + 12]
-    assert rows[1]["policy_distance"] >= 0.0
+    assert rows[1]["policy_distance"] == pytest.approx(
+        np.mean([arrays1[f"extra{c}"]["distance"] for c in range(4)]))
+    # Each condition's dynamics prior saw both iterations' controller rollouts and the extras.
+    assert [p.n_trajectories for p in Run.load(run_dir).state.priors] == [2 + 2 + 3] * 4
     # The S-step's training set: per condition the controllers' samples and the extra rollouts,
     # labelled by the new local controller.
     import gpskit.algorithms.mdgps as mdgps_module
@@ -212,7 +217,36 @@ def test_mdgps_policy_samples_are_rollouts_of_the_policy_on_observations(tmp_pat
     for c in range(4):
         np.testing.assert_array_equal(seen["batches"][c].X, np.concatenate([arrays2[f"cond{c}"]["X"],
                                                                             arrays2[f"extra{c}"]["X"]]))
+        np.testing.assert_array_equal(seen["batches"][c].O, seen["batches"][c].X[..., task.observation_index])
         assert seen["teachers"][c] is run.state.conditions[c].controller
+
+
+def test_mdgps_augment_adds_perturbed_copies_that_keep_the_hole(tmp_path, monkeypatch):
+    """augment = 2: the S-step trains on each condition's states and two perturbed copies; the
+    hole entries (not observed) stay at the condition's hole."""
+    import gpskit.algorithms.mdgps as mdgps_module
+
+    seen = {}
+    real_train = mdgps_module.train_policy
+
+    def capture(cfg, policy, batches, controllers, weights, seed, limits=None):
+        seen["batches"] = batches
+        return real_train(cfg, policy, batches, controllers, weights, seed, limits)
+
+    monkeypatch.setattr(mdgps_module, "train_policy", capture)
+    run_dir = tmp_path / "r"
+    assert main(["--quiet", "train", "hole2d", "--algo", "mdgps", "--iterations", "1", "--samples", "2",
+                 "--mdgps.augment", "2", "--out", str(run_dir)] + SMALL_MD) == 0
+    arrays, _ = load_npz(run_dir / "samples" / "iter_0000.npz")
+    task = Hole2D()
+    for c, b in enumerate(seen["batches"]):
+        X = arrays[f"cond{c}"]["X"]
+        assert b.X.shape == (3 * 2, task.T, task.dX)
+        np.testing.assert_array_equal(b.X[:2], X)
+        obs = task.observation_index
+        assert not np.allclose(b.X[2:, 1:, obs], np.concatenate([X, X])[:, 1:, obs])
+        assert (b.X[..., task.hole_index] == task.holes[c]).all()
+        np.testing.assert_array_equal(b.O, b.X[..., task.observation_index])
 
 
 def strip(rows):

@@ -15,8 +15,9 @@ from gpskit.types import LinearGaussianController, LinearGaussianDynamics, Quadr
 class Algorithm(ABC):
     """An iterative algorithm over a task's conditions.
 
-    ``actors(state)`` are what the runner samples (one per condition), ``iteration`` turns the
-    batches into the next state and a metrics row, and ``state_arrays``/``load_state`` give a
+    ``actors(state)`` are what the runner samples (one per condition; ``extra_actors`` may ask
+    for more rollouts, passed to ``iteration`` as ``extra``), ``iteration`` turns the batches
+    into the next state and a metrics row, and ``state_arrays``/``load_state`` give a
     pickle-free round trip of the state, exact to the bit so a resumed run continues as an
     uninterrupted one would.
     """

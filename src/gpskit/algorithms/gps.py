@@ -425,12 +425,15 @@ class PolicyAlgorithm(Algorithm):
 
         return GaussianPolicy(policy_spec(self.config, self.task), seed=seed, init_var=self.config.init_var)
 
-    def check_batches(self, state, batches: list[SampleBatch]) -> None:
+    def check_batches(self, state, batches: list[SampleBatch], name: str = "batches") -> None:
         if len(batches) != len(state.conditions):
-            raise ValueError(f"batches: expected one per condition ({len(state.conditions)}), got {len(batches)}")
-        for b in batches:
+            raise ValueError(f"{name}: expected one per condition ({len(state.conditions)}), got {len(batches)}")
+        for i, b in enumerate(batches):
+            if b.condition != i:
+                raise ValueError(f"{name}: expected them in condition order, got condition {b.condition} at "
+                                 f"position {i}")
             if b.O.shape[-1] != state.policy.dO:
-                raise ValueError(f"batch of condition {b.condition}: observations of size {b.O.shape[-1]}, the "
+                raise ValueError(f"{name}, condition {b.condition}: observations of size {b.O.shape[-1]}, the "
                                  f"policy takes {state.policy.dO}")
 
     def limits(self):

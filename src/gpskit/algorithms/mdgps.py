@@ -10,7 +10,9 @@ One iteration, given N samples per condition drawn from the local controllers p_
 3. **C-step**: ``p_i ← argmin E[l_i] s.t. Σ_t E[KL(p_i ‖ pī_i)] ≤ epsilon_i`` with
    :func:`gpskit.trajopt.kl_constrained_update` (the bound is kl_step · T · step_mult_i);
 4. **S-step**: supervised learning of the policy on all conditions' samples, the targets the
-   new controllers' mean actions, weighted by their precisions (:func:`fit_policy`).
+   new controllers' mean actions, weighted by their precisions (:func:`fit_policy`). With
+   ``policy_samples`` the policy's own rollouts (``extra``) join the training states; with
+   ``augment`` perturbed copies of the states do.
 
 The step multiplier of each condition is adapted (when ``adaptive_step``) from the improvement
 of the *policy*: with the previous iteration's models, the previous linearised policy's expected
@@ -209,9 +211,13 @@ class MDGPS(PolicyAlgorithm):
                                          regularization=self.config.regularization)
                 for b, m in zip(batches, means)]
 
-    def _augment(self, pts: "_Points", rng: np.random.Generator) -> "_Points":
-        from gpskit.policies.fit import perturbed_states
+    def _augment(self, pts: _Points, rng: np.random.Generator) -> _Points:
+        from gpskit.policies import perturbed_states
 
+        if pts.X.shape[0] < 2 and not getattr(self, "_warned_one_rollout", False):
+            self._warned_one_rollout = True
+            log.warning("augment: a condition has one rollout, so its states have no spread to perturb by; "
+                        "its copies are duplicates (use --samples 2 or more)")
         X = perturbed_states(pts.X, self.obs_index, self.config.augment, self.config.augment_scale, rng)
         return _Points(X, X[..., self.obs_index])
 
@@ -225,7 +231,7 @@ class MDGPS(PolicyAlgorithm):
         cfg = self.config
         self.check_batches(state, batches)
         if extra is not None:
-            self.check_batches(state, extra)
+            self.check_batches(state, extra, "extra")
         costs = [self.task.cost_for(b.condition) for b in batches]
         policy = state.policy
         T = batches[0].X.shape[1]
@@ -234,10 +240,10 @@ class MDGPS(PolicyAlgorithm):
             train_policy(cfg, policy, batches, sampled, None, torch_seed(state.seed, 0, 0, 1), self.limits())
         lins = self.linearize(state, batches)
         updates, conds, mults, bounds = [], [], [], []
-        for cs, b, prior, cost, lin in zip(state.conditions, batches, state.priors, costs, lins):
+        extra_or_none = extra if extra is not None else [None] * len(batches)
+        for cs, b, e, prior, cost, lin in zip(state.conditions, batches, extra_or_none, state.priors, costs, lins):
             if prior is not None:
-                if extra is not None:
-                    e = extra[b.condition]
+                if e is not None:
                     prior.update(np.concatenate([b.X, e.X]), np.concatenate([b.U, e.U]))
                 else:
                     prior.update(b.X, b.U)

@@ -232,6 +232,9 @@ def run_config(spec: CompareSpec, method: Method, seed: int, budget: int) -> Run
     cls = _section_class(method.section)
     try:
         section = cls(**dict(method.overrides))
+        if getattr(section, "policy_samples", 0):
+            raise ValueError("policy_samples: must be 0 in a comparison (the sample budget counts "
+                             f"{method.samples} rollouts per condition per iteration), got {section.policy_samples}")
         iterations = spec.ilqg_iterations if method.algo == "ilqg" else budget // (method.samples * _n_conditions(spec.task))
         kwargs = dict(spec.base)
         kwargs.update(task=spec.task, algo=method.algo, iterations=max(iterations, 1), samples=method.samples,

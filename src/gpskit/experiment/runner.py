@@ -11,7 +11,8 @@ Layout of a run directory::
 
 The checkpoint is the source of truth: it is written (atomically) after the iteration's samples,
 and metrics.csv is rewritten from it. Sampling seeds depend only on (seed, iteration,
-condition), so a resumed run draws exactly the rollouts an uninterrupted one would.
+condition) and, for an algorithm's extra rollouts, a stream number, so a resumed run draws
+exactly the rollouts an uninterrupted one would.
 """
 
 from __future__ import annotations

@@ -144,7 +144,8 @@ def perturbed_states(X, index, copies: int, scale: float, rng: np.random.Generat
         raise ValueError(f"X: expected shape [N, T, dX], got {list(X.shape)}")
     if isinstance(copies, bool) or not isinstance(copies, (int, np.integer)) or copies < 0:
         raise ValueError(f"copies: expected an integer >= 0, got {copies!r}")
-    if not (np.isfinite(scale) and scale > 0):
+    if isinstance(scale, bool) or not isinstance(scale, (int, float, np.number)) or not (np.isfinite(scale)
+                                                                                        and scale > 0):
         raise ValueError(f"scale: expected a positive number, got {scale!r}")
     mask = np.zeros(X.shape[-1])
     mask[np.asarray(index, dtype=int)] = 1.0
