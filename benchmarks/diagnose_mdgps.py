@@ -70,26 +70,22 @@ def distill(path: Path, epochs: int, last: int, augment: int) -> None:
     import torch
 
     from gpskit.algorithms.gps import train_policy
-    from gpskit.algorithms.mdgps import MDGPS, MDGPSConfig
+    from gpskit.algorithms.mdgps import MDGPS, MDGPSConfig, _Points
     from gpskit.experiment.runner import Run
-    from gpskit.policies import perturbed_states
     from gpskit.sampling import rollout
 
     torch.set_num_threads(1)
     run = Run.load(path)
     task = run.task
-    algo = MDGPS(MDGPSConfig(epochs=epochs), task)
+    algo = MDGPS(MDGPSConfig(epochs=epochs, augment=augment), task)
     policy = algo.new_policy(0)
     controllers = [cs.controller for cs in run.state.conditions]
     rng = np.random.default_rng(0)
 
-    class Points:
-        def __init__(self, X):
-            self.X = perturbed_states(X, algo.obs_index, augment, 1.0, rng) if augment else X
-            self.O = self.X[..., algo.obs_index]
-
-    fit = train_policy(algo.config, policy, [Points(X) for X in _last_states(run, last)], controllers, None, 0,
-                       algo.limits())
+    points = [_Points(X, X[..., algo.obs_index]) for X in _last_states(run, last)]
+    if augment:
+        points = [algo._augment(p, rng) for p in points]      # as MDGPS's S-step does
+    fit = train_policy(algo.config, policy, points, controllers, None, 0, algo.limits())
     print(f"{path.name}: fitted on the last {last} iteration(s), {epochs} epochs, augment {augment}: "
           f"loss {fit.loss_before:.3g} → {fit.loss_after:.3g}")
     for c, ctrl in enumerate(controllers):

@@ -189,6 +189,7 @@ class MDGPS(PolicyAlgorithm):
     def __init__(self, config: MDGPSConfig, task):
         super().__init__(config, task)
         self.obs_index = observation_index(task)
+        self._warned_one_rollout = False
 
     def init_state(self, initial_controllers, seed):
         if not initial_controllers:
@@ -214,7 +215,7 @@ class MDGPS(PolicyAlgorithm):
     def _augment(self, pts: _Points, rng: np.random.Generator) -> _Points:
         from gpskit.policies import perturbed_states
 
-        if pts.X.shape[0] < 2 and not getattr(self, "_warned_one_rollout", False):
+        if pts.X.shape[0] < 2 and not self._warned_one_rollout:
             self._warned_one_rollout = True
             log.warning("augment: a condition has one rollout, so its states have no spread to perturb by; "
                         "its copies are duplicates (use --samples 2 or more)")

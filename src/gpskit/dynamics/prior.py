@@ -59,7 +59,6 @@ class MixturePriorSettings:
                 "reg_covar": self.reg_covar, "seed": self.seed}
 
 
-
 class GMMPrior(MixturePriorSettings):
     """Gaussian-mixture dynamics prior, refitted on each batch with ``update(X, U)``.
 
