@@ -79,13 +79,23 @@ def one(task: str, algo: str, seed: int, iterations: int, overrides: list[str], 
             "mean_distance": section["mean_distance"], "mean_distance_noisy": section["mean_distance_noisy"],
             "evaluated_on": "held-out holes" if "holes" in result else "training conditions",
             "K": len(section["distances"]), "controllers_success": result["success_rate_noiseless"],
+            "policy_train_success": result["policy"]["success_rate"],
             "run": str(path)}
+
+
+def _train_cell(rs: list[dict]) -> str:
+    """Success of the policy's mean and of the final controllers (noiseless) on the run's own
+    conditions, per seed: where a held-out failure comes from (fit or generalisation)."""
+    pol = " / ".join(f"{100 * r['policy_train_success']:.0f}" for r in rs)
+    ctl = " / ".join(f"{100 * r['controllers_success']:.0f}" for r in rs)
+    return f"policy {pol} %, controllers {ctl} %"
 
 
 def table(results: list[dict]) -> str:
     lines = ["| task | algo | evaluated on | seeds | policy mean: success | with noise: success | mean distance "
-             "(mean policy) | real samples per run | train time per run | eval time per run |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "(mean policy) | on the training conditions (seeds) | real samples per run | "
+             "train time per run | eval time per run |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     keys = sorted({(r["task"], r["algo"]) for r in results}, key=lambda k: [r["task"] for r in results].index(k[0]))
     for task, algo in keys:
         rs = [r for r in results if r["task"] == task and r["algo"] == algo]
@@ -95,7 +105,7 @@ def table(results: list[dict]) -> str:
         lines.append(
             f"| {task} | {algo} | {rs[0]['evaluated_on']} ({rs[0]['K']}) | {len(rs)} | "
             f"{100 * np.mean(sr):.0f} % ({per_seed}) | {100 * np.mean(srn):.0f} % | "
-            f"{np.mean([r['mean_distance'] for r in rs]):.3f} | {rs[0]['training_samples']} | "
+            f"{np.mean([r['mean_distance'] for r in rs]):.3f} | {_train_cell(rs)} | {rs[0]['training_samples']} | "
             f"{np.mean([r['train_s'] for r in rs]):.0f} s | {np.mean([r['eval_s'] for r in rs]):.0f} s |")
     return "\n".join(lines)
 
