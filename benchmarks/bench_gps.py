@@ -80,6 +80,7 @@ def one(task: str, algo: str, seed: int, iterations: int, overrides: list[str], 
             "evaluated_on": "held-out holes" if "holes" in result else "training conditions",
             "K": len(section["distances"]), "controllers_success": result["success_rate_noiseless"],
             "policy_train_success": result["policy"]["success_rate"],
+            "policy_train_distance": result["policy"]["mean_distance"],
             "run": str(path)}
 
 
@@ -91,11 +92,22 @@ def _train_cell(rs: list[dict]) -> str:
     return f"policy {pol} %, controllers {ctl} %"
 
 
+def best_by_training(rs: list[dict]) -> dict:
+    """The run a user would keep without looking at held-out holes: the most training
+    conditions inserted by the policy's mean, ties broken by its lower mean distance there."""
+    return max(rs, key=lambda r: (r["policy_train_success"], -r.get("policy_train_distance", 0.0)))
+
+
+def _best_cell(rs: list[dict]) -> str:
+    b = best_by_training(rs)
+    return f"seed {b['seed']}: {100 * b['success_rate']:.0f} %"
+
+
 def table(results: list[dict]) -> str:
     lines = ["| task | algo | evaluated on | seeds | policy mean: success | with noise: success | mean distance "
-             "(mean policy) | on the training conditions (seeds) | real samples per run | "
-             "train time per run | eval time per run |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "(mean policy) | on the training conditions (seeds) | best seed by the training conditions | "
+             "real samples per run | train time per run | eval time per run |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     keys = sorted({(r["task"], r["algo"]) for r in results}, key=lambda k: [r["task"] for r in results].index(k[0]))
     for task, algo in keys:
         rs = [r for r in results if r["task"] == task and r["algo"] == algo]
@@ -105,7 +117,8 @@ def table(results: list[dict]) -> str:
         lines.append(
             f"| {task} | {algo} | {rs[0]['evaluated_on']} ({rs[0]['K']}) | {len(rs)} | "
             f"{100 * np.mean(sr):.0f} % ({per_seed}) | {100 * np.mean(srn):.0f} % | "
-            f"{np.mean([r['mean_distance'] for r in rs]):.3f} | {_train_cell(rs)} | {rs[0]['training_samples']} | "
+            f"{np.mean([r['mean_distance'] for r in rs]):.3f} | {_train_cell(rs)} | {_best_cell(rs)} | "
+            f"{rs[0]['training_samples']} | "
             f"{np.mean([r['train_s'] for r in rs]):.0f} s | {np.mean([r['eval_s'] for r in rs]):.0f} s |")
     return "\n".join(lines)
 
