@@ -147,6 +147,40 @@ def test_held_out_holes_are_drawn_from_the_region():
         Hole3D(holes=[1.0, 2.0, 3.0])
 
 
+def test_hole_tasks_let_the_peg_slide_along_the_surface():
+    """The hole tasks' low friction reaches the contacts: a peg standing on the floor, pressed down
+    five times harder than it is pushed sideways, stays put at the plain peg tasks' friction (0.5)
+    and slides along the surface at the hole tasks' default (0.05)."""
+    import mujoco
+
+    from tests.test_peg_tasks import vertical_pose
+
+    base = Hole2D(holes=[1.2])
+    assert base.friction == Hole2D.FRICTION == 0.05
+    q = vertical_pose(base, [0.6, -0.002], base.inserted_pose(0))   # resting on the floor
+    moved = {}
+    for friction in (0.5, Hole2D.FRICTION):
+        task = Hole2D(holes=[1.2], q0=q, friction=friction)
+        task.reset(0)
+        assert task.data.ncon > 0 and all(task.data.contact[i].friction[0] == friction for i in range(task.data.ncon))
+
+        class Press:
+            def act(self, t, o, noise=None):
+                J = np.zeros((3, task.model.nv))
+                mujoco.mj_jacSite(task.model, task.data, J, None, task.model.site("tip").id)
+                return J[[0, 2]].T @ np.array([1.0, -5.0])   # tip force: 1 right, 5 down
+
+        traj = rollout(task, Press(), 0, None, noisy=False)
+        moved[friction] = traj.X[20, task.tip_index[0]] - traj.X[0, task.tip_index[0]]
+        task.close()
+    assert abs(moved[0.5]) < 0.01 and moved[Hole2D.FRICTION] > 0.3
+    assert Hole2D(friction=0.2).with_holes([0.9]).friction == 0.2
+    assert Hole3D(friction=0.2).with_holes([[1.2, 0.0]]).model.geom_friction[-1, 0] == 0.2
+    for bad in (0.0, -1.0, float("nan"), "low", True):
+        with pytest.raises(ValueError, match=r"friction: expected a number in \(0, 2\]"):
+            Hole2D(friction=bad)
+
+
 def test_gps_and_mdgps_configs_refuse_bad_values():
     with pytest.raises(ValueError, match="lambda_step"):
         GPSConfig(lambda_step=-1.0)

@@ -18,6 +18,17 @@ feedforward terms absorb it). The *observation* the policy gets (``reset``/``ste
 velocities, the two peg points and their velocities. ``observation_index`` maps observation
 entries to state entries (``o = x[observation_index]``) and ``observation_names`` names them.
 
+Friction
+--------
+The peg and the surface it slides on have a sliding friction coefficient of ``FRICTION`` = 0.05
+(the plain peg tasks: 0.5). The search the policy must learn presses the peg down while it slides
+along the surface until it drops into the hole. With gravity off and friction 0.5 pressing costs
+effort for nothing until the hole is under the peg, so the local controllers skim just above the
+surface instead and the blind policy has no sliding behaviour to copy: on hole2d the policies
+inserted into about a quarter of the held-out holes at friction 0.5 (BENCHMARKS.md) and learned the
+slide-and-drop search at 0.05. ``friction`` sets the coefficient (peg, floor or table, and the
+hole's walls alike).
+
 Training holes (``TRAIN_HOLES``, 4 conditions as in the paper) cover the region evenly: in 2D
 the centres of four equal bins of [nominal - 0.2, nominal + 0.2]; in 3D the optimal 4-point
 covering of the disc, (±0.05, ±0.05) around the nominal. :meth:`sample_holes` draws held-out
@@ -50,6 +61,8 @@ class _HoleMixin:
 
     #: Number of hole coordinates appended to the state.
     n_hole: int
+    #: Sliding friction of the peg and the surface (see the module docstring).
+    FRICTION = 0.05
     NOMINAL: tuple[float, ...]
     RADIUS: float
     TRAIN_HOLES: tuple[tuple[float, ...], ...]
@@ -87,6 +100,19 @@ class _HoleMixin:
         """Hole positions of the conditions, [n_conditions, n_hole] (a copy)."""
         return self._hole_plane.copy()
 
+    @property
+    def friction(self) -> float:
+        """Sliding friction coefficient of the colliding geoms (peg, surface, hole walls)."""
+        return self._friction
+
+    def _set_friction(self, friction) -> None:
+        if isinstance(friction, bool) or not isinstance(friction, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(friction) or not 0.0 < friction <= 2.0:
+            raise ValueError(f"friction: expected a number in (0, 2], got {friction!r}")
+        self._friction = float(friction)
+        colliding = (self.model.geom_contype != 0) | (self.model.geom_conaffinity != 0)
+        self.model.geom_friction[colliding, 0] = self._friction
+
     def _state(self, data=None) -> np.ndarray:
         x = super()._state(data)
         c = self._condition if self._condition is not None else 0
@@ -118,7 +144,7 @@ class _HoleMixin:
     def with_holes(self, holes) -> "_HoleMixin":
         """The same task (start pose, horizon) with one condition per given hole position."""
         holes = np.asarray(holes, dtype=float).reshape(-1, self.n_hole)
-        return type(self)(holes=holes, q0=self.q0(0), T=self.T)
+        return type(self)(holes=holes, q0=self.q0(0), T=self.T, friction=self.friction)
 
 
 def _check_holes(holes, n_hole: int, name: str) -> np.ndarray:
@@ -137,7 +163,8 @@ class Hole2D(_HoleMixin, Peg2D):
 
     State (15): the Peg2D state (14) then ``hole_x``. Observation (14): the Peg2D state.
     ``holes``: one x per condition (default: ``TRAIN_HOLES``); ``q0``: the start pose shared by
-    all conditions (default Peg2D's); ``T``: steps.
+    all conditions (default Peg2D's); ``T``: steps; ``friction``: sliding friction of the peg and
+    the floor (default ``FRICTION``).
     """
 
     name = "hole2d"
@@ -147,9 +174,10 @@ class Hole2D(_HoleMixin, Peg2D):
     TRAIN_HOLES = ((0.85,), (0.95,), (1.05,), (1.15,))
 
     def __init__(self, holes: Sequence[float] | Sequence[Sequence[float]] | None = None,
-                 q0: Sequence[float] = Peg2D.DEFAULT_Q0, T: int = 100):
+                 q0: Sequence[float] = Peg2D.DEFAULT_Q0, T: int = 100, friction: float = _HoleMixin.FRICTION):
         holes = _check_holes(self.TRAIN_HOLES if holes is None else holes, 1, self.name)
         super().__init__(q0=q0, hole_x=holes[:, 0], T=T)
+        self._set_friction(friction)
 
     def _sample_offsets(self, K: int, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(-self.RADIUS, self.RADIUS, size=(K, 1))
@@ -160,7 +188,8 @@ class Hole3D(_HoleMixin, Peg3D):
     (x, y) = (1.2, 0).
 
     State (28): the Peg3D state (26) then ``hole_x, hole_y``. Observation (26): the Peg3D state.
-    ``holes``: one (x, y) per condition (default: ``TRAIN_HOLES``).
+    ``holes``: one (x, y) per condition (default: ``TRAIN_HOLES``); ``friction``: sliding friction
+    of the peg and the table (default ``FRICTION``).
     """
 
     name = "hole3d"
@@ -170,9 +199,10 @@ class Hole3D(_HoleMixin, Peg3D):
     TRAIN_HOLES = ((1.15, -0.05), (1.15, 0.05), (1.25, -0.05), (1.25, 0.05))
 
     def __init__(self, holes: Sequence[Sequence[float]] | None = None,
-                 q0: Sequence[float] = Peg3D.DEFAULT_Q0, T: int = 100):
+                 q0: Sequence[float] = Peg3D.DEFAULT_Q0, T: int = 100, friction: float = _HoleMixin.FRICTION):
         holes = _check_holes(self.TRAIN_HOLES if holes is None else holes, 2, self.name)
         super().__init__(q0=q0, hole_xy=holes, T=T)
+        self._set_friction(friction)
 
     def _sample_offsets(self, K: int, rng: np.random.Generator) -> np.ndarray:
         r = self.RADIUS * np.sqrt(rng.uniform(0.0, 1.0, size=K))
