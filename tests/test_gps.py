@@ -393,3 +393,48 @@ def test_policy_targets_are_clipped_to_the_action_limits():
     assert U.max() == 200.0
     _, U, _, _ = policy_training_set([b], [ctrl], limits=(np.array([-10.0]), np.array([10.0])))
     assert U.max() == 10.0
+
+
+def test_cli_select_ranks_runs_by_their_policy_on_the_training_conditions(tmp_path, capsys):
+    runs = []
+    for seed, iterations in ((0, 1), (1, 3), (2, 2)):
+        out = tmp_path / f"s{seed}"
+        assert main(["--quiet", "train", "pointmass", "--algo", "gps", "--iterations", str(iterations),
+                     "--samples", "2", "--seed", str(seed), "--out", str(out)] + SMALL) == 0
+        runs.append(out)
+    capsys.readouterr()
+    assert main(["--quiet", "select", *map(str, runs), "--out", str(tmp_path / "sel.json")]) == 0
+    printed = capsys.readouterr().out
+    sel = json.loads((tmp_path / "sel.json").read_text())
+    # The ranking agrees with the policies' own noiseless rollouts, redone here.
+    expected = []
+    for path in runs:
+        run = Run.load(path)
+        policy = run.algo.policy(run.state)
+        d = np.array([Sampler(lambda: run.task).sample(policy, c, [0], noisy=False, observe=True).distance[0]
+                      for c in range(run.task.n_conditions)])
+        expected.append((-int((d < 0.1).sum()), float(d.mean()), str(path), run.state.samples))
+    expected.sort()
+    assert [r["run"] for r in sel["runs"]] == [e[2] for e in expected] and sel["chosen"] == expected[0][2]
+    for r, e in zip(sel["runs"], expected):
+        assert r["inserted"] == -e[0] and r["mean_distance"] == pytest.approx(e[1], abs=1e-12)
+    assert sel["training_samples"] == sum(e[3] for e in expected)
+    assert sel["selection_samples"] == 3 * sel["runs"][0]["conditions"]
+    assert f"chose {expected[0][2]}" in printed
+    # A run that learns no policy, one that has not trained, and runs of different tasks.
+    flm = tmp_path / "flm"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(flm)]) == 0
+    assert main(["--quiet", "select", str(runs[0]), str(flm)]) == 2
+    assert "learns no policy" in capsys.readouterr().err
+    fresh = tmp_path / "fresh"
+    from gpskit.experiment.config import RunConfig
+
+    Run.create(fresh, RunConfig(task="pointmass", algo="gps", iterations=1))
+    assert main(["--quiet", "select", str(fresh)]) == 2
+    assert "has not finished an iteration" in capsys.readouterr().err
+    hole = tmp_path / "hole"
+    assert main(["--quiet", "train", "hole2d", "--algo", "gps", "--iterations", "1", "--samples", "1",
+                 "--out", str(hole)] + SMALL) == 0
+    capsys.readouterr()
+    assert main(["--quiet", "select", str(runs[0]), str(hole)]) == 2
+    assert "select compares runs of one task" in capsys.readouterr().err

@@ -104,6 +104,14 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--policy", type=Path, default=None, metavar="FILE",
                    help="evaluate this policy file (.safetensors) on the run's task instead of the run's policy")
 
+    s = sub.add_parser("select", help="rank runs (seeds) by their policy on their own training conditions",
+                       description="Roll out each run's policy mean once per training condition and rank the "
+                                   "runs: most conditions inserted (final distance < 0.1), then the lowest mean "
+                                   "distance. Held-out holes are not used. Prints the ranking; --out writes it "
+                                   "as JSON.")
+    s.add_argument("runs", type=Path, nargs="+", metavar="RUN")
+    s.add_argument("--out", type=Path, default=None, help="write the ranking to this JSON file")
+
     pl = sub.add_parser("plot", help="draw distance against samples and peg-tip traces")
     pl.add_argument("runs", type=Path, nargs="+", metavar="RUN")
     pl.add_argument("--out", type=Path, default=None,
@@ -194,6 +202,20 @@ def _dispatch(args) -> int:
                       f"{p['mean_distance']:.4f}); with its noise {p['success_rate_noisy']:.0%} "
                       f"({p['mean_distance_noisy']:.4f})")
         print(f"wrote {args.run / 'eval.json'}")
+        return 0
+    if args.command == "select":
+        from gpskit.experiment.policy_eval import select_run
+        from gpskit.experiment.storage import write_json
+
+        result = select_run(args.runs)
+        for rank, r in enumerate(result["runs"], 1):
+            print(f"{rank}. {r['run']}: policy inserts on {r['inserted']}/{r['conditions']} training conditions, "
+                  f"mean distance {r['mean_distance']:.4f} ({r['samples']} training samples)")
+        print(f"chose {result['chosen']} ({result['training_samples']} training samples over "
+              f"{len(result['runs'])} runs, {result['selection_samples']} selection rollouts)")
+        if args.out is not None:
+            write_json(args.out, result)
+            print(f"wrote {args.out}")
         return 0
     if args.command == "plot":
         from gpskit.plots import plot_runs

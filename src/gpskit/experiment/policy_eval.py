@@ -90,3 +90,46 @@ def evaluate_policy(run, samples: int = 10, seed: int = 12345, holes: int | None
     if policy_path is None:
         policy.save(path / POLICY_FILE)
     return out
+
+
+def select_run(paths) -> dict:
+    """Rank runs of one task (several seeds, say) by their policy's mean on the runs' own
+    training conditions, without looking at held-out holes: most conditions inserted (final
+    distance < 0.1) first, then the lowest mean final distance. One noiseless rollout of each
+    policy per condition; they are real samples and counted in ``selection_samples``.
+
+    Returns ``{"task", "chosen", "rule", "training_samples", "selection_samples", "runs": [...]}``
+    with the runs best first, each with its ``inserted`` count, ``conditions``, ``mean_distance``,
+    ``distances`` and ``samples`` (its training rollouts). Raises ValueError for no runs, a run
+    that learns no policy or has not finished an iteration, or runs of different tasks."""
+    from gpskit.experiment.runner import Run
+
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise ValueError("select: expected at least one run directory")
+    rows, task_name, n_conditions = [], None, None
+    for path in paths:
+        run = Run.load(path)
+        try:
+            if run.iteration < 1:
+                raise ValueError(f"{path}: the run has not finished an iteration yet (gpskit resume {path})")
+            if task_name is None:
+                task_name, n_conditions = run.task.name, run.task.n_conditions
+            elif (run.task.name, run.task.n_conditions) != (task_name, n_conditions):
+                raise ValueError(f"{path}: task {run.task.name!r} with {run.task.n_conditions} conditions; "
+                                 f"the runs before it are {task_name!r} with {n_conditions}: select compares "
+                                 "runs of one task")
+            policy = run_policy(run)
+            sampler = Sampler(lambda: run.task)
+            d = np.array([float(sampler.sample(policy, c, [0], noisy=False, observe=True).distance[0])
+                          for c in range(run.task.n_conditions)])
+            rows.append({"run": str(path), "inserted": int((d < INSERTED).sum()), "conditions": len(d),
+                         "mean_distance": float(d.mean()), "distances": d.tolist(), "samples": int(run.state.samples)})
+        finally:
+            run.task.close()
+    rows.sort(key=lambda r: (-r["inserted"], r["mean_distance"]))
+    return {"task": task_name, "chosen": rows[0]["run"],
+            "rule": f"most training conditions with the policy mean's final distance < {INSERTED}, "
+                    "then the lowest mean final distance",
+            "training_samples": sum(r["samples"] for r in rows),
+            "selection_samples": sum(r["conditions"] for r in rows), "runs": rows}
