@@ -24,9 +24,9 @@ The peg and the surface it slides on have a sliding friction coefficient of ``FR
 (the plain peg tasks: 0.5). The search the policy must learn presses the peg down while it slides
 along the surface until it drops into the hole. With gravity off and friction 0.5 pressing costs
 effort for nothing until the hole is under the peg, so the local controllers skim just above the
-surface instead and the blind policy has no sliding behaviour to copy: on hole2d the policies
-inserted into about a quarter of the held-out holes at friction 0.5 (BENCHMARKS.md) and learned the
-slide-and-drop search at 0.05. ``friction`` sets the coefficient (peg, floor or table, and the
+surface instead, and most blind policies learned to press near the middle of the region: on
+hole2d they inserted into about a quarter of the held-out holes at friction 0.5 (BENCHMARKS.md),
+and most seeds learned the slide-and-drop search at 0.05. ``friction`` sets the coefficient (peg, floor or table, and the
 hole's walls alike).
 
 Training holes (``TRAIN_HOLES``, 4 conditions as in the paper) cover the region evenly: in 2D
