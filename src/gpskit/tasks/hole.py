@@ -187,8 +187,8 @@ class Hole2D(_HoleMixin, Peg2D):
 
     The peg is round-ended by default: a capsule 0.7 long and 0.1 wide, as peg3d's, where
     Peg2D's is a box. A box's square corner catches on the far lip of the hole's mouth while it
-    slides, and the policies jammed there; with the round end MDGPS's policies went in
-    (BENCHMARKS.md).
+    slides, and the policies jammed there; with the round end MDGPS's held-out success over 9 seeds
+    went from 58 % to 69 % (BENCHMARKS.md).
     """
 
     name = "hole2d"
