@@ -147,29 +147,6 @@ def test_held_out_holes_are_drawn_from_the_region():
         Hole3D(holes=[1.0, 2.0, 3.0])
 
 
-def test_hole2d_peg_is_round_ended_unless_asked_for_the_box():
-    import mujoco
-
-    from gpskit.tasks.peg import Peg2D
-
-    capsule, box, plain = Hole2D(), Hole2D(peg="box"), Peg2D()
-    peg = capsule.model.geom("peg").id
-    assert capsule.peg == "capsule" and capsule.model.geom_type[peg] == mujoco.mjtGeom.mjGEOM_CAPSULE
-    assert box.model.geom_type[peg] == plain.model.geom_type[peg] == mujoco.mjtGeom.mjGEOM_BOX
-    assert capsule.with_holes([0.9]).peg == "capsule" and box.with_holes([0.9]).peg == "box"
-    # Same length, width and mass as the box: its round end reaches the tip site, 0.7 along the link.
-    np.testing.assert_allclose(capsule.model.body_mass, plain.model.body_mass)
-    capsule.reset(0)
-    d = capsule.data
-    axis = d.geom_xmat[peg].reshape(3, 3)[:, 2]
-    end = d.geom_xpos[peg] + axis * np.sign(axis @ (d.site("tip").xpos - d.geom_xpos[peg])) * 0.3
-    assert np.linalg.norm(end - d.site("tip").xpos) == pytest.approx(0.05, abs=1e-9)   # the end cap's centre
-    with pytest.raises(ValueError, match=r"peg: expected one of \['capsule', 'box'\]"):
-        Hole2D(peg="cylinder")
-    for t in (capsule, box, plain):
-        t.close()
-
-
 def test_hole_tasks_let_the_peg_slide_along_the_surface():
     """The hole tasks' low friction reaches the contacts: a peg standing on the floor, pressed down
     five times harder than it is pushed sideways, stays put at the plain peg tasks' friction (0.5)

@@ -43,25 +43,6 @@ import numpy as np
 
 from gpskit.tasks.peg import Peg2D, Peg3D, PegTask
 
-#: Shapes of hole2d's peg: round-ended (a capsule, as peg3d's) or square-ended (peg2d's box).
-PEG_SHAPES = ("capsule", "box")
-
-
-def _round_ended_peg2d():
-    """peg2d's model with the peg a capsule of the box's length and width (radius 0.05, ends at
-    0 and 0.7 along the link, mass 0.5), like peg3d's peg."""
-    from importlib import resources
-
-    import mujoco
-
-    with resources.as_file(resources.files("gpskit.tasks").joinpath("assets", Peg2D.xml)) as path:
-        spec = mujoco.MjSpec.from_file(str(path))
-    geom = spec.geom("peg")
-    geom.type = mujoco.mjtGeom.mjGEOM_CAPSULE
-    geom.size = [0.05, 0.3, 0.0]                                # radius, half-length of the cylinder
-    geom.quat = [np.sqrt(0.5), 0.0, -np.sqrt(0.5), 0.0]          # the capsule's axis along the link
-    return spec.compile()
-
 
 def peg_state_names(task: PegTask) -> list[str]:
     """Names of a peg task's state entries (before any hole entries), in state order."""
@@ -183,12 +164,7 @@ class Hole2D(_HoleMixin, Peg2D):
     State (15): the Peg2D state (14) then ``hole_x``. Observation (14): the Peg2D state.
     ``holes``: one x per condition (default: ``TRAIN_HOLES``); ``q0``: the start pose shared by
     all conditions (default Peg2D's); ``T``: steps; ``friction``: sliding friction of the peg and
-    the floor (default ``FRICTION``); ``peg``: ``"capsule"`` (default) or ``"box"``.
-
-    The peg is round-ended by default: a capsule 0.7 long and 0.1 wide, as peg3d's, where
-    Peg2D's is a box. A box's square corner catches on the far lip of the hole's mouth while it
-    slides, and the policies jammed there; with the round end MDGPS's held-out success over 9 seeds
-    went from 58 % to 69 % (BENCHMARKS.md).
+    the floor (default ``FRICTION``).
     """
 
     name = "hole2d"
@@ -198,28 +174,10 @@ class Hole2D(_HoleMixin, Peg2D):
     TRAIN_HOLES = ((0.85,), (0.95,), (1.05,), (1.15,))
 
     def __init__(self, holes: Sequence[float] | Sequence[Sequence[float]] | None = None,
-                 q0: Sequence[float] = Peg2D.DEFAULT_Q0, T: int = 100, friction: float = _HoleMixin.FRICTION,
-                 peg: str = "capsule"):
+                 q0: Sequence[float] = Peg2D.DEFAULT_Q0, T: int = 100, friction: float = _HoleMixin.FRICTION):
         holes = _check_holes(self.TRAIN_HOLES if holes is None else holes, 1, self.name)
-        if peg not in PEG_SHAPES:
-            raise ValueError(f"peg: expected one of {list(PEG_SHAPES)}, got {peg!r}")
-        self._peg = peg
         super().__init__(q0=q0, hole_x=holes[:, 0], T=T)
         self._set_friction(friction)
-
-    @property
-    def xml(self):
-        """The model PegTask loads: peg2d's, with the peg round-ended unless ``peg="box"``."""
-        return Peg2D.xml if self._peg == "box" else _round_ended_peg2d()
-
-    @property
-    def peg(self) -> str:
-        """The peg's shape, one of ``PEG_SHAPES``."""
-        return self._peg
-
-    def with_holes(self, holes) -> "Hole2D":
-        holes = np.asarray(holes, dtype=float).reshape(-1, 1)
-        return Hole2D(holes=holes, q0=self.q0(0), T=self.T, friction=self.friction, peg=self.peg)
 
     def _sample_offsets(self, K: int, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(-self.RADIUS, self.RADIUS, size=(K, 1))
