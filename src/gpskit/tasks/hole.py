@@ -26,8 +26,9 @@ along the surface until it drops into the hole. With gravity off and friction 0.
 effort for nothing until the hole is under the peg, so the local controllers skim just above the
 surface instead, and most blind policies learned to press near the middle of the region: on
 hole2d they inserted into about a quarter of the held-out holes at friction 0.5 (BENCHMARKS.md),
-and most seeds learned the slide-and-drop search at 0.05. ``friction`` sets the coefficient (peg, floor or table, and the
-hole's walls alike).
+and most seeds learned the slide-and-drop search at 0.05. ``friction`` sets the coefficient (peg,
+floor or table, and the hole's walls alike). A run's config does not record it: a hole run
+trained before the change continues at 0.05 when resumed.
 
 Training holes (``TRAIN_HOLES``, 4 conditions as in the paper) cover the region evenly: in 2D
 the centres of four equal bins of [nominal - 0.2, nominal + 0.2]; in 3D the optimal 4-point
