@@ -31,6 +31,7 @@ import torch  # noqa: E402
 
 from gpskit.experiment.config import RunConfig  # noqa: E402
 from gpskit.experiment.evaluate import evaluate_run  # noqa: E402
+from gpskit.experiment.policy_eval import selection_key  # noqa: E402
 from gpskit.experiment.runner import Run  # noqa: E402
 
 torch.set_num_threads(1)
@@ -95,7 +96,7 @@ def _train_cell(rs: list[dict]) -> str:
 def best_by_training(rs: list[dict]) -> dict:
     """The run a user would keep without looking at held-out holes: the most training
     conditions inserted by the policy's mean, ties broken by its lower mean distance there."""
-    return max(rs, key=lambda r: (r["policy_train_success"], -r.get("policy_train_distance", 0.0)))
+    return min(rs, key=lambda r: selection_key(r["policy_train_success"], r.get("policy_train_distance", 0.0)))
 
 
 def _best_cell(rs: list[dict]) -> str:

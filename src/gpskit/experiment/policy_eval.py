@@ -35,18 +35,31 @@ def run_policy(run, policy_path: Path | None = None):
     return run.algo.policy(run.state)
 
 
+def _mean_rollouts(task, policy, sampler: Sampler | None = None):
+    """Per condition one noiseless rollout of the policy's mean (observations only): states
+    [n_conditions, T, dX] and final distances [n_conditions]."""
+    sampler = sampler or Sampler(lambda: task)
+    batches = [sampler.sample(policy, c, [0], noisy=False, observe=True) for c in range(task.n_conditions)]
+    return np.array([b.X[0] for b in batches]), np.array([float(b.distance[0]) for b in batches])
+
+
 def _rollouts(task, policy, samples: int, seed: int):
     """Per condition one noiseless rollout and ``samples`` noisy ones (observations only)."""
     from gpskit.experiment.runner import sample_seeds
 
     sampler = Sampler(lambda: task)
-    mean_X, mean_d, noisy_X, noisy_d = [], [], [], []
+    mean_X, mean_d = _mean_rollouts(task, policy, sampler)
+    noisy_X, noisy_d = [], []
     for c in range(task.n_conditions):
-        m = sampler.sample(policy, c, [0], noisy=False, observe=True)
         n = sampler.sample(policy, c, sample_seeds(seed, 2 * 10**6, c, samples), observe=True)
-        mean_X.append(m.X[0]), mean_d.append(float(m.distance[0]))
         noisy_X.append(n.X), noisy_d.append([float(d) for d in n.distance])
-    return np.array(mean_X), np.array(mean_d), noisy_X, np.array(noisy_d)
+    return mean_X, mean_d, noisy_X, np.array(noisy_d)
+
+
+def selection_key(success_rate: float, mean_distance: float) -> tuple:
+    """Sort key of the rule that chooses among runs without held-out holes (smaller is better):
+    the most training conditions inserted by the policy's mean, then its lowest mean distance."""
+    return (-success_rate, mean_distance)
 
 
 def _summary(mean_d, noisy_d) -> dict:
@@ -119,15 +132,12 @@ def select_run(paths) -> dict:
                 raise ValueError(f"{path}: task {run.task.name!r} with {run.task.n_conditions} conditions; "
                                  f"the runs before it are {task_name!r} with {n_conditions}: select compares "
                                  "runs of one task")
-            policy = run_policy(run)
-            sampler = Sampler(lambda: run.task)
-            d = np.array([float(sampler.sample(policy, c, [0], noisy=False, observe=True).distance[0])
-                          for c in range(run.task.n_conditions)])
+            _, d = _mean_rollouts(run.task, run_policy(run))
             rows.append({"run": str(path), "inserted": int((d < INSERTED).sum()), "conditions": len(d),
                          "mean_distance": float(d.mean()), "distances": d.tolist(), "samples": int(run.state.samples)})
         finally:
             run.task.close()
-    rows.sort(key=lambda r: (-r["inserted"], r["mean_distance"]))
+    rows.sort(key=lambda r: selection_key(r["inserted"] / r["conditions"], r["mean_distance"]))
     return {"task": task_name, "chosen": rows[0]["run"],
             "rule": f"most training conditions with the policy mean's final distance < {INSERTED}, "
                     "then the lowest mean final distance",
