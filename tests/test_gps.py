@@ -200,15 +200,20 @@ def test_gps_and_mdgps_configs_refuse_bad_values():
         MDGPSConfig(augment=2, augment_scale=0.0)
     with pytest.raises(ValueError, match="policy_samples: must be 0 with sample_policy"):
         MDGPSConfig(policy_samples=2, sample_policy=True)
+    with pytest.raises(ValueError, match="policy_samples"):
+        GPSConfig(policy_samples=-1)
+    with pytest.raises(ValueError, match="policy_samples: must be 0 with sample_policy"):
+        GPSConfig(policy_samples=2, sample_policy=True)
 
 
-def test_mdgps_policy_samples_are_rollouts_of_the_policy_on_observations(tmp_path, monkeypatch):
-    """DAgger-style extra rollouts: drawn by the policy of the iteration (on observations, seeded
-    apart from the controllers' rollouts), saved beside them, counted as real samples, and part
-    of the S-step's training set."""
+@pytest.mark.parametrize("algo, small", [("gps", SMALL), ("mdgps", SMALL_MD)])
+def test_policy_samples_are_rollouts_of_the_policy_on_observations(tmp_path, monkeypatch, algo, small):
+    """DAgger-style extra rollouts (GPS and MDGPS): drawn by the policy of the iteration (on
+    observations, seeded apart from the controllers' rollouts), saved beside them, counted as real
+    samples, and part of the policy step's training set."""
     run_dir = tmp_path / "r"
-    assert main(["--quiet", "train", "hole2d", "--algo", "mdgps", "--iterations", "1", "--samples", "2",
-                 "--mdgps.policy-samples", "3", "--out", str(run_dir)] + SMALL_MD) == 0
+    assert main(["--quiet", "train", "hole2d", "--algo", algo, "--iterations", "1", "--samples", "2",
+                 f"--{algo}.policy-samples", "3", "--out", str(run_dir)] + small) == 0
     run = Run.load(run_dir)
     policy_1 = GaussianPolicy.from_arrays(run.algo.policy(run.state).to_arrays())
     # Iteration 0 has no extra rollouts (the policy is not fitted yet).
@@ -234,16 +239,18 @@ def test_mdgps_policy_samples_are_rollouts_of_the_policy_on_observations(tmp_pat
     assert [p.n_trajectories for p in Run.load(run_dir).state.priors] == [2 + 2 + 3] * 4
     # The S-step's training set: per condition the controllers' samples and the extra rollouts,
     # labelled by the new local controller.
+    import gpskit.algorithms.gps as gps_module
     import gpskit.algorithms.mdgps as mdgps_module
 
+    module = gps_module if algo == "gps" else mdgps_module
     seen = {}
 
     def capture(cfg, policy, batches, controllers, weights, seed, limits=None):
-        seen["batches"], seen["teachers"] = batches, controllers
+        seen["batches"], seen["teachers"], seen["weights"] = batches, controllers, weights
         return real_train(cfg, policy, batches, controllers, weights, seed, limits)
 
-    real_train = mdgps_module.train_policy
-    monkeypatch.setattr(mdgps_module, "train_policy", capture)
+    real_train = module.train_policy
+    monkeypatch.setattr(module, "train_policy", capture)
     run = Run.load(run_dir)
     run.train(3, progress=False)
     arrays2, _ = load_npz(run_dir / "samples" / "iter_0002.npz")
@@ -253,6 +260,8 @@ def test_mdgps_policy_samples_are_rollouts_of_the_policy_on_observations(tmp_pat
                                                                             arrays2[f"extra{c}"]["X"]]))
         np.testing.assert_array_equal(seen["batches"][c].O, seen["batches"][c].X[..., task.observation_index])
         assert seen["teachers"][c] is run.state.conditions[c].controller
+        if algo == "gps":  # weighted by the lambda the policy step was run with (before the dual step)
+            assert seen["weights"][c].shape == (task.T,)
 
 
 def test_mdgps_augment_adds_perturbed_copies_that_keep_the_hole(tmp_path, monkeypatch):
@@ -287,7 +296,8 @@ def strip(rows):
     return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
 
 
-@pytest.mark.parametrize("algo, small", [("gps", SMALL), ("mdgps", SMALL_MD),
+@pytest.mark.parametrize("algo, small", [("gps", SMALL), ("gps", SMALL + ["--gps.policy-samples", "2"]),
+                                         ("mdgps", SMALL_MD),
                                          ("mdgps", SMALL_MD + ["--mdgps.policy-samples", "2",
                                                                "--mdgps.augment", "2"])])
 def test_cli_smoke_and_exact_resume(tmp_path, algo, small, capsys):

@@ -154,9 +154,19 @@ class GPSConfig:
     and when measuring the policy-trajectory KL."""
     sample_policy: bool = False
     """Sample the policy (on observations) instead of the local controllers after the first iteration."""
+    policy_samples: int = 0
+    """Rollouts of the policy (on observations) per condition per iteration besides the
+    controllers', from the second iteration on (DAgger-style): the policy step also trains on the
+    states they visit, labelled by the condition's new local controller (weighted by its lambda
+    like the controllers' own states), and the dynamics prior sees their transitions. They count
+    as real samples."""
 
     def __post_init__(self):
         _check_common(self)
+        _check_ints(self, (("policy_samples", 0),))
+        if self.sample_policy and self.policy_samples:
+            raise ValueError(f"policy_samples: must be 0 with sample_policy = true (the policy is then "
+                             f"sampled already), got {self.policy_samples}")
         _check_positive(self, ("init_lambda", "lambda_step", "lambda_min", "lambda_max"))
         if self.kl_target < 0:
             raise ValueError(f"kl_target: expected a non-negative number, got {self.kl_target!r}")
@@ -400,6 +410,14 @@ class GPSState:
     priors: list[GMMPrior | None] = field(default_factory=list)
 
 
+@dataclass(frozen=True, eq=False)
+class _States:
+    """States and observations of some rollouts: what the policy step's training set needs of a batch."""
+
+    X: np.ndarray
+    O: np.ndarray
+
+
 class ObservationActor:
     """A policy as an actor on full states: ``act(t, x, noise) = policy.act(t, x[obs_index], noise)``
     (for samplers that hand actors the state)."""
@@ -457,6 +475,13 @@ class PolicyAlgorithm(Algorithm):
             return [ObservationActor(state.policy, self.obs_index)] * len(state.conditions)
         return [cs.controller for cs in state.conditions]
 
+    def extra_actors(self, state):
+        """The policy, ``policy_samples`` rollouts per condition, once it has been fitted."""
+        m = getattr(self.config, "policy_samples", 0)
+        if m == 0 or state.iteration == 0:
+            return None
+        return [ObservationActor(state.policy, self.obs_index)] * len(state.conditions), m
+
     def _load_policy(self, arrays) -> GaussianPolicy:
         from gpskit.policies import GaussianPolicy
 
@@ -484,18 +509,24 @@ class GPS(PolicyAlgorithm):
         priors = [make_dynamics_prior(self.config, seed + i) for i in range(len(conds))]
         return GPSState(0, 0, int(seed), conds, self.new_policy(seed), priors)
 
-    def iteration(self, state: GPSState, batches: list[SampleBatch]):
+    def iteration(self, state: GPSState, batches: list[SampleBatch], extra: list[SampleBatch] | None = None):
         from gpskit.policies import linearize_policy
 
         cfg = self.config
         self.check_batches(state, batches)
+        if extra is not None:
+            self.check_batches(state, extra, "extra")
         costs = [self.task.cost_for(b.condition) for b in batches]
         policy = state.policy
         T = batches[0].X.shape[1]
         dyns, qcs, bounds, mults = [], [], [], []
-        for cs, b, prior, cost in zip(state.conditions, batches, state.priors, costs):
+        extra_or_none = extra if extra is not None else [None] * len(batches)
+        for cs, b, e, prior, cost in zip(state.conditions, batches, extra_or_none, state.priors, costs):
             if prior is not None:
-                prior.update(b.X, b.U)
+                if e is not None:
+                    prior.update(np.concatenate([b.X, e.X]), np.concatenate([b.U, e.U]))
+                else:
+                    prior.update(b.X, b.U)
             dyn = fit_dynamics(b.X, b.U, prior=prior, regularization=cfg.regularization)
             qc = quadratic_expansion(cost, b.X, b.U)
             mult = cs.step_mult
@@ -512,6 +543,9 @@ class GPS(PolicyAlgorithm):
         lams = [cs.lam.copy() for cs in state.conditions]
         etas = [cs.eta for cs in state.conditions]
         before = [policy_trajectory_kl(policy, c, b.X, b.O, self.limits()) for c, b in zip(sampled, batches)]
+        points = batches
+        if extra is not None:
+            points = [_States(np.concatenate([b.X, e.X]), np.concatenate([b.O, e.O])) for b, e in zip(batches, extra)]
         for r in range(cfg.inner_iterations):
             updates = []
             for i, (cs, b) in enumerate(zip(state.conditions, batches)):
@@ -521,7 +555,7 @@ class GPS(PolicyAlgorithm):
                 updates.append(upd)
                 etas[i] = upd.eta
             new = [u.controller for u in updates]
-            fit = train_policy(cfg, policy, batches, new, lams, torch_seed(state.seed, state.iteration, r, 2),
+            fit = train_policy(cfg, policy, points, new, lams, torch_seed(state.seed, state.iteration, r, 2),
                                self.limits())
             kls = [policy_trajectory_kl(policy, c, b.X, b.O, self.limits()) for c, b in zip(new, batches)]
             lams = [dual_update(l, d, cfg.lambda_step, cfg.kl_target, cfg.lambda_min, cfg.lambda_max)
@@ -529,6 +563,9 @@ class GPS(PolicyAlgorithm):
         conds = [GPSCondition(u.controller, lams[i], mults[i], u.eta, cs.controller, dyns[i], qcs[i])
                  for i, (cs, u) in enumerate(zip(state.conditions, updates))]
         row = batch_metrics(state, batches, costs)
+        if extra is not None:
+            row["samples"] += sum(e.N for e in extra)
+            row["policy_distance"] = float(np.mean(np.concatenate([e.distance for e in extra])))
         row.update({
             "kl": float(np.mean([u.kl for u in updates])), "kl_bound": float(np.mean(bounds)),
             "eta": float(np.mean([u.eta for u in updates])), "step_mult": float(np.mean(mults)),
@@ -539,8 +576,7 @@ class GPS(PolicyAlgorithm):
             "lambda": float(np.mean([l.mean() for l in lams])),
             "policy_loss": fit.loss_after,
         })
-        n = sum(b.N for b in batches)
-        return replace(state, iteration=state.iteration + 1, samples=state.samples + n, conditions=conds), row
+        return replace(state, iteration=state.iteration + 1, samples=row["samples"], conditions=conds), row
 
     # -- checkpoints -------------------------------------------------------------------
     def state_arrays(self, state: GPSState) -> dict:

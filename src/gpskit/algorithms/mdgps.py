@@ -222,12 +222,6 @@ class MDGPS(PolicyAlgorithm):
         X = perturbed_states(pts.X, self.obs_index, self.config.augment, self.config.augment_scale, rng)
         return _Points(X, X[..., self.obs_index])
 
-    def extra_actors(self, state: MDGPSState):
-        """The policy, ``policy_samples`` rollouts per condition, once it has been fitted."""
-        if self.config.policy_samples == 0 or state.iteration == 0:
-            return None
-        return [ObservationActor(state.policy, self.obs_index)] * len(state.conditions), self.config.policy_samples
-
     def iteration(self, state: MDGPSState, batches: list[SampleBatch], extra: list[SampleBatch] | None = None):
         cfg = self.config
         self.check_batches(state, batches)

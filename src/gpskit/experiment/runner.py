@@ -6,7 +6,7 @@ Layout of a run directory::
     metrics.csv          one row per finished iteration
     checkpoint.npz       algorithm state after the last finished iteration (+ the metric rows)
     samples/iter_0000.npz  the rollouts of each iteration (X, U, distance per condition; an
-                         algorithm's extra rollouts, e.g. MDGPS's policy_samples, as extra<c>)
+                         algorithm's extra rollouts, e.g. GPS's and MDGPS's policy_samples, as extra<c>)
     plots/               figures drawn by ``gpskit plot``
 
 The checkpoint is the source of truth: it is written (atomically) after the iteration's samples,
