@@ -18,6 +18,7 @@ from gpskit.experiment.storage import RunDirError, load_npz, read_csv, save_npz
 from gpskit.policies import GaussianPolicy
 from gpskit.sampling import Sampler, rollout
 from gpskit.tasks.hole import Hole2D, Hole3D
+from gpskit.tasks.peg import Peg2D
 from gpskit.tasks.toy import PointMass
 from gpskit.trajopt import forward_pass, init_pd, kl_constrained_update, trajectory_kl
 
@@ -179,6 +180,55 @@ def test_hole_tasks_let_the_peg_slide_along_the_surface():
     for bad in (0.0, -1.0, float("nan"), "low", True):
         with pytest.raises(ValueError, match=r"friction: expected a number in \(0, 2\]"):
             Hole2D(friction=bad)
+
+
+def test_hole_tasks_bevel_the_mouth_so_an_offset_peg_slides_in():
+    """A vertical peg set 0.03 off the hole's centre (its edge 0.02 past the mouth's edge) and
+    pressed straight down (a tip force of 2) rests on the rim of a sharp mouth and slides into a
+    bevelled one; the
+    surface heights along a line across the mouth are the bevel's slope, in 2D and 3D."""
+    import mujoco
+
+    from tests.test_peg_tasks import vertical_pose
+
+    assert Hole2D.CHAMFER == Hole3D.CHAMFER == 0.03 and Peg2D.chamfer == 0.0
+    depth = {}
+    for chamfer in (0.0, 0.03):
+        task = Hole2D(holes=[1.0], chamfer=chamfer)
+        q = vertical_pose(task, [1.03, 0.001], task.inserted_pose(0))
+        task = Hole2D(holes=[1.0], q0=q, chamfer=chamfer)
+
+        class Press:
+            def act(self, t, o, noise=None):
+                J = np.zeros((3, task.model.nv))
+                mujoco.mj_jacSite(task.model, task.data, J, None, task.model.site("tip").id)
+                return J[[0, 2]].T @ np.array([0.0, -2.0])   # tip force: 2 down
+
+        traj = rollout(task, Press(), 0, None, noisy=False)
+        depth[chamfer] = traj.X[-1, task.tip_index[1]]
+    assert depth[0.0] > -0.02 and depth[0.03] < -0.3
+
+    def surface(task, dx, dy=0.0):
+        task.reset(0)
+        start = task.hole_position(0) + np.array([dx, dy, 0.0])
+        start[2] = 1.0
+        geom = np.array([-1], dtype=np.int32)
+        return 1.0 - mujoco.mj_ray(task.model, task.data, start, np.array([0.0, 0.0, -1.0]), None, 1, -1, geom)
+
+    for task in (Hole2D(holes=[1.0]), Hole3D(holes=[[1.2, 0.0]])):
+        for dx, z in ((-0.12, 0.0), (-0.075, -0.015), (-0.0605, -0.0295), (0.0, -0.5), (0.075, -0.015), (0.1, 0.0)):
+            assert surface(task, dx) == pytest.approx(z, abs=1e-9)
+        assert task.with_holes(task.holes).chamfer == 0.03
+        np.testing.assert_allclose(task.model.geom_friction[task.model.geom_contype > 0, 0], task.friction)
+    hole3d = Hole3D(holes=[[1.2, 0.0]])
+    for dy, z in ((0.075, -0.015), (-0.075, -0.015), (0.2, 0.0)):
+        assert surface(hole3d, 0.0, dy) == pytest.approx(z, abs=1e-9)
+    # The outline the plots draw follows the bevel.
+    np.testing.assert_allclose(Hole2D(holes=[1.0]).outline(0)[0][1:7],
+                               [[0.91, 0], [0.94, -0.03], [0.94, -0.5], [1.06, -0.5], [1.06, -0.03], [1.09, 0]])
+    for bad in (-0.01, 0.06, float("nan"), "wide", True):
+        with pytest.raises(ValueError, match=r"chamfer: expected a number in \[0, 0.05\]"):
+            Hole2D(chamfer=bad)
 
 
 def test_gps_and_mdgps_configs_refuse_bad_values():

@@ -92,6 +92,29 @@ def test_corrupt_or_missing_run_directories(tmp_path, capsys):
     assert "unknown field(s) bogus" in capsys.readouterr().err
 
 
+def test_a_run_is_refused_on_a_task_that_changed_since_it_was_created(tmp_path, capsys, caplog):
+    """task.json records the task a run trains on (Task.describe()); loading the run on a task
+    that differs from it, as after a change of a task's defaults, is refused with the difference
+    named, and a run without the record (older gpskit) loads with a warning."""
+    d = tmp_path / "r"
+    Run.create(d, RunConfig(task="hole2d", algo="mdgps", iterations=1))
+    record = json.loads((d / "task.json").read_text())
+    assert record["name"] == "hole2d" and record["friction"] == 0.05 and record["chamfer"] == 0.03
+    assert len(record["x0"]) == 4 and record["x0"][0][-1] == 0.85
+    Run.load(d)
+    (d / "task.json").write_text(json.dumps({**record, "friction": 0.5}))
+    with pytest.raises(RunDirError, match=r"trained on another hole2d .*friction: 0.5 in the run, 0.05 now"):
+        Run.load(d)
+    moved = [x[:-1] + [0.9] for x in record["x0"]]
+    (d / "task.json").write_text(json.dumps({**record, "x0": moved}))
+    assert main(["--quiet", "eval", str(d)]) == 2
+    assert "x0: the initial states differ" in capsys.readouterr().err
+    (d / "task.json").unlink()
+    with caplog.at_level("WARNING", logger="gpskit.experiment.runner"):
+        Run.load(d)
+    assert "predates task records" in caplog.text
+
+
 def test_cli_user_errors_are_one_line(capsys):
     with pytest.raises(SystemExit) as e:
         main(["train", "pegXd"])

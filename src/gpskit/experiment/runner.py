@@ -3,6 +3,7 @@
 Layout of a run directory::
 
     config.json          the RunConfig
+    task.json            what defines the task (Task.describe()): checked when the run is loaded
     metrics.csv          one row per finished iteration
     checkpoint.npz       algorithm state after the last finished iteration (+ the metric rows)
     samples/iter_0000.npz  the rollouts of each iteration (X, U, distance per condition; an
@@ -38,6 +39,7 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT = "checkpoint.npz"
 CONFIG = "config.json"
+TASK = "task.json"
 METRICS = "metrics.csv"
 
 
@@ -83,6 +85,31 @@ def sample_seeds(seed: int, iteration: int, condition: int, n: int, stream: int 
     return [int(s) for s in ss.generate_state(n, dtype=np.uint32)]
 
 
+def task_differences(then: dict, now: dict, tol: float = 1e-9) -> list[str]:
+    """The entries in which two task records (``Task.describe()``) differ, as readable lines."""
+    out = []
+    for key in sorted(set(then) | set(now)):
+        if key not in then or key not in now:
+            out.append(f"{key}: {'absent' if key not in then else then[key]!r} in the run, "
+                       f"{'absent' if key not in now else now[key]!r} now")
+            continue
+        a, b = then[key], now[key]
+        if isinstance(a, str) or isinstance(b, str):
+            same = a == b
+        else:
+            try:
+                a_arr, b_arr = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+                same = a_arr.shape == b_arr.shape and np.allclose(a_arr, b_arr, rtol=0.0, atol=tol)
+            except (TypeError, ValueError):
+                same = a == b
+        if not same:
+            if key == "x0":
+                out.append("x0: the initial states differ (start pose or hole positions)")
+            else:
+                out.append(f"{key}: {a!r} in the run, {b!r} now")
+    return out
+
+
 class Run:
     """A run directory with its config, algorithm and state."""
 
@@ -103,6 +130,7 @@ class Run:
         run = cls(path, cfg)
         path.mkdir(parents=True, exist_ok=True)
         write_json(path / CONFIG, to_dict(cfg))
+        write_json(path / TASK, run.task.describe())
         run.state = run.algo.init_state(initial_controllers(cfg, run.task), cfg.seed)
         return run
 
@@ -118,6 +146,7 @@ class Run:
                 raise
             raise RunDirError(f"{path / CONFIG}: not a gpskit run config ({err})") from None
         run = cls(path, cfg)
+        run._check_task()
         if (path / CHECKPOINT).exists():
             arrays, meta = load_npz(path / CHECKPOINT)
             try:
@@ -129,6 +158,22 @@ class Run:
         else:
             run.state = run.algo.init_state(initial_controllers(cfg, run.task), cfg.seed)
         return run
+
+    def _check_task(self) -> None:
+        """Refuse a run whose task (task.json, written at creation) differs from the one this
+        version of gpskit builds from its config, e.g. after a task's default friction changed."""
+        if not (self.path / TASK).exists():
+            log.warning("%s: no %s (the run predates task records), so it cannot be checked that "
+                        "the task is the one it was trained on", self.path, TASK)
+            return
+        try:
+            then = read_json(self.path / TASK)
+        except ValueError as err:
+            raise RunDirError(f"{self.path / TASK}: not a task record ({err})") from None
+        diffs = task_differences(then, self.task.describe())
+        if diffs:
+            raise RunDirError(f"{self.path}: the run was trained on another {self.cfg.task} than the one "
+                              f"gpskit builds now ({'; '.join(diffs)}); train a new run")
 
     @property
     def iteration(self) -> int:

@@ -59,6 +59,13 @@ class Task(ABC):
         """Initial state of ``condition``."""
         return self.reset(condition)[0]
 
+    def describe(self) -> dict:
+        """What defines the task a run trains on, as JSON-ready values: its name, horizon, sizes and
+        each condition's initial state (subclasses add physical settings). A run directory keeps
+        it so that a run is not resumed or evaluated on a task whose defaults have changed since."""
+        return {"name": self.name, "T": int(self.T), "dX": int(self.dX), "dU": int(self.dU),
+                "x0": [np.asarray(self.x0(c), dtype=float).tolist() for c in range(self.n_conditions)]}
+
     def check_condition(self, condition: int) -> int:
         if not isinstance(condition, (int, np.integer)) or not 0 <= condition < self.n_conditions:
             raise ValueError(f"condition: expected an integer in [0, {self.n_conditions - 1}], got {condition!r}")

@@ -27,8 +27,28 @@ effort for nothing until the hole is under the peg, so the local controllers ski
 surface instead, and most blind policies learned to press near the middle of the region: on
 hole2d they inserted into about a quarter of the held-out holes at friction 0.5 (BENCHMARKS.md),
 and most seeds learned the slide-and-drop search at 0.05. ``friction`` sets the coefficient (peg,
-floor or table, and the hole's walls alike). A run's config does not record it: a hole run
-trained before the change continues at 0.05 when resumed.
+floor or table, and the hole's walls alike).
+
+Start (hole2d)
+--------------
+hole2d starts with the peg upright, its tip at (0.50, 0.30): above the floor, 0.3 left of the
+region (Peg2D starts up and to the right of its hole, the peg tilted). From there the search is
+one sweep: come down left of the region, then slide right until the peg drops in. From Peg2D's
+start most policies came down inside the region and slid right, so they missed every hole left
+of where they landed (BENCHMARKS.md).
+
+The hole's mouth
+----------------
+The edges of the hole's mouth are bevelled at 45 degrees by ``CHAMFER`` = 0.03
+(:func:`bevelled_model`; the plain peg tasks have sharp edges): the mouth is 0.18 wide at the
+surface and the hole 0.12 wide (0.01 clearance per side of the peg) below depth 0.03. A blind
+policy that slides the peg over the hole, or comes down a little beside it, catches the bevel
+and is led in, where a sharp edge would hold the peg on the rim or let it slide over.
+``chamfer`` sets the size (0: sharp edges).
+
+A run directory records the friction, the bevel and the initial states (``task.json``,
+:meth:`describe`), so a run trained on other settings, e.g. before a default changed, is refused
+when resumed or evaluated instead of continuing on a different task.
 
 Training holes (``TRAIN_HOLES``, 4 conditions as in the paper) cover the region evenly: in 2D
 the centres of four equal bins of [nominal - 0.2, nominal + 0.2]; in 3D the optimal 4-point
@@ -42,7 +62,7 @@ from typing import Sequence
 
 import numpy as np
 
-from gpskit.tasks.peg import Peg2D, Peg3D, PegTask
+from gpskit.tasks.peg import HOLE_DEPTH, HOLE_HALF_WIDTH, Peg2D, Peg3D, PegTask
 
 
 def peg_state_names(task: PegTask) -> list[str]:
@@ -64,6 +84,8 @@ class _HoleMixin:
     n_hole: int
     #: Sliding friction of the peg and the surface (see the module docstring).
     FRICTION = 0.05
+    #: Bevel of the hole's mouth edges (see the module docstring and :func:`bevelled_model`).
+    CHAMFER = 0.03
     NOMINAL: tuple[float, ...]
     RADIUS: float
     TRAIN_HOLES: tuple[tuple[float, ...], ...]
@@ -100,6 +122,17 @@ class _HoleMixin:
     def holes(self) -> np.ndarray:
         """Hole positions of the conditions, [n_conditions, n_hole] (a copy)."""
         return self._hole_plane.copy()
+
+    @property
+    def chamfer(self) -> float:
+        """Size of the 45-degree bevel on the edges of the hole's mouth (0: sharp edges)."""
+        return self._chamfer
+
+    def _model(self):
+        return bevelled_model(self.xml, self._chamfer) if self._chamfer > 0 else self.xml
+
+    def describe(self) -> dict:
+        return {**super().describe(), "friction": self.friction, "chamfer": self.chamfer}
 
     @property
     def friction(self) -> float:
@@ -145,7 +178,79 @@ class _HoleMixin:
     def with_holes(self, holes) -> "_HoleMixin":
         """The same task (start pose, horizon) with one condition per given hole position."""
         holes = np.asarray(holes, dtype=float).reshape(-1, self.n_hole)
-        return type(self)(holes=holes, q0=self.q0(0), T=self.T, friction=self.friction)
+        return type(self)(holes=holes, q0=self.q0(0), T=self.T, friction=self.friction, chamfer=self.chamfer)
+
+
+#: Most bevel the hole's mouth may have (its walls stay at least 0.45 deep).
+MAX_CHAMFER = 0.05
+
+
+def bevelled_model(xml: str, chamfer: float):
+    """The peg task's model ``xml`` with each edge of the hole's mouth bevelled at 45 degrees:
+    the top ``chamfer`` of every wall slopes outwards by ``chamfer``, so the mouth is
+    ``2 (HOLE_HALF_WIDTH + chamfer)`` wide at the surface and the hole keeps its width below
+    depth ``chamfer``.
+
+    The surface boxes next to the hole (peg2d: ``floor_left``, ``floor_right``; peg3d: ``table_px``,
+    ``table_nx``, ``table_py``, ``table_ny``) are cut back by ``chamfer``; per wall, a box fills the
+    wall below the bevel and a box turned 45 degrees (a diamond in section) makes the slope. The new
+    boxes copy the surface's collision settings and material.
+    """
+    import mujoco
+
+    from gpskit.tasks.mujoco_task import load_spec
+
+    spec = load_spec(xml)
+    w, c, d = HOLE_HALF_WIDTH, float(chamfer), HOLE_DEPTH
+    r = c / np.sqrt(2.0)                       # half side of the 45-degree box
+    about_y = [np.cos(np.pi / 8), 0.0, np.sin(np.pi / 8), 0.0]
+    about_x = [np.cos(np.pi / 8), np.sin(np.pi / 8), 0.0, 0.0]
+    body = spec.body(PegTask.hole_body)
+    if xml == "peg2d.xml":
+        template = spec.geom("floor_left")
+        depth_y = float(template.size[1])
+        sides = [("left", -1, "floor_left"), ("right", 1, "floor_right")]
+        for side, sgn, name in sides:
+            g = spec.geom(name)
+            g.size = [g.size[0] - c / 2, g.size[1], g.size[2]]
+            g.pos = [g.pos[0] + sgn * c / 2, g.pos[1], g.pos[2]]
+        boxes = []
+        for side, sgn, _ in sides:
+            boxes.append((f"wall_{side}", [c / 2, depth_y, (d - c) / 2], [sgn * (w + c / 2), 0, -(d + c) / 2], None))
+            boxes.append((f"bevel_{side}", [r, depth_y, r], [sgn * (w + c), 0, -c], about_y))
+    elif xml == "peg3d.xml":
+        template = spec.geom("table_px")
+        e = w + c
+        for name, sgn in (("table_px", 1), ("table_nx", -1)):
+            g = spec.geom(name)
+            g.size = [g.size[0] - c / 2, g.size[1], g.size[2]]
+            g.pos = [g.pos[0] + sgn * c / 2, g.pos[1], g.pos[2]]
+        for name, sgn in (("table_py", 1), ("table_ny", -1)):
+            g = spec.geom(name)
+            g.size = [e, g.size[1] - c / 2, g.size[2]]
+            g.pos = [g.pos[0], g.pos[1] + sgn * c / 2, g.pos[2]]
+        boxes = []
+        for side, sgn in (("p", 1), ("n", -1)):
+            boxes.append((f"wall_{side}x", [c / 2, e, (d - c) / 2], [sgn * (w + c / 2), 0, -(d + c) / 2], None))
+            boxes.append((f"wall_{side}y", [w, c / 2, (d - c) / 2], [0, sgn * (w + c / 2), -(d + c) / 2], None))
+            boxes.append((f"bevel_{side}x", [r, e, r], [sgn * e, 0, -c], about_y))
+            boxes.append((f"bevel_{side}y", [e, r, r], [0, sgn * e, -c], about_x))
+    else:
+        raise ValueError(f"xml: no bevel for {xml!r}; expected 'peg2d.xml' or 'peg3d.xml'")
+    for name, size, pos, quat in boxes:
+        g = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=size, pos=pos,
+                          contype=template.contype, conaffinity=template.conaffinity,
+                          friction=template.friction, material=template.material)
+        if quat is not None:
+            g.quat = quat
+    return spec.compile()
+
+
+def _check_chamfer(chamfer) -> float:
+    if isinstance(chamfer, bool) or not isinstance(chamfer, (int, float, np.integer, np.floating)) \
+            or not np.isfinite(chamfer) or not 0.0 <= chamfer <= MAX_CHAMFER:
+        raise ValueError(f"chamfer: expected a number in [0, {MAX_CHAMFER}], got {chamfer!r}")
+    return float(chamfer)
 
 
 def _check_holes(holes, n_hole: int, name: str) -> np.ndarray:
@@ -164,8 +269,10 @@ class Hole2D(_HoleMixin, Peg2D):
 
     State (15): the Peg2D state (14) then ``hole_x``. Observation (14): the Peg2D state.
     ``holes``: one x per condition (default: ``TRAIN_HOLES``); ``q0``: the start pose shared by
-    all conditions (default Peg2D's); ``T``: steps; ``friction``: sliding friction of the peg and
-    the floor (default ``FRICTION``).
+    all conditions (default ``DEFAULT_Q0``: the peg upright with its tip at (0.50, 0.30), left of
+    the region, where Peg2D's starts up and to the right of the hole); ``T``: steps;
+    ``friction``: sliding friction of the peg and the floor (default ``FRICTION``); ``chamfer``:
+    the bevel of the hole's mouth (default ``CHAMFER``).
     """
 
     name = "hole2d"
@@ -173,10 +280,14 @@ class Hole2D(_HoleMixin, Peg2D):
     NOMINAL = (1.0,)
     RADIUS = 0.2
     TRAIN_HOLES = ((0.85,), (0.95,), (1.05,), (1.15,))
+    #: The peg upright, its tip at (0.50, 0.30): 0.3 above the floor and 0.3 left of the region.
+    DEFAULT_Q0 = (-1.253, 2.5059, 0.3178)
 
     def __init__(self, holes: Sequence[float] | Sequence[Sequence[float]] | None = None,
-                 q0: Sequence[float] = Peg2D.DEFAULT_Q0, T: int = 100, friction: float = _HoleMixin.FRICTION):
+                 q0: Sequence[float] = DEFAULT_Q0, T: int = 100, friction: float = _HoleMixin.FRICTION,
+                 chamfer: float = _HoleMixin.CHAMFER):
         holes = _check_holes(self.TRAIN_HOLES if holes is None else holes, 1, self.name)
+        self._chamfer = _check_chamfer(chamfer)
         super().__init__(q0=q0, hole_x=holes[:, 0], T=T)
         self._set_friction(friction)
 
@@ -189,8 +300,9 @@ class Hole3D(_HoleMixin, Peg3D):
     (x, y) = (1.2, 0).
 
     State (28): the Peg3D state (26) then ``hole_x, hole_y``. Observation (26): the Peg3D state.
-    ``holes``: one (x, y) per condition (default: ``TRAIN_HOLES``); ``friction``: sliding friction
-    of the peg and the table (default ``FRICTION``).
+    ``holes``: one (x, y) per condition (default: ``TRAIN_HOLES``); ``q0``: the start pose
+    (default Peg3D's); ``friction``: sliding friction of the peg and the table (default
+    ``FRICTION``); ``chamfer``: the bevel of the hole's mouth (default ``CHAMFER``).
     """
 
     name = "hole3d"
@@ -200,8 +312,10 @@ class Hole3D(_HoleMixin, Peg3D):
     TRAIN_HOLES = ((1.15, -0.05), (1.15, 0.05), (1.25, -0.05), (1.25, 0.05))
 
     def __init__(self, holes: Sequence[Sequence[float]] | None = None,
-                 q0: Sequence[float] = Peg3D.DEFAULT_Q0, T: int = 100, friction: float = _HoleMixin.FRICTION):
+                 q0: Sequence[float] = Peg3D.DEFAULT_Q0, T: int = 100, friction: float = _HoleMixin.FRICTION,
+                 chamfer: float = _HoleMixin.CHAMFER):
         holes = _check_holes(self.TRAIN_HOLES if holes is None else holes, 2, self.name)
+        self._chamfer = _check_chamfer(chamfer)
         super().__init__(q0=q0, hole_xy=holes, T=T)
         self._set_friction(friction)
 

@@ -68,6 +68,15 @@ def load_asset(name: str) -> mujoco.MjModel:
         return mujoco.MjModel.from_xml_path(str(path))
 
 
+def load_spec(name: str) -> mujoco.MjSpec:
+    """Parse ``gpskit/tasks/assets/<name>`` into an editable ``MjSpec`` (compile it with ``.compile()``)."""
+    ref = resources.files("gpskit.tasks").joinpath("assets", name)
+    if not ref.is_file():
+        raise FileNotFoundError(f"no MuJoCo asset named {name!r} in gpskit/tasks/assets")
+    with resources.as_file(ref) as path:
+        return mujoco.MjSpec.from_file(str(path))
+
+
 class MujocoTask(Task):
     """Base class for MuJoCo tasks with torque actuators.
 

@@ -55,6 +55,9 @@ class PegTask(MujocoTask):
     tip_site = "tip"
     point_site = "peg_point"
     hole_body = "hole"
+    #: Size of the 45-degree bevel on the edges of the hole's mouth (the plain peg tasks: sharp
+    #: edges; the hole tasks bevel them, :func:`gpskit.tasks.hole.bevelled_model`).
+    chamfer = 0.0
 
     def __init__(self, *, q0: np.ndarray, hole_plane: np.ndarray, axes: Sequence[int], T: int,
                  substeps: int = 5, name: str | None = None):
@@ -64,7 +67,7 @@ class PegTask(MujocoTask):
             raise ValueError("hole position: contains NaN or inf")
         q0, hole_plane = _broadcast_conditions("q0", q0, "hole position", hole_plane)
         self._hole_plane = hole_plane
-        super().__init__(self.xml, T=T, substeps=substeps, sites=(self.tip_site, self.point_site),
+        super().__init__(self._model(), T=T, substeps=substeps, sites=(self.tip_site, self.point_site),
                          axes=axes, qpos0=q0, name=name)
         self._hole_bid = self.model.body(self.hole_body).id
         self._hole_pos_xml = self.model.body_pos[self._hole_bid].copy()
@@ -78,6 +81,10 @@ class PegTask(MujocoTask):
         self.point_index = self.site_pos_index[1]
         self._costs: dict[int, object] = {}
         self._configure(0)
+
+    def _model(self):
+        """The model to simulate: the XML's name (subclasses may build a variant of it)."""
+        return self.xml
 
     # -- geometry ------------------------------------------------------------------
     def hole_position(self, condition: int) -> np.ndarray:
@@ -105,8 +112,10 @@ class PegTask(MujocoTask):
     def outline(self, condition: int = 0) -> list[np.ndarray]:
         """The floor (table top in side view) with the hole, in (x, z)."""
         x = self.hole_position(condition)[0]
-        w, d = HOLE_HALF_WIDTH, HOLE_DEPTH
-        return [np.array([[x - 1.5, 0], [x - w, 0], [x - w, -d], [x + w, -d], [x + w, 0], [x + 1.5, 0]])]
+        w, d, c = HOLE_HALF_WIDTH, HOLE_DEPTH, self.chamfer
+        left = [[x - 1.5, 0], [x - w - c, 0]] + ([[x - w, -c]] if c > 0 else []) + [[x - w, -d]]
+        right = [[x + w, -d]] + ([[x + w, -c]] if c > 0 else []) + [[x + w + c, 0], [x + 1.5, 0]]
+        return [np.array(left + right)]
 
     # -- cost and metric -------------------------------------------------------------
     def cost_for(self, condition: int):
