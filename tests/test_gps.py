@@ -223,6 +223,11 @@ def test_hole_tasks_bevel_the_mouth_so_an_offset_peg_slides_in():
     hole3d = Hole3D(holes=[[1.2, 0.0]])
     for dy, z in ((0.075, -0.015), (-0.075, -0.015), (0.2, 0.0)):
         assert surface(hole3d, 0.0, dy) == pytest.approx(z, abs=1e-9)
+    # hole2d starts with the peg upright, its tip at (0.50, 0.30), left of the region [0.8, 1.2].
+    x0 = Hole2D().x0(0)
+    task = Hole2D()
+    np.testing.assert_allclose(x0[task.tip_index], [0.5, 0.3], atol=1e-3)
+    np.testing.assert_allclose(x0[task.point_index] - x0[task.tip_index], [0.0, 0.2], atol=1e-3)
     # The outline the plots draw follows the bevel.
     np.testing.assert_allclose(Hole2D(holes=[1.0]).outline(0)[0][1:7],
                                [[0.91, 0], [0.94, -0.03], [0.94, -0.5], [1.06, -0.5], [1.06, -0.03], [1.09, 0]])
