@@ -59,22 +59,23 @@ def _check_gl_backend() -> None:
             "after gpskit.tasks.mujoco_task)")
 
 
-def load_asset(name: str) -> mujoco.MjModel:
-    """Load ``gpskit/tasks/assets/<name>`` (shipped as package data) into an ``MjModel``."""
+def _read_asset(name: str, reader):
+    """``reader(path)`` on ``gpskit/tasks/assets/<name>`` (shipped as package data)."""
     ref = resources.files("gpskit.tasks").joinpath("assets", name)
     if not ref.is_file():
         raise FileNotFoundError(f"no MuJoCo asset named {name!r} in gpskit/tasks/assets")
     with resources.as_file(ref) as path:
-        return mujoco.MjModel.from_xml_path(str(path))
+        return reader(str(path))
+
+
+def load_asset(name: str) -> mujoco.MjModel:
+    """Load ``gpskit/tasks/assets/<name>`` (shipped as package data) into an ``MjModel``."""
+    return _read_asset(name, mujoco.MjModel.from_xml_path)
 
 
 def load_spec(name: str) -> mujoco.MjSpec:
     """Parse ``gpskit/tasks/assets/<name>`` into an editable ``MjSpec`` (compile it with ``.compile()``)."""
-    ref = resources.files("gpskit.tasks").joinpath("assets", name)
-    if not ref.is_file():
-        raise FileNotFoundError(f"no MuJoCo asset named {name!r} in gpskit/tasks/assets")
-    with resources.as_file(ref) as path:
-        return mujoco.MjSpec.from_file(str(path))
+    return _read_asset(name, mujoco.MjSpec.from_file)
 
 
 class MujocoTask(Task):
