@@ -32,7 +32,7 @@ import numpy as np
 
 from gpskit.algorithms.base import (controller_arrays, controller_from, cost_arrays, cost_from, dynamics_arrays,
                                     dynamics_from, scalar)
-from gpskit.algorithms.gps import (ObservationActor, PolicyAlgorithm, _check_common, _check_ints, _check_positive,
+from gpskit.algorithms.gps import (PolicyAlgorithm, _check_common, _check_ints, _check_positive, _States,
                                    batch_metrics, make_dynamics_prior, observation_index, policy_trajectory_kl,
                                    torch_seed, train_policy)
 from gpskit.costs import quadratic_expansion
@@ -159,14 +159,6 @@ class MDGPSCondition:
     prev_policy_lin: LinearGaussianController | None = None
 
 
-@dataclass(frozen=True, eq=False)
-class _Points:
-    """States and observations of some rollouts: what the S-step's training set needs of a batch."""
-
-    X: np.ndarray
-    O: np.ndarray
-
-
 @dataclass(eq=False)
 class MDGPSState:
     """Algorithm state; ``priors``, ``policy_prior`` and ``policy`` are updated in place."""
@@ -212,7 +204,7 @@ class MDGPS(PolicyAlgorithm):
                                          regularization=self.config.regularization)
                 for b, m in zip(batches, means)]
 
-    def _augment(self, pts: _Points, rng: np.random.Generator) -> _Points:
+    def _augment(self, pts: _States, rng: np.random.Generator) -> _States:
         from gpskit.policies import perturbed_states
 
         if pts.X.shape[0] < 2 and not self._warned_one_rollout:
@@ -220,7 +212,7 @@ class MDGPS(PolicyAlgorithm):
             log.warning("augment: a condition has one rollout, so its states have no spread to perturb by; "
                         "its copies are duplicates (use --samples 2 or more)")
         X = perturbed_states(pts.X, self.obs_index, self.config.augment, self.config.augment_scale, rng)
-        return _Points(X, X[..., self.obs_index])
+        return _States(X, X[..., self.obs_index])
 
     def iteration(self, state: MDGPSState, batches: list[SampleBatch], extra: list[SampleBatch] | None = None):
         cfg = self.config
@@ -263,9 +255,9 @@ class MDGPS(PolicyAlgorithm):
         new = [u.controller for u in updates]
         lim = self.limits()
         before = [policy_trajectory_kl(policy, c, b.X, b.O, lim) for c, b in zip(new, batches)]
-        points = [_Points(b.X, b.O) for b in batches]
+        points = [_States(b.X, b.O) for b in batches]
         if extra is not None:
-            points = [_Points(np.concatenate([p.X, e.X]), np.concatenate([p.O, e.O])) for p, e in zip(points, extra)]
+            points = [_States(np.concatenate([p.X, e.X]), np.concatenate([p.O, e.O])) for p, e in zip(points, extra)]
         if cfg.augment:
             rng = np.random.default_rng(torch_seed(state.seed, state.iteration, 0, 3))
             points = [self._augment(p, rng) for p in points]

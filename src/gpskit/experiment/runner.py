@@ -94,7 +94,7 @@ def task_differences(then: dict, now: dict, tol: float = 1e-9) -> list[str]:
                        f"{'absent' if key not in now else now[key]!r} now")
             continue
         a, b = then[key], now[key]
-        if isinstance(a, str) or isinstance(b, str):
+        if a == b or isinstance(a, (str, type(None))) or isinstance(b, (str, type(None))):
             same = a == b
         else:
             try:

@@ -33,7 +33,7 @@ Start (hole2d)
 --------------
 hole2d starts with the peg upright, its tip at (0.50, 0.30): above the floor, 0.3 left of the
 region (Peg2D starts up and to the right of its hole, the peg tilted). From there the search is
-one sweep: come down left of the region, then slide right until the peg drops in. From Peg2D's
+one sweep: come down in the left part of the region, then slide right until the peg drops in. From Peg2D's
 start most policies came down inside the region and slid right, so they missed every hole left
 of where they landed (BENCHMARKS.md).
 
@@ -47,8 +47,9 @@ and is led in, where a sharp edge would hold the peg on the rim or let it slide 
 ``chamfer`` sets the size (0: sharp edges).
 
 A run directory records the friction, the bevel and the initial states (``task.json``,
-:meth:`describe`), so a run trained on other settings, e.g. before a default changed, is refused
-when resumed or evaluated instead of continuing on a different task.
+:meth:`describe`; not the model file itself), so a run trained on other settings, e.g. before a
+default changed, is refused when resumed or evaluated instead of continuing on a different task.
+Runs from before the record existed (all sharp-mouthed hole runs) only get a warning.
 
 Training holes (``TRAIN_HOLES``, 4 conditions as in the paper) cover the region evenly: in 2D
 the centres of four equal bins of [nominal - 0.2, nominal + 0.2]; in 3D the optimal 4-point
