@@ -90,8 +90,9 @@ def task_differences(then: dict, now: dict, tol: float = 1e-9) -> list[str]:
     out = []
     for key in sorted(set(then) | set(now)):
         if key not in then or key not in now:
-            out.append(f"{key}: {'absent' if key not in then else then[key]!r} in the run, "
-                       f"{'absent' if key not in now else now[key]!r} now")
+            def show(record):
+                return repr(record[key]) if key in record else "absent"
+            out.append(f"{key}: {show(then)} in the run, {show(now)} now")
             continue
         a, b = then[key], now[key]
         if a == b or isinstance(a, (str, type(None))) or isinstance(b, (str, type(None))):
