@@ -109,7 +109,8 @@ def test_a_run_is_refused_on_a_task_that_changed_since_it_was_created(tmp_path, 
     (d / "task.json").write_text(json.dumps({**record, "x0": moved}))
     assert main(["--quiet", "eval", str(d)]) == 2
     assert "x0: the initial states differ" in capsys.readouterr().err
-    assert task_differences({"a": None, "b": "x", "c": [1.0, 2.0]}, {"a": None, "b": "x", "c": [1.0, 2.0 + 1e-12]}) == []
+    same = task_differences({"a": None, "b": "x", "c": [1.0, 2.0]}, {"a": None, "b": "x", "c": [1.0, 2.0 + 1e-12]})
+    assert same == []
     assert task_differences({"a": None}, {}) == ["a: None in the run, absent now"]
     (d / "task.json").unlink()
     with caplog.at_level("WARNING", logger="gpskit.experiment.runner"):

@@ -33,9 +33,9 @@ Start (hole2d)
 --------------
 hole2d starts with the peg upright, its tip at (0.50, 0.30): above the floor, 0.3 left of the
 region (Peg2D starts up and to the right of its hole, the peg tilted). From there the search is
-one sweep: come down in the left part of the region, then slide right until the peg drops in. From Peg2D's
-start most policies came down inside the region and slid right, so they missed every hole left
-of where they landed (BENCHMARKS.md).
+one sweep: come down in the left part of the region, then slide right until the peg drops in.
+From Peg2D's start most policies came down inside the region and slid right, so they missed
+every hole left of where they landed (BENCHMARKS.md).
 
 The hole's mouth
 ----------------
