@@ -418,6 +418,31 @@ class _States:
     O: np.ndarray
 
 
+def with_extra(batches, extra):
+    """Per condition the states and observations of its batch and, if any, its extra rollouts
+    (``policy_samples``): the policy step's training points."""
+    if extra is None:
+        return list(batches)
+    return [_States(np.concatenate([b.X, e.X]), np.concatenate([b.O, e.O])) for b, e in zip(batches, extra)]
+
+
+def update_prior(prior, batch, extra=None) -> None:
+    """Add a condition's rollouts (and its extra rollouts, if any) to its dynamics prior."""
+    if prior is None:
+        return
+    if extra is None:
+        prior.update(batch.X, batch.U)
+    else:
+        prior.update(np.concatenate([batch.X, extra.X]), np.concatenate([batch.U, extra.U]))
+
+
+def add_extra_metrics(row: dict, extra) -> None:
+    """Count the extra rollouts as samples and report their mean final distance."""
+    if extra is not None:
+        row["samples"] += sum(e.N for e in extra)
+        row["policy_distance"] = float(np.mean(np.concatenate([e.distance for e in extra])))
+
+
 class ObservationActor:
     """A policy as an actor on full states: ``act(t, x, noise) = policy.act(t, x[obs_index], noise)``
     (for samplers that hand actors the state)."""
@@ -522,11 +547,7 @@ class GPS(PolicyAlgorithm):
         dyns, qcs, bounds, mults = [], [], [], []
         extra_or_none = extra if extra is not None else [None] * len(batches)
         for cs, b, e, prior, cost in zip(state.conditions, batches, extra_or_none, state.priors, costs):
-            if prior is not None:
-                if e is not None:
-                    prior.update(np.concatenate([b.X, e.X]), np.concatenate([b.U, e.U]))
-                else:
-                    prior.update(b.X, b.U)
+            update_prior(prior, b, e)
             dyn = fit_dynamics(b.X, b.U, prior=prior, regularization=cfg.regularization)
             qc = quadratic_expansion(cost, b.X, b.U)
             mult = cs.step_mult
@@ -543,9 +564,7 @@ class GPS(PolicyAlgorithm):
         lams = [cs.lam.copy() for cs in state.conditions]
         etas = [cs.eta for cs in state.conditions]
         before = [policy_trajectory_kl(policy, c, b.X, b.O, self.limits()) for c, b in zip(sampled, batches)]
-        points = batches
-        if extra is not None:
-            points = [_States(np.concatenate([b.X, e.X]), np.concatenate([b.O, e.O])) for b, e in zip(batches, extra)]
+        points = with_extra(batches, extra)
         for r in range(cfg.inner_iterations):
             updates = []
             for i, (cs, b) in enumerate(zip(state.conditions, batches)):
@@ -563,9 +582,7 @@ class GPS(PolicyAlgorithm):
         conds = [GPSCondition(u.controller, lams[i], mults[i], u.eta, cs.controller, dyns[i], qcs[i])
                  for i, (cs, u) in enumerate(zip(state.conditions, updates))]
         row = batch_metrics(state, batches, costs)
-        if extra is not None:
-            row["samples"] += sum(e.N for e in extra)
-            row["policy_distance"] = float(np.mean(np.concatenate([e.distance for e in extra])))
+        add_extra_metrics(row, extra)
         row.update({
             "kl": float(np.mean([u.kl for u in updates])), "kl_bound": float(np.mean(bounds)),
             "eta": float(np.mean([u.eta for u in updates])), "step_mult": float(np.mean(mults)),

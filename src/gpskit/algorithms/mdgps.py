@@ -33,8 +33,8 @@ import numpy as np
 from gpskit.algorithms.base import (controller_arrays, controller_from, cost_arrays, cost_from, dynamics_arrays,
                                     dynamics_from, scalar)
 from gpskit.algorithms.gps import (PolicyAlgorithm, _check_common, _check_ints, _check_positive, _States,
-                                   batch_metrics, make_dynamics_prior, observation_index, policy_trajectory_kl,
-                                   torch_seed, train_policy)
+                                   add_extra_metrics, batch_metrics, make_dynamics_prior, observation_index,
+                                   policy_trajectory_kl, torch_seed, train_policy, update_prior, with_extra)
 from gpskit.costs import quadratic_expansion
 from gpskit.dynamics import GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
@@ -229,11 +229,7 @@ class MDGPS(PolicyAlgorithm):
         updates, conds, mults, bounds = [], [], [], []
         extra_or_none = extra if extra is not None else [None] * len(batches)
         for cs, b, e, prior, cost, lin in zip(state.conditions, batches, extra_or_none, state.priors, costs, lins):
-            if prior is not None:
-                if e is not None:
-                    prior.update(np.concatenate([b.X, e.X]), np.concatenate([b.U, e.U]))
-                else:
-                    prior.update(b.X, b.U)
+            update_prior(prior, b, e)
             dyn = fit_dynamics(b.X, b.U, prior=prior, regularization=cfg.regularization)
             qc = quadratic_expansion(cost, b.X, b.U)
             mult = cs.step_mult
@@ -255,18 +251,14 @@ class MDGPS(PolicyAlgorithm):
         new = [u.controller for u in updates]
         lim = self.limits()
         before = [policy_trajectory_kl(policy, c, b.X, b.O, lim) for c, b in zip(new, batches)]
-        points = [_States(b.X, b.O) for b in batches]
-        if extra is not None:
-            points = [_States(np.concatenate([p.X, e.X]), np.concatenate([p.O, e.O])) for p, e in zip(points, extra)]
+        points = with_extra(batches, extra)
         if cfg.augment:
             rng = np.random.default_rng(torch_seed(state.seed, state.iteration, 0, 3))
             points = [self._augment(p, rng) for p in points]
         fit = train_policy(cfg, policy, points, new, None, torch_seed(state.seed, state.iteration, 0, 2), lim)
         after = [policy_trajectory_kl(policy, c, b.X, b.O, lim) for c, b in zip(new, batches)]
         row = batch_metrics(state, batches, costs)
-        if extra is not None:
-            row["samples"] += sum(e.N for e in extra)
-            row["policy_distance"] = float(np.mean(np.concatenate([e.distance for e in extra])))
+        add_extra_metrics(row, extra)
         row.update({
             "kl": float(np.mean([u.kl for u in updates])), "kl_bound": float(np.mean(bounds)),
             "eta": float(np.mean([u.eta for u in updates])), "step_mult": float(np.mean(mults)),

@@ -95,20 +95,24 @@ def task_differences(then: dict, now: dict, tol: float = 1e-9) -> list[str]:
             out.append(f"{key}: {show(then)} in the run, {show(now)} now")
             continue
         a, b = then[key], now[key]
-        if a == b or isinstance(a, (str, type(None))) or isinstance(b, (str, type(None))):
-            same = a == b
+        if a == b or _numbers_close(a, b, tol):
+            continue
+        if key == "x0":
+            out.append("x0: the initial states differ (start pose or hole positions)")
         else:
-            try:
-                a_arr, b_arr = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-                same = a_arr.shape == b_arr.shape and np.allclose(a_arr, b_arr, rtol=0.0, atol=tol)
-            except (TypeError, ValueError):
-                same = a == b
-        if not same:
-            if key == "x0":
-                out.append("x0: the initial states differ (start pose or hole positions)")
-            else:
-                out.append(f"{key}: {a!r} in the run, {b!r} now")
+            out.append(f"{key}: {a!r} in the run, {b!r} now")
     return out
+
+
+def _numbers_close(a, b, tol: float) -> bool:
+    """Whether a and b are numbers or nested lists of numbers of one shape within ``tol``."""
+    if isinstance(a, (str, type(None))) or isinstance(b, (str, type(None))):
+        return False
+    try:
+        a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return a.shape == b.shape and bool(np.allclose(a, b, rtol=0.0, atol=tol))
 
 
 class Run:

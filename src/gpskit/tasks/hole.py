@@ -141,10 +141,7 @@ class _HoleMixin:
         return self._friction
 
     def _set_friction(self, friction) -> None:
-        if isinstance(friction, bool) or not isinstance(friction, (int, float, np.integer, np.floating)) \
-                or not np.isfinite(friction) or not 0.0 < friction <= 2.0:
-            raise ValueError(f"friction: expected a number in (0, 2], got {friction!r}")
-        self._friction = float(friction)
+        self._friction = _check_number("friction", friction, 0.0, 2.0, low_open=True)
         colliding = (self.model.geom_contype != 0) | (self.model.geom_conaffinity != 0)
         self.model.geom_friction[colliding, 0] = self._friction
 
@@ -186,6 +183,14 @@ class _HoleMixin:
 MAX_CHAMFER = 0.05
 
 
+def _cut_back(geom, axis: int, sgn: int, c: float) -> None:
+    """Move a box's face towards the hole (on the ``sgn`` side, along ``axis``) back by ``c``."""
+    size, pos = list(geom.size), list(geom.pos)
+    size[axis] -= c / 2
+    pos[axis] += sgn * c / 2
+    geom.size, geom.pos = size, pos
+
+
 def bevelled_model(xml: str, chamfer: float):
     """The peg task's model ``xml`` with each edge of the hole's mouth bevelled at 45 degrees:
     the top ``chamfer`` of every wall slopes outwards by ``chamfer``, so the mouth is
@@ -212,9 +217,7 @@ def bevelled_model(xml: str, chamfer: float):
         depth_y = float(template.size[1])
         sides = [("left", -1, "floor_left"), ("right", 1, "floor_right")]
         for side, sgn, name in sides:
-            g = spec.geom(name)
-            g.size = [g.size[0] - c / 2, g.size[1], g.size[2]]
-            g.pos = [g.pos[0] + sgn * c / 2, g.pos[1], g.pos[2]]
+            _cut_back(spec.geom(name), 0, sgn, c)
         boxes = []
         for side, sgn, _ in sides:
             boxes.append((f"wall_{side}", [c / 2, depth_y, (d - c) / 2], [sgn * (w + c / 2), 0, -(d + c) / 2], None))
@@ -223,13 +226,11 @@ def bevelled_model(xml: str, chamfer: float):
         template = spec.geom("table_px")
         e = w + c
         for name, sgn in (("table_px", 1), ("table_nx", -1)):
-            g = spec.geom(name)
-            g.size = [g.size[0] - c / 2, g.size[1], g.size[2]]
-            g.pos = [g.pos[0] + sgn * c / 2, g.pos[1], g.pos[2]]
+            _cut_back(spec.geom(name), 0, sgn, c)
         for name, sgn in (("table_py", 1), ("table_ny", -1)):
             g = spec.geom(name)
-            g.size = [e, g.size[1] - c / 2, g.size[2]]
-            g.pos = [g.pos[0], g.pos[1] + sgn * c / 2, g.pos[2]]
+            _cut_back(g, 1, sgn, c)
+            g.size = [e, g.size[1], g.size[2]]     # and as wide as the bevelled mouth in x
         boxes = []
         for side, sgn in (("p", 1), ("n", -1)):
             boxes.append((f"wall_{side}x", [c / 2, e, (d - c) / 2], [sgn * (w + c / 2), 0, -(d + c) / 2], None))
@@ -247,11 +248,13 @@ def bevelled_model(xml: str, chamfer: float):
     return spec.compile()
 
 
-def _check_chamfer(chamfer) -> float:
-    if isinstance(chamfer, bool) or not isinstance(chamfer, (int, float, np.integer, np.floating)) \
-            or not np.isfinite(chamfer) or not 0.0 <= chamfer <= MAX_CHAMFER:
-        raise ValueError(f"chamfer: expected a number in [0, {MAX_CHAMFER}], got {chamfer!r}")
-    return float(chamfer)
+def _check_number(name: str, value, low: float, high: float, low_open: bool = False) -> float:
+    """``value`` as a float if it is a number in [low, high] (``low_open``: (low, high]), else ValueError."""
+    ok = not isinstance(value, bool) and isinstance(value, (int, float, np.integer, np.floating)) \
+        and bool(np.isfinite(value)) and (low < value if low_open else low <= value) and value <= high
+    if not ok:
+        raise ValueError(f"{name}: expected a number in {'(' if low_open else '['}{low:g}, {high:g}], got {value!r}")
+    return float(value)
 
 
 def _check_holes(holes, n_hole: int, name: str) -> np.ndarray:
@@ -288,7 +291,7 @@ class Hole2D(_HoleMixin, Peg2D):
                  q0: Sequence[float] = DEFAULT_Q0, T: int = 100, friction: float = _HoleMixin.FRICTION,
                  chamfer: float = _HoleMixin.CHAMFER):
         holes = _check_holes(self.TRAIN_HOLES if holes is None else holes, 1, self.name)
-        self._chamfer = _check_chamfer(chamfer)
+        self._chamfer = _check_number("chamfer", chamfer, 0.0, MAX_CHAMFER)
         super().__init__(q0=q0, hole_x=holes[:, 0], T=T)
         self._set_friction(friction)
 
@@ -316,7 +319,7 @@ class Hole3D(_HoleMixin, Peg3D):
                  q0: Sequence[float] = Peg3D.DEFAULT_Q0, T: int = 100, friction: float = _HoleMixin.FRICTION,
                  chamfer: float = _HoleMixin.CHAMFER):
         holes = _check_holes(self.TRAIN_HOLES if holes is None else holes, 2, self.name)
-        self._chamfer = _check_chamfer(chamfer)
+        self._chamfer = _check_number("chamfer", chamfer, 0.0, MAX_CHAMFER)
         super().__init__(q0=q0, hole_xy=holes, T=T)
         self._set_friction(friction)
 
