@@ -328,6 +328,49 @@ def test_instability_raises_simulation_error(task):
     np.testing.assert_array_equal(x[task.q_index], task.q0(0))
 
 
+_BAD_STATE_SCRIPT = """
+import numpy as np
+from gpskit.tasks.base import SimulationError
+from gpskit.tasks.peg import {cls}
+t = {cls}()
+t.reset(0)
+nq = t.model.nq
+caught = 0
+for index in (1, 2, 1 + nq):          # a joint position (two of them) and a velocity
+    for bad in (np.nan, np.inf, 1e300):
+        s = t.get_physics_state()
+        s[index] = bad
+        try:
+            t.set_physics_state(s)
+        except SimulationError:
+            caught += 1
+for call in (lambda q: t.forward_kinematics(q), lambda q: t.mass_matrix(q)):
+    q = t.q0(0)
+    q[0] = np.nan
+    try:
+        call(q)
+    except SimulationError:
+        caught += 1
+x, _ = t.reset(0)
+assert np.array_equal(x[t.q_index], t.q0(0))
+print("caught", caught)
+"""
+
+
+@pytest.mark.parametrize("cls", ["Peg2D", "Peg3D"])
+def test_bad_states_are_refused_before_mujoco(cls):
+    """A NaN, inf or huge joint state handed to MuJoCo's mj_forward crashes the process on some
+    models (peg3d with mujoco 4.1.0: a segmentation fault), so the task must refuse it first.
+    Run in a subprocess so that a crash fails this test instead of killing the suite."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _BAD_STATE_SCRIPT.format(cls=cls)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, f"exit {out.returncode}: {out.stderr[-2000:]}"
+    assert "caught 11" in out.stdout, out.stdout
+
+
 def test_large_actions_are_clipped_not_errors(task):
     task.reset(0)
     a, _ = task.step(np.full(task.dU, 1e3))

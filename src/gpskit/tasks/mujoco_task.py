@@ -35,6 +35,8 @@ from gpskit.tasks.base import SimulationError, Task  # noqa: E402
 
 #: Largest action magnitude passed to the simulator (MuJoCo calls larger controls bad).
 MAX_ACTION = 1e10
+#: Largest joint position or velocity handed to MuJoCo (its own bound for a sane state, mjMAXVAL).
+MAX_STATE = 1e10
 
 # Warnings that mean the simulation can no longer be trusted (all of MuJoCo's kinds).
 _WARNINGS = {int(getattr(mujoco.mjtWarning, n)): n for n in dir(mujoco.mjtWarning)
@@ -76,6 +78,19 @@ def load_asset(name: str) -> mujoco.MjModel:
 def load_spec(name: str) -> mujoco.MjSpec:
     """Parse ``gpskit/tasks/assets/<name>`` into an editable ``MjSpec`` (compile it with ``.compile()``)."""
     return _read_asset(name, mujoco.MjSpec.from_file)
+
+
+def check_sane(values: np.ndarray, what: str, bound: float = MAX_STATE) -> None:
+    """Raise :class:`SimulationError` unless every entry is finite and at most ``bound`` in size.
+
+    MuJoCo's own checks (``mjWARN_BADQPOS`` ...) run only inside ``mj_step``; ``mj_forward`` and
+    ``mj_kinematics`` on a NaN or huge state can crash the process (a segmentation fault on some
+    models and versions), so every state that did not come out of a step is checked first."""
+    values = np.asarray(values, dtype=float)
+    if not np.abs(values).max(initial=0.0) <= bound:  # also false for NaN
+        bad = np.flatnonzero(~(np.abs(values) <= bound))
+        raise SimulationError(f"{what}: non-finite or beyond {bound:g} at index {int(bad[0])} "
+                              f"({values.reshape(-1)[bad[0]]!r})")
 
 
 class MujocoTask(Task):
@@ -232,7 +247,8 @@ class MujocoTask(Task):
         d.ctrl[:] = u
         mujoco.mj_step(m, d, self.substeps)
         # mj_step leaves positions/velocities of bodies and sites at the start of the last
-        # substep; recompute them (and qacc) at the new state.
+        # substep; recompute them (and qacc) at the new state, once it is known to be sane.
+        self._check(f"the step from time {t0:.3f}")
         mujoco.mj_forward(m, d)
         self._check(f"the step from time {t0:.3f}")
         x = self._state()
@@ -256,12 +272,14 @@ class MujocoTask(Task):
     def set_physics_state(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Restore a state from :meth:`get_physics_state`; returns (state, observation).
 
-        Raises :class:`SimulationError` if the restored state is not finite."""
+        Raises :class:`SimulationError` if the state is not finite or beyond MuJoCo's bound
+        (checked before it reaches the simulator)."""
         m = self.model
         state = np.asarray(state, dtype=float)
         n = mujoco.mj_stateSize(m, _STATE_SPEC)
         if state.shape != (n,):
             raise ValueError(f"state: expected shape [{n}], got {list(state.shape)}")
+        check_sane(state, f"{self.name}: set_physics_state: state")
         mujoco.mj_setState(m, self.data, state, _STATE_SPEC)
         mujoco.mj_forward(m, self.data)
         self._warn0 = self._warning_counts()
@@ -275,6 +293,8 @@ class MujocoTask(Task):
         running simulation is untouched)."""
         if condition is not None:
             self._configure(self.check_condition(condition))
+        q = np.asarray(q, dtype=float)
+        check_sane(q, f"{self.name}: forward_kinematics: q")
         d = mujoco.MjData(self.model)
         d.qpos[:] = q
         mujoco.mj_forward(self.model, d)
@@ -302,6 +322,7 @@ class MujocoTask(Task):
                 raise ValueError(f"targets[{name!r}]: expected {len(self.axes)} or 3 coordinates, got {tgt.shape}")
             tgts.append(tgt)
         q_init = np.asarray(q_init, dtype=float)
+        check_sane(q_init, f"{self.name}: inverse_kinematics: q_init")
 
         def residual(q, w):
             d.qpos[:] = q
@@ -320,6 +341,7 @@ class MujocoTask(Task):
         m = self.model
         d = self.data
         if q is not None:
+            check_sane(q, f"{self.name}: mass_matrix: q")
             d = mujoco.MjData(m)
             d.qpos[:] = q
             mujoco.mj_forward(m, d)
