@@ -56,6 +56,20 @@ def test_resume_continues_exactly(tmp_path):
     np.testing.assert_array_equal(a["state"]["cond0"]["controller"]["K"], b["state"]["cond0"]["controller"]["K"])
 
 
+@pytest.mark.parametrize("task, extra", [("peg2d", []), ("hole2d", ["--algo", "mdgps"])])
+def test_resume_is_exact_on_mujoco_tasks(tmp_path, task, extra):
+    """Train 2 iterations and resume to 5 against 5 uninterrupted: identical metrics, on a MuJoCo
+    task and on an MDGPS run (policy weights, optimiser state and random streams restored).
+    Controllers a run makes and controllers a checkpoint loads must also share their memory
+    layout: numpy's products round differently on strided views (3rd-iteration kl differed)."""
+    part, full = tmp_path / "part", tmp_path / "full"
+    args = ["--samples", "5", "--seed", "7", *extra]
+    assert main(["--quiet", "train", task, "--iterations", "2", "--out", str(part), *args]) == 0
+    assert main(["--quiet", "resume", str(part), "--iterations", "5"]) == 0
+    assert main(["--quiet", "train", task, "--iterations", "5", "--out", str(full), *args]) == 0
+    assert strip(read_csv(part / "metrics.csv")) == strip(read_csv(full / "metrics.csv"))
+
+
 def test_resume_after_kill_matches_uninterrupted(tmp_path):
     """Kill a real `gpskit train` process mid-run; `gpskit resume` gives identical metrics."""
     iterations = 120  # about 4 s of training, so the kill lands mid-run even on a loaded machine
