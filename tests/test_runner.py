@@ -177,3 +177,17 @@ def test_cli_smoke_every_command(tmp_path, capsys):
 
     frames = imageio.mimread(d / "v.gif")
     assert len(frames) == 100 and frames[0].std() > 1  # not a blank image
+
+
+def test_a_seed_that_a_checkpoint_cannot_hold_is_refused(tmp_path, capsys):
+    """A seed beyond int64 used to train and then fail to resume ("Object arrays cannot be
+    loaded"); it is refused up front, naming the field, and the largest allowed seed resumes."""
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--seed", str(2 ** 64),
+                 "--out", str(tmp_path / "big")]) == 2
+    assert "seed: expected an integer below 2**62" in capsys.readouterr().err
+    assert not (tmp_path / "big" / "checkpoint.npz").exists()
+    ok = tmp_path / "ok"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--seed", str(2 ** 62 - 1),
+                 "--out", str(ok)]) == 0
+    assert main(["--quiet", "resume", str(ok), "--iterations", "2"]) == 0
+    assert len(read_csv(ok / "metrics.csv")) == 2

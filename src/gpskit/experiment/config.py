@@ -20,6 +20,10 @@ from gpskit.algorithms.reps import REPSConfig, REPSSyntheticConfig
 from gpskit.algorithms.rwr import RWRConfig
 
 
+#: Seeds are below this, so that every seed a run derives (seed + condition, ...) fits an int64.
+MAX_SEED = 2 ** 62
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """One training run (defaults reproduce the paper's LQR-FLM setting)."""
@@ -79,6 +83,10 @@ class RunConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
+        # Checkpoints store the seed as an int64 (a larger one would be saved as an object array
+        # that cannot be loaded back), and seeds also feed per-condition offsets.
+        if self.seed >= MAX_SEED:
+            raise ValueError(f"seed: expected an integer below 2**62, got {self.seed!r}")
         for name in ("init_var", "init_kp"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not v > 0:
