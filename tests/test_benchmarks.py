@@ -1,0 +1,38 @@
+"""The stability benchmark's bookkeeping, and a tiny-budget run of it end to end."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_stability.py"
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_stability", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_summarize_counts_first_insertion_kept_share_and_climbs():
+    bench = _bench()
+    d = np.array([1.6, 0.6, 0.05, 0.02, 0.7, 0.3, 0.01])
+    s = 5 * np.arange(1, len(d) + 1)
+    r = bench.summarize(d, s)
+    # First below 0.1 at iteration 2 (15 samples); after it 0.02, 0.7, 0.3, 0.01: 2 of 4 kept,
+    # one climb above 0.5.
+    assert r == {"first": 15, "kept": 0.5, "climbs": 1, "final": 0.01, "later": 4}
+    assert bench.summarize(np.array([1.0, 0.4]), np.array([5, 10]))["first"] is None
+    assert bench.parse_seeds("20-22,7") == [20, 21, 22, 7]
+
+
+def test_bench_stability_runs_on_a_tiny_budget(tmp_path, capsys):
+    bench = _bench()
+    out = tmp_path / "runs"
+    assert bench.main(["--tasks", "pointmass", "--seeds", "0", "--iterations", "3", "--workers", "1",
+                       "--out", str(out), "--json", str(tmp_path / "r.json")]) == 0
+    text = capsys.readouterr().out
+    assert "| pointmass | 0 |" in text and (out / "pointmass-seed0" / "metrics.csv").exists()
