@@ -191,3 +191,14 @@ def test_a_seed_that_a_checkpoint_cannot_hold_is_refused(tmp_path, capsys):
                  "--out", str(ok)]) == 0
     assert main(["--quiet", "resume", str(ok), "--iterations", "2"]) == 0
     assert len(read_csv(ok / "metrics.csv")) == 2
+
+
+def test_what_train_writes_resume_and_eval_read_without_a_prior(tmp_path):
+    """Two rollouts without a prior fit a dynamics covariance that is zero up to round-off (an
+    eigenvalue of -1.1e-17); the checkpoint holding it was refused on load."""
+    d = tmp_path / "pn"
+    assert main(["--quiet", "train", "peg2d", "--prior", "none", "--iterations", "2", "--samples", "2",
+                 "--out", str(d)]) == 0
+    assert main(["--quiet", "resume", str(d), "--iterations", "3"]) == 0
+    assert main(["--quiet", "eval", str(d), "--samples", "2"]) == 0
+    assert len(read_csv(d / "metrics.csv")) == 3

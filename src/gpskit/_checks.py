@@ -48,7 +48,10 @@ def check_pd(name: str, arr: np.ndarray, semi: bool = False) -> None:
     eig = np.linalg.eigvalsh(0.5 * (mats + np.swapaxes(mats, -1, -2)))
     lo = eig[:, 0]
     scale = np.maximum(np.abs(eig).max(axis=1), 1e-300)
-    bad = lo < -1e-10 * scale if semi else lo <= 1e-14 * scale
+    # Semi-definite: round-off below zero is accepted, relative to the matrix's scale and, for a
+    # matrix that is itself round-off (a conditional covariance of deterministic dynamics fitted
+    # to two rollouts: eigenvalues of 1e-17 either sign), absolutely.
+    bad = lo < -(1e-10 * scale + 1e-14) if semi else lo <= 1e-14 * scale
     if np.any(bad):
         i = int(np.argmax(bad))
         where = f" (matrix {np.unravel_index(i, arr.shape[:-2])})" if arr.ndim > 2 else ""
