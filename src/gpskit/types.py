@@ -30,11 +30,9 @@ class LinearGaussianController:
     def _unchecked(cls, K, k, covar) -> "LinearGaussianController":
         """Build without validation; for arrays the math layer produced itself."""
         obj = object.__new__(cls)
-        # C-contiguous like the arrays a checkpoint loads back, so that a resumed run takes the
-        # same floating-point paths in numpy as an uninterrupted one.
-        object.__setattr__(obj, "K", np.ascontiguousarray(K))
-        object.__setattr__(obj, "k", np.ascontiguousarray(k))
-        object.__setattr__(obj, "covar", np.ascontiguousarray(covar))
+        object.__setattr__(obj, "K", K)
+        object.__setattr__(obj, "k", k)
+        object.__setattr__(obj, "covar", covar)
         return obj
 
     def __post_init__(self):
@@ -113,7 +111,7 @@ class LinearGaussianDynamics:
         """Build without validation; for arrays the math layer produced itself."""
         obj = object.__new__(cls)
         for name, val in zip(("Fm", "fv", "covar", "x0_mean", "x0_covar"), (Fm, fv, covar, x0_mean, x0_covar)):
-            object.__setattr__(obj, name, np.ascontiguousarray(val))  # as loaded from a checkpoint
+            object.__setattr__(obj, name, val)
         return obj
 
     def __post_init__(self):
@@ -169,9 +167,9 @@ class QuadraticCost:
     def _unchecked(cls, Cm, cv, cc) -> "QuadraticCost":
         """Build without validation; for arrays the math layer produced itself."""
         obj = object.__new__(cls)
-        object.__setattr__(obj, "Cm", np.ascontiguousarray(Cm))  # as loaded from a checkpoint
-        object.__setattr__(obj, "cv", np.ascontiguousarray(cv))
-        object.__setattr__(obj, "cc", np.ascontiguousarray(cc))
+        object.__setattr__(obj, "Cm", Cm)
+        object.__setattr__(obj, "cv", cv)
+        object.__setattr__(obj, "cc", cc)
         return obj
 
     def __post_init__(self):

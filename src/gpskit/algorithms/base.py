@@ -74,7 +74,17 @@ def cost_arrays(c: QuadraticCost | None):
 
 
 def controller_from(a: dict | None) -> LinearGaussianController | None:
-    return None if a is None else LinearGaussianController(a["K"], a["k"], a["covar"])
+    """A controller from its checkpoint arrays, laid out in memory as the backward pass makes
+    them (K and k views of one [T, dU, dX+1] array): numpy rounds products of strided and of
+    contiguous arrays differently, and a resumed run must take the same paths as an
+    uninterrupted one."""
+    if a is None:
+        return None
+    c = LinearGaussianController(a["K"], a["k"], a["covar"])
+    gains = np.empty(c.K.shape[:2] + (c.K.shape[2] + 1,))
+    gains[..., :-1] = c.K
+    gains[..., -1] = c.k
+    return LinearGaussianController._unchecked(gains[..., :-1], gains[..., -1], c.covar)
 
 
 def dynamics_from(a: dict | None) -> LinearGaussianDynamics | None:
