@@ -282,3 +282,90 @@ def test_kl_constrained_update_raises_eta_search_error_when_no_eta_works():
     Cm[-1, dX:, dX:] = -1e30 * np.eye(dU)   # concave beyond what eta_max can damp
     with pytest.raises(EtaSearchError, match="no eta"):
         kl_constrained_update(dyn, QuadraticCost(Cm, cost.cv, cost.cc), random_controller(rng, T, dX, dU), 1.0)
+
+
+# ---------------------------------------------------------------------- control-limited step
+def test_box_qp_matches_scipy_bounded_minimiser():
+    from scipy.optimize import minimize
+
+    from gpskit.trajopt.lqr import box_qp
+
+    rng = np.random.default_rng(5)
+    active = 0
+    for _ in range(40):
+        n = int(rng.integers(1, 7))
+        H = random_spd(rng, n)
+        g = 3.0 * rng.standard_normal(n)
+        lo, hi = -np.abs(rng.standard_normal(n)), np.abs(rng.standard_normal(n))
+        u, clamped = box_qp(H, g, lo, hi)
+        ref = minimize(lambda v: 0.5 * v @ H @ v + g @ v, np.zeros(n), jac=lambda v: H @ v + g,
+                       bounds=list(zip(lo, hi)), method="L-BFGS-B", options={"ftol": 1e-15, "gtol": 1e-12})
+        np.testing.assert_allclose(u, ref.x, atol=1e-6)
+        assert np.all(u >= lo - 1e-12) and np.all(u <= hi + 1e-12)
+        np.testing.assert_array_equal(clamped, (u <= lo) | (u >= hi))
+        active += clamped.any()
+    assert active >= 10  # the problems exercise the constraints
+
+
+def _sweep_inputs(rng, T=12, dX=4, dU=2):
+    from gpskit.trajopt.lqr import homogeneous_cost, homogeneous_dynamics
+
+    dyn = random_dynamics(rng, T, dX, dU)
+    cost = random_cost(rng, T, dX, dU)
+    ctrl = random_controller(rng, T, dX, dU)
+    mu, _ = forward_pass(ctrl, dyn)
+    return (homogeneous_dynamics(dyn.Fm, dyn.fv), homogeneous_cost(cost.Cm, cost.cv, cost.cc, dX),
+            dU, mu[:, :dX], dyn, cost)
+
+
+def test_control_limited_sweep_is_the_plain_sweep_when_no_limit_is_active():
+    from gpskit.trajopt.lqr import backward_sweep
+
+    F, C, dU, x_nom, _, _ = _sweep_inputs(np.random.default_rng(0))
+    plain = backward_sweep(F, C, dU)
+    wide = backward_sweep(F, C, dU, (np.full(dU, -1e9), np.full(dU, 1e9), x_nom))
+    for a, b in zip(plain[:4], wide[:4]):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_control_limited_sweep_keeps_the_nominal_action_in_the_box():
+    from gpskit.trajopt.lqr import backward_sweep
+
+    F, C, dU, x_nom, dyn, cost = _sweep_inputs(np.random.default_rng(1))
+    K0, k0, _, _, _ = backward_sweep(F, C, dU)
+    u0 = np.einsum("tux,tx->tu", K0, x_nom) + k0
+    bound = 0.3 * np.abs(u0).max()
+    lo, hi = np.full(dU, -bound), np.full(dU, bound)
+    K, k, S, V, fail = backward_sweep(F, C, dU, (lo, hi, x_nom))
+    assert fail == -1
+    u = np.einsum("tux,tx->tu", K, x_nom) + k
+    assert np.all(u >= lo - 1e-9) and np.all(u <= hi + 1e-9)
+    clamped = (u <= lo + 1e-9) | (u >= hi - 1e-9)
+    assert clamped.any(), "the limits should bind somewhere"
+    # A clamped action has no feedback gain; the covariance is still Q_uu^-1 (positive definite).
+    assert np.all(np.abs(K[clamped]) == 0)
+    assert np.all(np.linalg.eigvalsh(S) > 0)
+    # The plain sweep's nominal actions leave the box (so the test measures something).
+    assert np.any(np.abs(u0) > bound)
+
+
+def test_kl_constrained_update_with_action_limits():
+    rng = np.random.default_rng(2)
+    T, dX, dU = 15, 4, 2
+    dyn = random_dynamics(rng, T, dX, dU)
+    cost = random_cost(rng, T, dX, dU)
+    prev = random_controller(rng, T, dX, dU)
+    mu, _ = forward_pass(prev, dyn)
+    # Limits that the previous controller's mean actions keep but the unconstrained step leaves.
+    u_prev = np.einsum("tux,tx->tu", prev.K, mu[:, :dX]) + prev.k
+    free = kl_constrained_update(dyn, cost, prev, 20.0)
+    u_free = np.einsum("tux,tx->tu", free.controller.K, mu[:, :dX]) + free.controller.k
+    bound = 1.05 * np.abs(u_prev).max()
+    assert np.abs(u_free).max() > bound
+    lo, hi = np.full(dU, -bound), np.full(dU, bound)
+    res = kl_constrained_update(dyn, cost, prev, 20.0, action_limits=(lo, hi))
+    assert res.converged and res.kl <= 22.0
+    u = np.einsum("tux,tx->tu", res.controller.K, mu[:, :dX]) + res.controller.k
+    assert np.all(u >= lo - 1e-9) and np.all(u <= hi + 1e-9)
+    with pytest.raises(ValueError, match="action_limits"):
+        kl_constrained_update(dyn, cost, prev, 2.0, action_limits=(hi, lo))

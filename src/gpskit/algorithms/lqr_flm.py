@@ -54,6 +54,9 @@ class LQRFLMConfig:
     """Trajectories kept in the prior's buffer (newest first)."""
     prior_strength: float = 1.0
     """Strength of the normal-inverse-Wishart prior."""
+    action_limits: bool = False
+    """Control-limited step: the backward pass keeps the mean action at the nominal states
+    inside the task's action limits (clamped actions get no feedback gain)."""
 
     def __post_init__(self):
         positive = ("kl_step", "min_step_mult", "max_step_mult", "init_eta", "prior_strength")
@@ -117,8 +120,10 @@ def init_state(config: LQRFLMConfig, controllers: list[LinearGaussianController]
 
 
 def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatch, cost: Cost,
-                     prior: GMMPrior | None) -> tuple[ConditionState, dict]:
+                     prior: GMMPrior | None, limits=None) -> tuple[ConditionState, dict]:
     """One LQR-FLM step for one condition; returns the new condition state and diagnostics."""
+    if config.action_limits and limits is None:
+        raise ValueError("limits: action_limits = true needs the task's action limits (low, high)")
     if prior is not None:
         prior.update(batch.X, batch.U)
     dyn = fit_dynamics(batch.X, batch.U, prior=prior, regularization=config.regularization)
@@ -133,7 +138,8 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
     bound = config.kl_step * batch.X.shape[1] * step_mult
     try:
         result = kl_constrained_update(dyn, qc, cs.controller, bound, eta0=cs.eta,
-                                       tolerance=config.kl_tolerance)
+                                       tolerance=config.kl_tolerance,
+                                       action_limits=limits if config.action_limits else None)
     except EtaSearchError as err:
         # Keep the controller (a zero step) and shrink the next step; the next batch refits.
         log.warning("condition %d: %s; keeping the current controller and narrowing the step",
@@ -152,9 +158,10 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
 
 
 def iteration(config: LQRFLMConfig, state: LQRFLMState, batches: list[SampleBatch],
-              costs: list[Cost]) -> tuple[LQRFLMState, dict]:
+              costs: list[Cost], limits=None) -> tuple[LQRFLMState, dict]:
     """Improve every condition's controller from its batch; returns the state and a metrics row.
 
+    ``limits = (low, high)``: the task's action limits, used when ``config.action_limits``.
     The metrics describe the batches (the controllers before this update): ``distance`` and
     ``cost`` are means over all samples, ``samples`` counts real rollouts including these.
     """
@@ -163,7 +170,7 @@ def iteration(config: LQRFLMConfig, state: LQRFLMState, batches: list[SampleBatc
                          f"got {len(batches)} and {len(costs)}")
     new_conditions, infos = [], []
     for cs, batch, prior, cost in zip(state.conditions, batches, state.priors, costs):
-        new, info = update_condition(config, cs, batch, cost, prior)
+        new, info = update_condition(config, cs, batch, cost, prior, limits)
         new_conditions.append(new)
         infos.append(info)
     n = sum(b.N for b in batches)
@@ -211,7 +218,7 @@ class LQRFLM(Algorithm):
 
     def iteration(self, state, batches):
         costs = [self.task.cost_for(b.condition) for b in batches]
-        return iteration(self.config, state, batches, costs)
+        return iteration(self.config, state, batches, costs, (self.task.action_low, self.task.action_high))
 
     def state_arrays(self, state: LQRFLMState) -> dict:
         out = {"iteration": state.iteration, "samples": state.samples}

@@ -60,7 +60,8 @@ class KLUpdate:
 def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                           prev_controller: LinearGaussianController, kl_bound: float, *,
                           eta0: float = 1.0, tolerance: float = 0.1, eta_min: float = 1e-8,
-                          eta_max: float = 1e16, max_evaluations: int = 40) -> KLUpdate:
+                          eta_max: float = 1e16, max_evaluations: int = 40,
+                          action_limits: tuple[np.ndarray, np.ndarray] | None = None) -> KLUpdate:
     """Find eta such that the new controller's KL from ``prev_controller`` meets ``kl_bound``.
 
     Accepts a KL in [(1 − tolerance)·bound, (1 + tolerance)·bound], or any KL below the bound
@@ -69,6 +70,10 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     with ``converged=False`` and a logged warning saying so; if there is none it raises
     :class:`EtaSearchError`.
     ``eta0`` (typically the previous iteration's eta) is where the search starts.
+    ``action_limits = (low, high)`` makes every backward pass control-limited around the previous
+    controller's mean states on ``dynamics`` (see :func:`gpskit.trajopt.lqr.backward_sweep`).
+    Where the previous controller's own mean actions leave the box, no eta gives back the
+    previous controller, so the KL has a floor; a bound below it raises :class:`EtaSearchError`.
     """
     _check_pair(dynamics, cost)
     if (prev_controller.T, prev_controller.dX, prev_controller.dU) != (dynamics.T, dynamics.dX, dynamics.dU):
@@ -89,6 +94,14 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     C_cost = homogeneous_cost(cost.Cm, cost.cv, cost.cc, dX)
     C_prev = homogeneous_cost(*neg_log_prob_quadratic(prev_controller), dX)
     prev = prev_controller
+    limits = None
+    if action_limits is not None:
+        lo, hi = (np.broadcast_to(np.asarray(a, dtype=float), (dU,)) for a in action_limits)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+            raise ValueError(f"action_limits: expected finite low < high per action, got {lo!r}, {hi!r}")
+        x_nom, _ = state_marginals(prev.K, prev.k, prev.covar, dynamics.Fm, dynamics.fv, dynamics.covar,
+                                   dynamics.x0_mean, dynamics.x0_covar)
+        limits = (lo, hi, x_nom)
     hi_kl = (1 + tolerance) * kl_bound
     results: dict[float, tuple] = {}
     not_pd = 0
@@ -97,7 +110,7 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
         """KL of the controller for eta = exp(log_eta); inf when Q_uu is not PD."""
         nonlocal not_pd
         eta = float(np.exp(log_eta))
-        K, k, S, _, fail = backward_sweep(F, C_cost / eta + C_prev, dU)
+        K, k, S, _, fail = backward_sweep(F, C_cost / eta + C_prev, dU, limits)
         if fail >= 0:
             not_pd += 1
             log.debug("eta=%.4g: Q_uu not positive definite at t=%d; raising eta", eta, fail)

@@ -61,7 +61,37 @@ def homogeneous_cost(Cm: np.ndarray, cv: np.ndarray, cc: np.ndarray, dX: int) ->
     return C
 
 
-def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int):
+def box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_iter: int = 50):
+    """Minimise ½ uᵀHu + gᵀu over lo <= u <= hi (H positive definite, small) by an active set.
+
+    Returns ``(u, clamped)`` with ``clamped`` a boolean mask of the dimensions held at a bound.
+    Each pass solves the free dimensions with the clamped ones fixed; a free dimension that
+    leaves the box is clamped, else the clamped dimension whose gradient points furthest into
+    the box is released; it ends when the Karush-Kuhn-Tucker conditions hold.
+    """
+    u = np.clip(np.linalg.solve(H, -g), lo, hi)
+    clamped = (u <= lo) | (u >= hi)
+    for _ in range(max_iter):
+        free = ~clamped
+        x = u.copy()
+        if free.any():
+            x[free] = np.linalg.solve(H[np.ix_(free, free)], -(g[free] + H[np.ix_(free, clamped)] @ u[clamped]))
+        out = free & ((x < lo) | (x > hi))
+        if out.any():
+            u = np.clip(x, lo, hi)
+            clamped = clamped | out
+            continue
+        u = x
+        grad = H @ u + g
+        release = clamped & (((u <= lo) & (grad < 0)) | ((u >= hi) & (grad > 0)))
+        if not release.any():
+            break
+        clamped = clamped.copy()
+        clamped[int(np.argmax(np.where(release, np.abs(grad), -1.0)))] = False
+    return u, clamped
+
+
+def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int, limits=None):
     """Max-entropy LQR sweep in homogeneous coordinates.
 
     F: [T-1, dX+1, dZ+1] homogeneous dynamics, C: [T, dZ+1, dZ+1] homogeneous cost.
@@ -71,6 +101,15 @@ def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int):
 
     Per step: one product F̄ᵀV̄F̄, a LAPACK Cholesky of Q_uu and one triangular solve for
     [Q_uu⁻¹ | Q_uu⁻¹ Q̄_{u,[x,1]}] together.
+
+    ``limits = (low [dU], high [dU], x_nominal [T, dX])`` makes the step control-limited (as in
+    Tassa, Mansard and Todorov 2014): where the unconstrained mean action at the nominal state
+    leaves the box, the action at that state is the box-constrained minimiser of the Q-function;
+    the dimensions it holds at a bound get a constant action and no feedback gain, the free
+    ones the gains of the Q-function with the clamped ones fixed, and the value function is
+    that of the resulting controller. The covariance stays Q_uu⁻¹ (the actuator clips the noise
+    of a clamped dimension). Steps whose mean action is inside the box are computed exactly as
+    without limits.
     """
     T = C.shape[0]
     dXh = C.shape[-1] - dU
@@ -78,6 +117,9 @@ def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int):
     covar = np.empty((T, dU, dU))
     rhs = np.zeros((dU, dU + dXh), order="F")
     eye = np.eye(dU)
+    if limits is not None:
+        lo, hi, x_nom = limits
+        z_nom = np.concatenate([x_nom, np.ones((T, 1))], axis=1)
     V = None
     for t in range(T - 1, -1, -1):
         Q = C[t] if V is None else C[t] + F[t].T @ V @ F[t]
@@ -89,6 +131,17 @@ def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int):
         sol, info = _potrs(chol, rhs, lower=1)
         covar[t] = sol[:, :dU]
         G = -sol[:, dU:]
+        if limits is not None:
+            u_nom = G @ z_nom[t]
+            if np.any(u_nom < lo) or np.any(u_nom > hi):
+                # The value of u = G z for a G that is not the unconstrained minimiser.
+                G = _clamped_gains(Q, dU, z_nom[t], lo, hi)
+                gains[t] = G
+                QzuG = Q[dU:, :dU] @ G
+                V = Q[dU:, dU:] + QzuG + QzuG.T + G.T @ Q[:dU, :dU] @ G
+                V += V.T
+                V *= 0.5
+                continue
         gains[t] = G
         V = Q[dU:, dU:] + Q[dU:, :dU] @ G
         V += V.T
@@ -96,6 +149,21 @@ def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int):
     covar += np.swapaxes(covar, 1, 2)
     covar *= 0.5
     return gains[..., :-1], gains[..., -1], covar, V, -1
+
+
+def _clamped_gains(Q: np.ndarray, dU: int, z: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Gains [dU, dX+1] of the control-limited step at the nominal ``z = [x; 1]``: the clamped
+    dimensions a constant at their bound, the free ones -Q_ff⁻¹ (Q_f,[x,1] z-part + Q_fc u_c)."""
+    Quu, Quz = Q[:dU, :dU], Q[:dU, dU:]
+    u, clamped = box_qp(Quu, Quz @ z, lo, hi)
+    G = np.zeros((dU, Quz.shape[1]))
+    G[clamped, -1] = u[clamped]
+    free = ~clamped
+    if free.any():
+        Qff = Quu[np.ix_(free, free)]
+        G[free] = -np.linalg.solve(Qff, Quz[free])
+        G[free, -1] -= np.linalg.solve(Qff, Quu[np.ix_(free, clamped)] @ u[clamped])
+    return G
 
 
 def lqr_backward(dynamics: LinearGaussianDynamics, cost: QuadraticCost) -> LinearGaussianController:
