@@ -202,3 +202,79 @@ def test_what_train_writes_resume_and_eval_read_without_a_prior(tmp_path):
     assert main(["--quiet", "resume", str(d), "--iterations", "3"]) == 0
     assert main(["--quiet", "eval", str(d), "--samples", "2"]) == 0
     assert len(read_csv(d / "metrics.csv")) == 3
+
+
+def test_one_process_at_a_time_writes_a_run_directory(tmp_path, capsys):
+    """A second `train` on an --out that another process is writing is refused (an OS lock held
+    for the run's life); a lock left by a killed process is no lock (see the kill test)."""
+    from gpskit.experiment.runner import RunLock
+
+    d = tmp_path / "r"
+    d.mkdir()
+    other = RunLock(d)
+    other.acquire()
+    try:
+        assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 2
+        assert "another gpskit process is writing this run" in capsys.readouterr().err
+        assert not (d / "config.json").exists()
+    finally:
+        other.release()
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
+
+
+def test_files_of_a_run_are_tied_to_its_checkpoint(tmp_path, capsys):
+    d = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "2", "--out", str(d)]) == 0
+    cfg_path = d / "config.json"
+    original = cfg_path.read_text()
+    cfg = json.loads(original)
+    # Another algorithm's section and the iteration count do not decide this run: accepted.
+    cfg["cem"]["elite_fraction"] = 0.5
+    cfg["iterations"] = 7
+    cfg_path.write_text(json.dumps(cfg))
+    assert main(["--quiet", "resume", str(d), "--iterations", "3"]) == 0
+    # Its own settings do: refused, naming the file, and nothing is written.
+    cfg["lqr_flm"]["kl_step"] = 0.5
+    cfg_path.write_text(json.dumps(cfg))
+    before = (d / "metrics.csv").read_bytes()
+    assert main(["--quiet", "resume", str(d), "--iterations", "4"]) == 2
+    assert "config.json: settings that decide the run changed" in capsys.readouterr().err
+    assert (d / "metrics.csv").read_bytes() == before
+    cfg_path.write_text(original)
+    # A deleted checkpoint does not restart the run over its metrics and samples.
+    (d / "checkpoint.npz").unlink()
+    for cmd in (["resume", str(d)], ["eval", str(d)]):
+        assert main(["--quiet", *cmd]) == 2
+        assert "checkpoint.npz: missing, but the run has 3 rows in metrics.csv" in capsys.readouterr().err
+    assert (d / "metrics.csv").read_bytes() == before
+
+
+def test_overwrite_leaves_nothing_of_the_old_run_and_files_follow_the_umask(tmp_path):
+    d = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "3", "--out", str(d)]) == 0
+    assert main(["--quiet", "eval", str(d), "--samples", "2"]) == 0
+    assert main(["--quiet", "plot", str(d)]) == 0
+    (d / "notes.txt").write_text("mine")
+    old = os.umask(0o022)
+    try:
+        assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d), "--overwrite"]) == 0
+    finally:
+        os.umask(old)
+    assert sorted(p.name for p in (d / "samples").iterdir()) == ["iter_0000.npz"]
+    assert not (d / "eval.json").exists() and not list((d / "plots").glob("*.png"))
+    assert (d / "notes.txt").read_text() == "mine"          # not the run's: kept
+    assert len(read_csv(d / "metrics.csv")) == 1
+    import stat
+
+    # Atomic writes go through mkstemp (mode 0600); the files get the umask's mode instead.
+    assert stat.S_IMODE((d / "config.json").stat().st_mode) == 0o644
+
+
+def test_orphan_temporaries_of_a_killed_write_are_removed_on_resume(tmp_path):
+    d = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
+    orphan = d / ".checkpoint.npz.abc123.tmp"
+    orphan.write_bytes(b"half a checkpoint")
+    (d / "samples" / ".iter_0001.npz.x.tmp").write_bytes(b"")
+    assert main(["--quiet", "resume", str(d), "--iterations", "2"]) == 0
+    assert not orphan.exists() and not list((d / "samples").glob(".*.tmp"))

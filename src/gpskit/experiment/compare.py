@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gpskit.experiment.config import RunConfig, to_dict
+from gpskit.experiment.config import RunConfig, relevant_config, to_dict
 from gpskit.experiment.storage import read_csv, read_json, write_csv, write_json
 
 log = logging.getLogger(__name__)
@@ -302,11 +302,7 @@ def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
 
 
 def _relevant(config: dict, cfg: RunConfig) -> dict:
-    """The parts of a run config that decide its result: the top-level fields but ``iterations``
-    and the run's own algorithm section (other algorithms' sections may change freely)."""
-    section = _algorithms()[cfg.algo].config_field
-    return {k: v for k, v in config.items()
-            if k != "iterations" and (not isinstance(v, dict) or k == section)}
+    return relevant_config(config, cfg.algo)
 
 
 def train_one(path: Path, cfg: RunConfig, rerun: bool) -> tuple[list[dict], float, str]:

@@ -158,3 +158,24 @@ def from_dict(cls, data: dict):
             v = from_dict(hints[k], v)
         kwargs[k] = v
     return cls(**kwargs)
+
+
+def relevant_config(config: dict, algo: str) -> dict:
+    """The parts of a run config (as in config.json) that decide its result: the top-level
+    fields but ``iterations`` and the run's own algorithm section (other algorithms' sections
+    may change freely)."""
+    from gpskit.algorithms import ALGORITHMS
+
+    section = ALGORITHMS[algo].config_field
+    return {k: v for k, v in config.items()
+            if k != "iterations" and (not isinstance(v, dict) or k == section)}
+
+
+def config_digest(config: dict) -> str:
+    """SHA-256 of :func:`relevant_config`: what a checkpoint records of the config it was
+    trained with, so that a later edit that would change the run is noticed."""
+    import hashlib
+    import json
+
+    text = json.dumps(relevant_config(config, str(config.get("algo"))), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()

@@ -28,9 +28,9 @@ from typing import Callable
 import numpy as np
 
 from gpskit.algorithms.base import Algorithm
-from gpskit.experiment.config import RunConfig, from_dict, to_dict
-from gpskit.experiment.storage import (RunDirError, load_npz, read_json, save_npz, write_csv,
-                                       write_json)
+from gpskit.experiment.config import RunConfig, config_digest, from_dict, to_dict
+from gpskit.experiment.storage import (RunDirError, load_npz, read_csv, read_json,
+                                       remove_orphan_temporaries, save_npz, write_csv, write_json)
 from gpskit.sampling import SampleBatch, Sampler
 from gpskit.tasks.base import Task
 from gpskit.trajopt import init_lqr, init_pd
@@ -41,6 +41,42 @@ CHECKPOINT = "checkpoint.npz"
 CONFIG = "config.json"
 TASK = "task.json"
 METRICS = "metrics.csv"
+LOCK = ".lock"
+#: What a run writes into its directory; ``--overwrite`` removes these and nothing else.
+RUN_FILES = (CHECKPOINT, CONFIG, TASK, METRICS, "eval.json")
+RUN_GLOBS = ("samples/iter_*.npz", "plots/*.png", "plots/final.gif", "plots/final.mp4")
+
+
+class RunLock:
+    """An exclusive OS lock (``flock``) on ``RUN/.lock`` for as long as a process writes a run.
+
+    The kernel drops the lock when its process dies, so a killed run never blocks its resume."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path) / LOCK
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        import fcntl
+        import os
+
+        if self._fd is not None:
+            return
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise RunDirError(f"{self.path.parent}: another gpskit process is writing this run (it holds "
+                              f"{self.path}); wait for it to finish or stop it") from None
+        self._fd = fd
+
+    def release(self) -> None:
+        import os
+
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 def make_task_factory(cfg: RunConfig) -> Callable[[], Task]:
@@ -125,15 +161,22 @@ class Run:
         self.algo = make_algorithm(cfg, self.task)
         self.rows: list[dict] = []
         self.state = None
+        self.lock = RunLock(self.path)
 
     # -- creation and loading ------------------------------------------------------------
     @classmethod
     def create(cls, path: Path, cfg: RunConfig, overwrite: bool = False) -> "Run":
         path = Path(path)
-        if (path / CHECKPOINT).exists() and not overwrite:
-            raise RunDirError(f"{path}: already holds a run; use `gpskit resume {path}` or another --out")
+        if path.exists() and not path.is_dir():
+            raise RunDirError(f"{path}: exists and is not a directory; choose another --out")
+        held = (path / CHECKPOINT).exists() or (path / METRICS).exists()
+        if held and not overwrite:
+            raise RunDirError(f"{path}: already holds a run; use `gpskit resume {path}`, --overwrite or another --out")
         run = cls(path, cfg)
         path.mkdir(parents=True, exist_ok=True)
+        run.lock.acquire()
+        if overwrite:
+            _remove_run_files(path)
         write_json(path / CONFIG, to_dict(cfg))
         write_json(path / TASK, run.task.describe())
         run.state = run.algo.init_state(initial_controllers(cfg, run.task), cfg.seed)
@@ -160,9 +203,31 @@ class Run:
                 raise RunDirError(f"{path / CHECKPOINT}: checkpoint does not match the run's config "
                                   f"({type(err).__name__}: {err})") from None
             run.rows = meta.get("rows", [])
+            run._check_ties(meta)
         else:
+            done = len(read_csv(path / METRICS)) if (path / METRICS).exists() else 0
+            if done or any((path / "samples").glob("iter_*.npz")):
+                raise RunDirError(f"{path / CHECKPOINT}: missing, but the run has {done} rows in {METRICS} "
+                                  "and sample files; refusing to start it again over them (train with "
+                                  "--overwrite to discard them)")
             run.state = run.algo.init_state(initial_controllers(cfg, run.task), cfg.seed)
         return run
+
+    def _check_ties(self, meta: dict) -> None:
+        """Refuse files of the run that disagree with its checkpoint: a config.json edited since
+        the checkpoint was written, or a metrics.csv with rows the checkpoint does not have."""
+        want = meta.get("config_sha256")
+        if want is not None and config_digest(to_dict(self.cfg)) != want:
+            raise RunDirError(f"{self.path / CONFIG}: settings that decide the run changed since its checkpoint "
+                              "was written; put the original back, or train a new run with the new settings")
+        if (self.path / METRICS).exists():
+            try:
+                n = len(read_csv(self.path / METRICS))
+            except (OSError, UnicodeDecodeError, ValueError) as err:
+                raise RunDirError(f"{self.path / METRICS}: unreadable ({err})") from None
+            if n > len(self.rows):
+                raise RunDirError(f"{self.path / METRICS}: has {n} rows but {CHECKPOINT} has {len(self.rows)}; "
+                                  "the checkpoint is not this run's last")
 
     def _check_task(self) -> None:
         """Refuse a run whose task (task.json, written at creation) differs from the one this
@@ -186,9 +251,13 @@ class Run:
 
     # -- training ------------------------------------------------------------------------
     def train(self, iterations: int | None = None, progress: bool | None = None) -> list[dict]:
-        """Run until ``iterations`` (default: the config's) have finished, checkpointing each."""
+        """Run until ``iterations`` (default: the config's) have finished, checkpointing each.
+        The run directory is locked from :meth:`create` (or from here) until this returns."""
         total = self.cfg.iterations if iterations is None else iterations
         n = self.cfg.samples_per_iteration
+        self.lock.acquire()
+        for tmp in remove_orphan_temporaries(self.path):
+            log.info("removed %s, left by an interrupted write", tmp)
         sampler = make_sampler(self.cfg)
         show = sys.stderr.isatty() if progress is None else progress
         try:
@@ -217,6 +286,7 @@ class Run:
                     bar.update(row)
         finally:
             sampler.close()
+            self.lock.release()
         return self.rows
 
     def _save_iteration(self, it: int, batches: list[SampleBatch], row: dict,
@@ -229,8 +299,22 @@ class Run:
         save_npz(self.path / "samples" / f"iter_{it:04d}.npz", content)
         self.rows.append(row)
         save_npz(self.path / CHECKPOINT, {"state": self.algo.state_arrays(self.state)},
-                 meta={"rows": self.rows, "iteration": len(self.rows)})
+                 meta={"rows": self.rows, "iteration": len(self.rows),
+                       "config_sha256": config_digest(to_dict(self.cfg))})
         write_csv(self.path / METRICS, self.rows)
+
+
+def _remove_run_files(path: Path) -> None:
+    """Delete what a run wrote into ``path`` (RUN_FILES, RUN_GLOBS); other files stay."""
+    for name in RUN_FILES:
+        f = path / name
+        if f.is_file() or f.is_symlink():
+            f.unlink()
+    for pattern in RUN_GLOBS:
+        for f in path.glob(pattern):
+            if f.is_file() or f.is_symlink():
+                f.unlink()
+    remove_orphan_temporaries(path)
 
 
 class _Progress:

@@ -23,6 +23,16 @@ class RunDirError(ValueError):
     """A run directory or one of its files is missing or unreadable."""
 
 
+def _file_mode() -> int:
+    """The mode a plain ``open`` would give a new file under the process's umask."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+_FILE_MODE = _file_mode()
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -31,6 +41,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
+            os.fchmod(f.fileno(), _FILE_MODE)  # mkstemp makes 0600; files follow the umask
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
@@ -138,3 +149,15 @@ def read_csv(path: Path) -> list[dict]:
                     conv[k] = v
         out.append(conv)
     return out
+
+
+def remove_orphan_temporaries(directory: Path) -> list[Path]:
+    """Delete the temporary files of atomic writes that a kill interrupted (``.NAME.*.tmp``)
+    in ``directory`` and its subdirectories; returns what was removed."""
+    removed = []
+    for tmp in Path(directory).rglob(".*.tmp"):
+        if tmp.is_file() and not tmp.is_symlink():
+            tmp.unlink()
+            removed.append(tmp)
+    return removed
+
