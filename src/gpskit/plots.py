@@ -145,6 +145,11 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
         rows = read_csv(Path(r) / "metrics.csv")
         if not rows:
             raise RunDirError(f"{r}: metrics.csv has no rows yet")
+        for i, row in enumerate(rows):
+            for key in ("samples", "distance"):
+                v = row.get(key)
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                    raise RunDirError(f"{Path(r) / 'metrics.csv'}: row {i + 1}: {key} is not a finite number ({v!r})")
         loaded.append((Path(r), rows))
     first = loaded[0][0]
     curves = [(f"{p.name}", np.array([row["samples"] for row in rows]),
@@ -156,8 +161,15 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
         picks = sorted(set(np.linspace(0, n - 1, min(4, n)).round().astype(int)))
         traces = []
         for it in picks:
-            arrays, _ = load_npz(p / "samples" / f"iter_{it:04d}.npz")
-            X = np.concatenate([arrays[k]["X"] for k in sorted(arrays) if k.startswith("cond")])
+            sample_file = p / "samples" / f"iter_{it:04d}.npz"
+            arrays, _ = load_npz(sample_file)
+            try:
+                X = np.concatenate([np.asarray(arrays[k]["X"], dtype=float) for k in sorted(arrays)
+                                    if k.startswith("cond")])
+            except (KeyError, TypeError, ValueError) as err:
+                raise RunDirError(f"{sample_file}: not a sample file of this run ({type(err).__name__}: {err})") from None
+            if X.ndim != 3 or X.shape[2] != run.task.dX:
+                raise RunDirError(f"{sample_file}: X has shape {list(X.shape)}, expected [N, T, {run.task.dX}]")
             traces.append((f"iteration {it} ({rows[it]['samples']} samples)", X))
         written.append(plot_traces(run.task, traces, p / "plots" / "traces.png", title=p.name))
     return written

@@ -134,8 +134,11 @@ def read_csv(path: Path) -> list[dict]:
     path = Path(path)
     if not path.is_file():
         raise RunDirError(f"{path}: file not found")
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise RunDirError(f"{path}: not a readable CSV file ({err})") from None
     out = []
     for r in rows:
         conv = {}
