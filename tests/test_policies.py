@@ -133,6 +133,29 @@ def test_load_refuses_files_that_are_not_gpskit_policies(tmp_path):
         GaussianPolicy.load(bad)
 
 
+def test_a_changed_weight_or_a_huge_spec_is_refused(tmp_path):
+    """One flipped exponent bit in a weight changes the policy silently unless the file carries
+    a checksum; a crafted spec must not allocate gigabytes before it is checked."""
+    from safetensors.torch import load_file, save_file
+
+    policy = GaussianPolicy(PolicySpec(4, 2))
+    path = policy.save(tmp_path / "p.safetensors")
+    raw = bytearray(path.read_bytes())
+    n = struct.unpack("<Q", raw[:8])[0]
+    raw[8 + n + 3] ^= 0x40                     # the exponent byte of the first float32 weight
+    path.write_bytes(bytes(raw))
+    with pytest.raises(PolicyError, match="do not match the checksum"):
+        GaussianPolicy.load(path)
+    with pytest.raises(PolicyError, match="beyond the"):
+        PolicySpec(4, 2, hidden_units=2_000_000_000)
+    # Files of format version 1 (no checksum) still load.
+    good = policy.save(tmp_path / "g.safetensors")
+    old = tmp_path / "v1.safetensors"
+    save_file(load_file(str(good)), str(old),
+              metadata={"format": "gpskit-policy", "version": "1", "spec": policy.spec.to_json()})
+    np.testing.assert_array_equal(GaussianPolicy.load(old).mean(np.zeros(4)), policy.mean(np.zeros(4)))
+
+
 def test_layout_and_task_mismatches_are_refused():
     spec = PolicySpec(3, 1, obs_names=("q0", "q1", "tip_x"), task="hole2d")
     check_layout(spec, ["q0", "q1", "tip_x"], "hole2d")

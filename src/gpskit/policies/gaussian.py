@@ -28,8 +28,23 @@ import numpy as np
 import torch
 from torch import nn
 
+#: Most mean-network parameters a policy spec may ask for (files are checked before building).
+MAX_PARAMETERS = 50_000_000
+
+
+def _digest(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over the tensors' names, dtypes, shapes and bytes, in name order."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().contiguous().cpu()
+        h.update(f"{name}:{t.dtype}:{list(t.shape)};".encode())
+        h.update(t.numpy().tobytes())
+    return h.hexdigest()
+
 POLICY_FORMAT = "gpskit-policy"
-POLICY_VERSION = 1
+POLICY_VERSION = 2  # 2: a checksum of the weights in the metadata (1: none)
 ACTIVATIONS = {"softplus": nn.Softplus, "relu": nn.ReLU, "tanh": nn.Tanh}
 DTYPE = torch.float64
 
@@ -63,10 +78,19 @@ class PolicySpec:
                 raise PolicyError(f"{name}: expected an integer >= {lo}, got {v!r}")
         if self.activation not in ACTIVATIONS:
             raise PolicyError(f"activation: expected one of {', '.join(ACTIVATIONS)}, got {self.activation!r}")
+        # Bound what a (possibly crafted) file can ask to allocate before anything is built.
+        if self.parameter_count() > MAX_PARAMETERS:
+            raise PolicyError(f"hidden_units, hidden_layers, dO, dU: a policy of {self.parameter_count():.3g} "
+                              f"parameters is beyond the {MAX_PARAMETERS:.0e} gpskit builds")
         names = tuple(str(n) for n in self.obs_names) or tuple(f"o{i}" for i in range(self.dO))
         if len(names) != self.dO:
             raise PolicyError(f"obs_names: expected {self.dO} names, got {len(names)}")
         object.__setattr__(self, "obs_names", names)
+
+    def parameter_count(self) -> int:
+        """Weights and biases of the mean network (the normalisation and covariance are smaller)."""
+        sizes = [int(self.dO)] + [int(self.hidden_units)] * int(self.hidden_layers) + [int(self.dU)]
+        return sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:]))
 
     def to_json(self) -> str:
         d = asdict(self)
@@ -301,13 +325,17 @@ class GaussianPolicy(nn.Module):
         from safetensors.torch import save as st_save
 
         path = Path(path)
-        data = st_save(self.tensors(), metadata={"format": POLICY_FORMAT, "version": str(POLICY_VERSION),
-                                                 "spec": self.spec.to_json()})
+        tensors = self.tensors()
+        data = st_save(tensors, metadata={"format": POLICY_FORMAT, "version": str(POLICY_VERSION),
+                                          "spec": self.spec.to_json(), "sha256": _digest(tensors)})
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         try:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
+                mask = os.umask(0)
+                os.umask(mask)
+                os.fchmod(f.fileno(), 0o666 & ~mask)  # mkstemp makes 0600
             os.replace(tmp, path)
         except BaseException:
             if os.path.exists(tmp):
@@ -332,8 +360,16 @@ class GaussianPolicy(nn.Module):
                 tensors = {k: f.get_tensor(k) for k in f.keys()}
         except (SafetensorError, OSError, UnicodeDecodeError) as err:
             raise PolicyError(f"{path}: not a gpskit policy file (unreadable as safetensors: {err})") from None
-        if meta.get("version") != str(POLICY_VERSION):
+        if meta.get("version") not in ("1", str(POLICY_VERSION)):
             raise PolicyError(f"{path}: gpskit policy format version {meta.get('version')!r}, this gpskit "
-                              f"reads version {POLICY_VERSION}")
+                              f"reads versions 1 and {POLICY_VERSION}")
+        if meta.get("version") == "1":
+            import logging
+
+            logging.getLogger(__name__).warning("%s: a version-1 policy file has no checksum; its weights "
+                                                "cannot be checked", path)
+        elif meta.get("sha256") != _digest(tensors):
+            raise PolicyError(f"{path}: the weights do not match the checksum in the file's metadata "
+                              "(the file was changed or damaged after it was written)")
         spec = PolicySpec.from_json(meta.get("spec", ""))
         return cls.from_tensors(spec, tensors, str(path))
