@@ -295,3 +295,20 @@ def test_benchmark_script_smoke():
     results = bench.run(repeats=1, T=10, dX=3, dU=2, Ns=(2,))
     assert "fit_dynamics N=2, prior" in results
     assert all(np.isfinite(v).all() for v in results.values())
+
+
+def test_fit_dynamics_names_overflow_of_finite_but_huge_samples():
+    """Finite data of 1e300 used to give a NaN covariance with only RuntimeWarnings, and the eta
+    search then failed with a misleading message; the fit names the cause."""
+    import warnings
+
+    from gpskit.dynamics import fit_dynamics
+
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((4, 6, 3))
+    U = rng.standard_normal((4, 6, 2))
+    X[1, 2, 0] = 1e300
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")          # no RuntimeWarning on the way either
+        with pytest.raises(ValueError, match="second moments of the transitions at step 1 overflow"):
+            fit_dynamics(X, U)

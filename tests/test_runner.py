@@ -278,3 +278,34 @@ def test_orphan_temporaries_of_a_killed_write_are_removed_on_resume(tmp_path):
     (d / "samples" / ".iter_0001.npz.x.tmp").write_bytes(b"")
     assert main(["--quiet", "resume", str(d), "--iterations", "2"]) == 0
     assert not orphan.exists() and not list((d / "samples").glob(".*.tmp"))
+
+
+@pytest.mark.parametrize("gl, message", [("osmesa", "no usable OpenGL with MUJOCO_GL='osmesa'"),
+                                         ("glfw", "no usable OpenGL with MUJOCO_GL='glfw'"),
+                                         ("bogus", "MUJOCO_GL='bogus': mujoco does not accept it")])
+def test_video_without_usable_gl_is_one_line(tmp_path, gl, message):
+    """Rendering backends fail in their own ways (an OpenGL NullFunctionError, GLFW without a
+    display, mujoco refusing the value at import); the user gets one line and exit status 2.
+    A subprocess, since MUJOCO_GL is read when mujoco is first imported."""
+    d = tmp_path / "peg"
+    assert main(["--quiet", "train", "peg2d", "--iterations", "1", "--samples", "2", "--out", str(d)]) == 0
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    env["MUJOCO_GL"] = gl
+    out = subprocess.run([sys.executable, "-m", "gpskit.cli", "--quiet", "video", str(d)], env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr[-2000:]
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], out.stderr[-2000:]
+
+
+def test_out_paths_the_file_system_refuses_are_one_line(tmp_path, capsys):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    for out in (f, f / "sub"):
+        assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(f) in err, err
+    assert main(["--quiet", "compare", "pointmass", "--algos", "lqr-flm", "--seeds", "1", "--budget", "10",
+                 "--out", str(f)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(f) in err, err

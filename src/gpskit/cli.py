@@ -15,7 +15,7 @@ import typing
 from pathlib import Path
 
 from gpskit.experiment.config import RunConfig, field_docs
-from gpskit.tasks.base import SimulationError
+from gpskit.tasks.base import RenderError, SimulationError
 
 EXIT_USER_ERROR = 2
 
@@ -146,8 +146,9 @@ def main(argv: list[str] | None = None) -> int:
         print("gpskit: interrupted; `gpskit resume RUN` continues from the last finished iteration",
               file=sys.stderr)
         return 130
-    except (UserError, ValueError, SimulationError) as err:
-        # ValueError covers bad config values and RunDirError (missing or corrupt run files);
+    except (UserError, ValueError, SimulationError, RenderError, OSError) as err:
+        # ValueError covers bad config values and RunDirError (missing or corrupt run files),
+        # OSError the file system's refusals (a path under a file, no permission, a full disk);
         # anything else is a bug and keeps its traceback.
         print(f"gpskit: error: {err}", file=sys.stderr)
         return EXIT_USER_ERROR

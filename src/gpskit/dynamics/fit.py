@@ -74,7 +74,13 @@ def fit_dynamics(X, U, prior: "DynamicsPrior | None" = None,
     Z = transition_points(X, U)                                  # [T-1, N, D]
     mu_emp = Z.mean(axis=1)
     diff = Z - mu_emp[:, None]
-    S = np.matmul(np.swapaxes(diff, 1, 2), diff)                 # [T-1, D, D]
+    with np.errstate(over="ignore", invalid="ignore"):
+        S = np.matmul(np.swapaxes(diff, 1, 2), diff)             # [T-1, D, D]
+    if not np.all(np.isfinite(S)):
+        t = int(np.argmax(~np.isfinite(S).all(axis=(1, 2))))
+        big = float(np.abs(Z[t]).max())
+        raise ValueError(f"X, U: the second moments of the transitions at step {t} overflow (values up to "
+                         f"{big:.3g}); the samples are finite but too large to fit dynamics to")
     if prior is None:
         mu, sigma = mu_emp, S / N
     else:

@@ -20,6 +20,10 @@ class SimulationError(RuntimeError):
     """The simulation became unstable (NaN/inf state, simulator warnings) during a rollout."""
 
 
+class RenderError(RuntimeError):
+    """No usable OpenGL context for offscreen rendering (MUJOCO_GL unset, wrong or unavailable)."""
+
+
 class Task(ABC):
     """Episodic task with conditions.
 

@@ -34,19 +34,17 @@ does not reproduce, non-MuJoCo envs, and ``Dict``/image observations.
 from __future__ import annotations
 
 import math
-import os
+from typing import Any, Callable, Mapping, Sequence
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering unless the user chose otherwise
+import numpy as np
 
-from typing import Any, Callable, Mapping, Sequence  # noqa: E402
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from gpskit._checks import as_array, check_pd  # noqa: E402
-from gpskit.costs import Cost, CostDerivatives, FunctionCost, StateQuadraticCost  # noqa: E402
-from gpskit.costs.ramps import _check_xu  # noqa: E402
-from gpskit.tasks.base import SimulationError, Task  # noqa: E402
+from gpskit._checks import as_array, check_pd
+from gpskit.costs import Cost, CostDerivatives, FunctionCost, StateQuadraticCost
+from gpskit.costs.ramps import _check_xu
+from gpskit.tasks.base import SimulationError, Task
+# mujoco through the MuJoCo task module: it sets MUJOCO_GL=egl unless the user chose, and turns
+# a value that mujoco refuses into a RenderError.
+from gpskit.tasks.mujoco_task import make_renderer, mujoco
 
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
 _WARNINGS = {int(getattr(mujoco.mjtWarning, n)): n for n in dir(mujoco.mjtWarning)
@@ -400,7 +398,7 @@ class GymTask(Task):
         key = (int(width), int(height))
         r = self._renderers.get(key)
         if r is None:
-            r = mujoco.Renderer(self.model, height=key[1], width=key[0])
+            r = make_renderer(self.model, key[0], key[1])
             self._renderers[key] = r
         r.update_scene(self.data, camera=-1 if camera is None else camera)
         return r.render().copy()

@@ -28,10 +28,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from importlib import resources  # noqa: E402
 from typing import Mapping, Sequence  # noqa: E402
 
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gpskit.tasks.base import SimulationError, Task  # noqa: E402
+from gpskit.tasks.base import RenderError, SimulationError, Task  # noqa: E402
+
+try:
+    import mujoco  # noqa: E402
+except RuntimeError as _err:  # mujoco refuses an unknown MUJOCO_GL when it is imported
+    raise RenderError(f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: mujoco does not accept it ({_err}); "
+                      "use egl (headless), osmesa, glfw, or disable") from None
 
 #: Largest action magnitude passed to the simulator (MuJoCo calls larger controls bad).
 MAX_ACTION = 1e10
@@ -59,6 +64,20 @@ def _check_gl_backend() -> None:
             "rendering: MuJoCo picked its GLFW backend but there is no display; set MUJOCO_GL=egl "
             "(or osmesa) before mujoco is first imported (gpskit sets it only if mujoco is imported "
             "after gpskit.tasks.mujoco_task)")
+
+
+def make_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
+    """An offscreen ``mujoco.Renderer``; :class:`RenderError` with the remedy when no OpenGL
+    backend works (MUJOCO_GL=osmesa without OSMesa, glfw without a display, EGL missing, a
+    misspelt value), instead of the backend's own exception or an abort."""
+    try:
+        _check_gl_backend()
+        return mujoco.Renderer(model, height=height, width=width)
+    except Exception as err:  # the GL backends raise RuntimeError, ImportError, OpenGL.error...
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise RenderError(f"rendering: no usable OpenGL with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
+                          f"({type(err).__name__}: {first[:200]}); on a machine without a display use "
+                          "MUJOCO_GL=egl") from None
 
 
 def _read_asset(name: str, reader):
@@ -410,8 +429,7 @@ class MujocoTask(Task):
         key = (int(width), int(height))
         r = self._renderers.get(key)
         if r is None:
-            _check_gl_backend()
-            r = mujoco.Renderer(self.model, height=key[1], width=key[0])
+            r = make_renderer(self.model, key[0], key[1])
             self._renderers[key] = r
         r.update_scene(self.data, camera=-1 if camera is None else camera)
         return r.render().copy()
