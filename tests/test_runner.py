@@ -1,5 +1,6 @@
 """Run directories, checkpoints, resume after a kill, and the gpskit command."""
 
+import io
 import json
 import os
 import signal
@@ -309,3 +310,42 @@ def test_out_paths_the_file_system_refuses_are_one_line(tmp_path, capsys):
                  "--out", str(f)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(f) in err, err
+
+
+def test_links_out_of_a_run_directory_are_not_followed(tmp_path, capsys):
+    d = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    victim = outside / "precious.png"
+    victim.write_bytes(b"keep me")
+    (d / "plots").mkdir(exist_ok=True)
+    (d / "plots" / "traces.png").symlink_to(victim)
+    assert main(["--quiet", "plot", str(d)]) == 0
+    assert victim.read_bytes() == b"keep me"                  # the link was replaced, not followed
+    assert not (d / "plots" / "traces.png").is_symlink()
+    # A linked samples/ folder: resume refuses to write through it.
+    import shutil
+
+    shutil.move(str(d / "samples"), str(outside / "samples"))
+    (d / "samples").symlink_to(outside / "samples")
+    assert main(["--quiet", "resume", str(d), "--iterations", "2"]) == 2
+    assert "leads outside the run directory" in capsys.readouterr().err
+    assert sorted(p.name for p in (outside / "samples").iterdir()) == ["iter_0000.npz"]
+
+
+def test_a_checkpoint_that_expands_beyond_the_bound_is_refused(tmp_path):
+    import zipfile
+
+    from gpskit.experiment.storage import RunDirError, load_npz
+
+    bomb = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(bomb, "w", compression=zipfile.ZIP_DEFLATED) as z:
+        buf = io.BytesIO()
+        np.save(buf, np.zeros(2 ** 24))                       # 128 MiB of zeros, ~130 KB packed
+        z.writestr("a.npy", buf.getvalue())
+    assert bomb.stat().st_size < 2 ** 20
+    with pytest.raises(RunDirError, match="expand to 128 MiB, more than the 64 MiB"):
+        load_npz(bomb, max_bytes=64 * 2 ** 20)
+    arrays, _ = load_npz(bomb)                                # within the default bound: loads
+    assert arrays["a"].shape == (2 ** 24,)

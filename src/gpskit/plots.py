@@ -21,10 +21,16 @@ def save_figure(fig, path: Path) -> Path:
     """Lay out, write (creating the folder) and close ``fig``; returns the path."""
     plt = _pyplot()
     fig.tight_layout()
+    import io
+
+    from gpskit.experiment.storage import atomic_write_bytes
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=120, format=path.suffix.lstrip(".") or "png")
     plt.close(fig)
+    # Written atomically: a symbolic link at ``path`` is replaced, never followed.
+    atomic_write_bytes(path, buf.getvalue())
     return path
 
 
@@ -138,7 +144,7 @@ def plot_policy_holes(task, mean_X: np.ndarray, noisy_X: Sequence[np.ndarray], d
 def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
     """`gpskit plot`: one distance figure over all runs, and each run's trace figure."""
     from gpskit.experiment.runner import Run
-    from gpskit.experiment.storage import RunDirError, load_npz, read_csv
+    from gpskit.experiment.storage import RunDirError, inside, load_npz, read_csv
 
     loaded = []
     for r in runs:
@@ -154,7 +160,7 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
     first = loaded[0][0]
     curves = [(f"{p.name}", np.array([row["samples"] for row in rows]),
                np.array([row["distance"] for row in rows])) for p, rows in loaded]
-    written = [plot_distance(curves, out or first / "plots" / "distance.png")]
+    written = [plot_distance(curves, out or inside(first, first / "plots" / "distance.png"))]
     for p, rows in loaded:
         run = Run.load(p)
         n = len(rows)
@@ -171,5 +177,5 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
             if X.ndim != 3 or X.shape[2] != run.task.dX:
                 raise RunDirError(f"{sample_file}: X has shape {list(X.shape)}, expected [N, T, {run.task.dX}]")
             traces.append((f"iteration {it} ({rows[it]['samples']} samples)", X))
-        written.append(plot_traces(run.task, traces, p / "plots" / "traces.png", title=p.name))
+        written.append(plot_traces(run.task, traces, inside(p, p / "plots" / "traces.png"), title=p.name))
     return written

@@ -29,7 +29,7 @@ import numpy as np
 
 from gpskit.algorithms.base import Algorithm
 from gpskit.experiment.config import RunConfig, config_digest, from_dict, to_dict
-from gpskit.experiment.storage import (RunDirError, load_npz, read_csv, read_json,
+from gpskit.experiment.storage import (RunDirError, inside, load_npz, read_csv, read_json,
                                        remove_orphan_temporaries, save_npz, write_csv, write_json)
 from gpskit.sampling import SampleBatch, Sampler
 from gpskit.tasks.base import Task
@@ -296,7 +296,7 @@ class Run:
 
         content = {f"cond{b.condition}": arrays(b) for b in batches}
         content.update({f"extra{b.condition}": arrays(b) for b in extra or []})
-        save_npz(self.path / "samples" / f"iter_{it:04d}.npz", content)
+        save_npz(inside(self.path, self.path / "samples" / f"iter_{it:04d}.npz"), content)
         self.rows.append(row)
         save_npz(self.path / CHECKPOINT, {"state": self.algo.state_arrays(self.state)},
                  meta={"rows": self.rows, "iteration": len(self.rows),

@@ -103,14 +103,25 @@ def save_npz(path: Path, arrays: dict, meta: dict | None = None) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def load_npz(path: Path) -> tuple[dict, dict]:
+#: Most bytes the arrays of one .npz may expand to (a run's checkpoints are tens of MB): a small
+#: crafted file must not allocate gigabytes.
+MAX_NPZ_BYTES = 512 * 2 ** 20
+
+
+def load_npz(path: Path, max_bytes: int = MAX_NPZ_BYTES) -> tuple[dict, dict]:
     """Read a file written by :func:`save_npz`; returns (nested arrays, meta)."""
     path = Path(path)
     if not path.is_file():
         raise RunDirError(f"{path}: checkpoint not found")
     try:
         with np.load(path, allow_pickle=False) as data:
+            expanded = sum(info.file_size for info in data.zip.infolist())
+            if expanded > max_bytes:
+                raise RunDirError(f"{path}: its arrays expand to {expanded / 2 ** 20:.0f} MiB, more than the "
+                                  f"{max_bytes / 2 ** 20:.0f} MiB a gpskit file holds")
             flat = {k: data[k] for k in data.files}
+    except RunDirError:
+        raise
     except Exception as err:  # zipfile/ValueError/OSError: all mean a corrupt file
         raise RunDirError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from None
     meta = json.loads(str(flat.pop("__meta__"))) if "__meta__" in flat else {}
@@ -164,3 +175,15 @@ def remove_orphan_temporaries(directory: Path) -> list[Path]:
             removed.append(tmp)
     return removed
 
+
+
+def inside(directory: Path, path: Path) -> Path:
+    """``path``, after checking that writing it stays inside ``directory``: no component between
+    them is a symbolic link that leads out (``plots`` or ``samples`` linked elsewhere)."""
+    directory, path = Path(directory), Path(path)
+    root = directory.resolve()
+    parent = path.parent.resolve()
+    if parent != root and root not in parent.parents:
+        raise RunDirError(f"{path.parent}: leads outside the run directory {directory} (a symbolic "
+                          "link?); gpskit writes only inside it")
+    return path
