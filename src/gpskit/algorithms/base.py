@@ -61,8 +61,19 @@ class Algorithm(ABC):
     def load_state(self, arrays: dict) -> Any: ...
 
 
+def _joint_gains(c: LinearGaussianController) -> bool:
+    """Whether K and k are views of one [T, dU, dX+1] array, as the backward pass makes them."""
+    base = c.K.base
+    return (base is not None and c.k.base is base and getattr(base, "shape", None) == c.K.shape[:2] + (c.K.shape[2] + 1,)
+            and c.K.strides == base.strides and c.k.strides == base.strides[:2])
+
+
 def controller_arrays(c: LinearGaussianController | None):
-    return None if c is None else c.to_arrays()
+    if c is None:
+        return None
+    out = c.to_arrays()
+    out["joint_gains"] = np.array(_joint_gains(c))   # the memory layout, for an exact resume
+    return out
 
 
 def dynamics_arrays(d: LinearGaussianDynamics | None):
@@ -74,13 +85,15 @@ def cost_arrays(c: QuadraticCost | None):
 
 
 def controller_from(a: dict | None) -> LinearGaussianController | None:
-    """A controller from its checkpoint arrays, laid out in memory as the backward pass makes
-    them (K and k views of one [T, dU, dX+1] array): numpy rounds products of strided and of
-    contiguous arrays differently, and a resumed run must take the same paths as an
-    uninterrupted one."""
+    """A controller from its checkpoint arrays, laid out in memory as it was when saved: K and
+    k as views of one [T, dU, dX+1] array (as the backward pass makes them; checkpoints without
+    the record) or contiguous. numpy rounds products of strided and of contiguous arrays
+    differently, and a resumed run must take the same paths as an uninterrupted one."""
     if a is None:
         return None
     c = LinearGaussianController(a["K"], a["k"], a["covar"])
+    if not bool(np.asarray(a.get("joint_gains", True))):
+        return c
     gains = np.empty(c.K.shape[:2] + (c.K.shape[2] + 1,))
     gains[..., :-1] = c.K
     gains[..., -1] = c.k
