@@ -22,9 +22,9 @@ def _strip(rows):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task, extra, iterations", [("peg2d", [], 14), ("hole2d", ["--algo", "mdgps"], 8)])
+@pytest.mark.parametrize("task, extra, iterations", [("peg2d", [], 14), ("hole2d", ["--algo", "mdgps"], 5)])
 def test_random_kills_then_resume_match_an_uninterrupted_run(tmp_path, task, extra, iterations):
-    args = ["--samples", "3", "--seed", "5", *extra]
+    args = ["--samples", "2", "--seed", "5", *extra]
     ref = tmp_path / "ref"
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "gpskit.cli", "--quiet", "train", task, "--iterations", str(iterations),

@@ -349,3 +349,10 @@ def test_a_checkpoint_that_expands_beyond_the_bound_is_refused(tmp_path):
         load_npz(bomb, max_bytes=64 * 2 ** 20)
     arrays, _ = load_npz(bomb)                                # within the default bound: loads
     assert arrays["a"].shape == (2 ** 24,)
+
+
+def test_plot_on_a_path_that_is_not_utf8(tmp_path):
+    d = Path(os.fsdecode(bytes(tmp_path) + b"/\xffrun"))
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
+    assert main(["--quiet", "plot", str(d)]) == 0
+    assert (d / "plots" / "traces.png").stat().st_size > 1000

@@ -17,6 +17,12 @@ def _pyplot():
     return plt
 
 
+def display_name(path: Path) -> str:
+    """A path's last part as text a figure can draw: bytes that are not UTF-8 (kept by Python as
+    surrogates) become U+FFFD instead of crashing the font renderer."""
+    return Path(path).name.encode("utf-8", "surrogateescape").decode("utf-8", "replace")
+
+
 def save_figure(fig, path: Path) -> Path:
     """Lay out, write (creating the folder) and close ``fig``; returns the path."""
     plt = _pyplot()
@@ -158,7 +164,7 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
                     raise RunDirError(f"{Path(r) / 'metrics.csv'}: row {i + 1}: {key} is not a finite number ({v!r})")
         loaded.append((Path(r), rows))
     first = loaded[0][0]
-    curves = [(f"{p.name}", np.array([row["samples"] for row in rows]),
+    curves = [(display_name(p), np.array([row["samples"] for row in rows]),
                np.array([row["distance"] for row in rows])) for p, rows in loaded]
     written = [plot_distance(curves, out or inside(first, first / "plots" / "distance.png"))]
     for p, rows in loaded:
@@ -177,5 +183,5 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
             if X.ndim != 3 or X.shape[2] != run.task.dX:
                 raise RunDirError(f"{sample_file}: X has shape {list(X.shape)}, expected [N, T, {run.task.dX}]")
             traces.append((f"iteration {it} ({rows[it]['samples']} samples)", X))
-        written.append(plot_traces(run.task, traces, inside(p, p / "plots" / "traces.png"), title=p.name))
+        written.append(plot_traces(run.task, traces, inside(p, p / "plots" / "traces.png"), title=display_name(p)))
     return written

@@ -94,10 +94,10 @@ def evaluate_policy(run, samples: int = 10, seed: int = 12345, holes: int | None
             section = {"positions": positions.tolist(), "K": holes, **_summary(hd, hnd)}
             out["holes"] = section
             if plot:
-                from gpskit.plots import plot_policy_holes
+                from gpskit.plots import display_name, plot_policy_holes
 
                 out["holes"]["figure"] = str(plot_policy_holes(held_out, hX, hnX, hd, path / "plots" / "policy_holes.png",
-                                                               title=f"{path.name}: policy on held-out holes"))
+                                                               title=f"{display_name(path)}: policy on held-out holes"))
         finally:
             held_out.close()
     if policy_path is None:
