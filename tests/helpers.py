@@ -36,3 +36,8 @@ def random_cost(rng, T, dX, dU):
     cv = np.zeros((T, dX + dU))
     cv[:, :dX] = -Q @ target
     return QuadraticCost(Cm, cv, 0.5 * np.einsum("i,tij,j->t", target, Q, target))
+
+
+def random_problem(rng, T, dX, dU):
+    """Dynamics, cost and a controller of one random linear-quadratic problem."""
+    return random_dynamics(rng, T, dX, dU), random_cost(rng, T, dX, dU), random_controller(rng, T, dX, dU)

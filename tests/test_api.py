@@ -3,15 +3,13 @@
 import numpy as np
 
 import gpskit
-from helpers import random_controller, random_cost, random_dynamics
+from helpers import random_problem
 
 
 def test_design_names_and_keywords():
     rng = np.random.default_rng(0)
     T, dX, dU = 6, 3, 2
-    dyn = random_dynamics(rng, T, dX, dU)
-    cost = random_cost(rng, T, dX, dU)
-    prev = random_controller(rng, T, dX, dU)
+    dyn, cost, prev = random_problem(rng, T, dX, dU)
     ctrl = gpskit.lqr_backward(dynamics=dyn, cost=cost)
     aug = gpskit.kl_augmented_cost(cost=cost, prev_controller=prev, eta=2.0)
     assert isinstance(aug, gpskit.QuadraticCost)

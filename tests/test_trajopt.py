@@ -1,6 +1,5 @@
 """LQR passes, KL and the eta dual against independent references."""
 
-import logging
 
 import numpy as np
 import pytest
@@ -10,7 +9,7 @@ from gpskit import LinearGaussianController, LinearGaussianDynamics, QuadraticCo
 from gpskit.trajopt import (NotPositiveDefiniteError, StepAdaptation, cost_to_go, expected_cost,
                             forward_pass, init_lqr, init_pd, kl_augmented_cost, kl_constrained_update,
                             lqr_backward, trajectory_kl)
-from helpers import random_controller, random_cost, random_dynamics, random_spd
+from helpers import random_controller, random_cost, random_dynamics, random_problem, random_spd
 
 
 def lti_problem(rng, T=300, dX=4, dU=2):
@@ -310,9 +309,7 @@ def test_box_qp_matches_scipy_bounded_minimiser():
 def _sweep_inputs(rng, T=12, dX=4, dU=2):
     from gpskit.trajopt.lqr import homogeneous_cost, homogeneous_dynamics
 
-    dyn = random_dynamics(rng, T, dX, dU)
-    cost = random_cost(rng, T, dX, dU)
-    ctrl = random_controller(rng, T, dX, dU)
+    dyn, cost, ctrl = random_problem(rng, T, dX, dU)
     mu, _ = forward_pass(ctrl, dyn)
     return (homogeneous_dynamics(dyn.Fm, dyn.fv), homogeneous_cost(cost.Cm, cost.cv, cost.cc, dX),
             dU, mu[:, :dX], dyn, cost)
@@ -352,9 +349,7 @@ def test_control_limited_sweep_keeps_the_nominal_action_in_the_box():
 def test_kl_constrained_update_with_action_limits():
     rng = np.random.default_rng(2)
     T, dX, dU = 15, 4, 2
-    dyn = random_dynamics(rng, T, dX, dU)
-    cost = random_cost(rng, T, dX, dU)
-    prev = random_controller(rng, T, dX, dU)
+    dyn, cost, prev = random_problem(rng, T, dX, dU)
     mu, _ = forward_pass(prev, dyn)
     # Limits that the previous controller's mean actions keep but the unconstrained step leaves.
     u_prev = np.einsum("tux,tx->tu", prev.K, mu[:, :dX]) + prev.k
