@@ -1,6 +1,5 @@
 """LQR passes, KL and the eta dual against independent references."""
 
-
 import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
