@@ -356,3 +356,16 @@ def test_plot_on_a_path_that_is_not_utf8(tmp_path):
     assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
     assert main(["--quiet", "plot", str(d)]) == 0
     assert (d / "plots" / "traces.png").stat().st_size > 1000
+
+
+def test_eval_refuses_an_unwritable_result_before_its_rollouts(tmp_path, capsys, monkeypatch):
+    d = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
+    (d / "eval.json").mkdir()
+    import gpskit.experiment.evaluate as evaluate
+
+    calls = []
+    monkeypatch.setattr(evaluate, "_evaluate", lambda *a, **k: calls.append(a) or {})
+    assert main(["--quiet", "eval", str(d)]) == 2
+    assert "eval.json: is a directory" in capsys.readouterr().err
+    assert calls == []                                        # no rollout was spent first

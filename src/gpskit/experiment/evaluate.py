@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from gpskit.experiment.runner import Run, sample_seeds
-from gpskit.experiment.storage import write_json
+from gpskit.experiment.storage import check_writable, write_json
 from gpskit.sampling import Sampler
 
 INSERTED = 0.1
@@ -47,6 +47,7 @@ def evaluate_run(path: Path, samples: int = 10, seed: int = 12345, holes: int | 
     run = Run.load(path)
     if run.iteration == 0:
         raise ValueError(f"{path}: the run has no finished iteration to evaluate")
+    check_writable(Path(path) / "eval.json")     # before the rollouts, not after them
     sampler = Sampler(lambda: run.task)
     result = {"run": str(path), "iterations": run.iteration, "training_samples": run.rows[-1]["samples"],
               "inserted_threshold": INSERTED, "seed": seed}

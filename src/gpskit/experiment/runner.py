@@ -255,10 +255,15 @@ class Run:
         The run directory is locked from :meth:`create` (or from here) until this returns."""
         total = self.cfg.iterations if iterations is None else iterations
         n = self.cfg.samples_per_iteration
-        self.lock.acquire()
-        for tmp in remove_orphan_temporaries(self.path):
-            log.info("removed %s, left by an interrupted write", tmp)
-        sampler = make_sampler(self.cfg)
+        self.lock.acquire()     # creates RUN/.lock: an unwritable run directory fails here, before any rollout
+        try:
+            inside(self.path, self.path / "samples" / "x").parent.mkdir(exist_ok=True)
+            for tmp in remove_orphan_temporaries(self.path):
+                log.info("removed %s, left by an interrupted write", tmp)
+            sampler = make_sampler(self.cfg)
+        except BaseException:
+            self.lock.release()
+            raise
         show = sys.stderr.isatty() if progress is None else progress
         try:
             with _Progress(show, total, self.iteration, self.cfg) as bar:

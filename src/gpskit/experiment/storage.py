@@ -187,3 +187,17 @@ def inside(directory: Path, path: Path) -> Path:
         raise RunDirError(f"{path.parent}: leads outside the run directory {directory} (a symbolic "
                           "link?); gpskit writes only inside it")
     return path
+
+
+def check_writable(path: Path) -> None:
+    """Refuse, before any work, a target that cannot be written: a directory in its place, or a
+    folder where no file can be created (read-only, no permission)."""
+    path = Path(path)
+    if path.is_dir():
+        raise RunDirError(f"{path}: is a directory; cannot write the file there")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as err:
+        raise RunDirError(f"{path.parent}: cannot write there ({err.strerror or err})") from None
+    os.close(fd)
+    os.unlink(tmp)
