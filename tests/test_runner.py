@@ -241,6 +241,13 @@ def test_files_of_a_run_are_tied_to_its_checkpoint(tmp_path, capsys):
     assert main(["--quiet", "resume", str(d), "--iterations", "4"]) == 2
     assert "config.json: settings that decide the run changed" in capsys.readouterr().err
     assert (d / "metrics.csv").read_bytes() == before
+    # A kill inside the first iteration leaves only its samples: resume starts the run.
+    e = tmp_path / "first"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(e)]) == 0
+    for f in ("checkpoint.npz", "metrics.csv"):
+        (e / f).unlink()
+    assert main(["--quiet", "resume", str(e)]) == 0
+    assert len(read_csv(e / "metrics.csv")) == 1
     cfg_path.write_text(original)
     # A deleted checkpoint does not restart the run over its metrics and samples.
     (d / "checkpoint.npz").unlink()

@@ -205,11 +205,14 @@ class Run:
             run.rows = meta.get("rows", [])
             run._check_ties(meta)
         else:
+            # A kill inside the first iteration leaves at most its samples (iter_0000, which a new
+            # start draws again identically); anything more means the checkpoint was lost.
             done = len(read_csv(path / METRICS)) if (path / METRICS).exists() else 0
-            if done or any((path / "samples").glob("iter_*.npz")):
+            later = [f for f in (path / "samples").glob("iter_*.npz") if f.name != "iter_0000.npz"]
+            if done or later:
                 raise RunDirError(f"{path / CHECKPOINT}: missing, but the run has {done} rows in {METRICS} "
-                                  "and sample files; refusing to start it again over them (train with "
-                                  "--overwrite to discard them)")
+                                  f"and {len(later) + 1} iterations of samples; refusing to start it again over "
+                                  "them (train with --overwrite to discard them)")
             run.state = run.algo.init_state(initial_controllers(cfg, run.task), cfg.seed)
         return run
 
