@@ -24,13 +24,11 @@ class RunDirError(ValueError):
 
 
 def _file_mode() -> int:
-    """The mode a plain ``open`` would give a new file under the process's umask."""
+    """The mode a plain ``open`` would give a new file under the process's umask (read at each
+    write: the umask may change while a program runs)."""
     mask = os.umask(0)
     os.umask(mask)
     return 0o666 & ~mask
-
-
-_FILE_MODE = _file_mode()
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -41,7 +39,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
-            os.fchmod(f.fileno(), _FILE_MODE)  # mkstemp makes 0600; files follow the umask
+            os.fchmod(f.fileno(), _file_mode())  # mkstemp makes 0600; files follow the umask
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
@@ -174,7 +172,6 @@ def remove_orphan_temporaries(directory: Path) -> list[Path]:
             tmp.unlink()
             removed.append(tmp)
     return removed
-
 
 
 def inside(directory: Path, path: Path) -> Path:
