@@ -18,34 +18,11 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from gpskit._files import atomic_write_bytes  # noqa: F401  (part of this module's API)
+
 
 class RunDirError(ValueError):
     """A run directory or one of its files is missing or unreadable."""
-
-
-def _file_mode() -> int:
-    """The mode a plain ``open`` would give a new file under the process's umask (read at each
-    write: the umask may change while a program runs)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fchmod(f.fileno(), _file_mode())  # mkstemp makes 0600; files follow the umask
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def atomic_write_text(path: Path, text: str) -> None:

@@ -18,8 +18,6 @@ numpy arrays for checkpoints of an algorithm's state. Nothing is ever pickled.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -27,6 +25,8 @@ from typing import Sequence
 import numpy as np
 import torch
 from torch import nn
+
+from gpskit._files import atomic_write_bytes
 
 #: Most mean-network parameters a policy spec may ask for (files are checked before building).
 MAX_PARAMETERS = 50_000_000
@@ -328,19 +328,7 @@ class GaussianPolicy(nn.Module):
         tensors = self.tensors()
         data = st_save(tensors, metadata={"format": POLICY_FORMAT, "version": str(POLICY_VERSION),
                                           "spec": self.spec.to_json(), "sha256": _digest(tensors)})
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-                mask = os.umask(0)
-                os.umask(mask)
-                os.fchmod(f.fileno(), 0o666 & ~mask)  # mkstemp makes 0600
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_write_bytes(path, data)
         return path
 
     @classmethod
