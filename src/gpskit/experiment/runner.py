@@ -154,9 +154,11 @@ def _numbers_close(a, b, tol: float) -> bool:
 class Run:
     """A run directory with its config, algorithm and state."""
 
-    def __init__(self, path: Path, cfg: RunConfig):
+    def __init__(self, path: Path, cfg: RunConfig, config_sha256: str | None = None):
         self.path = Path(path)
         self.cfg = cfg
+        #: Digest of the deciding settings as config.json holds them (see _check_ties).
+        self.config_sha256 = config_digest(to_dict(cfg)) if config_sha256 is None else config_sha256
         self.task = make_task_factory(cfg)()
         self.algo = make_algorithm(cfg, self.task)
         self.rows: list[dict] = []
@@ -188,12 +190,15 @@ class Run:
         if not path.is_dir():
             raise RunDirError(f"{path}: run directory not found")
         try:
-            cfg = from_dict(RunConfig, read_json(path / CONFIG))
+            data = read_json(path / CONFIG)
+            cfg = from_dict(RunConfig, data)
         except (TypeError, ValueError) as err:
             if isinstance(err, RunDirError):
                 raise
             raise RunDirError(f"{path / CONFIG}: not a gpskit run config ({err})") from None
-        run = cls(path, cfg)
+        # The file's own digest, not the config's: fields added to the config since the run was
+        # written (at their defaults) do not count as an edit.
+        run = cls(path, cfg, config_digest(data))
         run._check_task()
         if (path / CHECKPOINT).exists():
             arrays, meta = load_npz(path / CHECKPOINT)
@@ -220,7 +225,7 @@ class Run:
         """Refuse files of the run that disagree with its checkpoint: a config.json edited since
         the checkpoint was written, or a metrics.csv with rows the checkpoint does not have."""
         want = meta.get("config_sha256")
-        if want is not None and config_digest(to_dict(self.cfg)) != want:
+        if want is not None and self.config_sha256 != want:
             raise RunDirError(f"{self.path / CONFIG}: settings that decide the run changed since its checkpoint "
                               "was written; put the original back, or train a new run with the new settings")
         if (self.path / METRICS).exists():
@@ -308,7 +313,7 @@ class Run:
         self.rows.append(row)
         save_npz(self.path / CHECKPOINT, {"state": self.algo.state_arrays(self.state)},
                  meta={"rows": self.rows, "iteration": len(self.rows),
-                       "config_sha256": config_digest(to_dict(self.cfg))})
+                       "config_sha256": self.config_sha256})
         write_csv(self.path / METRICS, self.rows)
 
 
