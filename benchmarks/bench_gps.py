@@ -15,7 +15,6 @@ One run at a time, torch and BLAS on one thread (``OMP_NUM_THREADS=1``).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -29,7 +28,7 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from gpskit.experiment.config import RunConfig  # noqa: E402
+from gpskit.experiment.config import RunConfig, from_dict  # noqa: E402
 from gpskit.experiment.evaluate import evaluate_run  # noqa: E402
 from gpskit.experiment.policy_eval import selection_key  # noqa: E402
 from gpskit.experiment.runner import Run  # noqa: E402
@@ -58,9 +57,7 @@ def make_config(task: str, algo: str, seed: int, iterations: int, overrides: lis
             nested.setdefault(section, {})[name] = parse_value(value)
         else:
             top[key] = parse_value(value)
-    for section, fields in nested.items():
-        top[section] = dataclasses.replace(getattr(cfg, section), **fields)
-    return dataclasses.replace(cfg, **top)
+    return from_dict(RunConfig, {**top, **nested}, base=cfg)
 
 
 def one(task: str, algo: str, seed: int, iterations: int, overrides: list[str], out: Path, samples: int,

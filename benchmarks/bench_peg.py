@@ -109,12 +109,14 @@ def budget_for(budgets, task: str, prior: str) -> int:
 # ----------------------------------------------------------------------------- one run
 def make_config(job: Job):
     from gpskit.algorithms.lqr_flm import LQRFLMConfig
+    from gpskit.dynamics import DynamicsConfig
     from gpskit.experiment.config import RunConfig
 
-    probe = RunConfig(task=job.task, seed=job.seed, lqr_flm=LQRFLMConfig(prior=job.prior))
+    probe = RunConfig(task=job.task, seed=job.seed, lqr_flm=LQRFLMConfig(dynamics=DynamicsConfig(prior=job.prior)))
     n = probe.samples_per_iteration
     iterations = max(1, job.budget // n)
-    return RunConfig(task=job.task, seed=job.seed, iterations=iterations, lqr_flm=LQRFLMConfig(prior=job.prior))
+    return RunConfig(task=job.task, seed=job.seed, iterations=iterations,
+                     lqr_flm=LQRFLMConfig(dynamics=DynamicsConfig(prior=job.prior)))
 
 
 def samples_to_threshold(rows: list[dict], threshold: float = INSERTED) -> int | None:

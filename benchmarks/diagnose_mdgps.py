@@ -61,7 +61,7 @@ def gains(paths: list[Path]) -> None:
             jac = linearize_policy(run.state.policy, X, X[..., obs], obs)
             before = expected_cost(cs.prev_policy_lin, cs.prev_dynamics, cs.prev_cost)
             after = expected_cost(cs.controller, cs.prev_dynamics, cs.prev_cost)
-            bound = run.algo.config.kl_step * T * cs.step_mult
+            bound = run.algo.config.step.bound(T, cs.step_mult)
             print(f"| {p.parent.name}/{p.name} | {c} | {_norms(cs.prev_controller.K, obs)} | {_norms(jac.K, obs)} | "
                   f"{before:.0f} → {after:.0f} | {bound:.2f} |")
 

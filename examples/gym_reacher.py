@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from gpskit.algorithms.lqr_flm import LQRFLMConfig, init_state, iteration
+from gpskit.dynamics import DynamicsConfig
 from gpskit.experiment.runner import sample_seeds
 from gpskit.sampling import Sampler
 from gpskit.tasks.gym_adapter import GymTask, QuadraticObsCost
@@ -70,7 +71,7 @@ def main(argv=None) -> list[dict]:
     T, dU, dX = task.T, task.dU, task.dX
     init = LinearGaussianController(np.zeros((T, dU, dX)), np.zeros((T, dU)),
                                     np.tile(args.init_var * np.eye(dU), (T, 1, 1)))
-    cfg = LQRFLMConfig(prior=args.prior)
+    cfg = LQRFLMConfig(dynamics=DynamicsConfig(prior=args.prior))
     state = init_state(cfg, [init] * task.n_conditions, args.seed)
     sampler = Sampler(factory)
     print(f"{task.name}: T={T}, dX=dO={dX}, dU={dU}, conditions = reset seeds {list(task.seeds)}, "

@@ -10,7 +10,7 @@ import torch
 
 from helpers import random_controller, random_cost, random_dynamics
 
-from gpskit.algorithms.gps import (GPS, GPSConfig, dual_update, policy_constrained_update, policy_trajectory_kl)
+from gpskit.algorithms.gps import GPS, GPSConfig, dual_update, guided_step, policy_trajectory_kl
 from gpskit.algorithms.mdgps import MDGPSConfig
 from gpskit.cli import main
 from gpskit.experiment.runner import Run, sample_seeds
@@ -20,7 +20,8 @@ from gpskit.sampling import Sampler, rollout
 from gpskit.tasks.hole import Hole2D, Hole3D
 from gpskit.tasks.peg import Peg2D
 from gpskit.tasks.toy import PointMass
-from gpskit.trajopt import forward_pass, init_pd, kl_constrained_update, trajectory_kl
+from gpskit.trajopt import (EtaSearchError, TrajectoryStepConfig, forward_pass, init_pd, kl_constrained_update,
+                            policy_constrained_update, trajectory_kl)
 
 torch.set_num_threads(1)
 TIMING = ("time_sampling", "time_update")
@@ -439,8 +440,14 @@ def test_trajectory_step_keeps_the_previous_controller_when_no_eta_fits(caplog):
 
     dyn = LinearGaussianDynamics(Fm, base.fv, base.covar, base.x0_mean, base.x0_covar)
     prev, pol = random_controller(rng, T, dX, dU), random_controller(rng, T, dX, dU)
-    upd = policy_constrained_update(dyn, random_cost(rng, T, dX, dU), prev, pol, 1.0, 1e-3)
-    assert not upd.converged and upd.controller is prev and upd.kl == 0.0
+    cost = random_cost(rng, T, dX, dU)
+    with pytest.raises(EtaSearchError, match="no eta") as err:
+        policy_constrained_update(dyn, cost, prev, pol, 1.0, 1e-3)
+    assert err.value.kl_bound == 1e-3 and err.value.evaluations > 0
+    step = TrajectoryStepConfig(kl_step=1e-3 / T)
+    upd = guided_step(step, dyn, cost, prev, pol, 1.0, step_mult=1.0, eta=3.0)
+    assert not upd.converged and upd.controller is prev and upd.kl == 0.0 and upd.eta == 3.0
+    assert upd.kl_bound == pytest.approx(1e-3) and upd.not_pd == err.value.not_pd
     assert "keeping the previous controller" in caplog.text
 
 

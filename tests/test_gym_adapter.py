@@ -7,6 +7,7 @@ import pytest
 
 from gpskit.algorithms.lqr_flm import LQRFLMConfig, init_state, iteration
 from gpskit.costs import ActionCost, FunctionCost, StateTargetCost
+from gpskit.dynamics import DynamicsConfig
 from gpskit.experiment.runner import sample_seeds
 from gpskit.sampling import Sampler, rollout
 from gpskit.tasks.base import SimulationError
@@ -199,7 +200,7 @@ def test_bad_input_is_refused_with_the_argument_named():
 def run_lqr_flm(prior: str, samples: int, iterations: int, seed: int = 0):
     factory = lambda: GymTask("Reacher-v5", reacher_cost(), seeds=(0, 1), metric=fingertip_distance)  # noqa: E731
     task = factory()
-    cfg = LQRFLMConfig(prior=prior)
+    cfg = LQRFLMConfig(dynamics=DynamicsConfig(prior=prior))
     state = init_state(cfg, [zero_controller(task)] * task.n_conditions, seed)
     sampler = Sampler(factory)
     rows = []

@@ -7,12 +7,13 @@ from gpskit.algorithms.lqr_flm import LQRFLMConfig, init_state, iteration
 from gpskit.experiment.runner import sample_seeds
 from gpskit.sampling import Sampler
 from gpskit.tasks.toy import PointMass
-from gpskit.trajopt import init_pd
+from gpskit.dynamics import DynamicsConfig
+from gpskit.trajopt import TrajectoryStepConfig, init_pd
 
 
 def run_toy(prior: str, samples: int, iterations: int, seed: int = 0):
     task = PointMass()
-    cfg = LQRFLMConfig(prior=prior)
+    cfg = LQRFLMConfig(dynamics=DynamicsConfig(prior=prior))
     ctrl = init_pd(task.x0(0), task.q_index, task.qdot_index, task.T, kp=2.0, kd=0.5, init_var=1.0)
     state = init_state(cfg, [ctrl], seed)
     sampler = Sampler(PointMass)
@@ -60,11 +61,11 @@ def test_lqr_flm_respects_kl_bound_each_iteration():
 
 def test_lqr_flm_config_refuses_bad_values():
     with pytest.raises(ValueError, match="kl_step"):
-        LQRFLMConfig(kl_step=-1.0)
+        TrajectoryStepConfig(kl_step=-1.0)
     with pytest.raises(ValueError, match="prior: expected one of 'gmm', 'none'"):
-        LQRFLMConfig(prior="sometimes")
+        DynamicsConfig(prior="sometimes")
     with pytest.raises(ValueError, match="min_step_mult"):
-        LQRFLMConfig(min_step_mult=5.0, max_step_mult=1.0)
+        TrajectoryStepConfig(min_step_mult=5.0, max_step_mult=1.0)
     with pytest.raises(ValueError, match="batches, costs"):
         task, state, _ = run_toy("gmm", 5, iterations=1)
         iteration(LQRFLMConfig(), state, [], [])
@@ -80,7 +81,7 @@ def test_failed_eta_search_keeps_controller_and_is_reported(monkeypatch, caplog)
     def fail(*args, **kwargs):
         raise EtaSearchError("eta search failed: no eta (test)")
 
-    monkeypatch.setattr(lqr_flm, "kl_constrained_update", fail)
+    monkeypatch.setattr(lqr_flm, "trajectory_step", fail)
     batch = Sampler(PointMass).sample(before.controller, 0, [1, 2, 3, 4, 5])
     after, row = iteration(LQRFLMConfig(), state, [batch], [task.cost])
     assert after.conditions[0].controller is before.controller

@@ -6,6 +6,7 @@ it got. Nothing here clips or repairs input.
 
 from __future__ import annotations
 
+import typing
 from typing import Sequence
 
 import numpy as np
@@ -57,3 +58,29 @@ def check_pd(name: str, arr: np.ndarray, semi: bool = False) -> None:
         where = f" (matrix {np.unravel_index(i, arr.shape[:-2])})" if arr.ndim > 2 else ""
         kind = "positive semi-definite" if semi else "positive definite"
         raise ValueError(f"{name}: not {kind}{where}; smallest eigenvalue {lo[i]:.3g}")
+
+
+# Checks of config dataclass fields: each names the field.
+
+def check_positive(obj, names) -> None:
+    """Refuse fields that are not finite positive numbers (booleans included)."""
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+            raise ValueError(f"{name}: expected a positive number, got {v!r}")
+
+
+def check_ints(obj, names_lo) -> None:
+    """Refuse fields that are not integers at least their bound: ``names_lo`` = ((name, lo), ...)."""
+    for name, lo in names_lo:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
+
+
+def check_literal(obj, name: str) -> None:
+    """Refuse a field whose value is not one its ``Literal[...]`` annotation allows."""
+    allowed = typing.get_args(typing.get_type_hints(type(obj))[name])
+    value = getattr(obj, name)
+    if value not in allowed:
+        raise ValueError(f"{name}: expected one of {', '.join(map(repr, allowed))}, got {value!r}")

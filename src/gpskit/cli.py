@@ -14,7 +14,7 @@ import sys
 import typing
 from pathlib import Path
 
-from gpskit.experiment.config import RunConfig, field_docs
+from gpskit.experiment.config import RunConfig, field_docs, flat_hints, from_dict, is_inline
 from gpskit.tasks.base import RenderError, SimulationError
 
 EXIT_USER_ERROR = 2
@@ -28,21 +28,25 @@ class UserError(Exception):
 FLAT = ("lqr_flm",)
 
 
-def _add_dataclass_options(parser, cls, skip=(), prefix: str = "", opt_prefix: str = "") -> None:
+def _add_dataclass_options(parser, cls, skip=(), prefix: str = "", opt_prefix: str = "", defaults=None) -> None:
     """Add one option per field. Nested config dataclasses become ``--field.option`` (or plain
-    ``--option`` for the fields in FLAT); dests are dotted paths into the config."""
+    ``--option`` for the fields in FLAT, and for inline sections); dests are dotted paths into
+    config.json (:func:`gpskit.experiment.config.to_dict`)."""
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
+    defaults = cls() if defaults is None else defaults
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
-        hint = hints[f.name]
+        hint, default = hints[f.name], getattr(defaults, f.name)
+        if is_inline(f):
+            _add_dataclass_options(parser, hint, skip, prefix, opt_prefix, default)
+            continue
         if dataclasses.is_dataclass(hint):
             group = parser.add_argument_group(docs.get(f.name, f.name))
             nested_opt = opt_prefix if f.name in FLAT else f"{opt_prefix}{f.name}."
-            _add_dataclass_options(group, hint, skip, f"{prefix}{f.name}.", nested_opt)
+            _add_dataclass_options(group, hint, skip, f"{prefix}{f.name}.", nested_opt, default)
             continue
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         opt = "--" + (opt_prefix + f.name).replace("_", "-")
         # argparse %-formats help strings: escape the docstrings' own percent signs.
         helptext = f"{docs.get(f.name, '')} (default: {default})".replace("%", "%%")
@@ -60,19 +64,17 @@ def _add_dataclass_options(parser, cls, skip=(), prefix: str = "", opt_prefix: s
         parser.add_argument(opt, **kw)
 
 
-def _build(cls, given: dict, prefix: str = ""):
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        if dataclasses.is_dataclass(hints[f.name]):
-            kwargs[f.name] = _build(hints[f.name], given, f"{prefix}{f.name}.")
-        elif prefix + f.name in given:
-            kwargs[f.name] = given[prefix + f.name]
-    return cls(**kwargs)
-
-
 def _build_config(args: argparse.Namespace) -> RunConfig:
-    return _build(RunConfig, vars(args))
+    """The RunConfig of the options given (dotted dests, as config.json nests them)."""
+    data: dict = {}
+    for dest, value in vars(args).items():
+        *sections, name = dest.split(".")
+        if sections or name in flat_hints(RunConfig):
+            node = data
+            for sec in sections:
+                node = node.setdefault(sec, {})
+            node[name] = value
+    return from_dict(RunConfig, data)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from abc import ABC, abstractmethod
 from typing import Any
 
@@ -10,6 +11,12 @@ import numpy as np
 from gpskit.sampling import SampleBatch
 from gpskit.tasks.base import Task
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+
+
+def inline(factory):
+    """A nested config field whose own fields are written to config.json and given as options as
+    if they were the enclosing config's (see :mod:`gpskit.experiment.config`)."""
+    return dataclasses.field(default_factory=factory, metadata={"inline": True})
 
 
 class Algorithm(ABC):
@@ -110,3 +117,31 @@ def cost_from(a: dict | None) -> QuadraticCost | None:
 
 def scalar(a) -> float:
     return float(np.asarray(a))
+
+
+def step_arrays(cs, **extra) -> dict:
+    """Checkpoint arrays of a condition's trajectory-step state (the controller, step_mult, eta
+    and what the last step used), and ``extra`` entries."""
+    return {"controller": controller_arrays(cs.controller), "step_mult": cs.step_mult, "eta": cs.eta,
+            "prev_controller": controller_arrays(cs.prev_controller),
+            "prev_dynamics": dynamics_arrays(cs.prev_dynamics), "prev_cost": cost_arrays(cs.prev_cost), **extra}
+
+
+def step_fields(a: dict) -> dict:
+    """The condition-state fields that :func:`step_arrays` saved."""
+    return dict(controller=controller_from(a["controller"]), step_mult=scalar(a["step_mult"]), eta=scalar(a["eta"]),
+                prev_controller=controller_from(a.get("prev_controller")),
+                prev_dynamics=dynamics_from(a.get("prev_dynamics")), prev_cost=cost_from(a.get("prev_cost")))
+
+
+def prior_arrays(priors) -> dict:
+    return {f"prior{i}": p.state_dict() for i, p in enumerate(priors) if p is not None}
+
+
+def load_priors(dynamics_config, arrays: dict, n: int) -> list:
+    """The dynamics priors of ``n`` conditions, as :func:`prior_arrays` saved them."""
+    priors = [dynamics_config.make_prior(0) for _ in range(n)]
+    for i, p in enumerate(priors):
+        if p is not None and f"prior{i}" in arrays:
+            p.load_state_dict(arrays[f"prior{i}"])
+    return priors

@@ -35,6 +35,7 @@ from typing import Literal
 
 import numpy as np
 
+from gpskit._checks import check_literal
 from gpskit.algorithms.base import Algorithm, controller_arrays, controller_from, scalar
 from gpskit.sampling import SampleBatch
 from gpskit.types import LinearGaussianController
@@ -239,7 +240,7 @@ class EpisodicConfig:
     """Floor on the eigenvalues of the refitted action covariance."""
 
     def __post_init__(self):
-        check_literal_value(self, "weighting", ("episodic", "per-step"))
+        check_literal(self, "weighting")
         check_number(self, "prior_strength", lo=0.0)
         check_number(self, "state_ridge", lo=0.0, strict=True)
         check_number(self, "min_var", lo=0.0, strict=True)
@@ -261,12 +262,6 @@ def check_int(cfg, name: str, lo: int = 0) -> None:
     v = getattr(cfg, name)
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
         raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
-
-
-def check_literal_value(cfg, name: str, allowed) -> None:
-    v = getattr(cfg, name)
-    if v not in allowed:
-        raise ValueError(f"{name}: expected one of {', '.join(map(repr, allowed))}, got {v!r}")
 
 
 # ---------------------------------------------------------------------------------- algorithm

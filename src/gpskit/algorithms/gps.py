@@ -41,15 +41,12 @@ from typing import Literal
 
 import numpy as np
 
-from gpskit.algorithms.base import (Algorithm, controller_arrays, controller_from, cost_arrays, cost_from,
-                                    dynamics_arrays, dynamics_from, scalar)
+from gpskit._checks import check_ints, check_literal, check_positive
+from gpskit.algorithms.base import Algorithm, inline, load_priors, prior_arrays, step_arrays, step_fields
 from gpskit.costs import quadratic_expansion
-from gpskit.dynamics import GMMPrior, fit_dynamics
+from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
-from gpskit.trajopt import StepAdaptation, expected_cost
-from gpskit.trajopt.dual import KLUpdate, search_log_eta
-from gpskit.trajopt.kl import expected_kl_per_step, neg_log_prob_quadratic
-from gpskit.trajopt.lqr import backward_sweep, forward_sweep, homogeneous_cost, homogeneous_dynamics
+from gpskit.trajopt import EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult, trajectory_step
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
 if typing.TYPE_CHECKING:  # torch is imported only when a policy is built
@@ -60,67 +57,23 @@ log = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------- config
 
-def _check_positive(cfg, names):
-    for name in names:
-        v = getattr(cfg, name)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
-            raise ValueError(f"{name}: expected a positive number, got {v!r}")
-
-
-def _check_ints(cfg, names_lo):
-    for name, lo in names_lo:
-        v = getattr(cfg, name)
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-            raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
-
-
-def _check_common(cfg) -> None:
-    """Checks of the fields GPSConfig and MDGPSConfig share."""
-    _check_positive(cfg, ("kl_step", "min_step_mult", "max_step_mult", "init_eta", "prior_strength", "lr",
-                          "init_var"))
-    if cfg.min_step_mult > cfg.max_step_mult:
-        raise ValueError(f"min_step_mult: must not exceed max_step_mult ({cfg.max_step_mult}), got {cfg.min_step_mult}")
-    if not 0 < cfg.kl_tolerance < 1:
-        raise ValueError(f"kl_tolerance: expected a number in (0, 1), got {cfg.kl_tolerance!r}")
-    for name in ("regularization", "weight_decay"):
-        if getattr(cfg, name) < 0:
-            raise ValueError(f"{name}: expected a non-negative number, got {getattr(cfg, name)!r}")
-    for name in ("prior", "activation"):
-        allowed = typing.get_args(typing.get_type_hints(type(cfg))[name])
-        if getattr(cfg, name) not in allowed:
-            raise ValueError(f"{name}: expected one of {', '.join(map(repr, allowed))}, got {getattr(cfg, name)!r}")
-    _check_ints(cfg, (("prior_max_clusters", 1), ("prior_min_points", 1), ("prior_max_trajectories", 1),
-                      ("hidden_layers", 0), ("hidden_units", 1), ("epochs", 1), ("batch_size", 1)))
+def check_policy_fields(cfg) -> None:
+    """Checks of the policy fields GPSConfig and MDGPSConfig share."""
+    check_positive(cfg, ("lr", "init_var"))
+    if cfg.weight_decay < 0:
+        raise ValueError(f"weight_decay: expected a non-negative number, got {cfg.weight_decay!r}")
+    check_literal(cfg, "activation")
+    check_ints(cfg, (("hidden_layers", 0), ("hidden_units", 1), ("epochs", 1), ("batch_size", 1)))
 
 
 @dataclass(frozen=True)
 class GPSConfig:
     """Settings of guided policy search (trajectory step as LQR-FLM, plus the policy and the dual)."""
 
-    kl_step: float = 0.2
-    """Base KL bound of the trajectory step per time step; the bound is kl_step · T · step_mult."""
-    adaptive_step: bool = True
-    """Adapt step_mult from the predicted against the actual improvement of the controllers' cost."""
-    min_step_mult: float = 0.01
-    """Lower clip of the step multiplier."""
-    max_step_mult: float = 10.0
-    """Upper clip of the step multiplier."""
-    kl_tolerance: float = 0.1
-    """Relative tolerance of the eta search on the KL bound."""
-    init_eta: float = 1.0
-    """Where the first eta search starts (later ones start from the previous eta)."""
-    regularization: float = 1e-6
-    """Ridge added to the [x, u] block when fitting dynamics."""
-    prior: Literal["gmm", "none"] = "gmm"
-    """Dynamics prior per condition: a Gaussian mixture over recent transitions, or none."""
-    prior_max_clusters: int = 8
-    """Most mixture components of the dynamics prior."""
-    prior_min_points: int = 40
-    """Fewest transitions per mixture component."""
-    prior_max_trajectories: int = 20
-    """Trajectories kept in the dynamics prior's buffer (newest first)."""
-    prior_strength: float = 1.0
-    """Strength of the normal-inverse-Wishart dynamics prior."""
+    step: TrajectoryStepConfig = inline(TrajectoryStepConfig)
+    """The trajectory step (its KL bound to the previous controller)."""
+    dynamics: DynamicsConfig = inline(DynamicsConfig)
+    """The dynamics fit and its prior."""
     hidden_layers: int = 1
     """Hidden layers of the policy's mean network (0: a linear policy)."""
     hidden_units: int = 40
@@ -162,25 +115,18 @@ class GPSConfig:
     as real samples."""
 
     def __post_init__(self):
-        _check_common(self)
-        _check_ints(self, (("policy_samples", 0),))
+        check_policy_fields(self)
+        check_ints(self, (("policy_samples", 0),))
         if self.sample_policy and self.policy_samples:
             raise ValueError(f"policy_samples: must be 0 with sample_policy = true (the policy is then "
                              f"sampled already), got {self.policy_samples}")
-        _check_positive(self, ("init_lambda", "lambda_step", "lambda_min", "lambda_max"))
+        check_positive(self, ("init_lambda", "lambda_step", "lambda_min", "lambda_max"))
         if self.kl_target < 0:
             raise ValueError(f"kl_target: expected a non-negative number, got {self.kl_target!r}")
         if not self.lambda_min <= self.init_lambda <= self.lambda_max:
             raise ValueError(f"init_lambda: expected a value in [lambda_min, lambda_max] = "
                              f"[{self.lambda_min}, {self.lambda_max}], got {self.init_lambda}")
-        _check_ints(self, (("inner_iterations", 1),))
-
-
-def make_dynamics_prior(cfg, seed: int) -> GMMPrior | None:
-    if cfg.prior == "none":
-        return None
-    return GMMPrior(max_clusters=cfg.prior_max_clusters, min_points_per_cluster=cfg.prior_min_points,
-                    max_trajectories=cfg.prior_max_trajectories, strength=cfg.prior_strength, seed=seed)
+        check_ints(self, (("inner_iterations", 1),))
 
 
 # ----------------------------------------------------------------------------- task helpers
@@ -242,84 +188,19 @@ def torch_seed(seed: int, *keys: int) -> int:
 
 # ----------------------------------------------------------------------------- the math
 
-def policy_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
-                              prev_controller: LinearGaussianController,
-                              policy_lin: LinearGaussianController, lam, kl_bound: float, *,
-                              eta0: float = 1.0, tolerance: float = 0.1, eta_min: float = 1e-8,
-                              eta_max: float = 1e16, max_evaluations: int = 50) -> KLUpdate:
-    """The GPS trajectory step: minimise Σ_t E[l_t] + lam_t E[KL(p ‖ policy_lin)] subject to
-    Σ_t E[KL(p ‖ prev_controller)] ≤ kl_bound (KLs under p's state marginals).
+def guided_step(step: TrajectoryStepConfig, dynamics, cost, prev_controller, policy_lin, lam, step_mult: float,
+                eta: float, limits=None) -> KLUpdate:
+    """GPS's trajectory step (:func:`gpskit.trajopt.trajectory_step` with the policy term).
 
-    For a multiplier eta the minimiser is the max-entropy LQR of the cost
-    ``l − lam_t log policy_lin − eta log prev`` with entropy weight ``lam_t + eta`` at step t; eta
-    is searched in log space (bracketing by decades, then regula falsi on log KL with bisection as
-    the fallback) until the KL lies within ``tolerance`` of the bound, or is below it at
-    ``eta_min``. An eta whose Q_uu is not positive definite counts as too small. If the search
-    ends otherwise, the evaluated controller with the largest KL not above the band is returned
-    with ``converged=False`` and a warning; if there is none (even ``eta_max`` moves too far,
-    which stiff fitted contact dynamics can cause), the previous controller itself (the limit
-    eta -> inf, KL 0) is returned, also with ``converged=False`` and a warning.
-    With lam = 0 this is exactly :func:`gpskit.trajopt.kl_constrained_update`.
-    """
-    dX, dU, T = dynamics.dX, dynamics.dU, dynamics.T
-    lam = np.broadcast_to(np.asarray(lam, dtype=np.float64), (T,))
-    if np.any(lam < 0) or not np.all(np.isfinite(lam)):
-        raise ValueError("lam: expected finite non-negative multipliers")
-    for name, c in (("prev_controller", prev_controller), ("policy_lin", policy_lin)):
-        if (c.T, c.dX, c.dU) != (T, dX, dU):
-            raise ValueError(f"{name}: shape (T, dX, dU) = {(c.T, c.dX, c.dU)} does not match the dynamics "
-                             f"{(T, dX, dU)}")
-    if not np.isfinite(kl_bound) or kl_bound <= 0:
-        raise ValueError(f"kl_bound: expected a finite positive number, got {kl_bound!r}")
-    F = homogeneous_dynamics(dynamics.Fm, dynamics.fv)
-    C_cost = homogeneous_cost(cost.Cm, cost.cv, cost.cc, dX)
-    C_prev = homogeneous_cost(*neg_log_prob_quadratic(prev_controller), dX)
-    C_pol = homogeneous_cost(*neg_log_prob_quadratic(policy_lin), dX)
-    C_base = C_cost + lam[:, None, None] * C_pol
-    prev = prev_controller
-    hi = (1 + tolerance) * kl_bound
-    results: dict[float, tuple] = {}
-    not_pd = 0
-
-    def kl_at(le: float) -> float:
-        nonlocal not_pd
-        eta = float(np.exp(le))
-        K, k, S, _, fail = backward_sweep(F, C_base + eta * C_prev, dU)
-        if fail >= 0:
-            not_pd += 1
-            return np.inf
-        S = S * (lam + eta)[:, None, None]
-        mu, sigma = forward_sweep(K, k, S, dynamics.Fm, dynamics.fv, dynamics.covar,
-                                  dynamics.x0_mean, dynamics.x0_covar)
-        logdet = np.linalg.slogdet(S)[1]
-        kl = float(expected_kl_per_step(K, k, S, prev.K, prev.k, prev.inv_covar, logdet, prev.logdet_covar,
-                                        mu[:, :dX], sigma[:, :dX, :dX]).sum())
-        if not np.isfinite(kl):
-            return np.inf
-        kl = max(kl, 0.0)
-        results[le] = (K, k, S, kl)
-        return kl
-
-    chosen, converged, n_eval = search_log_eta(
-        kl_at, kl_bound, eta0=eta0, tolerance=tolerance, eta_min=eta_min, eta_max=eta_max,
-        max_evaluations=max_evaluations)
-    message = ""
-    if chosen is None:
-        # Even the largest eta moves too far (fitted dynamics stiff enough that the value
-        # function outgrows eta's weight): the limit eta -> inf is the previous controller.
-        message = (f"GPS trajectory step: no eta in [{eta_min:.3g}, {eta_max:.3g}] gave a KL below "
-                   f"{hi:.4g} after {n_eval} evaluations ({not_pd} not PD); keeping the previous controller")
+    Where no eta meets the bound (fitted dynamics so stiff that even eta = 1e16 moves too far),
+    the previous controller (the limit eta -> inf, KL 0) is kept with a warning, and ``eta`` is
+    handed on so that the next search starts where this one did."""
+    try:
+        return trajectory_step(step, dynamics, cost, prev_controller, step_mult, eta, (policy_lin, lam), limits)
+    except EtaSearchError as err:
+        message = f"GPS trajectory step: {err}; keeping the previous controller"
         log.warning(message)
-        # eta0 (not eta_max) is handed on, so the next search starts where this one did.
-        return KLUpdate(prev_controller, float(eta0), 0.0, float(kl_bound), False, not_pd, n_eval,
-                              message)
-    if not converged:
-        message = (f"GPS trajectory step did not meet the KL bound {kl_bound:.4g} within {tolerance:.0%} in "
-                   f"{n_eval} evaluations; using eta={np.exp(chosen):.4g} with KL {results[chosen][3]:.4g}")
-        log.warning(message)
-    K, k, S, kl = results[chosen]
-    return KLUpdate(LinearGaussianController._unchecked(K, k, S), float(np.exp(chosen)), kl,
-                          float(kl_bound), converged, not_pd, n_eval, message)
+        return KLUpdate(prev_controller, float(eta), 0.0, err.kl_bound, False, err.not_pd, err.evaluations, message)
 
 
 def policy_trajectory_kl(policy: GaussianPolicy, controller: LinearGaussianController, X, O,
@@ -529,9 +410,9 @@ class GPS(PolicyAlgorithm):
         if not initial_controllers:
             raise ValueError("controllers: need one initial controller per condition, got none")
         T = initial_controllers[0].T
-        conds = [GPSCondition(c, np.full(T, self.config.init_lambda), eta=self.config.init_eta)
+        conds = [GPSCondition(c, np.full(T, self.config.init_lambda), eta=self.config.step.init_eta)
                  for c in initial_controllers]
-        priors = [make_dynamics_prior(self.config, seed + i) for i in range(len(conds))]
+        priors = [self.config.dynamics.make_prior(seed + i) for i in range(len(conds))]
         return GPSState(0, 0, int(seed), conds, self.new_policy(seed), priors)
 
     def iteration(self, state: GPSState, batches: list[SampleBatch], extra: list[SampleBatch] | None = None):
@@ -543,20 +424,15 @@ class GPS(PolicyAlgorithm):
             self.check_batches(state, extra, "extra")
         costs = [self.task.cost_for(b.condition) for b in batches]
         policy = state.policy
-        T = batches[0].X.shape[1]
-        dyns, qcs, bounds, mults = [], [], [], []
+        dyns, qcs, mults = [], [], []
         extra_or_none = extra if extra is not None else [None] * len(batches)
         for cs, b, e, prior, cost in zip(state.conditions, batches, extra_or_none, state.priors, costs):
             update_prior(prior, b, e)
-            dyn = fit_dynamics(b.X, b.U, prior=prior, regularization=cfg.regularization)
+            dyn = fit_dynamics(b.X, b.U, prior=prior, regularization=cfg.dynamics.regularization)
             qc = quadratic_expansion(cost, b.X, b.U)
-            mult = cs.step_mult
-            if cfg.adaptive_step and cs.prev_dynamics is not None:
-                adapt = StepAdaptation(mult_min=cfg.min_step_mult, mult_max=cfg.max_step_mult)
-                mult = adapt.update(mult, expected_cost(cs.prev_controller, cs.prev_dynamics, cs.prev_cost),
-                                    expected_cost(cs.controller, cs.prev_dynamics, cs.prev_cost),
-                                    expected_cost(cs.controller, dyn, qc))
-            dyns.append(dyn), qcs.append(qc), mults.append(mult), bounds.append(cfg.kl_step * T * mult)
+            mults.append(adapt_step_mult(cfg.step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost), (dyn, qc),
+                                         cs.prev_controller, cs.controller))
+            dyns.append(dyn), qcs.append(qc)
         sampled = [cs.controller for cs in state.conditions]
         if state.iteration == 0:
             # Catch the fresh policy up with the initial controllers before it guides them.
@@ -569,8 +445,8 @@ class GPS(PolicyAlgorithm):
             updates = []
             for i, (cs, b) in enumerate(zip(state.conditions, batches)):
                 lin = linearize_policy(policy, b.X, b.O, self.obs_index)
-                upd = policy_constrained_update(dyns[i], qcs[i], cs.controller, lin, lams[i], bounds[i],
-                                                eta0=etas[i], tolerance=cfg.kl_tolerance)
+                upd = guided_step(cfg.step, dyns[i], qcs[i], cs.controller, lin, lams[i], mults[i], etas[i],
+                                  (self.task.action_low, self.task.action_high))
                 updates.append(upd)
                 etas[i] = upd.eta
             new = [u.controller for u in updates]
@@ -584,7 +460,8 @@ class GPS(PolicyAlgorithm):
         row = batch_metrics(state, batches, costs)
         add_extra_metrics(row, extra)
         row.update({
-            "kl": float(np.mean([u.kl for u in updates])), "kl_bound": float(np.mean(bounds)),
+            "kl": float(np.mean([u.kl for u in updates])),
+            "kl_bound": float(np.mean([u.kl_bound for u in updates])),
             "eta": float(np.mean([u.eta for u in updates])), "step_mult": float(np.mean(mults)),
             "not_pd": int(sum(u.not_pd for u in updates)),
             "kl_converged": bool(all(u.converged for u in updates)),
@@ -597,36 +474,19 @@ class GPS(PolicyAlgorithm):
 
     # -- checkpoints -------------------------------------------------------------------
     def state_arrays(self, state: GPSState) -> dict:
-        out = {"iteration": state.iteration, "samples": state.samples, "seed": state.seed,
-               "policy": state.policy.to_arrays()}
-        for i, cs in enumerate(state.conditions):
-            out[f"cond{i}"] = {
-                "controller": controller_arrays(cs.controller), "lam": cs.lam, "step_mult": cs.step_mult,
-                "eta": cs.eta, "prev_controller": controller_arrays(cs.prev_controller),
-                "prev_dynamics": dynamics_arrays(cs.prev_dynamics), "prev_cost": cost_arrays(cs.prev_cost)}
-        for i, prior in enumerate(state.priors):
-            if prior is not None:
-                out[f"prior{i}"] = prior.state_dict()
-        return out
+        return {"iteration": state.iteration, "samples": state.samples, "seed": state.seed,
+                "policy": state.policy.to_arrays(),
+                **{f"cond{i}": step_arrays(cs, lam=cs.lam) for i, cs in enumerate(state.conditions)},
+                **prior_arrays(state.priors)}
 
     def load_state(self, arrays: dict) -> GPSState:
         n = sum(1 for k in arrays if k.startswith("cond"))
-        conds, priors = [], []
-        for i in range(n):
-            a = arrays[f"cond{i}"]
-            conds.append(GPSCondition(
-                controller=controller_from(a["controller"]), lam=np.array(a["lam"], dtype=np.float64),
-                step_mult=scalar(a["step_mult"]), eta=scalar(a["eta"]),
-                prev_controller=controller_from(a.get("prev_controller")),
-                prev_dynamics=dynamics_from(a.get("prev_dynamics")), prev_cost=cost_from(a.get("prev_cost"))))
-            prior = make_dynamics_prior(self.config, 0)
-            if prior is not None and f"prior{i}" in arrays:
-                prior.load_state_dict(arrays[f"prior{i}"])
-            priors.append(prior)
+        conds = [GPSCondition(lam=np.array(arrays[f"cond{i}"]["lam"], dtype=np.float64),
+                              **step_fields(arrays[f"cond{i}"])) for i in range(n)]
         return GPSState(int(arrays["iteration"]), int(arrays["samples"]), int(arrays["seed"]), conds,
-                        self._load_policy(arrays["policy"]), priors)
+                        self._load_policy(arrays["policy"]), load_priors(self.config.dynamics, arrays, n))
 
 
-__all__ = ["GPS", "GPSConfig", "GPSState", "GPSCondition", "PolicyAlgorithm", "policy_constrained_update",
+__all__ = ["GPS", "GPSConfig", "GPSState", "GPSCondition", "PolicyAlgorithm", "guided_step",
            "policy_trajectory_kl", "dual_update", "observation_index", "observation_names", "policy_spec",
-           "check_policy_for", "make_dynamics_prior", "train_policy", "policy_training_set", "torch_seed"]
+           "check_policy_for", "train_policy", "policy_training_set", "torch_seed"]

@@ -11,16 +11,14 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field, replace
-from typing import Literal
 
 import numpy as np
 
-from gpskit.algorithms.base import (Algorithm, controller_arrays, controller_from, cost_arrays, cost_from,
-                                    dynamics_arrays, dynamics_from, scalar)
+from gpskit.algorithms.base import Algorithm, inline, load_priors, prior_arrays, step_arrays, step_fields
 from gpskit.costs import Cost, quadratic_expansion
-from gpskit.dynamics import GMMPrior, fit_dynamics
+from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
-from gpskit.trajopt import EtaSearchError, StepAdaptation, expected_cost, kl_constrained_update
+from gpskit.trajopt import EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult, trajectory_step
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
 log = logging.getLogger(__name__)
@@ -30,60 +28,10 @@ log = logging.getLogger(__name__)
 class LQRFLMConfig:
     """Settings of LQR-FLM (defaults: the paper's setting as measured in the peg2d study)."""
 
-    kl_step: float = 0.2
-    """Base KL bound per time step; the bound is kl_step · T · step_mult."""
-    adaptive_step: bool = True
-    """Adapt step_mult from predicted against actual improvement (else keep it at 1)."""
-    min_step_mult: float = 0.01
-    """Lower clip of the step multiplier."""
-    max_step_mult: float = 10.0
-    """Upper clip of the step multiplier."""
-    kl_tolerance: float = 0.1
-    """Relative tolerance of the eta search on the KL bound."""
-    init_eta: float = 1.0
-    """Where the first eta search starts (later ones start from the previous eta)."""
-    regularization: float = 1e-6
-    """Ridge added to the [x, u] block when fitting dynamics."""
-    prior: Literal["gmm", "none"] = "gmm"
-    """Dynamics prior: a Gaussian mixture over recent transitions, or none."""
-    prior_max_clusters: int = 8
-    """Most mixture components of the GMM prior."""
-    prior_min_points: int = 40
-    """Fewest transitions per mixture component."""
-    prior_max_trajectories: int = 20
-    """Trajectories kept in the prior's buffer (newest first)."""
-    prior_strength: float = 1.0
-    """Strength of the normal-inverse-Wishart prior."""
-    action_limits: bool = False
-    """Control-limited step: the backward pass keeps the mean action at the nominal states
-    inside the task's action limits (clamped actions get no feedback gain)."""
-
-    def __post_init__(self):
-        positive = ("kl_step", "min_step_mult", "max_step_mult", "init_eta", "prior_strength")
-        for name in positive:
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-                raise ValueError(f"{name}: expected a positive number, got {v!r}")
-        if self.min_step_mult > self.max_step_mult:
-            raise ValueError(f"min_step_mult: must not exceed max_step_mult ({self.max_step_mult}), "
-                             f"got {self.min_step_mult}")
-        if not 0 < self.kl_tolerance < 1:
-            raise ValueError(f"kl_tolerance: expected a number in (0, 1), got {self.kl_tolerance!r}")
-        if self.regularization < 0:
-            raise ValueError(f"regularization: expected a non-negative number, got {self.regularization!r}")
-        if self.prior not in ("gmm", "none"):
-            raise ValueError(f"prior: expected one of 'gmm', 'none', got {self.prior!r}")
-        for name in ("prior_max_clusters", "prior_min_points", "prior_max_trajectories"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
-
-    def make_prior(self, seed: int) -> GMMPrior | None:
-        if self.prior == "none":
-            return None
-        return GMMPrior(max_clusters=self.prior_max_clusters, min_points_per_cluster=self.prior_min_points,
-                        max_trajectories=self.prior_max_trajectories, strength=self.prior_strength,
-                        seed=seed)
+    step: TrajectoryStepConfig = inline(TrajectoryStepConfig)
+    """The KL-constrained step."""
+    dynamics: DynamicsConfig = inline(DynamicsConfig)
+    """The dynamics fit and its prior."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,46 +62,34 @@ def init_state(config: LQRFLMConfig, controllers: list[LinearGaussianController]
         raise ValueError("controllers: need one initial controller per condition, got none")
     return LQRFLMState(
         iteration=0, samples=0,
-        conditions=[ConditionState(c, eta=config.init_eta) for c in controllers],
-        priors=[config.make_prior(seed + i) for i in range(len(controllers))],
+        conditions=[ConditionState(c, eta=config.step.init_eta) for c in controllers],
+        priors=[config.dynamics.make_prior(seed + i) for i in range(len(controllers))],
     )
 
 
 def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatch, cost: Cost,
                      prior: GMMPrior | None, limits=None) -> tuple[ConditionState, dict]:
     """One LQR-FLM step for one condition; returns the new condition state and diagnostics."""
-    if config.action_limits and limits is None:
-        raise ValueError("limits: action_limits = true needs the task's action limits (low, high)")
     if prior is not None:
         prior.update(batch.X, batch.U)
-    dyn = fit_dynamics(batch.X, batch.U, prior=prior, regularization=config.regularization)
+    dyn = fit_dynamics(batch.X, batch.U, prior=prior, regularization=config.dynamics.regularization)
     qc = quadratic_expansion(cost, batch.X, batch.U)
-    step_mult = cs.step_mult
-    if config.adaptive_step and cs.prev_dynamics is not None:
-        adapt = StepAdaptation(mult_min=config.min_step_mult, mult_max=config.max_step_mult)
-        prev_est = expected_cost(cs.prev_controller, cs.prev_dynamics, cs.prev_cost)
-        predicted = expected_cost(cs.controller, cs.prev_dynamics, cs.prev_cost)
-        actual = expected_cost(cs.controller, dyn, qc)
-        step_mult = adapt.update(step_mult, prev_est, predicted, actual)
-    bound = config.kl_step * batch.X.shape[1] * step_mult
+    step = config.step
+    step_mult = adapt_step_mult(step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost), (dyn, qc),
+                                cs.prev_controller, cs.controller)
+    failed = False
     try:
-        result = kl_constrained_update(dyn, qc, cs.controller, bound, eta0=cs.eta,
-                                       tolerance=config.kl_tolerance,
-                                       action_limits=limits if config.action_limits else None)
+        result = trajectory_step(step, dyn, qc, cs.controller, step_mult, cs.eta, limits=limits)
     except EtaSearchError as err:
         # Keep the controller (a zero step) and shrink the next step; the next batch refits.
         log.warning("condition %d: %s; keeping the current controller and narrowing the step",
                     batch.condition, err)
-        step_mult = max(config.min_step_mult, 0.1 * step_mult)
-        new = ConditionState(controller=cs.controller, step_mult=step_mult, eta=cs.eta,
-                             prev_controller=cs.controller, prev_dynamics=dyn, prev_cost=qc)
-        info = {"kl": 0.0, "kl_bound": bound, "eta": cs.eta, "step_mult": step_mult,
-                "not_pd": 0, "kl_converged": False, "update_failed": True}
-        return new, info
+        result, failed = KLUpdate(cs.controller, cs.eta, 0.0, err.kl_bound, False, 0, 0, str(err)), True
+        step_mult = max(step.min_step_mult, 0.1 * step_mult)
     new = ConditionState(controller=result.controller, step_mult=step_mult, eta=result.eta,
                          prev_controller=cs.controller, prev_dynamics=dyn, prev_cost=qc)
-    info = {"kl": result.kl, "kl_bound": bound, "eta": result.eta, "step_mult": step_mult,
-            "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": False}
+    info = {"kl": result.kl, "kl_bound": result.kl_bound, "eta": result.eta, "step_mult": step_mult,
+            "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed}
     return new, info
 
 
@@ -161,7 +97,7 @@ def iteration(config: LQRFLMConfig, state: LQRFLMState, batches: list[SampleBatc
               costs: list[Cost], limits=None) -> tuple[LQRFLMState, dict]:
     """Improve every condition's controller from its batch; returns the state and a metrics row.
 
-    ``limits = (low, high)``: the task's action limits, used when ``config.action_limits``.
+    ``limits = (low, high)``: the task's action limits, used when ``config.step.action_limits``.
     The metrics describe the batches (the controllers before this update): ``distance`` and
     ``cost`` are means over all samples, ``samples`` counts real rollouts including these.
     """
@@ -202,7 +138,7 @@ class LQRFLM(Algorithm):
     @staticmethod
     def default_samples(config: LQRFLMConfig) -> int:
         """The paper's: 5 with the GMM prior, 20 without."""
-        return 5 if config.prior == "gmm" else 20
+        return 5 if config.dynamics.prior == "gmm" else 20
 
     def init_state(self, initial_controllers, seed):
         return init_state(self.config, initial_controllers, seed)
@@ -221,29 +157,11 @@ class LQRFLM(Algorithm):
         return iteration(self.config, state, batches, costs, (self.task.action_low, self.task.action_high))
 
     def state_arrays(self, state: LQRFLMState) -> dict:
-        out = {"iteration": state.iteration, "samples": state.samples}
-        for i, cs in enumerate(state.conditions):
-            out[f"cond{i}"] = {
-                "controller": controller_arrays(cs.controller), "step_mult": cs.step_mult, "eta": cs.eta,
-                "prev_controller": controller_arrays(cs.prev_controller),
-                "prev_dynamics": dynamics_arrays(cs.prev_dynamics), "prev_cost": cost_arrays(cs.prev_cost),
-            }
-        for i, prior in enumerate(state.priors):
-            if prior is not None:
-                out[f"prior{i}"] = prior.state_dict()
-        return out
+        return {"iteration": state.iteration, "samples": state.samples,
+                **{f"cond{i}": step_arrays(cs) for i, cs in enumerate(state.conditions)}, **prior_arrays(state.priors)}
 
     def load_state(self, arrays: dict) -> LQRFLMState:
         n = sum(1 for k in arrays if k.startswith("cond"))
-        conditions, priors = [], []
-        for i in range(n):
-            a = arrays[f"cond{i}"]
-            conditions.append(ConditionState(
-                controller=controller_from(a["controller"]), step_mult=scalar(a["step_mult"]),
-                eta=scalar(a["eta"]), prev_controller=controller_from(a.get("prev_controller")),
-                prev_dynamics=dynamics_from(a.get("prev_dynamics")), prev_cost=cost_from(a.get("prev_cost"))))
-            prior = self.config.make_prior(0)
-            if prior is not None and f"prior{i}" in arrays:
-                prior.load_state_dict(arrays[f"prior{i}"])
-            priors.append(prior)
-        return LQRFLMState(int(arrays["iteration"]), int(arrays["samples"]), conditions, priors)
+        conditions = [ConditionState(**step_fields(arrays[f"cond{i}"])) for i in range(n)]
+        return LQRFLMState(int(arrays["iteration"]), int(arrays["samples"]), conditions,
+                           load_priors(self.config.dynamics, arrays, n))

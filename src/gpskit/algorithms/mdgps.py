@@ -8,7 +8,7 @@ One iteration, given N samples per condition drawn from the local controllers p_
    (x, mu(o)) pairs of recent samples of all conditions (:func:`fit_policy_linearization`), or the
    policy's Jacobians (``linearization="jacobian"``);
 3. **C-step**: ``p_i ← argmin E[l_i] s.t. Σ_t E[KL(p_i ‖ pī_i)] ≤ epsilon_i`` with
-   :func:`gpskit.trajopt.kl_constrained_update` (the bound is kl_step · T · step_mult_i);
+   :func:`gpskit.trajopt.trajectory_step` (the bound is kl_step · T · step_mult_i);
 4. **S-step**: supervised learning of the policy on all conditions' samples, the targets the
    new controllers' mean actions, weighted by their precisions (:func:`fit_policy`). With
    ``policy_samples`` the policy's own rollouts (``extra``) join the training states; with
@@ -17,7 +17,7 @@ One iteration, given N samples per condition drawn from the local controllers p_
 The step multiplier of each condition is adapted (when ``adaptive_step``) from the improvement
 of the *policy*: with the previous iteration's models, the previous linearised policy's expected
 cost against the cost the previous C-step predicted for its controller, and the new linearised
-policy's cost under the new models (actual), by :class:`gpskit.trajopt.StepAdaptation`.
+policy's cost under the new models (actual), by :func:`gpskit.trajopt.adapt_step_mult`.
 On the first iteration the fresh policy is first fitted to the initial controllers.
 """
 
@@ -30,15 +30,16 @@ from typing import Literal
 
 import numpy as np
 
-from gpskit.algorithms.base import (controller_arrays, controller_from, cost_arrays, cost_from, dynamics_arrays,
-                                    dynamics_from, scalar)
-from gpskit.algorithms.gps import (PolicyAlgorithm, _check_common, _check_ints, _check_positive, _States,
-                                   add_extra_metrics, batch_metrics, make_dynamics_prior, observation_index,
-                                   policy_trajectory_kl, torch_seed, train_policy, update_prior, with_extra)
+from gpskit._checks import check_ints, check_literal, check_positive
+from gpskit.algorithms.base import (controller_arrays, controller_from, inline, load_priors, prior_arrays, step_arrays,
+                                    step_fields)
+from gpskit.algorithms.gps import (PolicyAlgorithm, _States, add_extra_metrics, batch_metrics, check_policy_fields,
+                                   observation_index, policy_trajectory_kl, torch_seed, train_policy, update_prior,
+                                   with_extra)
 from gpskit.costs import quadratic_expansion
-from gpskit.dynamics import GMMPrior, fit_dynamics
+from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
-from gpskit.trajopt import KLUpdate, StepAdaptation, expected_cost, kl_constrained_update
+from gpskit.trajopt import EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult, trajectory_step
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
 if typing.TYPE_CHECKING:
@@ -51,31 +52,11 @@ log = logging.getLogger(__name__)
 class MDGPSConfig:
     """Settings of mirror-descent GPS (C-step as LQR-FLM but against the linearised policy)."""
 
-    kl_step: float = 0.2
-    """Base KL bound of the C-step per time step; the bound is kl_step · T · step_mult."""
-    adaptive_step: bool = True
-    """Adapt step_mult from the predicted against the actual improvement of the policy."""
-    min_step_mult: float = 0.01
-    """Lower clip of the step multiplier."""
-    max_step_mult: float = 2.0
-    """Upper clip of the step multiplier (larger C-steps let the controllers go where the policy
-    has no data)."""
-    kl_tolerance: float = 0.1
-    """Relative tolerance of the eta search on the KL bound."""
-    init_eta: float = 1.0
-    """Where the first eta search starts (later ones start from the previous eta)."""
-    regularization: float = 1e-6
-    """Ridge added to the [x, u] block when fitting dynamics and the policy linearisation."""
-    prior: Literal["gmm", "none"] = "gmm"
-    """Dynamics prior per condition: a Gaussian mixture over recent transitions, or none."""
-    prior_max_clusters: int = 8
-    """Most mixture components of the dynamics prior."""
-    prior_min_points: int = 40
-    """Fewest transitions per mixture component."""
-    prior_max_trajectories: int = 20
-    """Trajectories kept in the dynamics prior's buffer (newest first)."""
-    prior_strength: float = 1.0
-    """Strength of the normal-inverse-Wishart dynamics prior."""
+    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(max_step_mult=2.0))
+    """The C-step (its KL bound to the linearised policy; max_step_mult 2: larger C-steps let
+    the controllers go where the policy has no data)."""
+    dynamics: DynamicsConfig = inline(DynamicsConfig)
+    """The dynamics fit and its prior."""
     hidden_layers: int = 1
     """Hidden layers of the policy's mean network (0: a linear policy)."""
     hidden_units: int = 40
@@ -121,18 +102,15 @@ class MDGPSConfig:
     """Size of the S-step's state perturbations, in units of the per-step spread of the samples."""
 
     def __post_init__(self):
-        _check_common(self)
-        _check_ints(self, (("policy_samples", 0), ("augment", 0)))
+        check_policy_fields(self)
+        check_ints(self, (("policy_samples", 0), ("augment", 0)))
         if self.sample_policy and self.policy_samples:
             raise ValueError(f"policy_samples: must be 0 with sample_policy = true (the policy is then "
                              f"sampled already), got {self.policy_samples}")
-        allowed = typing.get_args(typing.get_type_hints(type(self))["linearization"])
-        if self.linearization not in allowed:
-            raise ValueError(f"linearization: expected one of {', '.join(map(repr, allowed))}, "
-                             f"got {self.linearization!r}")
-        _check_ints(self, (("policy_prior_max_clusters", 1), ("policy_prior_min_points", 1),
-                           ("policy_prior_max_trajectories", 1)))
-        _check_positive(self, ("policy_prior_strength", "augment_scale"))
+        check_literal(self, "linearization")
+        check_ints(self, (("policy_prior_max_clusters", 1), ("policy_prior_min_points", 1),
+                          ("policy_prior_max_trajectories", 1)))
+        check_positive(self, ("policy_prior_strength", "augment_scale"))
 
     def make_policy_prior(self, seed: int) -> "PolicyPrior | None":
         if self.linearization != "gmm":
@@ -186,8 +164,8 @@ class MDGPS(PolicyAlgorithm):
     def init_state(self, initial_controllers, seed):
         if not initial_controllers:
             raise ValueError("controllers: need one initial controller per condition, got none")
-        conds = [MDGPSCondition(c, eta=self.config.init_eta) for c in initial_controllers]
-        priors = [make_dynamics_prior(self.config, seed + i) for i in range(len(conds))]
+        conds = [MDGPSCondition(c, eta=self.config.step.init_eta) for c in initial_controllers]
+        priors = [self.config.dynamics.make_prior(seed + i) for i in range(len(conds))]
         return MDGPSState(0, 0, int(seed), conds, self.new_policy(seed), priors,
                           self.config.make_policy_prior(seed))
 
@@ -201,7 +179,7 @@ class MDGPS(PolicyAlgorithm):
         means = [policy.mean(b.O) for b in batches]
         state.policy_prior.update(np.concatenate([b.X for b in batches]), np.concatenate(means))
         return [fit_policy_linearization(b.X, m, policy.covariance, prior=state.policy_prior,
-                                         regularization=self.config.regularization)
+                                         regularization=self.config.dynamics.regularization)
                 for b, m in zip(batches, means)]
 
     def _augment(self, pts: _States, rng: np.random.Generator) -> _States:
@@ -221,32 +199,27 @@ class MDGPS(PolicyAlgorithm):
             self.check_batches(state, extra, "extra")
         costs = [self.task.cost_for(b.condition) for b in batches]
         policy = state.policy
-        T = batches[0].X.shape[1]
         sampled = [cs.controller for cs in state.conditions]
         if state.iteration == 0:
             train_policy(cfg, policy, batches, sampled, None, torch_seed(state.seed, 0, 0, 1), self.limits())
         lins = self.linearize(state, batches)
-        updates, conds, mults, bounds = [], [], [], []
+        updates, conds = [], []
         extra_or_none = extra if extra is not None else [None] * len(batches)
         for cs, b, e, prior, cost, lin in zip(state.conditions, batches, extra_or_none, state.priors, costs, lins):
             update_prior(prior, b, e)
-            dyn = fit_dynamics(b.X, b.U, prior=prior, regularization=cfg.regularization)
+            dyn = fit_dynamics(b.X, b.U, prior=prior, regularization=cfg.dynamics.regularization)
             qc = quadratic_expansion(cost, b.X, b.U)
-            mult = cs.step_mult
-            if cfg.adaptive_step and cs.prev_dynamics is not None:
-                adapt = StepAdaptation(mult_min=cfg.min_step_mult, mult_max=cfg.max_step_mult)
-                mult = adapt.update(mult, expected_cost(cs.prev_policy_lin, cs.prev_dynamics, cs.prev_cost),
-                                    expected_cost(cs.controller, cs.prev_dynamics, cs.prev_cost),
-                                    expected_cost(lin, dyn, qc))
-            bound = cfg.kl_step * T * mult
+            mult = adapt_step_mult(cfg.step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost), (dyn, qc),
+                                   cs.prev_policy_lin, cs.controller, measured=lin)
             try:
-                upd = kl_constrained_update(dyn, qc, lin, bound, eta0=cs.eta, tolerance=cfg.kl_tolerance)
-            except ArithmeticError as err:
+                upd = trajectory_step(cfg.step, dyn, qc, lin, mult, cs.eta,
+                                      limits=(self.task.action_low, self.task.action_high))
+            except EtaSearchError as err:
                 # Even the largest eta moves too far (stiff fitted contact dynamics): take the limit
                 # eta -> inf, the linearised policy itself.
                 log.warning("condition %d: %s; using the linearised policy as the controller", b.condition, err)
-                upd = KLUpdate(lin, cs.eta, 0.0, bound, False, 0, 0, str(err))
-            updates.append(upd), mults.append(mult), bounds.append(bound)
+                upd = KLUpdate(lin, cs.eta, 0.0, err.kl_bound, False, 0, 0, str(err))
+            updates.append(upd)
             conds.append(MDGPSCondition(upd.controller, mult, upd.eta, cs.controller, dyn, qc, lin))
         new = [u.controller for u in updates]
         lim = self.limits()
@@ -260,8 +233,9 @@ class MDGPS(PolicyAlgorithm):
         row = batch_metrics(state, batches, costs)
         add_extra_metrics(row, extra)
         row.update({
-            "kl": float(np.mean([u.kl for u in updates])), "kl_bound": float(np.mean(bounds)),
-            "eta": float(np.mean([u.eta for u in updates])), "step_mult": float(np.mean(mults)),
+            "kl": float(np.mean([u.kl for u in updates])),
+            "kl_bound": float(np.mean([u.kl_bound for u in updates])),
+            "eta": float(np.mean([u.eta for u in updates])), "step_mult": float(np.mean([c.step_mult for c in conds])),
             "not_pd": int(sum(u.not_pd for u in updates)),
             "kl_converged": bool(all(u.converged for u in updates)),
             "policy_kl_before": float(np.mean([d.mean() for d in before])),
@@ -273,34 +247,18 @@ class MDGPS(PolicyAlgorithm):
     # -- checkpoints -------------------------------------------------------------------
     def state_arrays(self, state: MDGPSState) -> dict:
         out = {"iteration": state.iteration, "samples": state.samples, "seed": state.seed,
-               "policy": state.policy.to_arrays()}
-        for i, cs in enumerate(state.conditions):
-            out[f"cond{i}"] = {
-                "controller": controller_arrays(cs.controller), "step_mult": cs.step_mult, "eta": cs.eta,
-                "prev_controller": controller_arrays(cs.prev_controller),
-                "prev_dynamics": dynamics_arrays(cs.prev_dynamics), "prev_cost": cost_arrays(cs.prev_cost),
-                "prev_policy_lin": controller_arrays(cs.prev_policy_lin)}
-        for i, prior in enumerate(state.priors):
-            if prior is not None:
-                out[f"prior{i}"] = prior.state_dict()
+               "policy": state.policy.to_arrays(),
+               **{f"cond{i}": step_arrays(cs, prev_policy_lin=controller_arrays(cs.prev_policy_lin))
+                  for i, cs in enumerate(state.conditions)}, **prior_arrays(state.priors)}
         if state.policy_prior is not None:
             out["policy_prior"] = state.policy_prior.state_dict()
         return out
 
     def load_state(self, arrays: dict) -> MDGPSState:
         n = sum(1 for k in arrays if k.startswith("cond"))
-        conds, priors = [], []
-        for i in range(n):
-            a = arrays[f"cond{i}"]
-            conds.append(MDGPSCondition(
-                controller=controller_from(a["controller"]), step_mult=scalar(a["step_mult"]), eta=scalar(a["eta"]),
-                prev_controller=controller_from(a.get("prev_controller")),
-                prev_dynamics=dynamics_from(a.get("prev_dynamics")), prev_cost=cost_from(a.get("prev_cost")),
-                prev_policy_lin=controller_from(a.get("prev_policy_lin"))))
-            prior = make_dynamics_prior(self.config, 0)
-            if prior is not None and f"prior{i}" in arrays:
-                prior.load_state_dict(arrays[f"prior{i}"])
-            priors.append(prior)
+        conds = [MDGPSCondition(prev_policy_lin=controller_from(arrays[f"cond{i}"].get("prev_policy_lin")),
+                                **step_fields(arrays[f"cond{i}"])) for i in range(n)]
+        priors = load_priors(self.config.dynamics, arrays, n)
         policy_prior = self.config.make_policy_prior(0)
         if policy_prior is not None and "policy_prior" in arrays:
             policy_prior.load_state_dict(arrays["policy_prior"])

@@ -32,9 +32,10 @@ from typing import Literal
 
 import numpy as np
 
+from gpskit._checks import check_literal
 from gpskit.algorithms.base import scalar
 from gpskit.algorithms.episodic import (EpisodicAlgorithm, EpisodicConfig, EpisodicState, check_int,
-                                        check_literal_value, check_number, reps_weights)
+                                        check_number, reps_weights)
 from gpskit.dynamics import GMMPrior, fit_dynamics
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics
 
@@ -66,7 +67,7 @@ class REPSSyntheticConfig(REPSConfig):
     def __post_init__(self):
         super().__post_init__()
         check_int(self, "synthetic", lo=0)
-        check_literal_value(self, "dynamics_prior", ("none", "gmm"))
+        check_literal(self, "dynamics_prior")
         check_number(self, "regularization", lo=0.0)
 
 

@@ -8,11 +8,12 @@ responsibility of those points, as a normal-inverse-Wishart prior.
 
 from __future__ import annotations
 
-from typing import Mapping, Protocol, runtime_checkable
+from dataclasses import dataclass
+from typing import Literal, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from gpskit._checks import as_array
+from gpskit._checks import as_array, check_ints, check_literal, check_positive
 from gpskit.dynamics.fit import check_samples, transition_points
 from gpskit.dynamics.gmm import GaussianMixture, check_float, check_int
 
@@ -185,3 +186,34 @@ class GMMPrior(MixturePriorSettings):
                 {k[4:]: d[k] for k in d.keys() if k.startswith("gmm_")})
         self._buffer, self._dims, self._gmm = buffer.copy(), dims, gmm
         return self
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """Settings of the dynamics fit and its GMM prior (LQR-FLM, GPS, MDGPS)."""
+
+    regularization: float = 1e-6
+    """Ridge added to the [x, u] block when fitting dynamics (MDGPS: and the policy linearisation)."""
+    prior: Literal["gmm", "none"] = "gmm"
+    """Dynamics prior per condition: a Gaussian mixture over recent transitions, or none."""
+    prior_max_clusters: int = 8
+    """Most mixture components of the dynamics prior."""
+    prior_min_points: int = 40
+    """Fewest transitions per mixture component."""
+    prior_max_trajectories: int = 20
+    """Trajectories kept in the dynamics prior's buffer (newest first)."""
+    prior_strength: float = 1.0
+    """Strength of the normal-inverse-Wishart dynamics prior."""
+
+    def __post_init__(self):
+        if isinstance(self.regularization, bool) or not self.regularization >= 0:
+            raise ValueError(f"regularization: expected a non-negative number, got {self.regularization!r}")
+        check_literal(self, "prior")
+        check_ints(self, (("prior_max_clusters", 1), ("prior_min_points", 1), ("prior_max_trajectories", 1)))
+        check_positive(self, ("prior_strength",))
+
+    def make_prior(self, seed: int) -> GMMPrior | None:
+        if self.prior == "none":
+            return None
+        return GMMPrior(max_clusters=self.prior_max_clusters, min_points_per_cluster=self.prior_min_points,
+                        max_trajectories=self.prior_max_trajectories, strength=self.prior_strength, seed=seed)

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gpskit.experiment.config import RunConfig, relevant_config, to_dict
+from gpskit.experiment.config import RunConfig, flat_hints, from_dict, relevant_config, to_dict
 from gpskit.experiment.storage import read_csv, read_json, write_csv, write_json
 
 log = logging.getLogger(__name__)
@@ -74,10 +74,10 @@ def _section_class(section: str):
 
 def parse_value(where: str, cls, name: str, text: str):
     """Parse ``text`` as the type of field ``name`` of config dataclass ``cls``."""
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    fields = flat_hints(cls)
     if name not in fields:
         raise CompareError(f"{where}: {cls.__name__} has no field {name!r}; fields: {', '.join(sorted(fields))}")
-    hint = typing.get_type_hints(cls)[name]
+    hint = fields[name]
     text = text.strip()
     if typing.get_origin(hint) is typing.Literal:
         allowed = typing.get_args(hint)
@@ -170,7 +170,7 @@ def parse_methods(spec: str) -> list[Method]:
             counts = PAPER_SAMPLES.get(name, (None,))
         for n in counts:
             if n is None:
-                n = algos[name].default_samples(cls(**dict(ov)))
+                n = algos[name].default_samples(from_dict(cls, dict(ov)))
             m = Method(name, int(n), ov)
             if m not in out:
                 out.append(m)
@@ -231,7 +231,7 @@ class CompareSpec:
 def run_config(spec: CompareSpec, method: Method, seed: int, budget: int) -> RunConfig:
     cls = _section_class(method.section)
     try:
-        section = cls(**dict(method.overrides))
+        section = from_dict(cls, dict(method.overrides))
         if getattr(section, "policy_samples", 0):
             raise ValueError("policy_samples: must be 0 in a comparison (the sample budget counts "
                              f"{method.samples} rollouts per condition per iteration), got {section.policy_samples}")
@@ -311,7 +311,9 @@ def train_one(path: Path, cfg: RunConfig, rerun: bool) -> tuple[list[dict], floa
 
     t0 = time.perf_counter()
     if (path / CHECKPOINT).exists() and not rerun:
-        diff = _differences(_relevant(read_json(path / CONFIG), cfg), _relevant(to_dict(cfg), cfg))
+        # Through RunConfig, so that fields added since the run was written count as their defaults.
+        held = to_dict(from_dict(RunConfig, read_json(path / CONFIG)))
+        diff = _differences(_relevant(held, cfg), _relevant(to_dict(cfg), cfg))
         if diff:
             raise CompareError(f"{path}: holds a run with other settings ({'; '.join(diff[:3])}); "
                                "pass --rerun to replace it or choose another --out")

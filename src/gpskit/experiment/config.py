@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Literal
 
+from gpskit._checks import check_literal
 from gpskit.algorithms.gps import GPSConfig
 from gpskit.algorithms.lqr_flm import LQRFLMConfig
 from gpskit.algorithms.mdgps import MDGPSConfig
@@ -110,14 +111,6 @@ class RunConfig:
         return ALGORITHMS[self.algo].default_samples(self.algo_config)
 
 
-def check_literal(obj, name: str) -> None:
-    hint = typing.get_type_hints(type(obj))[name]
-    allowed = typing.get_args(hint)
-    value = getattr(obj, name)
-    if value not in allowed:
-        raise ValueError(f"{name}: expected one of {', '.join(map(repr, allowed))}, got {value!r}")
-
-
 @lru_cache(maxsize=None)
 def field_docs(cls) -> dict[str, str]:
     """Attribute docstrings (the string literal after each field) of a dataclass, including
@@ -138,26 +131,59 @@ def field_docs(cls) -> dict[str, str]:
     return docs
 
 
+def is_inline(f: dataclasses.Field) -> bool:
+    """Whether a nested config field is inline (:func:`gpskit.algorithms.base.inline`): its
+    fields are written and given as options as the enclosing config's own."""
+    return f.metadata.get("inline", False)
+
+
+def flat_hints(cls) -> dict:
+    """Type hint of every field of ``cls`` by the name it has in config.json (inline sections'
+    fields under their own names)."""
+    hints = typing.get_type_hints(cls)
+    out = {}
+    for f in dataclasses.fields(cls):
+        out.update(flat_hints(hints[f.name]) if is_inline(f) else {f.name: hints[f.name]})
+    return out
+
+
 def to_dict(cfg) -> dict:
-    return dataclasses.asdict(cfg)
+    """The config as config.json holds it: nested sections as mappings, inline ones merged."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            if is_inline(f):
+                out.update(to_dict(v))
+                continue
+            v = to_dict(v)
+        out[f.name] = v
+    return out
 
 
-def from_dict(cls, data: dict):
-    """Rebuild a (nested) config dataclass, refusing unknown keys by name."""
+def from_dict(cls, data: dict, base=None):
+    """Rebuild a config dataclass from :func:`to_dict`'s form, refusing unknown keys by name;
+    fields not given keep their defaults (or those of ``base``, an instance of ``cls``)."""
     if not isinstance(data, dict):
         raise ValueError(f"{cls.__name__}: expected a mapping, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
+    names = flat_hints(cls)
+    unknown = set(data) - set(names)
     if unknown:
         raise ValueError(f"{cls.__name__}: unknown field(s) {', '.join(sorted(unknown))}; "
                          f"allowed: {', '.join(sorted(names))}")
     kwargs = {}
-    for k, v in data.items():
-        if dataclasses.is_dataclass(hints[k]):
-            v = from_dict(hints[k], v)
-        kwargs[k] = v
-    return cls(**kwargs)
+    for f in dataclasses.fields(cls):
+        if is_inline(f):
+            own = {k: v for k, v in data.items() if k in flat_hints(hints[f.name])}
+            if own:
+                kwargs[f.name] = from_dict(hints[f.name], own, getattr(base, f.name, None) or f.default_factory())
+        elif f.name in data:
+            v = data[f.name]
+            if dataclasses.is_dataclass(hints[f.name]):
+                v = from_dict(hints[f.name], v, getattr(base, f.name, None))
+            kwargs[f.name] = v
+    return cls(**kwargs) if base is None else dataclasses.replace(base, **kwargs)
 
 
 def relevant_config(config: dict, algo: str) -> dict:

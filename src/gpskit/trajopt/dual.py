@@ -1,4 +1,4 @@
-"""The dual search on eta: the KL-constrained trajectory update of LQR-FLM.
+"""The dual search on eta: the KL-constrained trajectory updates of LQR-FLM and GPS.
 
 Minimise E[l] subject to Σ_t E[KL(p(u|x_t) ‖ p_prev(u|x_t))] ≤ ε. For a multiplier eta the
 Lagrangian's minimiser is the max-entropy LQR solution of ``l/eta − log p_prev``; its KL
@@ -7,6 +7,7 @@ the bound is bracketed, then narrows the bracket by regula falsi on (log eta, lo
 Illinois modification, falling back to bisection. Each evaluation is one backward pass, one
 forward pass and one KL. An eta whose Q_uu is not positive definite is counted and treated as
 "eta too small" (the KL term is what makes Q_uu definite), so the search moves up.
+GPS's step adds a KL term to the linearised policy to the cost; its search is the same.
 """
 
 from __future__ import annotations
@@ -29,13 +30,18 @@ class EtaSearchError(ArithmeticError):
 
     Seen when fitted dynamics are strongly expansive in directions the samples barely span
     (e.g. peg points that are functions of the joint angles): the value function then grows
-    backwards in time faster than any eta can damp, and Q_uu fails for every eta.
+    backwards in time faster than any eta can damp, and Q_uu fails for every eta. Carries the
+    search's ``kl_bound``, ``not_pd`` and ``evaluations`` for the caller's fallback.
     """
+
+    def __init__(self, message: str, kl_bound: float = float("nan"), not_pd: int = 0, evaluations: int = 0):
+        super().__init__(message)
+        self.kl_bound, self.not_pd, self.evaluations = kl_bound, not_pd, evaluations
 
 
 @dataclass(frozen=True, eq=False)
 class KLUpdate:
-    """Result of :func:`kl_constrained_update`; unpacks as ``controller, eta, kl``.
+    """Result of a KL-constrained update; unpacks as ``controller, eta, kl``.
 
     converged: the returned KL lies within ``tolerance`` of the bound, or below it with the
     constraint inactive (eta at ``eta_min``). not_pd: candidate etas whose Q_uu was not positive
@@ -76,10 +82,50 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     previous controller, so the KL has a floor; a bound below it raises :class:`EtaSearchError`.
     """
     _check_pair(dynamics, cost)
-    if (prev_controller.T, prev_controller.dX, prev_controller.dU) != (dynamics.T, dynamics.dX, dynamics.dU):
-        raise ValueError("prev_controller: shape (T, dX, dU) = "
-                         f"{(prev_controller.T, prev_controller.dX, prev_controller.dU)} does not match the "
+    C_cost = homogeneous_cost(cost.Cm, cost.cv, cost.cc, dynamics.dX)
+    return _eta_search(dynamics, prev_controller, kl_bound, lambda eta, C_prev: C_cost / eta + C_prev, None,
+                       eta0, tolerance, eta_min, eta_max, max_evaluations, action_limits)
+
+
+def policy_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
+                              prev_controller: LinearGaussianController,
+                              policy_lin: LinearGaussianController, lam, kl_bound: float, *,
+                              eta0: float = 1.0, tolerance: float = 0.1, eta_min: float = 1e-8,
+                              eta_max: float = 1e16, max_evaluations: int = 50,
+                              action_limits: tuple[np.ndarray, np.ndarray] | None = None) -> KLUpdate:
+    """The GPS trajectory step: minimise Σ_t E[l_t] + lam_t E[KL(p ‖ policy_lin)] subject to
+    Σ_t E[KL(p ‖ prev_controller)] ≤ kl_bound (KLs under p's state marginals).
+
+    For a multiplier eta the minimiser is the max-entropy LQR of the cost
+    ``l − lam_t log policy_lin − eta log prev`` with entropy weight ``lam_t + eta`` at step t
+    (its covariance is ``(lam_t + eta) Q_uu⁻¹``). The search, its acceptance, its failure
+    (:class:`EtaSearchError`) and ``action_limits`` are those of :func:`kl_constrained_update`,
+    which this is with lam = 0.
+    """
+    _check_pair(dynamics, cost)
+    dX, T = dynamics.dX, dynamics.T
+    lam = np.broadcast_to(np.asarray(lam, dtype=np.float64), (T,))
+    if np.any(lam < 0) or not np.all(np.isfinite(lam)):
+        raise ValueError("lam: expected finite non-negative multipliers")
+    _check_controller("policy_lin", policy_lin, dynamics)
+    C_base = homogeneous_cost(cost.Cm, cost.cv, cost.cc, dX)
+    C_base = C_base + lam[:, None, None] * homogeneous_cost(*neg_log_prob_quadratic(policy_lin), dX)
+    return _eta_search(dynamics, prev_controller, kl_bound, lambda eta, C_prev: C_base + eta * C_prev,
+                       lambda eta: (lam + eta)[:, None, None], eta0, tolerance, eta_min, eta_max,
+                       max_evaluations, action_limits)
+
+
+def _check_controller(name: str, c: LinearGaussianController, dynamics: LinearGaussianDynamics) -> None:
+    if (c.T, c.dX, c.dU) != (dynamics.T, dynamics.dX, dynamics.dU):
+        raise ValueError(f"{name}: shape (T, dX, dU) = {(c.T, c.dX, c.dU)} does not match the "
                          f"dynamics {(dynamics.T, dynamics.dX, dynamics.dU)}")
+
+
+def _eta_search(dynamics, prev, kl_bound, cost_at, covar_scale, eta0, tolerance, eta_min, eta_max,
+                max_evaluations, action_limits) -> KLUpdate:
+    """The eta search of both updates: ``cost_at(eta, C_prev)`` is the homogeneous cost of the
+    backward pass for eta, ``covar_scale(eta)`` (or None) the factor on its covariance."""
+    _check_controller("prev_controller", prev, dynamics)
     if not np.isfinite(kl_bound) or kl_bound <= 0:
         raise ValueError(f"kl_bound: expected a finite positive number, got {kl_bound!r}")
     if not 0 < tolerance < 1:
@@ -91,9 +137,7 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
 
     dX, dU = dynamics.dX, dynamics.dU
     F = homogeneous_dynamics(dynamics.Fm, dynamics.fv)
-    C_cost = homogeneous_cost(cost.Cm, cost.cv, cost.cc, dX)
-    C_prev = homogeneous_cost(*neg_log_prob_quadratic(prev_controller), dX)
-    prev = prev_controller
+    C_prev = homogeneous_cost(*neg_log_prob_quadratic(prev), dX)
     limits = None
     if action_limits is not None:
         lo, hi = (np.broadcast_to(np.asarray(a, dtype=float), (dU,)) for a in action_limits)
@@ -110,11 +154,13 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
         """KL of the controller for eta = exp(log_eta); inf when Q_uu is not PD."""
         nonlocal not_pd
         eta = float(np.exp(log_eta))
-        K, k, S, _, fail = backward_sweep(F, C_cost / eta + C_prev, dU, limits)
+        K, k, S, _, fail = backward_sweep(F, cost_at(eta, C_prev), dU, limits)
         if fail >= 0:
             not_pd += 1
             log.debug("eta=%.4g: Q_uu not positive definite at t=%d; raising eta", eta, fail)
             return np.inf
+        if covar_scale is not None:
+            S = S * covar_scale(eta)
         mu_x, sig_x = state_marginals(K, k, S, dynamics.Fm, dynamics.fv, dynamics.covar,
                                       dynamics.x0_mean, dynamics.x0_covar)
         logdet = np.linalg.slogdet(S)[1]
@@ -129,17 +175,17 @@ def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
     chosen, converged, evaluations = search_log_eta(
         kl_at, kl_bound, eta0=eta0, tolerance=tolerance, eta_min=eta_min, eta_max=eta_max,
         max_evaluations=max_evaluations)
-    message = ""
     if chosen is None:
         raise EtaSearchError(
             f"eta search failed: no eta in [{eta_min:.3g}, {eta_max:.3g}] gave a positive-definite "
-            f"Q_uu with KL below {hi_kl:.4g} after {evaluations} evaluations ({not_pd} not PD)")
+            f"Q_uu with KL below {hi_kl:.4g} after {evaluations} evaluations ({not_pd} not PD)",
+            float(kl_bound), not_pd, evaluations)
+    K, k, S, kl = results[chosen]
+    message = ""
     if not converged:
         message = (f"eta search did not meet the KL bound {kl_bound:.4g} within {tolerance:.0%} in "
-                   f"{evaluations} evaluations; using eta={np.exp(chosen):.4g} with KL "
-                   f"{results[chosen][3]:.4g} (below the bound)")
+                   f"{evaluations} evaluations; using eta={np.exp(chosen):.4g} with KL {kl:.4g} (below the bound)")
         log.warning(message)
-    K, k, S, kl = results[chosen]
     controller = LinearGaussianController._unchecked(K, k, S)
     return KLUpdate(controller, float(np.exp(chosen)), kl, float(kl_bound), converged, not_pd,
                     evaluations, message)

@@ -1,4 +1,5 @@
-"""Expected costs under linear-Gaussian trajectory distributions and KL step adaptation."""
+"""The trajectory step of LQR-FLM, GPS and MDGPS: its settings, the KL-constrained update and
+the adaptation of the step size from predicted against actual improvement."""
 
 from __future__ import annotations
 
@@ -6,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gpskit._checks import check_positive
+from gpskit.trajopt.dual import KLUpdate, kl_constrained_update, policy_constrained_update
 from gpskit.trajopt.lqr import forward_pass
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
@@ -15,6 +18,83 @@ def expected_cost(controller: LinearGaussianController, dynamics: LinearGaussian
     """Σ_t E[l_t(z_t)] with z_t from the forward pass (the Laplace estimate of the cost)."""
     mu, sigma = forward_pass(controller, dynamics)
     return float(cost.expected(mu, sigma).sum())
+
+
+@dataclass(frozen=True)
+class TrajectoryStepConfig:
+    """Settings of the KL-constrained trajectory step (LQR-FLM's step, GPS's trajectory step,
+    MDGPS's C-step)."""
+
+    kl_step: float = 0.2
+    """Base KL bound per time step; the bound is kl_step · T · step_mult."""
+    adaptive_step: bool = True
+    """Adapt step_mult from predicted against actual improvement (else keep it at 1)."""
+    min_step_mult: float = 0.01
+    """Lower clip of the step multiplier."""
+    max_step_mult: float = 10.0
+    """Upper clip of the step multiplier."""
+    kl_tolerance: float = 0.1
+    """Relative tolerance of the eta search on the KL bound."""
+    init_eta: float = 1.0
+    """Where the first eta search starts (later ones start from the previous eta)."""
+    action_limits: bool = False
+    """Control-limited step: the backward pass keeps the mean action at the nominal states
+    inside the task's action limits (clamped actions get no feedback gain)."""
+
+    def __post_init__(self):
+        check_positive(self, ("kl_step", "min_step_mult", "max_step_mult", "init_eta"))
+        for name in ("adaptive_step", "action_limits"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
+        if self.min_step_mult > self.max_step_mult:
+            raise ValueError(f"min_step_mult: must not exceed max_step_mult ({self.max_step_mult}), "
+                             f"got {self.min_step_mult}")
+        if isinstance(self.kl_tolerance, bool) or not 0 < self.kl_tolerance < 1:
+            raise ValueError(f"kl_tolerance: expected a number in (0, 1), got {self.kl_tolerance!r}")
+
+    def bound(self, T: int, step_mult: float) -> float:
+        """The KL bound of a step over T time steps."""
+        return self.kl_step * T * step_mult
+
+
+def trajectory_step(config: TrajectoryStepConfig, dynamics: LinearGaussianDynamics, cost: QuadraticCost,
+                    prev_controller: LinearGaussianController, step_mult: float, eta: float,
+                    policy_term: tuple[LinearGaussianController, np.ndarray] | None = None,
+                    limits=None) -> KLUpdate:
+    """The KL-constrained step from ``prev_controller`` with the bound ``config.bound(T, step_mult)``.
+
+    ``eta``: where the eta search starts. ``policy_term = (policy_lin, lam)`` adds
+    lam_t E[KL(p ‖ policy_lin)] to the cost (GPS). ``limits = (low, high)``: the task's action
+    limits, required and used when ``config.action_limits``. Raises
+    :class:`gpskit.trajopt.EtaSearchError` when no eta meets the bound; the caller picks the
+    fallback.
+    """
+    if config.action_limits and limits is None:
+        raise ValueError("limits: action_limits = true needs the task's action limits (low, high)")
+    kw = dict(eta0=eta, tolerance=config.kl_tolerance, action_limits=limits if config.action_limits else None)
+    bound = config.bound(dynamics.T, step_mult)
+    if policy_term is None:
+        return kl_constrained_update(dynamics, cost, prev_controller, bound, **kw)
+    return policy_constrained_update(dynamics, cost, prev_controller, *policy_term, bound, **kw)
+
+
+def adapt_step_mult(config: TrajectoryStepConfig, step_mult: float, prev_model, new_model,
+                    previous: LinearGaussianController, stepped: LinearGaussianController,
+                    measured: LinearGaussianController | None = None) -> float:
+    """The step multiplier for the next step (unchanged unless ``config.adaptive_step`` and there
+    was a previous step).
+
+    ``prev_model``, ``new_model``: the (dynamics, cost) the last step used (None, None before
+    the first step) and the new ones. ``previous``: what the last step started from; ``stepped``: what
+    it produced; ``measured``: what the new models judge (default ``stepped``). The costs are
+    ``prev = E[previous | prev_model]``, ``predicted = E[stepped | prev_model]`` and ``actual =
+    E[measured | new_model]``, adapted by :class:`StepAdaptation` within the config's clips.
+    """
+    if not config.adaptive_step or prev_model[0] is None:
+        return step_mult
+    adapt = StepAdaptation(mult_min=config.min_step_mult, mult_max=config.max_step_mult)
+    return adapt.update(step_mult, expected_cost(previous, *prev_model), expected_cost(stepped, *prev_model),
+                        expected_cost(stepped if measured is None else measured, *new_model))
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,183 @@
+"""The trajectory step shared by LQR-FLM, GPS and MDGPS: its config, bound, failure contract and
+step adaptation, and how its settings appear in config.json and on the command line."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from helpers import random_controller, random_cost, random_dynamics, random_problem
+
+from gpskit.algorithms.gps import GPSConfig
+from gpskit.algorithms.lqr_flm import LQRFLMConfig
+from gpskit.algorithms.mdgps import MDGPSConfig
+from gpskit.cli import _build_config, _parser, main
+from gpskit.dynamics import DynamicsConfig
+from gpskit.experiment.config import RunConfig, config_digest, from_dict, to_dict
+from gpskit.experiment.storage import load_npz, read_csv, save_npz
+from gpskit.trajopt import (EtaSearchError, StepAdaptation, TrajectoryStepConfig, adapt_step_mult, expected_cost,
+                            forward_pass, kl_constrained_update, trajectory_step)
+from gpskit.types import LinearGaussianDynamics
+
+DATA = Path(__file__).parent / "data"
+
+
+@pytest.mark.parametrize("kw, field", [
+    ({"kl_step": 0.0}, "kl_step"), ({"kl_step": float("nan")}, "kl_step"), ({"min_step_mult": -1.0}, "min_step_mult"),
+    ({"max_step_mult": True}, "max_step_mult"), ({"min_step_mult": 3.0, "max_step_mult": 2.0}, "min_step_mult"),
+    ({"kl_tolerance": 1.0}, "kl_tolerance"), ({"init_eta": 0}, "init_eta"), ({"adaptive_step": 1}, "adaptive_step"),
+    ({"action_limits": "yes"}, "action_limits")])
+def test_step_config_names_the_bad_field(kw, field):
+    with pytest.raises(ValueError, match=f"^{field}: ") as err:
+        TrajectoryStepConfig(**kw)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("kw, field", [
+    ({"regularization": -1e-6}, "regularization"), ({"prior": "vbgmm"}, "prior"),
+    ({"prior_max_clusters": 0}, "prior_max_clusters"), ({"prior_min_points": 2.5}, "prior_min_points"),
+    ({"prior_max_trajectories": 0}, "prior_max_trajectories"), ({"prior_strength": 0.0}, "prior_strength")])
+def test_dynamics_config_names_the_bad_field(kw, field):
+    with pytest.raises(ValueError, match=f"^{field}: "):
+        DynamicsConfig(**kw)
+
+
+def test_the_bound_is_kl_step_times_horizon_times_multiplier():
+    rng = np.random.default_rng(0)
+    T, dX, dU = 12, 4, 2
+    dyn, cost, prev = random_problem(rng, T, dX, dU)
+    cfg = TrajectoryStepConfig(kl_step=0.25)
+    assert cfg.bound(T, 0.5) == 0.25 * T * 0.5
+    res = trajectory_step(cfg, dyn, cost, prev, step_mult=0.5, eta=2.0)
+    assert res.kl_bound == 0.25 * T * 0.5 and res.converged and abs(res.kl - res.kl_bound) <= 0.1 * res.kl_bound
+    ref = kl_constrained_update(dyn, cost, prev, 0.25 * T * 0.5, eta0=2.0)
+    np.testing.assert_array_equal(res.controller.K, ref.controller.K)
+    # The policy term with lambda = 0 is the plain step.
+    pol = random_controller(rng, T, dX, dU)
+    got = trajectory_step(cfg, dyn, cost, prev, 0.5, 2.0, policy_term=(pol, 0.0))
+    np.testing.assert_allclose(got.controller.K, ref.controller.K, atol=1e-10)
+
+
+def test_the_step_needs_the_limits_it_is_told_to_keep():
+    rng = np.random.default_rng(1)
+    T, dX, dU = 15, 4, 2
+    dyn, cost, prev = random_problem(rng, T, dX, dU)
+    cfg = TrajectoryStepConfig(kl_step=20.0 / T, action_limits=True)
+    with pytest.raises(ValueError, match="^limits: action_limits = true"):
+        trajectory_step(cfg, dyn, cost, prev, 1.0, 1.0)
+    mu, _ = forward_pass(prev, dyn)
+    bound = 1.05 * np.abs(np.einsum("tux,tx->tu", prev.K, mu[:, :dX]) + prev.k).max()
+    limits = (np.full(dU, -bound), np.full(dU, bound))
+    # Both forms of the step keep the mean action at the previous controller's nominal states in the box.
+    for term in (None, (random_controller(rng, T, dX, dU), 1.0)):
+        res = trajectory_step(cfg, dyn, cost, prev, 1.0, 1.0, policy_term=term, limits=limits)
+        u = np.einsum("tux,tx->tu", res.controller.K, mu[:, :dX]) + res.controller.k
+        assert np.all(np.abs(u) <= bound + 1e-9)
+        # Without action_limits the limits are ignored.
+        free = trajectory_step(TrajectoryStepConfig(kl_step=20.0 / T), dyn, cost, prev, 1.0, 1.0, term, limits)
+        u = np.einsum("tux,tx->tu", free.controller.K, mu[:, :dX]) + free.controller.k
+        assert np.abs(u).max() > bound
+
+
+def test_one_failure_contract_for_both_forms_of_the_step():
+    """Explosive dynamics: no eta meets a small bound. Both forms raise EtaSearchError with what
+    the caller needs for its fallback; neither picks one itself."""
+    rng = np.random.default_rng(3)
+    T, dX, dU = 40, 3, 2
+    base = random_dynamics(rng, T, dX, dU)
+    Fm = base.Fm.copy()
+    Fm[:, :, :dX] = 2.5 * np.eye(dX)
+    dyn = LinearGaussianDynamics(Fm, base.fv, base.covar, base.x0_mean, base.x0_covar)
+    cost, prev = random_cost(rng, T, dX, dU), random_controller(rng, T, dX, dU)
+    cfg = TrajectoryStepConfig(kl_step=1e-4)
+    for term in (None, (random_controller(rng, T, dX, dU), 1.0)):
+        with pytest.raises(EtaSearchError, match="no eta") as err:
+            trajectory_step(cfg, dyn, cost, prev, 0.5, 1.0, policy_term=term)
+        assert err.value.kl_bound == cfg.bound(T, 0.5) and err.value.evaluations > 0
+
+
+def test_step_adaptation():
+    rng = np.random.default_rng(4)
+    T, dX, dU = 10, 3, 2
+    old_dyn, old_cost, before = random_problem(rng, T, dX, dU)
+    new_dyn, new_cost = random_dynamics(rng, T, dX, dU), random_cost(rng, T, dX, dU)
+    after, other = random_controller(rng, T, dX, dU), random_controller(rng, T, dX, dU)
+    cfg = TrajectoryStepConfig(min_step_mult=0.2, max_step_mult=3.0)
+    prev, new = (old_dyn, old_cost), (new_dyn, new_cost)
+    # No previous step, or adaptation off: the multiplier stays.
+    assert adapt_step_mult(cfg, 0.7, (None, None), new, None, after) == 0.7
+    assert adapt_step_mult(TrajectoryStepConfig(adaptive_step=False), 0.7, prev, new, before, after) == 0.7
+    want = StepAdaptation(mult_min=0.2, mult_max=3.0).update(
+        0.7, expected_cost(before, *prev), expected_cost(after, *prev), expected_cost(after, *new))
+    assert adapt_step_mult(cfg, 0.7, prev, new, before, after) == want
+    # MDGPS judges another controller (the new linearised policy) under the new models.
+    want = StepAdaptation(mult_min=0.2, mult_max=3.0).update(
+        0.7, expected_cost(before, *prev), expected_cost(after, *prev), expected_cost(other, *new))
+    assert adapt_step_mult(cfg, 0.7, prev, new, before, after, measured=other) == want
+    assert 0.2 <= want <= 3.0
+
+
+# ---------------------------------------------------------------------- config.json and options
+
+def test_step_settings_are_written_flat_into_each_algorithms_section():
+    cfg = RunConfig(gps=GPSConfig(step=TrajectoryStepConfig(kl_step=0.3), epochs=7),
+                    mdgps=MDGPSConfig(dynamics=DynamicsConfig(prior="none")))
+    d = to_dict(cfg)
+    assert d["gps"]["kl_step"] == 0.3 and d["gps"]["epochs"] == 7 and "step" not in d["gps"]
+    assert d["mdgps"]["prior"] == "none" and d["mdgps"]["max_step_mult"] == 2.0
+    assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig()), **to_dict(DynamicsConfig())}
+    assert from_dict(RunConfig, d) == cfg
+    # A partial section keeps the section's own defaults (MDGPS's max_step_mult is 2).
+    md = from_dict(MDGPSConfig, {"kl_step": 0.5})
+    assert md.step == TrajectoryStepConfig(kl_step=0.5, max_step_mult=2.0)
+    with pytest.raises(ValueError, match="unknown field.*step"):
+        from_dict(GPSConfig, {"step": {"kl_step": 0.5}})
+
+
+def test_a_config_json_without_the_newer_fields_loads():
+    """tests/data/old_config.json: config.json as gpskit wrote it before GPS and MDGPS had
+    action_limits; it loads with the defaults for what it lacks."""
+    data = json.loads((DATA / "old_config.json").read_text())
+    assert "action_limits" not in data["gps"]
+    cfg = from_dict(RunConfig, data)
+    assert cfg.algo == "gps" and cfg.gps.step == TrajectoryStepConfig()
+    assert cfg.mdgps.step == TrajectoryStepConfig(max_step_mult=2.0)
+    assert cfg.lqr_flm == LQRFLMConfig() and cfg.gps.dynamics == DynamicsConfig()
+    for section in ("lqr_flm", "gps", "mdgps"):
+        assert {k: v for k, v in to_dict(cfg)[section].items() if k in data[section]} == data[section]
+
+
+@pytest.mark.parametrize("argv, check", [
+    (["--kl-step", "0.3", "--max-step-mult", "4", "--action-limits", "--prior", "none"],
+     lambda c: c.lqr_flm.step == TrajectoryStepConfig(kl_step=0.3, max_step_mult=4.0, action_limits=True)
+     and c.lqr_flm.dynamics.prior == "none"),
+    (["--algo", "gps", "--gps.kl-step", "0.1", "--gps.prior-strength", "2", "--gps.epochs", "3"],
+     lambda c: c.gps.step.kl_step == 0.1 and c.gps.dynamics.prior_strength == 2.0 and c.gps.epochs == 3),
+    (["--mdgps.kl-step", "0.4", "--no-mdgps.adaptive-step", "--mdgps.regularization", "1e-4"],
+     lambda c: c.mdgps.step == TrajectoryStepConfig(kl_step=0.4, adaptive_step=False, max_step_mult=2.0)
+     and c.mdgps.dynamics.regularization == 1e-4)])
+def test_the_options_keep_their_spellings(argv, check):
+    cfg = _build_config(_parser().parse_args(["train", "peg2d", *argv]))
+    assert check(cfg)
+
+
+def test_a_run_written_before_the_newer_fields_resumes(tmp_path):
+    """A run whose config.json and checkpoint digest lack gps.action_limits (as runs written
+    before it existed do) resumes exactly; an edit of a deciding setting is still refused."""
+    small = ["--gps.epochs", "3", "--gps.hidden-units", "8", "--samples", "3", "--seed", "2"]
+    ref, old = tmp_path / "ref", tmp_path / "old"
+    assert main(["--quiet", "train", "pointmass", "--algo", "gps", "--iterations", "2", "--out", str(ref)] + small) == 0
+    assert main(["--quiet", "train", "pointmass", "--algo", "gps", "--iterations", "1", "--out", str(old)] + small) == 0
+    data = json.loads((old / "config.json").read_text())
+    for section in ("gps", "mdgps"):
+        del data[section]["action_limits"]
+    (old / "config.json").write_text(json.dumps(data))
+    arrays, meta = load_npz(old / "checkpoint.npz")
+    save_npz(old / "checkpoint.npz", arrays, meta={**meta, "config_sha256": config_digest(data)})
+    assert main(["--quiet", "resume", str(old), "--iterations", "2"]) == 0
+    strip = lambda rows: [{k: v for k, v in r.items() if not k.startswith("time_")} for r in rows]  # noqa: E731
+    assert strip(read_csv(old / "metrics.csv")) == strip(read_csv(ref / "metrics.csv"))
+    data["gps"]["kl_step"] = 0.5
+    (old / "config.json").write_text(json.dumps(data))
+    assert main(["--quiet", "resume", str(old), "--iterations", "3"]) == 2
