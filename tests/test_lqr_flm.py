@@ -1,5 +1,7 @@
 """LQR-FLM on the numpy point mass: it learns within a stated budget, and is deterministic."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -9,6 +11,7 @@ from gpskit.sampling import Sampler
 from gpskit.tasks.toy import PointMass
 from gpskit.dynamics import DynamicsConfig
 from gpskit.trajopt import TrajectoryStepConfig, init_pd
+from gpskit.types import LinearGaussianController
 
 
 def run_toy(prior: str, samples: int, iterations: int, seed: int = 0):
@@ -59,6 +62,15 @@ def test_lqr_flm_respects_kl_bound_each_iteration():
         assert r["kl"] <= 1.1 * r["kl_bound"]
 
 
+@pytest.mark.parametrize("kw, field", [
+    ({"fallback": "no"}, "fallback"), ({"fallback_tolerance": -0.1}, "fallback_tolerance"),
+    ({"fallback_tolerance": float("inf")}, "fallback_tolerance"), ({"fallback_shrink": 0.0}, "fallback_shrink"),
+    ({"fallback_shrink": 2.0}, "fallback_shrink")])
+def test_the_fallback_settings_name_the_bad_field(kw, field):
+    with pytest.raises(ValueError, match=f"^{field}: "):
+        LQRFLMConfig(**kw)
+
+
 def test_lqr_flm_config_refuses_bad_values():
     with pytest.raises(ValueError, match="kl_step"):
         TrajectoryStepConfig(kl_step=-1.0)
@@ -88,3 +100,47 @@ def test_failed_eta_search_keeps_controller_and_is_reported(monkeypatch, caplog)
     assert row["update_failed"] == 1 and row["kl_converged"] is False and row["kl"] == 0.0
     assert after.conditions[0].step_mult < before.step_mult
     assert "keeping the current controller" in caplog.text
+
+
+def test_a_clearly_worse_batch_falls_back_to_the_best_controller():
+    """The step accepted on evidence: a controller whose batch costs far more than the best one's
+    is not stepped from; the best is drawn again with less noise and a smaller step."""
+    task, state, rows = run_toy("gmm", 5, iterations=6)
+    cs = state.conditions[0]
+    assert cs.best is not None and cs.best.cost <= min(r["cost"] for r in rows) + 1e-9
+    # A batch from a controller that pushes the mass away: far worse than the best.
+    bad = LinearGaussianController(cs.controller.K, cs.controller.k + 8.0, cs.controller.covar)
+    state = replace(state, conditions=[replace(cs, controller=bad)])
+    batch = Sampler(PointMass).sample(bad, 0, [11, 12, 13, 14, 15])
+    cfg = LQRFLMConfig()
+    after, row = iteration(cfg, state, [batch], [task.cost])
+    new = after.conditions[0]
+    assert row["fallbacks"] == 1 and row["kl"] == 0.0
+    np.testing.assert_array_equal(new.controller.K, cs.best.controller.K)
+    np.testing.assert_array_equal(new.controller.k, cs.best.controller.k)
+    np.testing.assert_allclose(new.controller.covar, cfg.fallback_shrink * cs.best.controller.covar)
+    assert new.resampled and new.step_mult == max(cfg.step.min_step_mult, 0.5 * min(cs.step_mult, cs.best.step_mult))
+    assert new.prev_controller is bad and new.prev_dynamics is None
+    # The next batch comes from the best itself: it is averaged in and stepped from.
+    batch = Sampler(PointMass).sample(new.controller, 0, [21, 22, 23, 24, 25])
+    later, row = iteration(cfg, after, [batch], [task.cost])
+    assert row["fallbacks"] == 0 and row["kl"] > 0 and later.conditions[0].best.count == 2
+    # Off, the same bad batch is stepped from.
+    off = LQRFLMConfig(fallback=False)
+    stepped, row = iteration(off, state, [Sampler(PointMass).sample(bad, 0, [11, 12, 13, 14, 15])], [task.cost])
+    assert row["fallbacks"] == 0 and row["kl"] > 0
+
+
+def test_the_best_controller_survives_a_checkpoint(tmp_path):
+    from gpskit.algorithms.lqr_flm import LQRFLM
+    from gpskit.experiment.storage import load_npz, save_npz
+
+    task, state, _ = run_toy("gmm", 5, iterations=4)
+    algo = LQRFLM(LQRFLMConfig(), task)
+    save_npz(tmp_path / "s.npz", algo.state_arrays(state))
+    back = algo.load_state(load_npz(tmp_path / "s.npz")[0])
+    a, b = state.conditions[0], back.conditions[0]
+    for name in ("cost", "count", "first_cost", "step_mult", "eta"):
+        assert getattr(a.best, name) == getattr(b.best, name)
+    np.testing.assert_array_equal(a.best.controller.covar, b.best.controller.covar)
+    assert a.resampled == b.resampled

@@ -16,7 +16,7 @@ from gpskit.cli import _build_config, _parser, main
 from gpskit.dynamics import DynamicsConfig
 from gpskit.experiment.config import RunConfig, config_digest, from_dict, to_dict
 from gpskit.experiment.storage import load_npz, read_csv, save_npz
-from gpskit.trajopt import (EtaSearchError, StepAdaptation, TrajectoryStepConfig, adapt_step_mult, expected_cost,
+from gpskit.trajopt import (BestController, EtaSearchError, judge_batch, StepAdaptation, TrajectoryStepConfig, adapt_step_mult, expected_cost,
                             forward_pass, kl_constrained_update, trajectory_step)
 from gpskit.types import LinearGaussianDynamics
 
@@ -27,7 +27,8 @@ DATA = Path(__file__).parent / "data"
     ({"kl_step": 0.0}, "kl_step"), ({"kl_step": float("nan")}, "kl_step"), ({"min_step_mult": -1.0}, "min_step_mult"),
     ({"max_step_mult": True}, "max_step_mult"), ({"min_step_mult": 3.0, "max_step_mult": 2.0}, "min_step_mult"),
     ({"kl_tolerance": 1.0}, "kl_tolerance"), ({"init_eta": 0}, "init_eta"), ({"adaptive_step": 1}, "adaptive_step"),
-    ({"action_limits": "yes"}, "action_limits")])
+    ({"action_limits": "yes"}, "action_limits"), ({"exploration_decay": 0.0}, "exploration_decay"),
+    ({"exploration_decay": 1.5}, "exploration_decay")])
 def test_step_config_names_the_bad_field(kw, field):
     with pytest.raises(ValueError, match=f"^{field}: ") as err:
         TrajectoryStepConfig(**kw)
@@ -126,7 +127,8 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
     d = to_dict(cfg)
     assert d["gps"]["kl_step"] == 0.3 and d["gps"]["epochs"] == 7 and "step" not in d["gps"]
     assert d["mdgps"]["prior"] == "none" and d["mdgps"]["max_step_mult"] == 2.0
-    assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig()), **to_dict(DynamicsConfig())}
+    assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig()), **to_dict(DynamicsConfig()), "fallback": True,
+                            "fallback_tolerance": 0.1, "fallback_shrink": 0.5}
     assert from_dict(RunConfig, d) == cfg
     # A partial section keeps the section's own defaults (MDGPS's max_step_mult is 2).
     md = from_dict(MDGPSConfig, {"kl_step": 0.5})
@@ -181,3 +183,38 @@ def test_a_run_written_before_the_newer_fields_resumes(tmp_path):
     data["gps"]["kl_step"] = 0.5
     (old / "config.json").write_text(json.dumps(data))
     assert main(["--quiet", "resume", str(old), "--iterations", "3"]) == 2
+
+
+def test_exploration_decay_scales_the_stepped_covariance_and_nothing_else():
+    rng = np.random.default_rng(3)
+    T, dX, dU = 10, 4, 2
+    dyn, cost, prev = random_problem(rng, T, dX, dU)
+    plain = trajectory_step(TrajectoryStepConfig(exploration_decay=1.0), dyn, cost, prev, 1.0, 1.0)
+    decayed = trajectory_step(TrajectoryStepConfig(exploration_decay=0.8), dyn, cost, prev, 1.0, 1.0)
+    np.testing.assert_array_equal(decayed.controller.K, plain.controller.K)
+    np.testing.assert_array_equal(decayed.controller.k, plain.controller.k)
+    np.testing.assert_allclose(decayed.controller.covar, 0.8 * plain.controller.covar, rtol=1e-15)
+    assert (decayed.eta, decayed.kl) == (plain.eta, plain.kl)
+    # Every later step starts from less noise: over iterations the covariance keeps falling.
+    assert np.all(np.linalg.eigvalsh(decayed.controller.covar) < np.linalg.eigvalsh(plain.controller.covar))
+
+
+def test_a_batch_is_judged_against_the_best_measured_controller():
+    rng = np.random.default_rng(4)
+    a, b, c = (random_controller(rng, 5, 3, 1) for _ in range(3))
+    tol = 0.1
+    keep, best = judge_batch(None, a, 100.0, 1.0, 2.0, resampled=False, tolerance=tol)
+    assert keep and best.controller is a and (best.cost, best.count, best.first_cost) == (100.0, 1, 100.0)
+    keep, best = judge_batch(best, b, 20.0, 3.0, 4.0, resampled=False, tolerance=tol)       # better: the new best
+    assert keep and best.controller is b and (best.cost, best.first_cost, best.step_mult, best.eta) == (20.0, 100.0, 3.0, 4.0)
+    # Worse by less than 10 % of the improvement so far (80): kept, and b stays the best.
+    keep, same = judge_batch(best, c, 27.9, 1.0, 1.0, resampled=False, tolerance=tol)
+    assert keep and same is best
+    keep, same = judge_batch(best, c, 28.1, 1.0, 1.0, resampled=False, tolerance=tol)      # clearly worse: dropped
+    assert not keep and same is best
+    # The best drawn again: its batches are averaged, and a bad draw of it is not dropped.
+    keep, again = judge_batch(best, b, 60.0, 1.0, 1.0, resampled=True, tolerance=tol)
+    assert keep and again.controller is b and (again.cost, again.count) == (40.0, 2)
+    with pytest.raises(ValueError, match="^cost: "):
+        judge_batch(best, c, float("nan"), 1.0, 1.0, resampled=False, tolerance=tol)
+    assert isinstance(again, BestController)

@@ -10,6 +10,7 @@ import numpy as np
 
 from gpskit.sampling import SampleBatch
 from gpskit.tasks.base import Task
+from gpskit.trajopt import BestController
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
 
@@ -132,6 +133,26 @@ def step_fields(a: dict) -> dict:
     return dict(controller=controller_from(a["controller"]), step_mult=scalar(a["step_mult"]), eta=scalar(a["eta"]),
                 prev_controller=controller_from(a.get("prev_controller")),
                 prev_dynamics=dynamics_from(a.get("prev_dynamics")), prev_cost=cost_from(a.get("prev_cost")))
+
+
+def best_arrays(cs) -> dict:
+    """Checkpoint entries of a condition's best measured controller (none before the first batch)."""
+    if cs.best is None:
+        return {}
+    b = cs.best
+    return {"resampled": cs.resampled,
+            "best": {"controller": controller_arrays(b.controller), "cost": b.cost, "count": b.count,
+                     "first_cost": b.first_cost, "step_mult": b.step_mult, "eta": b.eta}}
+
+
+def best_fields(a: dict) -> dict:
+    """The condition-state fields that :func:`best_arrays` saved (checkpoints without them: none)."""
+    if "best" not in a:
+        return {}
+    b = a["best"]
+    return {"resampled": bool(np.asarray(a["resampled"])),
+            "best": BestController(controller_from(b["controller"]), scalar(b["cost"]), int(np.asarray(b["count"])),
+                                   scalar(b["first_cost"]), scalar(b["step_mult"]), scalar(b["eta"]))}
 
 
 def prior_arrays(priors) -> dict:

@@ -1,9 +1,11 @@
 """LQR-FLM: linear-Gaussian controllers improved under fitted time-varying linear dynamics.
 
 One iteration, per condition, on the samples drawn from the current controller:
-update the GMM prior with them, fit the dynamics, expand the cost around them, adapt the KL
-step from the improvement the previous models predicted against the one the new models
-measure, and take the KL-constrained step. Everything is a function of the config, the state
+update the GMM prior with them; judge the batch against the best controller measured so far
+(a clearly worse batch drops its controller and the next batch is drawn from the best one
+again); fit the dynamics, expand the cost around them, adapt the KL step from the improvement
+the previous models predicted against the one the new models measure, and take the
+KL-constrained step. Everything is a function of the config, the state
 dataclass and the sample batches; nothing here touches a simulator or a file.
 """
 
@@ -14,11 +16,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gpskit.algorithms.base import Algorithm, inline, load_priors, prior_arrays, step_arrays, step_fields
+from gpskit.algorithms.base import (Algorithm, best_arrays, best_fields, inline, load_priors, prior_arrays, step_arrays,
+                                    step_fields)
 from gpskit.costs import Cost, quadratic_expansion
 from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
-from gpskit.trajopt import EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult, trajectory_step
+from gpskit.trajopt import (BestController, EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult,
+                            judge_batch, scaled_covariance, trajectory_step)
+from gpskit.trajopt.step import check_fraction
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
 log = logging.getLogger(__name__)
@@ -32,6 +37,23 @@ class LQRFLMConfig:
     """The KL-constrained step."""
     dynamics: DynamicsConfig = inline(DynamicsConfig)
     """The dynamics fit and its prior."""
+    fallback: bool = True
+    """Accept a step on evidence: a controller whose batch costs clearly more than the best
+    measured controller's is dropped, and the next batch is drawn from the best one again with
+    half the step and ``fallback_shrink`` times its covariance."""
+    fallback_tolerance: float = 0.1
+    """How much more than the best controller's mean cost a batch may cost before its controller
+    is dropped, as a fraction of the best's improvement over the first batch."""
+    fallback_shrink: float = 0.5
+    """Factor on the best controller's covariance when a step from it is dropped."""
+
+    def __post_init__(self):
+        if not isinstance(self.fallback, bool):
+            raise ValueError(f"fallback: expected true or false, got {self.fallback!r}")
+        v = self.fallback_tolerance
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"fallback_tolerance: expected a non-negative number, got {v!r}")
+        check_fraction(self, "fallback_shrink")
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,6 +66,9 @@ class ConditionState:
     prev_controller: LinearGaussianController | None = None
     prev_dynamics: LinearGaussianDynamics | None = None
     prev_cost: QuadraticCost | None = None
+    best: BestController | None = None
+    resampled: bool = False
+    """``controller`` is ``best.controller`` drawn again after a fallback."""
 
 
 @dataclass(eq=False)
@@ -72,9 +97,16 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
     """One LQR-FLM step for one condition; returns the new condition state and diagnostics."""
     if prior is not None:
         prior.update(batch.X, batch.U)
+    step = config.step
+    best = cs.best
+    if config.fallback:
+        mean_cost = float(cost.evaluate(batch.X, batch.U).sum(axis=1).mean())
+        keep, best = judge_batch(cs.best, cs.controller, mean_cost, cs.step_mult, cs.eta, cs.resampled,
+                                 config.fallback_tolerance)
+        if not keep:
+            return fall_back(config, cs, best, batch.condition)
     dyn = fit_dynamics(batch.X, batch.U, prior=prior, regularization=config.dynamics.regularization)
     qc = quadratic_expansion(cost, batch.X, batch.U)
-    step = config.step
     step_mult = adapt_step_mult(step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost), (dyn, qc),
                                 cs.prev_controller, cs.controller)
     failed = False
@@ -87,9 +119,27 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
         result, failed = KLUpdate(cs.controller, cs.eta, 0.0, err.kl_bound, False, 0, 0, str(err)), True
         step_mult = max(step.min_step_mult, 0.1 * step_mult)
     new = ConditionState(controller=result.controller, step_mult=step_mult, eta=result.eta,
-                         prev_controller=cs.controller, prev_dynamics=dyn, prev_cost=qc)
+                         prev_controller=cs.controller, prev_dynamics=dyn, prev_cost=qc, best=best)
     info = {"kl": result.kl, "kl_bound": result.kl_bound, "eta": result.eta, "step_mult": step_mult,
-            "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed}
+            "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed, "fallback": False}
+    return new, info
+
+
+def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,
+              condition: int) -> tuple[ConditionState, dict]:
+    """Drop ``cs.controller``: the next batch comes from the best controller, its covariance
+    times ``fallback_shrink`` (the batch said the task is sensitive here: explore less), with
+    half the smaller of the two step multipliers. No step is taken and the next iteration does
+    not adapt the step (there is no prediction of the resampled controller to check)."""
+    log.info("condition %d: the batch costs clearly more than the best controller's (%.4g); "
+             "drawing the best controller again", condition, best.cost)
+    again = scaled_covariance(best.controller, config.fallback_shrink)
+    best = replace(best, controller=again)
+    step_mult = max(config.step.min_step_mult, 0.5 * min(cs.step_mult, best.step_mult))
+    new = ConditionState(controller=again, step_mult=step_mult, eta=best.eta, prev_controller=cs.controller,
+                         best=best, resampled=True)
+    info = {"kl": 0.0, "kl_bound": 0.0, "eta": best.eta, "step_mult": step_mult, "not_pd": 0,
+            "kl_converged": True, "update_failed": False, "fallback": True}
     return new, info
 
 
@@ -123,6 +173,7 @@ def iteration(config: LQRFLMConfig, state: LQRFLMState, batches: list[SampleBatc
         "not_pd": int(sum(i["not_pd"] for i in infos)),
         "kl_converged": bool(all(i["kl_converged"] for i in infos)),
         "update_failed": int(sum(i["update_failed"] for i in infos)),
+        "fallbacks": int(sum(i["fallback"] for i in infos)),
     }
     new_state = replace(state, iteration=state.iteration + 1, samples=state.samples + n,
                         conditions=new_conditions)
@@ -158,10 +209,12 @@ class LQRFLM(Algorithm):
 
     def state_arrays(self, state: LQRFLMState) -> dict:
         return {"iteration": state.iteration, "samples": state.samples,
-                **{f"cond{i}": step_arrays(cs) for i, cs in enumerate(state.conditions)}, **prior_arrays(state.priors)}
+                **{f"cond{i}": step_arrays(cs, **best_arrays(cs)) for i, cs in enumerate(state.conditions)},
+                **prior_arrays(state.priors)}
 
     def load_state(self, arrays: dict) -> LQRFLMState:
         n = sum(1 for k in arrays if k.startswith("cond"))
-        conditions = [ConditionState(**step_fields(arrays[f"cond{i}"])) for i in range(n)]
+        conditions = [ConditionState(**step_fields(arrays[f"cond{i}"]), **best_fields(arrays[f"cond{i}"]))
+                      for i in range(n)]
         return LQRFLMState(int(arrays["iteration"]), int(arrays["samples"]), conditions,
                            load_priors(self.config.dynamics, arrays, n))

@@ -3,7 +3,7 @@ the adaptation of the step size from predicted against actual improvement."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -40,9 +40,13 @@ class TrajectoryStepConfig:
     action_limits: bool = False
     """Control-limited step: the backward pass keeps the mean action at the nominal states
     inside the task's action limits (clamped actions get no feedback gain)."""
+    exploration_decay: float = 0.94
+    """Factor on the covariance of every stepped controller (1: none), so the exploration noise
+    falls geometrically over the iterations."""
 
     def __post_init__(self):
         check_positive(self, ("kl_step", "min_step_mult", "max_step_mult", "init_eta"))
+        check_fraction(self, "exploration_decay")
         for name in ("adaptive_step", "action_limits"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
@@ -74,8 +78,62 @@ def trajectory_step(config: TrajectoryStepConfig, dynamics: LinearGaussianDynami
     kw = dict(eta0=eta, tolerance=config.kl_tolerance, action_limits=limits if config.action_limits else None)
     bound = config.bound(dynamics.T, step_mult)
     if policy_term is None:
-        return kl_constrained_update(dynamics, cost, prev_controller, bound, **kw)
-    return policy_constrained_update(dynamics, cost, prev_controller, *policy_term, bound, **kw)
+        result = kl_constrained_update(dynamics, cost, prev_controller, bound, **kw)
+    else:
+        result = policy_constrained_update(dynamics, cost, prev_controller, *policy_term, bound, **kw)
+    if config.exploration_decay != 1.0:
+        result = replace(result, controller=scaled_covariance(result.controller, config.exploration_decay))
+    return result
+
+
+def scaled_covariance(controller: LinearGaussianController, factor: float) -> LinearGaussianController:
+    """The controller with its covariance times ``factor`` (same gains, same memory layout)."""
+    return LinearGaussianController._unchecked(controller.K, controller.k, controller.covar * factor)
+
+
+@dataclass(frozen=True, eq=False)
+class BestController:
+    """The best controller measured so far on one condition: its mean batch cost over ``count``
+    batches, the step multiplier and eta it was drawn with, and the first batch's mean cost
+    (the scale of the fallback tolerance)."""
+
+    controller: LinearGaussianController
+    cost: float
+    count: int
+    first_cost: float
+    step_mult: float
+    eta: float
+
+
+def check_fraction(config, name: str) -> None:
+    """A field that must be a number in (0, 1]."""
+    v = getattr(config, name)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 1:
+        raise ValueError(f"{name}: expected a number in (0, 1], got {v!r}")
+
+
+def judge_batch(best: BestController | None, controller: LinearGaussianController, cost: float,
+                step_mult: float, eta: float, resampled: bool, tolerance: float) -> tuple[bool, BestController]:
+    """Whether to step on from ``controller`` given its batch's mean ``cost``; returns
+    ``(keep, best)``.
+
+    ``resampled``: the batch was drawn from ``best.controller`` itself (after a fallback), so it
+    joins the best's mean. A cost below the best's makes ``controller`` the best; one above
+    ``best.cost + tolerance · (first_cost − best.cost)`` drops it (``keep`` false). One
+    batch is weak evidence that a controller is better, and a single missed rollout is strong
+    evidence that it is worse, so the test is asymmetric.
+    """
+    if not np.isfinite(cost):
+        raise ValueError(f"cost: expected a finite mean batch cost, got {cost!r}")
+    if best is None:
+        return True, BestController(controller, cost, 1, cost, step_mult, eta)
+    if resampled:
+        n = best.count + 1
+        return True, replace(best, cost=(best.cost * best.count + cost) / n, count=n)
+    if cost < best.cost:
+        return True, BestController(controller, cost, 1, best.first_cost, step_mult, eta)
+    margin = tolerance * max(best.first_cost - best.cost, 0.0)
+    return cost <= best.cost + margin, best
 
 
 def adapt_step_mult(config: TrajectoryStepConfig, step_mult: float, prev_model, new_model,
