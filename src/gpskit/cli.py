@@ -3,6 +3,9 @@
 Options of ``train`` are generated from the config dataclasses (their field docstrings are the
 help). User errors (unknown task, bad value, missing or corrupt run directory) end in a one-line
 message and exit status 2, never a traceback.
+
+Every command first sets the math libraries' thread count for the process and the processes it
+starts: ``--threads N``, else ``GPSKIT_THREADS``, else 1 (gpskit.threads says why).
 """
 
 from __future__ import annotations
@@ -75,12 +78,25 @@ def _build_config(args: argparse.Namespace) -> RunConfig:
     return _build(RunConfig, vars(args))
 
 
+def _common_options() -> argparse.ArgumentParser:
+    """Options every command takes (a parent parser of each command's)."""
+    from gpskit.threads import DEFAULT, ENV
+
+    c = argparse.ArgumentParser(add_help=False)
+    c.add_argument("--threads", type=int, default=None, metavar="N",
+                   help=f"threads of the math libraries (BLAS, OpenMP, torch) in this process and in each "
+                        f"sampling worker (default: ${ENV}, else {DEFAULT}; the matrices are small, so more "
+                        f"threads gain little and slow down processes that share the cores)")
+    return c
+
+
 def _parser() -> argparse.ArgumentParser:
     from gpskit.tasks.registry import TASKS
 
     p = argparse.ArgumentParser(prog="gpskit", description="Guided policy search under unknown dynamics.")
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub = _CommonSubparsers(p.add_subparsers(dest="command", required=True, metavar="COMMAND"),
+                            _common_options())
 
     t = sub.add_parser("train", help="train on a task into a new run directory",
                        description="Train on TASK; writes config.json, metrics.csv, checkpoint.npz, samples/.")
@@ -133,7 +149,28 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+class _CommonSubparsers:
+    """``add_parser`` that gives each command the common options."""
+
+    def __init__(self, sub, common: argparse.ArgumentParser):
+        self._sub, self._common = sub, common
+
+    def add_parser(self, name, **kw):
+        return self._sub.add_parser(name, parents=[self._common], **kw)
+
+
+def _set_threads(args) -> None:
+    from gpskit.threads import set_threads, threads_from_env
+
+    n = args.__dict__.pop("threads", None)
+    if n is not None and n < 1:
+        raise UserError(f"--threads: expected an integer >= 1, got {n}")
+    set_threads(threads_from_env() if n is None else n)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command. Sets the process's thread counts (``--threads``), also when called from
+    Python."""
     parser = _parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
@@ -141,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     for noisy in ("matplotlib", "OpenGL", "PIL"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     try:
+        _set_threads(args)
         return _dispatch(args)
     except KeyboardInterrupt:
         print("gpskit: interrupted; `gpskit resume RUN` continues from the last finished iteration",

@@ -15,6 +15,7 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 from gpskit.tasks.base import SimulationError, Task
+from gpskit.threads import apply_threads, chosen_threads
 
 log = logging.getLogger(__name__)
 
@@ -110,6 +111,9 @@ def _safe_rollout(task, actor, condition, seed, noisy, observe):
 class Sampler:
     """Draws N rollouts per condition, serially or in a process pool.
 
+    The pool's workers run their math on the thread count :func:`gpskit.threads.set_threads`
+    chose in this process when the pool starts (the libraries' defaults if it was never called).
+
     Rollouts whose simulation goes unstable are reported (logged and listed in
     ``SampleBatch.failed_seeds``) and replaced by rollouts with fresh seeds, up to
     ``max_failures`` per batch; beyond that a :class:`SimulationError` stops the run.
@@ -134,7 +138,8 @@ class Sampler:
         if self.workers == 1 or len(seeds) == 1:
             return [_safe_rollout(self.task, actor, condition, s, noisy, observe) for s in seeds]
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.workers)
+            self._pool = ProcessPoolExecutor(self.workers, initializer=apply_threads,
+                                             initargs=(chosen_threads(),))
         chunks = [list(c) for c in np.array_split(np.asarray(seeds), min(self.workers, len(seeds))) if len(c)]
         jobs = [(self.task_factory, actor, condition, [int(s) for s in c], noisy, observe) for c in chunks]
         return [r for part in self._pool.map(_rollouts_worker, jobs) for r in part]

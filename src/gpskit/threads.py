@@ -1,0 +1,86 @@
+"""Thread counts of the math libraries: BLAS/LAPACK under numpy and scipy, OpenMP, torch.
+
+gpskit's matrices are small (33 x 33 in the backward pass, MLPs of a few hundred units), so
+threads inside one product gain little, and when processes share the cores (a second run,
+sampling workers, other programs) the libraries' default of one thread per core makes threads
+wait for each other: MDGPS on hole2d ran 7 times slower with the defaults than with one thread
+when a second run shared the 2 cores (BENCHMARKS.md, "Threads").
+
+The ``gpskit`` command calls :func:`set_threads` before it does anything else, with ``--threads``,
+else ``GPSKIT_THREADS``, else 1. Importing gpskit changes nothing: the thread counts belong to
+the whole process, and a program that uses gpskit as a library may run other work that wants
+the defaults, so it calls :func:`set_threads` itself when it wants the command's behaviour.
+Once set, the process sampler's workers and the Ray sampler's tasks get the same count.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+#: The environment variable the command reads when ``--threads`` is not given.
+ENV = "GPSKIT_THREADS"
+#: The command's count when neither ``--threads`` nor ``GPSKIT_THREADS`` is given.
+DEFAULT = 1
+#: What the libraries read when they are loaded: libraries loaded later in this process (torch
+#: imported after the call, scipy's own OpenBLAS) and child processes start with the count.
+ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
+            "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+_chosen: int | None = None
+
+
+def check_threads(n, name: str = "threads") -> int:
+    """``n`` as an int >= 1; a ValueError naming ``name`` otherwise."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"{name}: expected an integer >= 1, got {n!r}")
+    return n
+
+
+def threads_from_env(default: int = DEFAULT) -> int:
+    """The count ``GPSKIT_THREADS`` asks for, ``default`` when it is unset or empty."""
+    text = os.environ.get(ENV, "").strip()
+    if not text:
+        return default
+    try:
+        n = int(text)
+    except ValueError:
+        raise ValueError(f"{ENV}: expected an integer >= 1, got {text!r}") from None
+    return check_threads(n, ENV)
+
+
+def set_threads(n: int) -> None:
+    """Run the math libraries of this process, and of the processes it starts, on ``n`` threads.
+
+    Sets the libraries already loaded (through threadpoolctl, and torch's intra- and inter-op
+    pools when torch is imported) and the environment variables that libraries loaded later and
+    child processes read. torch's inter-op count can only be set before torch first uses it;
+    after that the call leaves it (gpskit runs no inter-op parallel work).
+    """
+    global _chosen
+    n = check_threads(n)
+    for var in ENV_VARS:
+        os.environ[var] = str(n)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=n)
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(n)
+        if torch.get_num_interop_threads() != n:
+            try:
+                torch.set_num_interop_threads(n)
+            except RuntimeError:
+                pass
+    _chosen = n
+
+
+def chosen_threads() -> int | None:
+    """The count of the last :func:`set_threads` in this process, None if it was never called."""
+    return _chosen
+
+
+def apply_threads(n: int | None) -> None:
+    """:func:`set_threads` in a worker process, unless ``n`` is None or already set here."""
+    if n is not None and n != _chosen:
+        set_threads(n)
