@@ -22,17 +22,12 @@ it stopped. Each run's wall time is in ``OUT/TASK/runs.csv``.
 
 from __future__ import annotations
 
-import os
-
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
-import argparse  # noqa: E402
-import json  # noqa: E402
-import shutil  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -75,10 +70,11 @@ def main(argv=None) -> int:
     p.add_argument("--pilco-peg3d-seeds", type=int, default=1, help="PILCO's seeds on peg3d")
     p.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures")
     args = p.parse_args(argv)
+    # One thread per process, as the gpskit command runs (GPSKIT_THREADS chooses another count).
+    from gpskit.threads import set_threads, threads_from_env
 
-    import torch
+    set_threads(threads_from_env())
 
-    torch.set_num_threads(1)
     from gpskit.cli import main as gpskit
 
     for task in args.tasks:

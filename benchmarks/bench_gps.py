@@ -9,7 +9,7 @@ table (success rate = final distance < 0.1) and writes ``results.json`` under ``
     python benchmarks/bench_gps.py --tasks hole2d,hole3d,peg2d-starts,peg3d-starts --seeds 0,1,2 \\
         [--algo gps] [--iterations 15] [--samples 3] [--set gps.lambda_step=2.0 ...] [--out bench-runs]
 
-One run at a time, torch and BLAS on one thread (``OMP_NUM_THREADS=1``).
+One run at a time, torch and BLAS on one thread (as the gpskit command; ``GPSKIT_THREADS`` chooses another count).
 """
 
 from __future__ import annotations
@@ -17,24 +17,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("MKL_NUM_THREADS", "1")
+import numpy as np
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from gpskit.experiment.config import RunConfig  # noqa: E402
-from gpskit.experiment.evaluate import evaluate_run  # noqa: E402
-from gpskit.experiment.policy_eval import selection_key  # noqa: E402
-from gpskit.experiment.runner import Run  # noqa: E402
-
-torch.set_num_threads(1)
+from gpskit.experiment.config import RunConfig
+from gpskit.experiment.evaluate import evaluate_run
+from gpskit.experiment.policy_eval import selection_key
+from gpskit.experiment.runner import Run
 
 
 def parse_value(text: str):
@@ -136,6 +128,10 @@ def main(argv=None) -> int:
                     help="config override, e.g. gps.lambda_step=2 (repeatable)")
     ap.add_argument("--out", type=Path, default=Path("bench-runs"))
     args = ap.parse_args(argv)
+    # One thread per process, as the gpskit command runs (GPSKIT_THREADS chooses another count).
+    from gpskit.threads import set_threads, threads_from_env
+
+    set_threads(threads_from_env())
     results = []
     out = args.out
     out.mkdir(parents=True, exist_ok=True)

@@ -24,26 +24,21 @@ reused unless ``--fresh`` is given.
 
 from __future__ import annotations
 
+import argparse
+import multiprocessing
 import os
+import platform
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
 
-# One BLAS thread per process: runs share the cores (set before numpy is imported).
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
-import argparse  # noqa: E402
-import multiprocessing  # noqa: E402
-import platform  # noqa: E402
-import re  # noqa: E402
-import shlex  # noqa: E402
-import shutil  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 SECTION = "## Peg insertion (LQR-FLM)"
@@ -385,6 +380,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--md", type=Path, default=REPO / "BENCHMARKS.md", help="benchmark file (with --write-md)")
     p.add_argument("--figures", type=Path, default=REPO / "docs" / "figures", help="figure folder (with --write-md)")
     a = p.parse_args(argv)
+    # One thread per process, as the gpskit command runs (GPSKIT_THREADS chooses another count).
+    from gpskit.threads import set_threads, threads_from_env
+
+    set_threads(threads_from_env())
 
     from gpskit.tasks.registry import TASKS
 

@@ -13,18 +13,13 @@ iterations after the first insertion. Prints markdown.
 
 from __future__ import annotations
 
-import os
+import argparse
+import json
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
-import argparse  # noqa: E402
-import json  # noqa: E402
-import sys  # noqa: E402
-from concurrent.futures import ProcessPoolExecutor  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 IN, OUT = 0.1, 0.5
 #: Targets of the issue: samples to the first insertion per task, share kept, climbs allowed.
@@ -81,6 +76,10 @@ def main(argv=None) -> int:
     p.add_argument("--reuse", action="store_true", help="use finished runs in --out instead of retraining")
     p.add_argument("--json", type=Path, help="also write the per-run results here")
     args = p.parse_args(argv)
+    # One thread per process, as the gpskit command runs (GPSKIT_THREADS chooses another count).
+    from gpskit.threads import set_threads, threads_from_env
+
+    set_threads(threads_from_env())
 
     jobs = [(t, s, args.iterations, str(args.out), extra, args.reuse) for t in args.tasks for s in args.seeds]
     if args.workers > 1:

@@ -13,16 +13,11 @@ last quarter of the iterations, fraction of the second half's iterations below 0
 
 from __future__ import annotations
 
-import os
+import argparse
+import sys
+from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
-import argparse  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 INSERTED, OUT, IN = 0.05, 0.3, 0.1
 
@@ -57,6 +52,10 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=Path("drift-runs"))
     p.add_argument("--reuse", action="store_true", help="analyse finished runs in --out instead of retraining")
     args = p.parse_args(argv)
+    # One thread per process, as the gpskit command runs (GPSKIT_THREADS chooses another count).
+    from gpskit.threads import set_threads, threads_from_env
+
+    set_threads(threads_from_env())
 
     from gpskit.cli import main as gpskit
     from gpskit.experiment.runner import CHECKPOINT, Run

@@ -19,15 +19,10 @@ together (MDGPS takes it per iteration; the same for ``--last 1``).
 
 from __future__ import annotations
 
-import os
+import argparse
+from pathlib import Path
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
-import argparse  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 STEPS = (10, 30, 60, 90)
 
@@ -67,14 +62,11 @@ def gains(paths: list[Path]) -> None:
 
 
 def distill(path: Path, epochs: int, last: int, augment: int) -> None:
-    import torch
-
     from gpskit.algorithms.gps import train_policy
     from gpskit.algorithms.mdgps import MDGPS, MDGPSConfig, _Points
     from gpskit.experiment.runner import Run
     from gpskit.sampling import rollout
 
-    torch.set_num_threads(1)
     run = Run.load(path)
     task = run.task
     algo = MDGPS(MDGPSConfig(epochs=epochs, augment=augment), task)
@@ -105,6 +97,10 @@ def main(argv=None) -> int:
     d.add_argument("--last", type=int, default=1)
     d.add_argument("--augment", type=int, default=0)
     args = ap.parse_args(argv)
+    # One thread per process, as the gpskit command runs (GPSKIT_THREADS chooses another count).
+    from gpskit.threads import set_threads, threads_from_env
+
+    set_threads(threads_from_env())
     if args.cmd == "gains":
         gains(args.runs)
     else:
