@@ -192,12 +192,15 @@ def _dispatch(args) -> int:
             raise UserError(f"--holes: expected an integer >= 1, got {args.holes}")
         result = evaluate_run(args.run, samples=args.samples, seed=args.seed, holes=args.holes,
                               policy=args.policy)
+        # Tasks with their own success test (the basket tasks) say "success"; the peg tasks
+        # count a final distance below 0.1 as inserted.
+        word = "success" if result.get("success_test") == "task" else "inserted"
         print(f"{args.run}: final controller: mean distance {result['mean_distance']:.4f} (noiseless "
-              f"{result['mean_distance_noiseless']:.4f}), inserted {result['success_rate']:.0%}")
+              f"{result['mean_distance_noiseless']:.4f}), {word} {result['success_rate']:.0%}")
         if "last_sampled" in result:
             last = result["last_sampled"]
             print(f"{args.run}: last sampled controller: mean distance {last['mean_distance']:.4f} "
-                  f"(noiseless {last['mean_distance_noiseless']:.4f}), inserted {last['success_rate']:.0%}")
+                  f"(noiseless {last['mean_distance_noiseless']:.4f}), {word} {last['success_rate']:.0%}")
         for key, what in (("policy", "policy on the run's conditions"), ("holes", "policy on held-out holes")):
             if key in result:
                 p = result[key]

@@ -65,18 +65,39 @@ def plot_distance(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path: Pa
     return save_figure(fig, path)
 
 
+def plot_success(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path: Path, title: str = "") -> Path:
+    """curves: (label, samples [n], share of the iteration's rollouts that succeed [n]), for
+    tasks that define success (the ``success`` column of metrics.csv)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, samples, share in curves:
+        ax.plot(samples, 100 * np.asarray(share), marker="o", ms=3, label=label)
+    ax.set_xlabel("samples (real rollouts)")
+    ax.set_ylabel("rollouts that succeed (%)")
+    ax.set_ylim(-3, 103)
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return save_figure(fig, path)
+
+
 def plot_traces(task, traces: Sequence[tuple[str, np.ndarray]], path: Path, title: str = "") -> Path:
     """traces: (label, X [N, T, dX]) per panel; draws the task's trace point over its outline."""
     plt = _pyplot()
     idx = task.trace_index()
+    obj = task.object_trace_index()    # a manipulated object (the ball), drawn dashed in the same colour
     fig, axes = plt.subplots(1, len(traces), figsize=(3.2 * len(traces), 3.4), squeeze=False,
                              sharex=True, sharey=True)
     for ax, (label, X) in zip(axes[0], traces):
         for line in task.outline():
             ax.plot(line[:, 0], line[:, 1], color="0.3", lw=1.5)
         for x in X:
-            ax.plot(x[:, idx[0]], x[:, idx[1]], lw=0.8, alpha=0.8)
+            line, = ax.plot(x[:, idx[0]], x[:, idx[1]], lw=0.8, alpha=0.8)
             ax.plot(x[-1, idx[0]], x[-1, idx[1]], "k.", ms=3)
+            if obj is not None:
+                ax.plot(x[:, obj[0]], x[:, obj[1]], lw=0.8, ls="--", alpha=0.8, color=line.get_color())
+                ax.plot(x[-1, obj[0]], x[-1, obj[1]], "o", mfc="none", mec="k", ms=4)
         ax.set_title(label, fontsize=9)
         ax.set_aspect("equal")
     if title:
@@ -167,6 +188,12 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
     curves = [(display_name(p), np.array([row["samples"] for row in rows]),
                np.array([row["distance"] for row in rows])) for p, rows in loaded]
     written = [plot_distance(curves, out or inside(first, first / "plots" / "distance.png"))]
+    if all(isinstance(row.get("success"), (int, float)) for _, rows in loaded for row in rows):
+        # Tasks that define success: the share of each iteration's rollouts that succeed.
+        where = (inside(first, first / "plots" / "success.png") if out is None
+                 else Path(out).with_name(Path(out).stem + "_success" + (Path(out).suffix or ".png")))
+        written.append(plot_success([(display_name(p), np.array([row["samples"] for row in rows]),
+                                      np.array([row["success"] for row in rows])) for p, rows in loaded], where))
     for p, rows in loaded:
         run = Run.load(p)
         n = len(rows)

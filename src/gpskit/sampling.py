@@ -27,7 +27,8 @@ class Actor(Protocol):
 
 @dataclass(frozen=True, eq=False)
 class Trajectory:
-    """One rollout: X [T, dX], U [T, dU], O [T, dO], its metric and its seed."""
+    """One rollout: X [T, dX], U [T, dU], O [T, dO], its metric, its seed and, for a task that
+    defines success (:meth:`Task.success`), whether it succeeded (else ``None``)."""
 
     X: np.ndarray
     U: np.ndarray
@@ -35,11 +36,13 @@ class Trajectory:
     distance: float
     condition: int
     seed: int
+    success: bool | None = None
 
 
 @dataclass(frozen=True, eq=False)
 class SampleBatch:
-    """N rollouts of one condition: X [N, T, dX], U [N, T, dU], O [N, T, dO], distance [N]."""
+    """N rollouts of one condition: X [N, T, dX], U [N, T, dU], O [N, T, dO], distance [N] and,
+    for a task that defines success, success [N] (bool; else ``None``)."""
 
     X: np.ndarray
     U: np.ndarray
@@ -48,6 +51,7 @@ class SampleBatch:
     condition: int
     seeds: np.ndarray
     failed_seeds: tuple[int, ...] = ()
+    success: np.ndarray | None = None
 
     @property
     def N(self) -> int:
@@ -62,6 +66,8 @@ class SampleBatch:
             O=np.stack([t.O for t in trajs]), distance=np.array([t.distance for t in trajs]),
             condition=trajs[0].condition, seeds=np.array([t.seed for t in trajs]),
             failed_seeds=tuple(failed_seeds),
+            success=(None if any(t.success is None for t in trajs)
+                     else np.array([t.success for t in trajs], dtype=bool)),
         )
 
 
@@ -88,7 +94,9 @@ def rollout(task: Task, actor, condition: int, seed: int | None, noisy: bool = T
         U[t] = u
         if t < T - 1:
             x, o = task.step(u)
-    return Trajectory(X, U, O, float(task.distance(X)), condition, -1 if seed is None else int(seed))
+    ok = task.success(X)
+    return Trajectory(X, U, O, float(task.distance(X)), condition, -1 if seed is None else int(seed),
+                      None if ok is None else bool(ok))
 
 
 def _rollouts_worker(args):

@@ -14,18 +14,29 @@ INSERTED = 0.1
 
 
 def _evaluate(sampler, actors, samples, seed):
+    """Rollouts of each actor; success is the task's own test (:meth:`Task.success`) where it
+    defines one, else a final distance below ``INSERTED`` (the peg tasks)."""
     per_condition = []
     for c, actor in enumerate(actors):
         mean = sampler.sample(actor, c, [0], noisy=False)
         noisy = sampler.sample(actor, c, sample_seeds(seed, 10**6, c, samples))
-        per_condition.append({"condition": c, "distance_noiseless": float(mean.distance[0]),
-                              "distances": [float(d) for d in noisy.distance]})
+        entry = {"condition": c, "distance_noiseless": float(mean.distance[0]),
+                 "distances": [float(d) for d in noisy.distance]}
+        if mean.success is not None and noisy.success is not None:
+            entry["success_noiseless"] = bool(mean.success[0])
+            entry["successes"] = [bool(s) for s in noisy.success]
+        per_condition.append(entry)
     noiseless = np.array([p["distance_noiseless"] for p in per_condition])
     noisy = np.concatenate([p["distances"] for p in per_condition])
+    if all("successes" in p for p in per_condition):
+        ok_noisy = np.concatenate([p["successes"] for p in per_condition])
+        ok_noiseless = np.array([p["success_noiseless"] for p in per_condition])
+    else:
+        ok_noisy, ok_noiseless = noisy < INSERTED, noiseless < INSERTED
     return {
         "mean_distance": float(noisy.mean()), "mean_distance_noiseless": float(noiseless.mean()),
-        "success_rate": float((noisy < INSERTED).mean()),
-        "success_rate_noiseless": float((noiseless < INSERTED).mean()),
+        "success_rate": float(ok_noisy.mean()),
+        "success_rate_noiseless": float(ok_noiseless.mean()),
         "conditions": per_condition,
     }
 
@@ -50,8 +61,12 @@ def evaluate_run(path: Path, samples: int = 10, seed: int = 12345, holes: int | 
     check_writable(Path(path) / "eval.json")     # before the rollouts, not after them
     sampler = Sampler(lambda: run.task)
     result = {"run": str(path), "iterations": run.iteration, "training_samples": run.rows[-1]["samples"],
-              "inserted_threshold": INSERTED, "seed": seed}
+              "seed": seed}
     result.update(_evaluate(sampler, run.algo.actors(run.state), samples, seed))
+    if all("successes" in c for c in result["conditions"]):
+        result["success_test"] = "task"             # the task's own test (Task.success)
+    else:
+        result["inserted_threshold"] = INSERTED     # success is a final distance below it
     previous = run.algo.previous_actors(run.state)
     if previous is not None:
         result["last_sampled"] = _evaluate(sampler, previous, samples, seed)

@@ -4,10 +4,12 @@ Layout of a run directory::
 
     config.json          the RunConfig
     task.json            what defines the task (Task.describe()): checked when the run is loaded
-    metrics.csv          one row per finished iteration
+    metrics.csv          one row per finished iteration (with a ``success`` column, the share
+                         of the iteration's rollouts that succeed, for a task that defines it)
     checkpoint.npz       algorithm state after the last finished iteration (+ the metric rows)
-    samples/iter_0000.npz  the rollouts of each iteration (X, U, distance per condition; an
-                         algorithm's extra rollouts, e.g. GPS's and MDGPS's policy_samples, as extra<c>)
+    samples/iter_0000.npz  the rollouts of each iteration (X, U, distance and, where the task
+                         defines it, success per condition; an algorithm's extra rollouts, e.g.
+                         GPS's and MDGPS's policy_samples, as extra<c>)
     plots/               figures drawn by ``gpskit plot``
 
 The checkpoint is the source of truth: it is written (atomically) after the iteration's samples,
@@ -292,6 +294,7 @@ class Run:
                     else:
                         self.state, row = self.algo.iteration(self.state, batches, extra=extra)
                     t2 = time.perf_counter()
+                    row = with_success(row, batches)
                     row["failed_rollouts"] = sum(len(b.failed_seeds) for b in batches + (extra or []))
                     row["time_sampling"] = round(t1 - t0, 4)
                     row["time_update"] = round(t2 - t1, 4)
@@ -305,7 +308,10 @@ class Run:
     def _save_iteration(self, it: int, batches: list[SampleBatch], row: dict,
                         extra: list[SampleBatch] | None = None) -> None:
         def arrays(b):
-            return {"X": b.X, "U": b.U, "distance": b.distance, "seeds": b.seeds}
+            out = {"X": b.X, "U": b.U, "distance": b.distance, "seeds": b.seeds}
+            if b.success is not None:
+                out["success"] = b.success
+            return out
 
         content = {f"cond{b.condition}": arrays(b) for b in batches}
         content.update({f"extra{b.condition}": arrays(b) for b in extra or []})
@@ -315,6 +321,21 @@ class Run:
                  meta={"rows": self.rows, "iteration": len(self.rows),
                        "config_sha256": self.config_sha256})
         write_csv(self.path / METRICS, self.rows)
+
+
+def with_success(row: dict, batches: list[SampleBatch]) -> dict:
+    """``row`` with a ``success`` entry after ``distance``: the share of the batches' rollouts
+    that succeed, for a task that defines success (every batch has ``success``); else ``row``."""
+    if not batches or any(b.success is None for b in batches):
+        return row
+    share = float(np.mean(np.concatenate([b.success for b in batches])))
+    out = {}
+    for key, value in row.items():
+        out[key] = value
+        if key == "distance":
+            out["success"] = share
+    out.setdefault("success", share)
+    return out
 
 
 def _remove_run_files(path: Path) -> None:

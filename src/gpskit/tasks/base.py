@@ -55,6 +55,14 @@ class Task(ABC):
     def distance(self, X: np.ndarray) -> np.ndarray:
         """The task's metric on state trajectories X [..., T, dX]; returns [...]."""
 
+    def success(self, X: np.ndarray) -> np.ndarray | None:
+        """Whether each state trajectory X [..., T, dX] ends in success (a bool array [...]), for
+        tasks that define success beyond the metric (e.g. the ball lies in the basket); ``None``
+        (the default) for tasks that do not. The runner writes the share of an iteration's
+        rollouts that succeed as the ``success`` column of metrics.csv, and evaluation reports it
+        as ``success_rate``, only for tasks that define it."""
+        return None
+
     def cost_for(self, condition: int) -> "Cost":
         """The cost of ``condition`` (tasks whose target moves per condition override this)."""
         return self.cost
@@ -78,6 +86,11 @@ class Task(ABC):
     def trace_index(self) -> np.ndarray:
         """Two state indices of the point to draw in plots (e.g. the peg tip's x and z)."""
         return np.arange(2)
+
+    def object_trace_index(self) -> np.ndarray | None:
+        """Two state indices of a manipulated object's position to draw beside the trace point
+        (e.g. a ball's x and z), or ``None`` (the default) for a task without such an object."""
+        return None
 
     def outline(self) -> list[np.ndarray]:
         """Polylines [n, 2] of the scene in the plotting plane (walls, hole), for trace plots."""

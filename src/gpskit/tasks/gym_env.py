@@ -25,7 +25,7 @@ class GymEnv(gym.Env):
     ``render_mode="rgb_array"`` renders with ``task.render`` where the task has one.
     Observations are the task's observation (float64); actions are float64 in the task's limits.
     ``info`` holds the state (``"x"``), the condition, the step and, at the end, the task's
-    metric over the episode (``"distance"``).
+    metric over the episode (``"distance"``) and, for a task that defines success, ``"success"``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -99,6 +99,9 @@ class GymEnv(gym.Env):
         info = {"x": x.copy(), "condition": self._cond, "t": t + 1}
         if truncated:
             info["distance"] = float(self.task.distance(self._X))
+            ok = self.task.success(self._X)
+            if ok is not None:
+                info["success"] = bool(ok)
         return self._last_obs.copy(), reward, False, truncated, info
 
     def render(self):
