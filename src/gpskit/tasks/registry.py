@@ -19,6 +19,8 @@ TASKS: dict[str, str] = {
     "hole3d": "gpskit.tasks.hole:Hole3D",
     "peg2d-starts": "gpskit.tasks.starts:Peg2DStarts",
     "peg3d-starts": "gpskit.tasks.starts:Peg3DStarts",
+    "basket-in": "gpskit.tasks.basket:BasketIn",
+    "basket-out": "gpskit.tasks.basket:BasketOut",
 }
 
 

@@ -1,0 +1,274 @@
+"""A ball into a basket and out of it, in MuJoCo: :class:`BasketIn` ("basket-in") and
+:class:`BasketOut` ("basket-out").
+
+Planar (the x-z plane), so that LQR-FLM can learn them from a few hundred rollouts: a three-link
+arm whose hand is a two-finger gripper, a ball (radius 0.04, mass 0.1) with contact and friction,
+and an open basket (a floor and two walls 0.17 high, 0.20 apart inside) on a table. Gravity is
+on; the arm is gravity-compensated, the ball is not. The fingers are closed by springs (about
+12 N on a held ball) and opened by the gripper action; the model is ``assets/basket2d.xml``.
+T = 50 steps of dt = 0.05 (timestep 0.005 x 10 substeps): 2.5 s, time for a quick motion.
+
+State (dX = 24): joint positions q (8: the arm's 3 hinges, the two fingers' openings, the ball's
+x, z and roll), their velocities (8), then the world (x, z) of the grip point (between the
+fingers' pads) and of the wrist (0.125 up the hand from it), then those points' velocities.
+The ball's position is ``ball_index`` (q 5-6), its velocity ``ball_vel_index`` (13-14), the
+fingers' openings ``finger_index`` (q 3-4: 0 closed, 0.08 fully open). Action (dU = 4): the
+arm's three joint torques and the gripper action (positive opens the fingers), all clipped to
++-10 by the simulator.
+
+Starts (both tasks start with the ball in the closed gripper, the hand pointing down):
+
+* basket-in: the ball held at (0.6, 0.4), above the table and left of the basket; it must lie
+  inside the basket at the last step. With ``start="table"`` the ball rests on the table at
+  (0.6, 0.04) with the gripper's fingers open 0.1 above it; the springs close them unless the
+  gripper action holds them open (the variant where the grasp itself must be learned).
+* basket-out: the ball rests on the basket's floor with the gripper closed on it; it must lie
+  at a spot on the table ``TARGET_OFFSET`` = 0.45 left of the basket's centre at the last step.
+
+Conditions: one per basket position (``basket_x``; default ``BASKETS`` = 0.9, 1.05, 1.2); the
+target, the cost and (basket-out) the ball's and arm's start move with it.
+
+Cost (per condition): ``1e-3 |u|^2 / 2``; the grip point to the ball, ``10 d^2 / 2`` weighted
+``1 - t/T`` (early); the ball to its target, ``10 d^2 / 2 + log(d^2 + 1e-5) / 2`` weighted
+``(t/T)^2`` and 10x at the last step (late). The target is the ball resting at the basket's
+floor centre (in) or on the table at the spot (out).
+
+Metric: ``distance`` = the ball's distance to the target at the last step. Success
+(:meth:`success`): in, the ball's centre between the basket's inner wall faces and below the
+walls' top (a ball on the rim is out); out, the ball within ``SUCCESS_RADIUS`` = 0.05 of the
+target.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from gpskit.tasks.mujoco_task import MujocoTask
+
+BALL_RADIUS = 0.04
+#: Top of the basket's floor above the table, half the inner width, top of the walls.
+FLOOR_TOP = 0.02
+INNER_HALF_WIDTH = 0.10
+WALL_THICKNESS = 0.02
+RIM = 0.17
+#: basket-out: the target spot's offset (in x) from the basket's centre, and the success radius.
+TARGET_OFFSET = -0.45
+SUCCESS_RADIUS = 0.05
+#: The grip point is this far below the wrist point when the hand points down.
+WRIST_OFFSET = 0.125
+#: Finger opening that touches the held ball (the fingers' inner faces at the ball's surface).
+HELD = BALL_RADIUS
+#: Default basket positions (one condition each).
+BASKETS = (0.9, 1.05, 1.2)
+
+
+class BasketTask(MujocoTask):
+    """Common part of the basket tasks: the basket's placement, targets, cost, metric, success
+    and plots. Subclasses give the starts (:meth:`_starts`), the targets and the success test."""
+
+    xml = "basket2d.xml"
+    basket_body = "basket"
+
+    def __init__(self, basket_x: float | Sequence[float] = BASKETS, T: int = 50, name: str | None = None):
+        bx = np.atleast_1d(np.asarray(basket_x, dtype=float))
+        if bx.ndim != 1 or bx.size < 1 or not np.all(np.isfinite(bx)):
+            raise ValueError(f"basket_x: expected a finite number or a sequence of them, got {basket_x!r}")
+        self._basket_x = bx
+        from gpskit.tasks.mujoco_task import load_asset
+
+        model = load_asset(self.xml)
+        qpos0 = self._starts(model, bx)
+        super().__init__(model, T=T, substeps=10, sites=("grip", "wrist"), axes=(0, 2), qpos0=qpos0, name=name)
+        m = self.model
+        self._basket_bid = m.body(self.basket_body).id
+        self.finger_index = np.array([m.joint("finger_r").qposadr[0], m.joint("finger_l").qposadr[0]])
+        self.ball_index = np.array([m.joint("ball_x").qposadr[0], m.joint("ball_z").qposadr[0]])
+        self.ball_vel_index = m.nq + np.array([m.joint("ball_x").dofadr[0], m.joint("ball_z").dofadr[0]])
+        self.grip_index = self.site_pos_index[0]
+        self.wrist_index = self.site_pos_index[1]
+        self.targets = np.array([self._target(c) for c in range(self.n_conditions)])
+        self.targets.setflags(write=False)
+        self._costs: dict[int, object] = {}
+        self._configure(0)
+
+    # -- starts --------------------------------------------------------------------------
+    def _starts(self, model, basket_x: np.ndarray) -> np.ndarray:
+        """Initial qpos per condition [n_conditions, nq]."""
+        raise NotImplementedError
+
+    @staticmethod
+    def grasp_pose(model, ball: Sequence[float], opening: float = HELD,
+                   seed: Sequence[float] = (-0.5, 1.5, 0.6)) -> np.ndarray:
+        """qpos with the ball at ``ball`` (x, z), the hand pointing straight down with the grip
+        point at the ball and the fingers at ``opening``, by inverse kinematics on ``model``
+        (raises if none is found to 1e-6)."""
+        import mujoco
+        from scipy.optimize import least_squares
+
+        ball = np.asarray(ball, dtype=float)
+        d = mujoco.MjData(model)
+        grip, wrist = model.site("grip").id, model.site("wrist").id
+        want = np.array([ball[0], ball[1], ball[0], ball[1] + WRIST_OFFSET])
+
+        def residual(q):
+            d.qpos[:3] = q
+            mujoco.mj_kinematics(model, d)
+            return np.concatenate([d.site_xpos[grip][[0, 2]], d.site_xpos[wrist][[0, 2]]]) - want
+
+        sol = least_squares(residual, np.asarray(seed, dtype=float), xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        err = float(np.abs(residual(sol.x)).max())
+        if err > 1e-6:
+            raise RuntimeError(f"basket: no arm pose puts the grip point at {ball.tolist()} (site error {err:.2g})")
+        qpos = np.zeros(model.nq)
+        qpos[:3] = sol.x
+        qpos[model.joint("finger_r").qposadr[0]] = opening
+        qpos[model.joint("finger_l").qposadr[0]] = opening
+        qpos[model.joint("ball_x").qposadr[0]] = ball[0]
+        qpos[model.joint("ball_z").qposadr[0]] = ball[1]
+        return qpos
+
+    # -- geometry ------------------------------------------------------------------------
+    def basket_x(self, condition: int) -> float:
+        """The x of the basket's centre for ``condition``."""
+        return float(self._basket_x[self.check_condition(condition)])
+
+    def _target(self, condition: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def _configure(self, condition: int) -> None:
+        self.model.body_pos[self._basket_bid] = (self.basket_x(condition), 0.0, 0.0)
+
+    def describe(self) -> dict:
+        out = super().describe()
+        out.update(basket_x=self._basket_x.tolist(), targets=np.asarray(self.targets).tolist(),
+                   ball_radius=float(self.model.geom("ball").size[0]),
+                   rim=float(RIM), inner_half_width=float(INNER_HALF_WIDTH))
+        return out
+
+    # -- cost, metric, success -------------------------------------------------------------
+    def cost_for(self, condition: int):
+        """Action cost, grip point to ball early, ball to this condition's target late."""
+        from gpskit.costs import ActionCost, StateQuadraticCost, StateTargetCost, time_ramp
+
+        c = self.check_condition(condition)
+        if c not in self._costs:
+            D = np.zeros((2, self.dX))
+            D[np.arange(2), self.grip_index] = 1.0
+            D[np.arange(2), self.ball_index] = -1.0
+            early = 1.0 - np.arange(1, self.T + 1) / self.T
+            reach = StateQuadraticCost(10.0 * D.T @ D, np.zeros(self.dX), ramp=early)
+            place = StateTargetCost([self.ball_index], [self.targets[c]], w_l2=10.0, w_log=1.0, alpha=1e-5,
+                                    ramp=time_ramp("quadratic", self.T, final_weight=10.0), dX=self.dX)
+            self._costs[c] = ActionCost(np.full(self.dU, 1e-3)) + reach + place
+        return self._costs[c]
+
+    @property
+    def cost(self):
+        """The cost shared by all conditions; raises when the conditions' targets differ (use
+        :meth:`cost_for`)."""
+        if not np.allclose(self.targets, self.targets[0]):
+            raise ValueError(f"{self.name}: the conditions have different targets, so no single cost fits "
+                             "them all; use task.cost_for(condition)")
+        return self.cost_for(0)
+
+    def _final_ball(self, X: np.ndarray, condition: int | None) -> tuple[np.ndarray, int]:
+        X = np.asarray(X, dtype=float)
+        if X.ndim < 2 or X.shape[-1] != self.dX:
+            raise ValueError(f"X: expected shape [..., T, {self.dX}], got {list(X.shape)}")
+        c = (self._condition or 0) if condition is None else self.check_condition(condition)
+        return X[..., -1, self.ball_index], c
+
+    def distance(self, X: np.ndarray, condition: int | None = None) -> np.ndarray:
+        """The ball's distance to the target at the last step of X [..., T, dX]. ``condition``
+        defaults to the one of the last :meth:`reset`."""
+        ball, c = self._final_ball(X, condition)
+        return np.linalg.norm(ball - self.targets[c], axis=-1)
+
+    def ball_inside(self, ball: np.ndarray, condition: int) -> np.ndarray:
+        """Whether ball positions (x, z) [..., 2] are inside the basket of ``condition``: the
+        centre between the inner wall faces and below the top of the walls."""
+        ball = np.asarray(ball, dtype=float)
+        bx = self.basket_x(condition)
+        return (np.abs(ball[..., 0] - bx) < INNER_HALF_WIDTH) & (ball[..., 1] < RIM)
+
+    # -- plots -----------------------------------------------------------------------------
+    def trace_index(self) -> np.ndarray:
+        """The grip point's x and z."""
+        return self.grip_index.copy()
+
+    def object_trace_index(self) -> np.ndarray:
+        """The ball's x and z."""
+        return self.ball_index.copy()
+
+    def outline(self, condition: int = 0) -> list[np.ndarray]:
+        """The table's top and the basket (floor and walls) in (x, z)."""
+        bx = self.basket_x(condition)
+        w, t = INNER_HALF_WIDTH, WALL_THICKNESS
+        table = np.array([[-0.3, 0.0], [2.0, 0.0]])
+        basket = np.array([[bx - w - t, 0.0], [bx - w - t, RIM], [bx - w, RIM], [bx - w, FLOOR_TOP],
+                           [bx + w, FLOOR_TOP], [bx + w, RIM], [bx + w + t, RIM], [bx + w + t, 0.0]])
+        return [table, basket]
+
+
+class BasketIn(BasketTask):
+    """The ball into the basket. ``start``: ``"gripper"`` (default; the ball held at
+    ``BALL_START``) or ``"table"`` (the ball on the table below the open gripper)."""
+
+    name = "basket-in"
+    BALL_START = (0.6, 0.4)
+    STARTS = ("gripper", "table")
+
+    def __init__(self, basket_x: float | Sequence[float] = BASKETS, T: int = 50, start: str = "gripper"):
+        if start not in self.STARTS:
+            raise ValueError(f"start: expected one of {', '.join(self.STARTS)}, got {start!r}")
+        self.start = start
+        super().__init__(basket_x=basket_x, T=T)
+
+    def _starts(self, model, basket_x):
+        if self.start == "gripper":
+            q = self.grasp_pose(model, self.BALL_START)
+            q_ball = q
+        else:
+            # The gripper open, 0.1 above the ball, which rests on the table.
+            x = self.BALL_START[0]
+            q = self.grasp_pose(model, (x, BALL_RADIUS + 0.1), opening=0.08)
+            q_ball = q.copy()
+            q_ball[model.joint("ball_z").qposadr[0]] = BALL_RADIUS
+        return np.tile(q_ball, (len(basket_x), 1))
+
+    def _target(self, condition):
+        return np.array([self.basket_x(condition), FLOOR_TOP + BALL_RADIUS])
+
+    def describe(self) -> dict:
+        return {**super().describe(), "start": self.start}
+
+    def success(self, X: np.ndarray, condition: int | None = None) -> np.ndarray:
+        """Whether the ball lies inside the basket at the last step of X [..., T, dX]."""
+        ball, c = self._final_ball(X, condition)
+        return self.ball_inside(ball, c)
+
+
+class BasketOut(BasketTask):
+    """The ball out of the basket onto the table, ``TARGET_OFFSET`` left of the basket's centre;
+    it starts on the basket's floor in the closed gripper."""
+
+    name = "basket-out"
+
+    def _starts(self, model, basket_x):
+        seed = (-0.2, 1.2, 0.5)
+        out = []
+        for bx in basket_x:
+            q = self.grasp_pose(model, (bx, FLOOR_TOP + BALL_RADIUS), seed=seed)
+            seed = q[:3]
+            out.append(q)
+        return np.array(out)
+
+    def _target(self, condition):
+        return np.array([self.basket_x(condition) + TARGET_OFFSET, BALL_RADIUS])
+
+    def success(self, X: np.ndarray, condition: int | None = None) -> np.ndarray:
+        """Whether the ball lies within ``SUCCESS_RADIUS`` of the target at the last step."""
+        ball, c = self._final_ball(X, condition)
+        return np.linalg.norm(ball - self.targets[c], axis=-1) < SUCCESS_RADIUS
