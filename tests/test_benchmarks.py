@@ -36,3 +36,16 @@ def test_bench_stability_runs_on_a_tiny_budget(tmp_path, capsys):
                        "--out", str(out), "--json", str(tmp_path / "r.json")]) == 0
     text = capsys.readouterr().out
     assert "| pointmass | 0 |" in text and (out / "pointmass-seed0" / "metrics.csv").exists()
+
+
+def test_bench_basket_summary_and_a_tiny_run(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("bench_basket", BENCH.with_name("bench_basket.py"))
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    r = bench.summarize(np.array([0.0, 0.4, 0.8, 0.6]), np.array([5, 10, 15, 20]))
+    assert r == {"first": 15, "best": 0.8, "last": 0.6}
+    assert bench.summarize(np.array([0.0, 0.2]), np.array([5, 10]))["first"] is None
+    out = tmp_path / "runs"
+    assert bench.main(["--tasks", "basket-in", "--seeds", "0", "--iterations", "1", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "| basket-in | 0 |" in text and (out / "basket-in-seed0" / "eval.json").exists()
