@@ -10,17 +10,19 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-def render_frames(task, actor, condition: int, noisy: bool = False, width: int = 320, height: int = 240):
-    """Frames [T, H, W, 3] of one rollout; the task must implement ``render``."""
+def render_frames(task, actor, condition: int, noisy: bool = False, width: int = 640, height: int = 480):
+    """Frames [T, H, W, 3] of one rollout, seen by the task's ``render_camera`` (a named camera of
+    its model that frames the scene) where it has one; the task must implement ``render``."""
     if not hasattr(task, "render"):
         raise ValueError(f"task {task.name!r} cannot render (it has no simulator view)")
     condition = task.check_condition(condition)
     noise = np.random.default_rng(0).standard_normal((task.T, task.dU)) if noisy else None
+    camera = getattr(task, "render_camera", None)
     x, _ = task.reset(condition)
-    frames = [task.render(width, height)]
+    frames = [task.render(width, height, camera=camera)]
     for t in range(task.T - 1):
         x, _ = task.step(actor.act(t, x, None if noise is None else noise[t]))
-        frames.append(task.render(width, height))
+        frames.append(task.render(width, height, camera=camera))
     return np.stack(frames)
 
 

@@ -69,6 +69,7 @@ class BasketTask(MujocoTask):
     and plots. Subclasses give the starts (:meth:`_starts`), the targets and the success test."""
 
     xml = "basket2d.xml"
+    render_camera = "side"
     basket_body = "basket"
 
     def __init__(self, basket_x: float | Sequence[float] = BASKETS, T: int = 50, name: str | None = None):

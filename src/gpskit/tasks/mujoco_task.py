@@ -135,6 +135,9 @@ class MujocoTask(Task):
     condition, e.g. move a hole) and :meth:`_observe` (observation from state).
     """
 
+    #: A camera of the model that frames the scene, used by videos (``None``: the free camera).
+    render_camera: str | None = None
+
     def __init__(self, model: mujoco.MjModel | str, *, T: int, substeps: int, sites: Sequence[str],
                  axes: Sequence[int], qpos0: Sequence[Sequence[float]],
                  qvel0: Sequence[Sequence[float]] | None = None, name: str | None = None):

@@ -177,6 +177,7 @@ class Peg2D(PegTask):
 
     name = "peg2d"
     xml = "peg2d.xml"
+    render_camera = "side"
     DEFAULT_Q0 = (-0.6, 0.4, 1.3)
 
     def __init__(self, q0: Sequence[float] | Sequence[Sequence[float]] = DEFAULT_Q0,
@@ -203,6 +204,7 @@ class Peg3D(PegTask):
 
     name = "peg3d"
     xml = "peg3d.xml"
+    render_camera = "front"
     DEFAULT_Q0 = (0.5, -0.8, 0.5, 1.4, 0.0, 0.6, 0.0)
 
     def __init__(self, q0: Sequence[float] | Sequence[Sequence[float]] = DEFAULT_Q0,

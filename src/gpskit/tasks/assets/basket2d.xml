@@ -52,7 +52,6 @@
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.5 0.45" rgb2="0.6 0.55 0.5" width="256" height="256"/>
     <material name="table" texture="grid" texrepeat="8 2" reflectance="0"/>
-    <material name="basket" rgba="0.35 0.55 0.3 1"/>
   </asset>
 
   <worldbody>
@@ -62,9 +61,9 @@
     <geom name="table" class="scene" type="box" size="1.3 0.3 0.05" pos="0.7 0 -0.05" material="table"/>
 
     <body name="basket" pos="1.05 0 0">
-      <geom name="basket_floor" class="scene" type="box" size="0.12 0.1 0.01" pos="0 0 0.01" material="basket"/>
-      <geom name="wall_left" class="scene" type="box" size="0.01 0.1 0.085" pos="-0.11 0 0.085" material="basket"/>
-      <geom name="wall_right" class="scene" type="box" size="0.01 0.1 0.085" pos="0.11 0 0.085" material="basket"/>
+      <geom name="basket_floor" class="scene" type="box" size="0.12 0.1 0.01" pos="0 0 0.01" rgba="0.35 0.55 0.3 1"/>
+      <geom name="wall_left" class="scene" type="box" size="0.01 0.1 0.085" pos="-0.11 0 0.085" rgba="0.35 0.55 0.3 1"/>
+      <geom name="wall_right" class="scene" type="box" size="0.01 0.1 0.085" pos="0.11 0 0.085" rgba="0.35 0.55 0.3 1"/>
     </body>
 
     <body name="base" pos="0 0 0.7" gravcomp="1">
