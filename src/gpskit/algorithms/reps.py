@@ -33,7 +33,6 @@ from typing import Literal
 import numpy as np
 
 from gpskit._checks import check_literal
-from gpskit.algorithms.base import scalar
 from gpskit.algorithms.episodic import (EpisodicAlgorithm, EpisodicConfig, EpisodicState, check_int,
                                         check_number, reps_weights)
 from gpskit.dynamics import GMMPrior, fit_dynamics
