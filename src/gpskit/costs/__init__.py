@@ -4,7 +4,7 @@ from gpskit.costs.action import ActionCost
 from gpskit.costs.base import Cost, CostDerivatives, quadratic_expansion
 from gpskit.costs.combine import CostSum, FunctionCost
 from gpskit.costs.ramps import RAMP_KINDS, time_ramp
-from gpskit.costs.state import StateQuadraticCost, StateTargetCost
+from gpskit.costs.state import DistanceCost, StateQuadraticCost, StateTargetCost
 
 __all__ = [
     "Cost",
@@ -13,6 +13,7 @@ __all__ = [
     "ActionCost",
     "StateTargetCost",
     "StateQuadraticCost",
+    "DistanceCost",
     "CostSum",
     "FunctionCost",
     "time_ramp",

@@ -190,3 +190,75 @@ class StateQuadraticCost(Cost):
         out = CostDerivatives(**d)
         ramp = _ramp_for(self.ramp, X.shape[-2])
         return out if ramp is None else out.scale(ramp)
+
+
+class DistanceCost(Cost):
+    """Euclidean distance between two points of the state, or between a point and a target,
+    weighted linearly (not squared): the distance terms of gymnasium's MuJoCo rewards.
+
+    With r = x[a] − x[b] (``b`` state indices) or r = x[a] − target (``b=None``)::
+
+        l_t = ramp_t · w · ( sqrt(|r|² + smooth²) − smooth )
+
+    ``smooth = 0`` is the distance |r| itself, with its exact derivatives w r/|r| and
+    w (I − r̂ r̂ᵀ)/|r| (which grow without bound as |r| → 0; at r = 0 exactly the gradient is 0 and
+    the curvature is that of ``smooth = 1e-9``). ``smooth > 0`` rounds the cone's tip into a
+    paraboloid of curvature w/smooth within about ``smooth`` of the target and equals
+    |r| − smooth + O(smooth²/|r|) away from it. The cost does not depend on u.
+    """
+
+    def __init__(self, a, b=None, target=None, weight=1.0, smooth=0.0, ramp=None, dX: int | None = None):
+        if dX is not None and (isinstance(dX, bool) or not isinstance(dX, (int, np.integer)) or dX < 1):
+            raise ValueError(f"dX: expected an integer >= 1 or None, got {dX!r}")
+        self.a = _check_index("a", a, dX)
+        if (b is None) == (target is None):
+            raise ValueError("b, target: give exactly one (the second point's state indices, or a fixed target)")
+        self.b = None if b is None else _check_index("b", b, dX)
+        if self.b is not None and self.b.shape != self.a.shape:
+            raise ValueError(f"b: expected {self.a.shape[0]} indices like a, got {self.b.tolist()}")
+        self.target = None if target is None else _check_target("target", target, self.a.shape[0])
+        self.weight = _per_point("weight", weight, 1)[0]
+        self.smooth = _per_point("smooth", smooth, 1)[0]
+        self.ramp = _check_ramp(ramp)
+        self.dX = None if dX is None else int(dX)
+        self._max_index = int(max(self.a.max(), -1 if self.b is None else self.b.max()))
+
+    def __repr__(self) -> str:
+        other = f"b={self.b.tolist()}" if self.b is not None else f"target shape={list(self.target.shape)}"
+        return f"DistanceCost(a={self.a.tolist()}, {other}, weight={self.weight}, smooth={self.smooth})"
+
+    def _residual(self, X, U):
+        X, U = _check_xu(X, U, dX=self.dX)
+        if X.shape[-1] <= self._max_index:
+            raise ValueError(f"X: has dX={X.shape[-1]} but the cost uses state index {self._max_index}")
+        if self.b is not None:
+            return X, U, X[..., self.a] - X[..., self.b]
+        return X, U, X[..., self.a] - _target_for("target", self.target, X.shape[-2])
+
+    def evaluate(self, X, U) -> np.ndarray:
+        X, U, r = self._residual(X, U)
+        s = np.sqrt(np.einsum("...i,...i->...", r, r) + self.smooth ** 2)
+        l = self.weight * (s - self.smooth)
+        ramp = _ramp_for(self.ramp, X.shape[-2])
+        return l if ramp is None else l * ramp
+
+    def derivatives(self, X, U) -> CostDerivatives:
+        X, U, r = self._residual(X, U)
+        d = _zeros_derivs(X.shape[:-1], X.shape[-1], U.shape[-1])
+        n = self.a.shape[0]
+        s = np.sqrt(np.einsum("...i,...i->...", r, r) + self.smooth ** 2)
+        d["l"] = self.weight * (s - self.smooth)
+        safe = np.maximum(s, 1e-9)
+        g = self.weight * r / safe[..., None]                                    # dl/dr
+        H = (self.weight / safe)[..., None, None] * (np.eye(n) - r[..., :, None] * r[..., None, :]
+                                                     / (safe ** 2)[..., None, None])
+        d["lx"][..., self.a] += g
+        d["lxx"][..., self.a[:, None], self.a[None, :]] += H
+        if self.b is not None:   # r = x[a] - x[b]: the b block enters with the opposite sign
+            d["lx"][..., self.b] -= g
+            d["lxx"][..., self.b[:, None], self.b[None, :]] += H
+            d["lxx"][..., self.a[:, None], self.b[None, :]] -= H
+            d["lxx"][..., self.b[:, None], self.a[None, :]] -= H
+        out = CostDerivatives(**d)
+        ramp = _ramp_for(self.ramp, X.shape[-2])
+        return out if ramp is None else out.scale(ramp)
