@@ -39,7 +39,8 @@ def zero_controller(task, var=0.1):
 
 def test_shapes_and_defaults_come_from_the_env():
     task = make_reacher()
-    assert (task.T, task.dX, task.dO, task.dU, task.n_conditions) == (50, 10, 10, 2, 3)
+    # T = max_episode_steps + 1 states: the rollout applies the 50 actions of one gymnasium episode.
+    assert (task.T, task.dX, task.dO, task.dU, task.n_conditions) == (51, 10, 10, 2, 3)
     assert np.array_equal(task.action_low, [-1, -1]) and np.array_equal(task.action_high, [1, 1])
     assert task.dt == pytest.approx(0.02)
     assert not hasattr(task, "q_index")  # only set when given
@@ -114,9 +115,9 @@ def test_same_seed_same_rollout_other_seed_differs():
     task.close()
 
 
-def test_terminated_is_ignored_and_episodes_have_length_T():
+def test_terminate_continue_steps_on_and_episodes_have_length_T():
     task = GymTask("InvertedPendulum-v5", QuadraticObsCost(np.ones(4), np.zeros(4), R=0.1), seeds=(0,), T=40,
-                   q_index=[0], qdot_index=[2])
+                   q_index=[0], qdot_index=[2], terminate="continue")
     assert task.T == 40 and np.array_equal(task.q_index, [0]) and np.array_equal(task.qdot_index, [2])
     task.reset(0)
     X = [task.step(np.array([3.0]))[0] for _ in range(task.T - 1)]  # pushes the pole over

@@ -28,7 +28,9 @@ class Actor(Protocol):
 
 @dataclass(frozen=True, eq=False)
 class Trajectory:
-    """One rollout: X [T, dX], U [T, dU], O [T, dO], its metric and its seed."""
+    """One rollout: X [T, dX], U [T, dU], O [T, dO], its metric, its seed and, for tasks that
+    have one (:meth:`Task.episode_return`), the return by the environment's own reward (NaN
+    otherwise)."""
 
     X: np.ndarray
     U: np.ndarray
@@ -36,11 +38,13 @@ class Trajectory:
     distance: float
     condition: int
     seed: int
+    ret: float = float("nan")
 
 
 @dataclass(frozen=True, eq=False)
 class SampleBatch:
-    """N rollouts of one condition: X [N, T, dX], U [N, T, dU], O [N, T, dO], distance [N]."""
+    """N rollouts of one condition: X [N, T, dX], U [N, T, dU], O [N, T, dO], distance [N] and
+    returns [N] (the environment's own episode returns; None for tasks without one)."""
 
     X: np.ndarray
     U: np.ndarray
@@ -49,6 +53,7 @@ class SampleBatch:
     condition: int
     seeds: np.ndarray
     failed_seeds: tuple[int, ...] = ()
+    returns: np.ndarray | None = None
 
     @property
     def N(self) -> int:
@@ -58,11 +63,14 @@ class SampleBatch:
     def stack(cls, trajs: Sequence[Trajectory], failed_seeds: Sequence[int] = ()) -> "SampleBatch":
         if not trajs:
             raise ValueError("trajs: need at least one trajectory")
+        returns = np.array([t.ret for t in trajs])
+        if np.all(np.isnan(returns)):
+            returns = None
         return cls(
             X=np.stack([t.X for t in trajs]), U=np.stack([t.U for t in trajs]),
             O=np.stack([t.O for t in trajs]), distance=np.array([t.distance for t in trajs]),
             condition=trajs[0].condition, seeds=np.array([t.seed for t in trajs]),
-            failed_seeds=tuple(failed_seeds),
+            failed_seeds=tuple(failed_seeds), returns=returns,
         )
 
 
@@ -89,7 +97,9 @@ def rollout(task: Task, actor, condition: int, seed: int | None, noisy: bool = T
         U[t] = u
         if t < T - 1:
             x, o = task.step(u)
-    return Trajectory(X, U, O, float(task.distance(X)), condition, -1 if seed is None else int(seed))
+    ret = task.episode_return()
+    return Trajectory(X, U, O, float(task.distance(X)), condition, -1 if seed is None else int(seed),
+                      float("nan") if ret is None else float(ret))
 
 
 def _rollouts_worker(args):

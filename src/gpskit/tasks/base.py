@@ -55,6 +55,12 @@ class Task(ABC):
     def distance(self, X: np.ndarray) -> np.ndarray:
         """The task's metric on state trajectories X [..., T, dX]; returns [...]."""
 
+    def episode_return(self) -> float | None:
+        """The return of the episode since the last :meth:`reset` by the environment's own reward,
+        for tasks that wrap an environment with one (None otherwise): reported next to the
+        task's metric, never optimised directly."""
+        return None
+
     def cost_for(self, condition: int) -> "Cost":
         """The cost of ``condition`` (tasks whose target moves per condition override this)."""
         return self.cost

@@ -18,11 +18,21 @@
   env's Python-side attributes, e.g. a goal drawn by ``reset_model``, back where the seed puts
   them), checks that the observation is bit-for-bit the saved one, then writes the saved physics
   state back and calls ``mj_forward``. So a condition's start is exact, whatever ran before.
-- **Fixed horizon.** gpskit episodes have exactly ``T`` states (``T - 1`` env steps). ``T``
-  defaults to the env's ``max_episode_steps``. ``terminated`` and ``truncated`` are ignored: the
-  env is stepped on past them (MuJoCo keeps simulating, e.g. the fallen pendulum lies on the
-  ground), and the cost decides how bad that is. The first step at which the env said
-  ``terminated`` is kept in :attr:`GymTask.terminated_at`.
+- **One gymnasium episode per rollout.** gpskit trajectories hold ``T`` states and ``T``
+  actions, of which the first ``T - 1`` are applied (the last is scored but not applied). ``T``
+  defaults to the env's ``max_episode_steps + 1``, so a rollout applies exactly the
+  ``max_episode_steps`` actions of a gymnasium episode and its last state is the episode's last
+  observation.
+- **The env's return.** The rewards ``env.step`` hands back are summed up to the first step at
+  which the env says ``terminated`` (included), as gymnasium counts an episode's return;
+  :meth:`GymTask.episode_return` reports it after a rollout. ``truncated`` is ignored: the
+  horizon is ``T``.
+- **Termination** (``terminate``): ``"hold"`` (default) stops stepping the env at the first
+  ``terminated``; every later step returns that terminal observation again (the action has no
+  effect), so the cost prices the terminal state once per remaining step: falling early costs
+  more than falling late. ``"continue"`` steps the env on (MuJoCo keeps simulating, e.g. the
+  fallen pendulum lies on the ground). Either way :attr:`GymTask.terminated_at` is the step at
+  which the env first said ``terminated``.
 - **Unstable simulation.** A non-finite action, observation or MuJoCo state, or any new MuJoCo
   warning during a step, raises :class:`~gpskit.tasks.base.SimulationError` (the samplers then
   replace the rollout).
@@ -47,6 +57,8 @@ from gpskit.tasks.base import SimulationError, Task
 from gpskit.tasks.mujoco_task import make_renderer, mujoco
 
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+#: What happens after the env says ``terminated`` (see the module docstring).
+TERMINATE = ("hold", "continue")
 _WARNINGS = {int(getattr(mujoco.mjtWarning, n)): n for n in dir(mujoco.mjtWarning)
              if n.startswith("mjWARN_")}
 
@@ -166,7 +178,8 @@ class GymTask(Task):
     seeds:
         One reset seed (an integer >= 0) per condition.
     T:
-        States per episode (``T - 1`` env steps); default: the env's ``max_episode_steps``.
+        States per episode (``T - 1`` env steps); default: the env's ``max_episode_steps + 1``,
+        one gymnasium episode.
     env_kwargs:
         Keyword arguments of ``gymnasium.make`` (with an id only).
     metric:
@@ -180,12 +193,19 @@ class GymTask(Task):
         Two observation indices to draw in trace plots (default: the first two).
     name:
         The task's name (default: the env id).
+    terminate:
+        ``"hold"`` (default): after the env says ``terminated`` the terminal observation is held
+        for the rest of the horizon; ``"continue"``: the env is stepped on.
     """
 
     def __init__(self, env_or_id, cost: Cost | Callable, seeds: Sequence[int] = (0,), T: int | None = None,
                  env_kwargs: Mapping[str, Any] | None = None, *, metric: Callable[[np.ndarray], float] | None = None,
                  q_index: Sequence[int] | None = None, qdot_index: Sequence[int] | None = None,
-                 trace_index: Sequence[int] | None = None, name: str | None = None):
+                 trace_index: Sequence[int] | None = None, name: str | None = None, terminate: str = "hold"):
+        if terminate not in TERMINATE:
+            raise ValueError(f"terminate: expected one of {', '.join(TERMINATE)}, got {terminate!r}")
+        self.terminate = terminate
+        self.env_kwargs = dict(env_kwargs or {})
         env = _make_env(env_or_id, env_kwargs)
         try:
             self._setup(env, cost, seeds, T, metric, q_index, qdot_index, trace_index, name)
@@ -218,6 +238,7 @@ class GymTask(Task):
             if T is None:
                 raise ValueError(f"T: {env_name} has no max_episode_steps; pass the horizon T (states "
                                  "per episode) yourself")
+            T = int(T) + 1      # max_episode_steps actions applied: one gymnasium episode
         if isinstance(T, bool) or not isinstance(T, (int, np.integer)) or T < 2:
             raise ValueError(f"T: expected an integer >= 2, got {T!r}")
         self.T = int(T)
@@ -258,6 +279,8 @@ class GymTask(Task):
         self._condition: int | None = None
         self._t = 0
         self.terminated_at: int | None = None
+        self._return = 0.0
+        self._held: np.ndarray | None = None
         self._warn0 = self._warning_counts()
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
 
@@ -337,6 +360,8 @@ class GymTask(Task):
         self._condition = condition
         self._t = 0
         self.terminated_at = None
+        self._return = 0.0
+        self._held = None
         self._warn0 = self._warning_counts()
         x = self._obs0[condition].copy()
         return x, x.copy()
@@ -351,14 +376,84 @@ class GymTask(Task):
             raise SimulationError(f"{self.name}: non-finite action {u} at step {self._t} "
                                   f"(condition {self._condition})")
         u = np.clip(u, self.action_low, self.action_high)
-        obs, _, terminated, _, _ = self.env.step(u)
+        if self._held is not None:      # terminated, terminate="hold": the episode is over
+            self._t += 1
+            return self._held.copy(), self._held.copy()
+        obs, reward, terminated, _, _ = self.env.step(u)
         what = f"step {self._t}"
         self._check_physics(what)
         x = self._as_obs(obs, what)
-        if terminated and self.terminated_at is None:
-            self.terminated_at = self._t
+        if self.terminated_at is None:
+            self._return += float(reward)
+            if terminated:
+                self.terminated_at = self._t
+                if self.terminate == "hold":
+                    self._held = x.copy()
         self._t += 1
         return x, x.copy()
+
+    def episode_return(self) -> float:
+        """The sum of the env's rewards since the last :meth:`reset`, up to and including the step
+        at which the env first said ``terminated``: the episode return gymnasium reports."""
+        return self._return
+
+    def describe(self) -> dict:
+        """The task record (:meth:`Task.describe`) plus the env's id, its ``gymnasium.make``
+        keyword arguments, the reset seeds and the termination rule."""
+        out = super().describe()
+        out.update(env=_env_name(self.env), env_kwargs=self.env_kwargs, seeds=list(self.seeds),
+                   terminate=self.terminate, dO=int(self.dO))
+        return out
+
+    def find_joints(self, joints: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Observation indices (q_index, qdot_index) of hinge or slide joints: by default those
+        the actuators drive, in actuator order. Each joint's position and velocity are found by
+        moving them in the MuJoCo data and seeing which observation entry moves by exactly as
+        much (the env's ``_get_obs``, which gymnasium's MuJoCo envs all have); ValueError names
+        the first joint the observation does not hold. The physics state is restored."""
+        m, base = self.model, self.env.unwrapped
+        get_obs = getattr(base, "_get_obs", None)
+        if get_obs is None:
+            raise ValueError(f"{self.name}: the env has no _get_obs, so the joints cannot be found in its observation")
+        if joints is None:
+            ids = []
+            for a in range(m.nu):
+                if int(m.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT):
+                    raise ValueError(f"{self.name}: actuator {a} does not drive a joint directly")
+                ids.append(int(m.actuator_trnid[a, 0]))
+        else:
+            ids = []
+            for name in joints:
+                j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, str(name))
+                if j < 0:
+                    raise ValueError(f"joints: {self.name} has no joint named {name!r}")
+                ids.append(int(j))
+        saved = self.get_physics_state()
+        q_index, qdot_index = [], []
+        try:
+            for j in ids:
+                name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
+                if int(m.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+                    raise ValueError(f"{self.name}: joint {name!r} is not a hinge or slide joint")
+                found = []
+                for field, adr in (("qpos", m.jnt_qposadr[j]), ("qvel", m.jnt_dofadr[j])):
+                    mujoco.mj_setState(m, self.data, saved, _STATE_SPEC)
+                    mujoco.mj_forward(m, self.data)
+                    before = np.array(get_obs(), dtype=np.float64).reshape(-1)
+                    getattr(self.data, field)[adr] += 0.125
+                    mujoco.mj_forward(m, self.data)
+                    moved = np.array(get_obs(), dtype=np.float64).reshape(-1) - before
+                    hit = np.flatnonzero(np.abs(moved - 0.125) < 1e-9)
+                    if hit.size != 1:
+                        raise ValueError(f"{self.name}: the observation does not hold joint {name!r}'s "
+                                         f"{'position' if field == 'qpos' else 'velocity'}")
+                    found.append(int(hit[0]))
+                q_index.append(found[0])
+                qdot_index.append(found[1])
+        finally:
+            mujoco.mj_setState(m, self.data, saved, _STATE_SPEC)
+            mujoco.mj_forward(m, self.data)
+        return np.array(q_index, dtype=np.intp), np.array(qdot_index, dtype=np.intp)
 
     def distance(self, X: np.ndarray) -> np.ndarray:
         """``metric`` of the final observation of X [..., T, dX]; by default the final step's cost
