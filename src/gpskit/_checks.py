@@ -78,9 +78,10 @@ def check_ints(obj, names_lo) -> None:
             raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
 
 
-def check_literal(obj, name: str) -> None:
-    """Refuse a field whose value is not one its ``Literal[...]`` annotation allows."""
+def check_literal(obj, name: str, prefix: str = "") -> None:
+    """Refuse a field whose value is not one its ``Literal[...]`` annotation allows (the message
+    names it as ``prefix + name``, e.g. the section it is in)."""
     allowed = typing.get_args(typing.get_type_hints(type(obj))[name])
     value = getattr(obj, name)
     if value not in allowed:
-        raise ValueError(f"{name}: expected one of {', '.join(map(repr, allowed))}, got {value!r}")
+        raise ValueError(f"{prefix}{name}: expected one of {', '.join(map(repr, allowed))}, got {value!r}")

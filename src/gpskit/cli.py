@@ -92,6 +92,20 @@ def _common_options() -> argparse.ArgumentParser:
     return c
 
 
+def task_name(text: str) -> str:
+    """A TASK argument: a registered task's name or gym:ENV_ID (argparse's type, so a bad one is a
+    one-line usage error naming TASK)."""
+    from gpskit.experiment.config import GYM_PREFIX, is_gym_task
+    from gpskit.tasks.registry import TASKS
+
+    if is_gym_task(text) and text[len(GYM_PREFIX):].strip():
+        return text
+    if text in TASKS:
+        return text
+    raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(sorted(TASKS))}, "
+                                     "or gym:ENV_ID, e.g. gym:Reacher-v5)")
+
+
 def _parser() -> argparse.ArgumentParser:
     from gpskit.tasks.registry import TASKS
 
@@ -102,9 +116,11 @@ def _parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="train on a task into a new run directory",
                        description="Train on TASK; writes config.json, metrics.csv, checkpoint.npz, samples/.")
-    t.add_argument("task", choices=sorted(TASKS), metavar="TASK", help=f"one of: {', '.join(sorted(TASKS))}")
+    t.add_argument("task", type=task_name, metavar="TASK",
+                   help=f"one of: {', '.join(sorted(TASKS))}, or gym:ENV_ID for a gymnasium MuJoCo environment "
+                        "(e.g. gym:Reacher-v5; see the --gym.* options)")
     t.add_argument("--out", type=Path, default=None,
-                   help="run directory (default: runs/TASK-ALGO-seedS)")
+                   help="run directory (default: runs/TASK-ALGO-seedS, with gym-ENV_ID for gym:ENV_ID)")
     t.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
     _add_dataclass_options(t, RunConfig, skip=("task",))
 
@@ -205,7 +221,7 @@ def _dispatch(args) -> int:
             args.__dict__.pop(k)
         cfg = _build_config(args)
         if out is None:
-            out = Path("runs") / f"{cfg.task}-{cfg.algo}-seed{cfg.seed}"
+            out = Path("runs") / f"{cfg.task.replace(':', '-')}-{cfg.algo}-seed{cfg.seed}"
         run = runner.Run.create(out, cfg, overwrite=overwrite)
         rows = run.train(progress=progress)
         _report(run, rows)
@@ -232,6 +248,9 @@ def _dispatch(args) -> int:
                               policy=args.policy)
         print(f"{args.run}: final controller: mean distance {result['mean_distance']:.4f} (noiseless "
               f"{result['mean_distance_noiseless']:.4f}), inserted {result['success_rate']:.0%}")
+        if "mean_return" in result:
+            print(f"{args.run}: final controller: env return mean {result['mean_return']:.4g}, median "
+                  f"{result['median_return']:.4g} (noiseless mean {result['mean_return_noiseless']:.4g})")
         if "last_sampled" in result:
             last = result["last_sampled"]
             print(f"{args.run}: last sampled controller: mean distance {last['mean_distance']:.4f} "
@@ -279,8 +298,9 @@ def _dispatch(args) -> int:
 
 def _report(run, rows) -> None:
     last = rows[-1]
+    ret = f", return {last['return']:.4g}" if "return" in last else ""
     print(f"{run.path}: {len(rows)} iterations, {last['samples']} samples, "
-          f"last distance {last['distance']:.4f}, cost {last['cost']:.4g}")
+          f"last distance {last['distance']:.4f}, cost {last['cost']:.4g}{ret}")
 
 
 if __name__ == "__main__":  # pragma: no cover

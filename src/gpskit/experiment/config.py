@@ -25,12 +25,49 @@ from gpskit.algorithms.rwr import RWRConfig
 MAX_SEED = 2 ** 62
 
 
+#: A task name of this form is any gymnasium MuJoCo environment: ``gym:Reacher-v5``.
+GYM_PREFIX = "gym:"
+
+
+def is_gym_task(task: str) -> bool:
+    return isinstance(task, str) and task.startswith(GYM_PREFIX)
+
+
+@dataclass(frozen=True)
+class GymConfig:
+    """The gymnasium environment of a ``gym:ENV_ID`` task (unused by the other tasks)."""
+
+    seeds: str = "0"
+    """Reset seeds, comma-separated, one condition each (e.g. 101,102,103)."""
+    kwargs: str = ""
+    """Keyword arguments of gymnasium.make, as a JSON object (e.g. '{"reward_control_weight": 0.5}')."""
+    steps: int = 0
+    """Env steps (actions applied) per episode; 0: the env's max_episode_steps (one gymnasium episode)."""
+    smooth: float = 0.0
+    """Rounds the reward's distance terms off near zero: sqrt(d^2 + s^2) - s in place of d (0: the reward's own)."""
+    terminate: Literal["hold", "continue"] = "hold"
+    """After the env says terminated: hold the terminal state for the rest of the episode (its cost
+    counted each step), or keep stepping the env."""
+
+    def __post_init__(self):
+        from gpskit.tasks.gym_rewards import parse_kwargs, parse_seeds
+
+        parse_seeds(self.seeds)
+        parse_kwargs(self.kwargs)
+        check_literal(self, "terminate", prefix="gym.")
+        if not isinstance(self.steps, int) or isinstance(self.steps, bool) or self.steps < 0:
+            raise ValueError(f"gym.steps: expected an integer >= 0, got {self.steps!r}")
+        if isinstance(self.smooth, bool) or not isinstance(self.smooth, (int, float)) \
+                or not 0 <= self.smooth < float("inf"):
+            raise ValueError(f"gym.smooth: expected a finite number >= 0, got {self.smooth!r}")
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """One training run (defaults reproduce the paper's LQR-FLM setting)."""
 
     task: str = "peg2d"
-    """Task to train on."""
+    """Task to train on: a registered name, or gym:ENV_ID for a gymnasium MuJoCo environment."""
     algo: str = "lqr-flm"
     """Algorithm (see `gpskit.algorithms.ALGORITHMS`)."""
     iterations: int = 20
@@ -43,10 +80,11 @@ class RunConfig:
     """Parallel samplers: processes (1: serial) or Ray tasks."""
     sampler: Literal["local", "ray"] = "local"
     """Where rollouts run: this machine (serial or a process pool), or Ray (gpskit[ray])."""
-    init: Literal["pd", "lqr"] = "pd"
-    """Initial controller: PD holding the start pose, or LQR on a double-integrator guess."""
+    init: Literal["pd", "lqr", "zero"] = "pd"
+    """Initial controller: PD holding the start pose, LQR on a double-integrator guess (both need
+    the actuated joints' positions and velocities in the state), or zero-mean Gaussian actions."""
     init_var: float = 1.0
-    """Initial action variance per joint."""
+    """Initial action variance per action dimension."""
     init_kp: float = 2.0
     """Proportional gain of the initial PD controller."""
     init_kd: float = 0.5
@@ -69,13 +107,19 @@ class RunConfig:
     """PILCO settings (--algo pilco; options --pilco.inducing, --pilco.cost-width, ...)."""
     ilqg: ILQGConfig = field(default_factory=ILQGConfig)
     """iLQG with the true dynamics (--algo ilqg; options --ilqg.fd-eps, ...)."""
+    gym: GymConfig = field(default_factory=GymConfig)
+    """The gymnasium environment of a gym:ENV_ID task (--gym.seeds, --gym.kwargs, ...)."""
 
     def __post_init__(self):
         from gpskit.algorithms import ALGORITHMS
         from gpskit.tasks.registry import TASKS
 
-        if self.task not in TASKS:
-            raise ValueError(f"task: unknown task {self.task!r}; allowed: {', '.join(sorted(TASKS))}")
+        if is_gym_task(self.task):
+            if not self.task[len(GYM_PREFIX):].strip():
+                raise ValueError("task: expected gym:ENV_ID with a gymnasium id, e.g. gym:Reacher-v5")
+        elif self.task not in TASKS:
+            raise ValueError(f"task: unknown task {self.task!r}; allowed: {', '.join(sorted(TASKS))}, "
+                             "or gym:ENV_ID")
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo: unknown algorithm {self.algo!r}; allowed: {', '.join(sorted(ALGORITHMS))}")
         check_literal(self, "init")
@@ -188,13 +232,14 @@ def from_dict(cls, data: dict, base=None):
 
 def relevant_config(config: dict, algo: str) -> dict:
     """The parts of a run config (as in config.json) that decide its result: the top-level
-    fields but ``iterations`` and the run's own algorithm section (other algorithms' sections
-    may change freely)."""
+    fields but ``iterations``, the run's own algorithm section (other algorithms' sections
+    may change freely) and, for a gym:ENV_ID task, its ``gym`` section."""
     from gpskit.algorithms import ALGORITHMS
 
     section = ALGORITHMS[algo].config_field
+    own = {section, "gym"} if is_gym_task(config.get("task")) else {section}
     return {k: v for k, v in config.items()
-            if k != "iterations" and (not isinstance(v, dict) or k == section)}
+            if k != "iterations" and (not isinstance(v, dict) or k in own)}
 
 
 def config_digest(config: dict) -> str:

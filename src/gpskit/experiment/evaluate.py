@@ -18,16 +18,26 @@ def _evaluate(sampler, actors, samples, seed):
     for c, actor in enumerate(actors):
         mean = sampler.sample(actor, c, [0], noisy=False)
         noisy = sampler.sample(actor, c, sample_seeds(seed, 10**6, c, samples))
-        per_condition.append({"condition": c, "distance_noiseless": float(mean.distance[0]),
-                              "distances": [float(d) for d in noisy.distance]})
+        entry = {"condition": c, "distance_noiseless": float(mean.distance[0]),
+                 "distances": [float(d) for d in noisy.distance]}
+        if mean.returns is not None and noisy.returns is not None:
+            entry.update(return_noiseless=float(mean.returns[0]), returns=[float(r) for r in noisy.returns])
+        per_condition.append(entry)
     noiseless = np.array([p["distance_noiseless"] for p in per_condition])
     noisy = np.concatenate([p["distances"] for p in per_condition])
-    return {
+    out = {
         "mean_distance": float(noisy.mean()), "mean_distance_noiseless": float(noiseless.mean()),
         "success_rate": float((noisy < INSERTED).mean()),
         "success_rate_noiseless": float((noiseless < INSERTED).mean()),
         "conditions": per_condition,
     }
+    if all("returns" in p for p in per_condition):   # tasks with an env reward (gym:ENV_ID)
+        ret_noiseless = np.array([p["return_noiseless"] for p in per_condition])
+        ret = np.concatenate([p["returns"] for p in per_condition])
+        out.update(mean_return=float(ret.mean()), median_return=float(np.median(ret)),
+                   mean_return_noiseless=float(ret_noiseless.mean()),
+                   median_return_noiseless=float(np.median(ret_noiseless)))
+    return out
 
 
 def evaluate_run(path: Path, samples: int = 10, seed: int = 12345, holes: int | None = None,
@@ -39,6 +49,9 @@ def evaluate_run(path: Path, samples: int = 10, seed: int = 12345, holes: int | 
     training rollout has tried). ``last_sampled`` holds the same numbers for the controllers
     that drew the last iteration's samples, when the algorithm keeps them, since an update can
     make things worse and a user should see both.
+
+    Tasks with an environment reward (``gym:ENV_ID``) also get the episode returns by that reward:
+    per condition ``return_noiseless`` and ``returns``, and their mean and median.
 
     Runs whose algorithm learns a policy (gps, mdgps), or any run given a ``policy`` file, also
     get the policy's numbers (``policy``: on the run's conditions; with ``holes`` = K, ``holes``:

@@ -6,7 +6,8 @@ Layout of a run directory::
     task.json            what defines the task (Task.describe()): checked when the run is loaded
     metrics.csv          one row per finished iteration
     checkpoint.npz       algorithm state after the last finished iteration (+ the metric rows)
-    samples/iter_0000.npz  the rollouts of each iteration (X, U, distance per condition; an
+    samples/iter_0000.npz  the rollouts of each iteration (X, U, distance, the env's return where
+                         the task has one, per condition; an
                          algorithm's extra rollouts, e.g. GPS's and MDGPS's policy_samples, as extra<c>)
     plots/               figures drawn by ``gpskit plot``
 
@@ -80,6 +81,16 @@ class RunLock:
 
 
 def make_task_factory(cfg: RunConfig) -> Callable[[], Task]:
+    """A picklable factory of the run's task (the sampling workers build their own from it)."""
+    from gpskit.experiment.config import GYM_PREFIX, is_gym_task
+
+    if is_gym_task(cfg.task):
+        from gpskit.tasks.gym_rewards import make_gym_task, parse_kwargs, parse_seeds
+
+        g = cfg.gym
+        return functools.partial(make_gym_task, cfg.task[len(GYM_PREFIX):], seeds=parse_seeds(g.seeds),
+                                 env_kwargs=parse_kwargs(g.kwargs), steps=g.steps, smooth=g.smooth,
+                                 terminate=g.terminate)
     from gpskit.tasks.registry import make_task
 
     return functools.partial(make_task, cfg.task)
@@ -94,6 +105,14 @@ def make_algorithm(cfg: RunConfig, task: Task) -> Algorithm:
 
 
 def initial_controllers(cfg: RunConfig, task: Task):
+    """One initial controller per condition: PD or LQR on the actuated joints (the task's
+    ``q_index``/``qdot_index``), or zero-mean Gaussian actions of variance ``init_var``."""
+    if cfg.init == "zero":
+        return [zero_controller(task.T, task.dU, task.dX, cfg.init_var) for _ in range(task.n_conditions)]
+    if getattr(task, "q_index", None) is None:
+        why = getattr(task, "joints_missing", f"{task.name} does not say where its joints are in the state")
+        raise ValueError(f"init: {cfg.init} needs the actuated joints' positions and velocities in the "
+                         f"state ({why}); use --init zero")
     out = []
     for c in range(task.n_conditions):
         x0 = task.x0(c)
@@ -104,6 +123,14 @@ def initial_controllers(cfg: RunConfig, task: Task):
             out.append(init_lqr(x0, task.q_index[:task.dU], task.qdot_index[:task.dU], task.T,
                                 getattr(task, "dt", 0.05), init_var=cfg.init_var))
     return out
+
+
+def zero_controller(T: int, dU: int, dX: int, var: float):
+    """Zero-mean Gaussian actions with covariance ``var`` · I, no feedback: needs no joint layout."""
+    from gpskit.types import LinearGaussianController
+
+    return LinearGaussianController(np.zeros((T, dU, dX)), np.zeros((T, dU)),
+                                    np.tile(float(var) * np.eye(dU), (T, 1, 1)))
 
 
 def make_sampler(cfg: RunConfig) -> Sampler:
@@ -292,6 +319,9 @@ class Run:
                     else:
                         self.state, row = self.algo.iteration(self.state, batches, extra=extra)
                     t2 = time.perf_counter()
+                    returns = [b.returns for b in batches if b.returns is not None]
+                    if returns:     # the env's own return, beside the task's distance
+                        row["return"] = float(np.mean(np.concatenate(returns)))
                     row["failed_rollouts"] = sum(len(b.failed_seeds) for b in batches + (extra or []))
                     row["time_sampling"] = round(t1 - t0, 4)
                     row["time_update"] = round(t2 - t1, 4)
@@ -305,7 +335,10 @@ class Run:
     def _save_iteration(self, it: int, batches: list[SampleBatch], row: dict,
                         extra: list[SampleBatch] | None = None) -> None:
         def arrays(b):
-            return {"X": b.X, "U": b.U, "distance": b.distance, "seeds": b.seeds}
+            out = {"X": b.X, "U": b.U, "distance": b.distance, "seeds": b.seeds}
+            if b.returns is not None:
+                out["return"] = b.returns
+            return out
 
         content = {f"cond{b.condition}": arrays(b) for b in batches}
         content.update({f"extra{b.condition}": arrays(b) for b in extra or []})
@@ -349,7 +382,8 @@ class _Progress:
         return self
 
     def update(self, row: dict) -> None:
-        info = (f"samples {row['samples']}  distance {row['distance']:.3f}  cost {row['cost']:.4g}  "
+        ret = f"return {row['return']:.4g}  " if "return" in row else ""
+        info = (f"samples {row['samples']}  distance {row['distance']:.3f}  cost {row['cost']:.4g}  {ret}"
                 f"KL step {row.get('kl_bound', float('nan')):.3g}  eta {row.get('eta', float('nan')):.3g}")
         if self._progress is not None:
             self._progress.update(self._task, advance=1, info=info)
