@@ -164,6 +164,10 @@ def _parser() -> argparse.ArgumentParser:
                                    "OUT/comparison.csv, summary.md, comparison.png and one run directory per "
                                    "(method, seed) under OUT/runs/.")
     _compare_arguments(c)
+    from gpskit.experiment.compare import BASE_FIELDS
+
+    _add_dataclass_options(c, RunConfig, skip=tuple(f.name for f in dataclasses.fields(RunConfig)
+                                                    if f.name not in BASE_FIELDS))
     return p
 
 

@@ -235,7 +235,7 @@ def run_config(spec: CompareSpec, method: Method, seed: int, budget: int) -> Run
         if getattr(section, "policy_samples", 0):
             raise ValueError("policy_samples: must be 0 in a comparison (the sample budget counts "
                              f"{method.samples} rollouts per condition per iteration), got {section.policy_samples}")
-        iterations = spec.ilqg_iterations if method.algo == "ilqg" else budget // (method.samples * _n_conditions(spec.task))
+        iterations = spec.ilqg_iterations if method.algo == "ilqg" else budget // (method.samples * _n_conditions(spec))
         kwargs = dict(spec.base)
         kwargs.update(task=spec.task, algo=method.algo, iterations=max(iterations, 1), samples=method.samples,
                       seed=seed, workers=spec.workers)
@@ -248,7 +248,15 @@ def run_config(spec: CompareSpec, method: Method, seed: int, budget: int) -> Run
 _NCOND: dict[str, int] = {}
 
 
-def _n_conditions(task: str) -> int:
+def _n_conditions(spec: CompareSpec) -> int:
+    from gpskit.experiment.config import is_gym_task
+
+    if is_gym_task(spec.task):     # the conditions are the reset seeds of the gym section
+        from gpskit.tasks.gym_rewards import parse_seeds
+
+        gym = spec.base.get("gym")
+        return len(parse_seeds(gym.seeds)) if gym is not None else 1
+    task = spec.task
     if task not in _NCOND:
         from gpskit.tasks.registry import make_task
 
@@ -259,7 +267,7 @@ def _n_conditions(task: str) -> int:
 
 
 def check_budget(spec: CompareSpec) -> None:
-    n_cond = _n_conditions(spec.task)
+    n_cond = _n_conditions(spec)
     for m in spec.methods:
         if m.algo == "ilqg":
             continue
@@ -556,9 +564,11 @@ def plot_comparison(rows: list[dict], path: Path, title: str = "") -> Path:
 # ------------------------------------------------------------------------------------ CLI
 def add_arguments(p) -> None:
     """The options of `gpskit compare` (cli.py adds the subcommand)."""
+    from gpskit.cli import task_name
     from gpskit.tasks.registry import TASKS
 
-    p.add_argument("task", choices=sorted(TASKS), metavar="TASK", help=f"one of: {', '.join(sorted(TASKS))}")
+    p.add_argument("task", type=task_name, metavar="TASK",
+                   help=f"one of: {', '.join(sorted(TASKS))}, or gym:ENV_ID (with the --gym.* options)")
     p.add_argument("--algos", default=DEFAULT_ALGOS,
                    help="methods, comma-separated: ALGO[@SAMPLES][:FIELD=VALUE...]; without @SAMPLES the "
                         "paper's (lqr-flm 5 with the prior / 20 without, pilco 5, reps/rwr/cem 20 and 100, "
@@ -581,6 +591,22 @@ def add_arguments(p) -> None:
     p.add_argument("--rerun", action="store_true", help="train again runs that are already finished")
 
 
+#: RunConfig fields that `gpskit compare` takes as options, the same for every method.
+BASE_FIELDS = ("init", "init_var", "gym")
+
+
+def _base_config(args) -> dict:
+    """The RunConfig fields of BASE_FIELDS given as options (``--init``, ``--gym.seeds``, ...)."""
+    from gpskit.experiment.config import GymConfig
+
+    given = {k: v for k, v in vars(args).items() if k.split(".")[0] in BASE_FIELDS}
+    base = {k: v for k, v in given.items() if "." not in k}
+    gym = {k.split(".", 1)[1]: v for k, v in given.items() if k.startswith("gym.")}
+    if gym:
+        base["gym"] = GymConfig(**gym)
+    return base
+
+
 def main(args) -> int:
     for name in ("ilqg_iterations", "workers"):
         if getattr(args, name) < 1:
@@ -591,8 +617,9 @@ def main(args) -> int:
     counts["budget"].setdefault("", 400)
     counts["sweep_seeds"].setdefault("", 2)
     methods = parse_methods(args.algos)
+    base = _base_config(args)
     spec = CompareSpec(task=args.task, methods=methods, seeds=counts["seeds"], budget=counts["budget"],
-                       out=args.out or Path("compare") / args.task, sweeps=parse_sweeps(args.sweep, methods),
+                       base=base, out=args.out or Path("compare") / args.task.replace(":", "-"), sweeps=parse_sweeps(args.sweep, methods),
                        sweep_seeds=counts["sweep_seeds"], sweep_budget=counts["sweep_budget"],
                        ilqg_iterations=args.ilqg_iterations, rerun=args.rerun, workers=args.workers)
     t0 = time.perf_counter()
