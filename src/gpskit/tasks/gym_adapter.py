@@ -5,7 +5,8 @@
 - **State = observation.** ``dX = dO`` = the size of the (1-d ``Box``) observation; gpskit's
   dynamics are fitted on it, so it should be (close to) Markov, as the MuJoCo envs' observations
   are. ``dU`` and ``action_low``/``action_high`` come from the (1-d ``Box``) action space.
-- **Cost: yours.** The env's reward is ignored. ``cost`` is a :class:`gpskit.costs.Cost` on
+- **Cost: yours.** The env's reward is not optimised (only summed into the episode's return, a
+  metric); :mod:`gpskit.tasks.gym_rewards` builds costs from the rewards of some envs. ``cost`` is a :class:`gpskit.costs.Cost` on
   (x = observation, u) with exact derivatives, e.g. :class:`QuadraticObsCost` (a quadratic form),
   a sum of gpskit costs, or a differentiable PyTorch function ``fn(x, u)`` / ``fn(x, u, t)``
   (wrapped in :class:`gpskit.costs.FunctionCost`). It is checked against the observation and
