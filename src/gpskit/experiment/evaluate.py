@@ -25,6 +25,8 @@ def _evaluate(sampler, actors, samples, seed):
         if mean.success is not None and noisy.success is not None:
             entry["success_noiseless"] = bool(mean.success[0])
             entry["successes"] = [bool(s) for s in noisy.success]
+        if mean.returns is not None and noisy.returns is not None:
+            entry.update(return_noiseless=float(mean.returns[0]), returns=[float(r) for r in noisy.returns])
         per_condition.append(entry)
     noiseless = np.array([p["distance_noiseless"] for p in per_condition])
     noisy = np.concatenate([p["distances"] for p in per_condition])
@@ -33,12 +35,19 @@ def _evaluate(sampler, actors, samples, seed):
         ok_noiseless = np.array([p["success_noiseless"] for p in per_condition])
     else:
         ok_noisy, ok_noiseless = noisy < INSERTED, noiseless < INSERTED
-    return {
+    out = {
         "mean_distance": float(noisy.mean()), "mean_distance_noiseless": float(noiseless.mean()),
         "success_rate": float(ok_noisy.mean()),
         "success_rate_noiseless": float(ok_noiseless.mean()),
         "conditions": per_condition,
     }
+    if all("returns" in p for p in per_condition):   # tasks with an env reward (gym:ENV_ID)
+        ret_noiseless = np.array([p["return_noiseless"] for p in per_condition])
+        ret = np.concatenate([p["returns"] for p in per_condition])
+        out.update(mean_return=float(ret.mean()), median_return=float(np.median(ret)),
+                   mean_return_noiseless=float(ret_noiseless.mean()),
+                   median_return_noiseless=float(np.median(ret_noiseless)))
+    return out
 
 
 def evaluate_run(path: Path, samples: int = 10, seed: int = 12345, holes: int | None = None,
@@ -50,6 +59,9 @@ def evaluate_run(path: Path, samples: int = 10, seed: int = 12345, holes: int | 
     training rollout has tried). ``last_sampled`` holds the same numbers for the controllers
     that drew the last iteration's samples, when the algorithm keeps them, since an update can
     make things worse and a user should see both.
+
+    Tasks with an environment reward (``gym:ENV_ID``) also get the episode returns by that reward:
+    per condition ``return_noiseless`` and ``returns``, and their mean and median.
 
     Runs whose algorithm learns a policy (gps, mdgps), or any run given a ``policy`` file, also
     get the policy's numbers (``policy``: on the run's conditions; with ``holes`` = K, ``holes``:
