@@ -127,12 +127,13 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
     d = to_dict(cfg)
     assert d["gps"]["kl_step"] == 0.3 and d["gps"]["epochs"] == 7 and "step" not in d["gps"]
     assert d["mdgps"]["prior"] == "none" and d["mdgps"]["max_step_mult"] == 2.0
+    assert d["mdgps"]["exploration_decay"] == to_dict(GPSConfig())["exploration_decay"] == 1.0
     assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig()), **to_dict(DynamicsConfig()), "fallback": True,
                             "fallback_tolerance": 0.1, "fallback_shrink": 0.5}
     assert from_dict(RunConfig, d) == cfg
     # A partial section keeps the section's own defaults (MDGPS's max_step_mult is 2).
     md = from_dict(MDGPSConfig, {"kl_step": 0.5})
-    assert md.step == TrajectoryStepConfig(kl_step=0.5, max_step_mult=2.0)
+    assert md.step == TrajectoryStepConfig(kl_step=0.5, max_step_mult=2.0, exploration_decay=1.0)
     with pytest.raises(ValueError, match="unknown field.*step"):
         from_dict(GPSConfig, {"step": {"kl_step": 0.5}})
 
@@ -143,11 +144,28 @@ def test_a_config_json_without_the_newer_fields_loads():
     data = json.loads((DATA / "old_config.json").read_text())
     assert "action_limits" not in data["gps"]
     cfg = from_dict(RunConfig, data)
-    assert cfg.algo == "gps" and cfg.gps.step == TrajectoryStepConfig()
-    assert cfg.mdgps.step == TrajectoryStepConfig(max_step_mult=2.0)
+    assert cfg.algo == "gps" and cfg.gps.step == TrajectoryStepConfig(exploration_decay=1.0)
+    assert cfg.mdgps.step == TrajectoryStepConfig(max_step_mult=2.0, exploration_decay=1.0)
     assert cfg.lqr_flm == LQRFLMConfig() and cfg.gps.dynamics == DynamicsConfig()
     for section in ("lqr_flm", "gps", "mdgps"):
         assert {k: v for k, v in to_dict(cfg)[section].items() if k in data[section]} == data[section]
+
+
+def test_a_run_directory_from_before_the_stable_step_keeps_its_settings():
+    """An LQR-FLM config.json without exploration_decay / fallback was trained without them:
+    loaded as a run it gets the values that reproduce it, a new run the new defaults."""
+    from gpskit.experiment.config import with_earlier_settings
+
+    data = json.loads((DATA / "old_config.json").read_text())
+    assert "exploration_decay" not in data["lqr_flm"] and "fallback" not in data["lqr_flm"]
+    old = from_dict(RunConfig, with_earlier_settings(data))
+    assert old.lqr_flm.step.exploration_decay == 1.0 and old.lqr_flm.fallback is False
+    new = from_dict(RunConfig, {})
+    assert new.lqr_flm.step.exploration_decay == 0.94 and new.lqr_flm.fallback is True
+    # What a config.json says is kept.
+    data["lqr_flm"].update(exploration_decay=0.5, fallback=True)
+    kept = from_dict(RunConfig, with_earlier_settings(data))
+    assert kept.lqr_flm.step.exploration_decay == 0.5 and kept.lqr_flm.fallback is True
 
 
 @pytest.mark.parametrize("argv, check", [
@@ -157,7 +175,8 @@ def test_a_config_json_without_the_newer_fields_loads():
     (["--algo", "gps", "--gps.kl-step", "0.1", "--gps.prior-strength", "2", "--gps.epochs", "3"],
      lambda c: c.gps.step.kl_step == 0.1 and c.gps.dynamics.prior_strength == 2.0 and c.gps.epochs == 3),
     (["--mdgps.kl-step", "0.4", "--no-mdgps.adaptive-step", "--mdgps.regularization", "1e-4"],
-     lambda c: c.mdgps.step == TrajectoryStepConfig(kl_step=0.4, adaptive_step=False, max_step_mult=2.0)
+     lambda c: c.mdgps.step == TrajectoryStepConfig(kl_step=0.4, adaptive_step=False, max_step_mult=2.0,
+                                                    exploration_decay=1.0)
      and c.mdgps.dynamics.regularization == 1e-4)])
 def test_the_options_keep_their_spellings(argv, check):
     cfg = _build_config(_parser().parse_args(["train", "peg2d", *argv]))

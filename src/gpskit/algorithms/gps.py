@@ -70,8 +70,9 @@ def check_policy_fields(cfg) -> None:
 class GPSConfig:
     """Settings of guided policy search (trajectory step as LQR-FLM, plus the policy and the dual)."""
 
-    step: TrajectoryStepConfig = inline(TrajectoryStepConfig)
-    """The trajectory step (its KL bound to the previous controller)."""
+    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(exploration_decay=1.0))
+    """The trajectory step (its KL bound to the previous controller; no exploration decay: on
+    hole3d it cost the policy its held-out holes, see docs/algorithms.md)."""
     dynamics: DynamicsConfig = inline(DynamicsConfig)
     """The dynamics fit and its prior."""
     hidden_layers: int = 1

@@ -52,9 +52,10 @@ log = logging.getLogger(__name__)
 class MDGPSConfig:
     """Settings of mirror-descent GPS (C-step as LQR-FLM but against the linearised policy)."""
 
-    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(max_step_mult=2.0))
+    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(max_step_mult=2.0, exploration_decay=1.0))
     """The C-step (its KL bound to the linearised policy; max_step_mult 2: larger C-steps let
-    the controllers go where the policy has no data)."""
+    the controllers go where the policy has no data; no exploration decay: on hole2d it cost the
+    policy its held-out holes, see docs/algorithms.md)."""
     dynamics: DynamicsConfig = inline(DynamicsConfig)
     """The dynamics fit and its prior."""
     hidden_layers: int = 1

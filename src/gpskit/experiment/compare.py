@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gpskit.experiment.config import RunConfig, flat_hints, from_dict, relevant_config, to_dict
+from gpskit.experiment.config import RunConfig, flat_hints, from_dict, relevant_config, to_dict, with_earlier_settings
 from gpskit.experiment.storage import read_csv, read_json, write_csv, write_json
 
 log = logging.getLogger(__name__)
@@ -319,8 +319,9 @@ def train_one(path: Path, cfg: RunConfig, rerun: bool) -> tuple[list[dict], floa
 
     t0 = time.perf_counter()
     if (path / CHECKPOINT).exists() and not rerun:
-        # Through RunConfig, so that fields added since the run was written count as their defaults.
-        held = to_dict(from_dict(RunConfig, read_json(path / CONFIG)))
+        # Through RunConfig, so that fields added since the run was written count as the values
+        # that reproduce it (their defaults, or the earlier settings of with_earlier_settings).
+        held = to_dict(from_dict(RunConfig, with_earlier_settings(read_json(path / CONFIG))))
         diff = _differences(_relevant(held, cfg), _relevant(to_dict(cfg), cfg))
         if diff:
             raise CompareError(f"{path}: holds a run with other settings ({'; '.join(diff[:3])}); "

@@ -205,6 +205,21 @@ def to_dict(cfg) -> dict:
     return out
 
 
+#: Settings added with a default that changes results, and the value that reproduces a run
+#: written before them: a config.json without the key gets that value, so an older run
+#: directory resumes (and evaluates) as it was trained.
+EARLIER = {"lqr_flm": {"exploration_decay": 1.0, "fallback": False}}
+
+
+def with_earlier_settings(data: dict) -> dict:
+    """``data`` (a RunConfig as config.json holds it) with the keys of :data:`EARLIER` it lacks."""
+    out = dict(data)
+    for section, values in EARLIER.items():
+        if isinstance(out.get(section), dict):
+            out[section] = {**values, **out[section]}
+    return out
+
+
 def from_dict(cls, data: dict, base=None):
     """Rebuild a config dataclass from :func:`to_dict`'s form, refusing unknown keys by name;
     fields not given keep their defaults (or those of ``base``, an instance of ``cls``)."""

@@ -30,7 +30,7 @@ from typing import Callable
 import numpy as np
 
 from gpskit.algorithms.base import Algorithm
-from gpskit.experiment.config import RunConfig, config_digest, from_dict, to_dict
+from gpskit.experiment.config import RunConfig, config_digest, from_dict, to_dict, with_earlier_settings
 from gpskit.experiment.storage import (RunDirError, inside, load_npz, read_csv, read_json,
                                        remove_orphan_temporaries, save_npz, write_csv, write_json)
 from gpskit.sampling import SampleBatch, Sampler
@@ -219,7 +219,7 @@ class Run:
             raise RunDirError(f"{path}: run directory not found")
         try:
             data = read_json(path / CONFIG)
-            cfg = from_dict(RunConfig, data)
+            cfg = from_dict(RunConfig, with_earlier_settings(data))
         except (TypeError, ValueError) as err:
             if isinstance(err, RunDirError):
                 raise
