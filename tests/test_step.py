@@ -234,6 +234,8 @@ def test_a_batch_is_judged_against_the_best_measured_controller():
     # The best drawn again: its batches are averaged, and a bad draw of it is not dropped.
     keep, again = judge_batch(best, b, 60.0, 1.0, 1.0, resampled=True, tolerance=tol)
     assert keep and again.controller is b and (again.cost, again.count) == (40.0, 2)
+    keep, same = judge_batch(best, c, float("inf"), 1.0, 1.0, resampled=False, tolerance=tol)
+    assert not keep and same is best
     with pytest.raises(ValueError, match="^cost: "):
-        judge_batch(best, c, float("nan"), 1.0, 1.0, resampled=False, tolerance=tol)
+        judge_batch(None, c, float("nan"), 1.0, 1.0, resampled=False, tolerance=tol)
     assert isinstance(again, BestController)

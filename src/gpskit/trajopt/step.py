@@ -121,12 +121,15 @@ def judge_batch(best: BestController | None, controller: LinearGaussianControlle
     joins the best's mean. A cost below the best's makes ``controller`` the best; one above
     ``best.cost + tolerance · (first_cost − best.cost)`` drops it (``keep`` false). One
     batch is weak evidence that a controller is better, and a single missed rollout is strong
-    evidence that it is worse, so the test is asymmetric.
+    evidence that it is worse, so the test is asymmetric. A non-finite cost drops a new
+    controller (the best's own batches are kept, without joining its mean).
     """
-    if not np.isfinite(cost):
-        raise ValueError(f"cost: expected a finite mean batch cost, got {cost!r}")
     if best is None:
+        if not np.isfinite(cost):
+            raise ValueError(f"cost: expected a finite mean batch cost, got {cost!r}")
         return True, BestController(controller, cost, 1, cost, step_mult, eta)
+    if not np.isfinite(cost):
+        return resampled, best          # no evidence for a controller whose batch cost overflowed
     if resampled:
         n = best.count + 1
         return True, replace(best, cost=(best.cost * best.count + cost) / n, count=n)
