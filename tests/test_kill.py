@@ -34,16 +34,22 @@ def test_random_kills_then_resume_match_an_uninterrupted_run(tmp_path, task, ext
 
     rng = np.random.default_rng(11)
     kills, runs, mid_run, d = 0, 0, 0, tmp_path / "killed0"
+
+    def more():
+        # Ten kills, and more (up to 30) while fewer than five have landed inside a run: how many
+        # land there depends on this machine's speed against the reference run's.
+        return kills < 10 or (mid_run < 5 and kills < 30)
+
     while True:
         cmd = ["resume", str(d)] if (d / "checkpoint.npz").exists() else \
             ["train", task, "--iterations", str(iterations), "--out", str(d), *args]
         proc = subprocess.Popen([sys.executable, "-m", "gpskit.cli", "--quiet", *cmd],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        if kills < 10:
+        if more():
             # Anywhere from the imports to near the end of a whole run: before, between or inside
             # iterations (sampling, the update, the atomic writes of samples, checkpoint, metrics).
             time.sleep(float(rng.uniform(0.35, 0.95)) * wall)
-        if kills < 10 and proc.poll() is None:
+        if more() and proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait()
             kills += 1
@@ -54,8 +60,8 @@ def test_random_kills_then_resume_match_an_uninterrupted_run(tmp_path, task, ext
         # This directory's run is complete, after every kill it took: exactly the reference.
         assert _strip(read_csv(d / "metrics.csv")) == expected, f"{d} after kills"
         runs += 1
-        if kills >= 10:
+        if not more():
             break
         d = tmp_path / f"killed{runs}"
-    assert kills == 10 and runs >= 1
+    assert kills >= 10 and runs >= 1
     assert mid_run >= 5, f"only {mid_run} of the kills landed after the first iteration and before the last"
