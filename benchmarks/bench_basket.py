@@ -28,19 +28,13 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_stability import parse_seeds  # noqa: E402
+
 #: An iteration "succeeds" when at least this share of its rollouts (all conditions) succeed.
 SHARE = 0.8
 #: The issue's target: samples per condition, and seeds out of 5.
 TARGET_SAMPLES, TARGET_SEEDS = 200, 4
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``0-4`` or ``1,2,5`` (or a mix: ``0-2,7``)."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        seeds.extend(range(int(lo), int(hi) + 1) if hi else [int(lo)])
-    return seeds
 
 
 def summarize(success: np.ndarray, samples_per_condition: np.ndarray) -> dict:

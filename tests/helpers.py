@@ -41,3 +41,12 @@ def random_cost(rng, T, dX, dU):
 def random_problem(rng, T, dX, dU):
     """Dynamics, cost and a controller of one random linear-quadratic problem."""
     return random_dynamics(rng, T, dX, dU), random_cost(rng, T, dX, dU), random_controller(rng, T, dX, dU)
+
+
+def explosive_dynamics(rng, T, dX, dU, gain: float = 2.5) -> LinearGaussianDynamics:
+    """Random dynamics whose state grows by ``gain`` per step: over enough steps the value
+    function outgrows any eta, so no eta meets a small KL bound."""
+    base = random_dynamics(rng, T, dX, dU)
+    Fm = base.Fm.copy()
+    Fm[:, :, :dX] = gain * np.eye(dX)
+    return LinearGaussianDynamics(Fm, base.fv, base.covar, base.x0_mean, base.x0_covar)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import random_controller, random_cost, random_dynamics
+from helpers import explosive_dynamics, random_controller, random_cost, random_dynamics
 
 from gpskit.algorithms.gps import GPS, GPSConfig, dual_update, guided_step, policy_trajectory_kl
 from gpskit.algorithms.mdgps import MDGPSConfig
@@ -433,12 +433,7 @@ def test_trajectory_step_keeps_the_previous_controller_when_no_eta_fits(caplog):
     eta -> inf) is kept with a warning instead of stopping the run."""
     rng = np.random.default_rng(3)
     T, dX, dU = 40, 3, 2
-    base = random_dynamics(rng, T, dX, dU)
-    Fm = base.Fm.copy()
-    Fm[:, :, :dX] = 2.5 * np.eye(dX)
-    from gpskit.types import LinearGaussianDynamics
-
-    dyn = LinearGaussianDynamics(Fm, base.fv, base.covar, base.x0_mean, base.x0_covar)
+    dyn = explosive_dynamics(rng, T, dX, dU)
     prev, pol = random_controller(rng, T, dX, dU), random_controller(rng, T, dX, dU)
     cost = random_cost(rng, T, dX, dU)
     with pytest.raises(EtaSearchError, match="no eta") as err:

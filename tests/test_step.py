@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import random_controller, random_cost, random_dynamics, random_problem
+from helpers import explosive_dynamics, random_controller, random_cost, random_dynamics, random_problem
 
 from gpskit.algorithms.gps import GPSConfig
 from gpskit.algorithms.lqr_flm import LQRFLMConfig
@@ -18,7 +18,6 @@ from gpskit.experiment.config import RunConfig, config_digest, from_dict, to_dic
 from gpskit.experiment.storage import load_npz, read_csv, save_npz
 from gpskit.trajopt import (BestController, EtaSearchError, judge_batch, StepAdaptation, TrajectoryStepConfig, adapt_step_mult, expected_cost,
                             forward_pass, kl_constrained_update, trajectory_step)
-from gpskit.types import LinearGaussianDynamics
 
 DATA = Path(__file__).parent / "data"
 
@@ -86,10 +85,7 @@ def test_one_failure_contract_for_both_forms_of_the_step():
     the caller needs for its fallback; neither picks one itself."""
     rng = np.random.default_rng(3)
     T, dX, dU = 40, 3, 2
-    base = random_dynamics(rng, T, dX, dU)
-    Fm = base.Fm.copy()
-    Fm[:, :, :dX] = 2.5 * np.eye(dX)
-    dyn = LinearGaussianDynamics(Fm, base.fv, base.covar, base.x0_mean, base.x0_covar)
+    dyn = explosive_dynamics(rng, T, dX, dU)
     cost, prev = random_cost(rng, T, dX, dU), random_controller(rng, T, dX, dU)
     cfg = TrajectoryStepConfig(kl_step=1e-4)
     for term in (None, (random_controller(rng, T, dX, dU), 1.0)):

@@ -70,6 +70,20 @@ def check_positive(obj, names) -> None:
             raise ValueError(f"{name}: expected a positive number, got {v!r}")
 
 
+def check_fraction(obj, name: str) -> None:
+    """Refuse a field that is not a number in (0, 1]."""
+    v = getattr(obj, name)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 1:
+        raise ValueError(f"{name}: expected a number in (0, 1], got {v!r}")
+
+
+def check_bools(obj, names) -> None:
+    """Refuse fields that are not true or false."""
+    for name in names:
+        if not isinstance(getattr(obj, name), bool):
+            raise ValueError(f"{name}: expected true or false, got {getattr(obj, name)!r}")
+
+
 def check_ints(obj, names_lo) -> None:
     """Refuse fields that are not integers at least their bound: ``names_lo`` = ((name, lo), ...)."""
     for name, lo in names_lo:

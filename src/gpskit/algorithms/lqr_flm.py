@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from gpskit._checks import check_bools, check_fraction
 from gpskit.algorithms.base import (Algorithm, best_arrays, best_fields, inline, load_priors, prior_arrays, step_arrays,
                                     step_fields)
 from gpskit.costs import Cost, quadratic_expansion
@@ -23,7 +24,6 @@ from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
 from gpskit.trajopt import (BestController, EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult,
                             judge_batch, scaled_covariance, trajectory_step)
-from gpskit.trajopt.step import check_fraction
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
 log = logging.getLogger(__name__)
@@ -48,8 +48,7 @@ class LQRFLMConfig:
     """Factor on the best controller's covariance when a step from it is dropped."""
 
     def __post_init__(self):
-        if not isinstance(self.fallback, bool):
-            raise ValueError(f"fallback: expected true or false, got {self.fallback!r}")
+        check_bools(self, ("fallback",))
         v = self.fallback_tolerance
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v >= 0):
             raise ValueError(f"fallback_tolerance: expected a non-negative number, got {v!r}")

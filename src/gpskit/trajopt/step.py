@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from gpskit._checks import check_positive
+from gpskit._checks import check_bools, check_fraction, check_positive
 from gpskit.trajopt.dual import KLUpdate, kl_constrained_update, policy_constrained_update
 from gpskit.trajopt.lqr import forward_pass
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
@@ -47,9 +47,7 @@ class TrajectoryStepConfig:
     def __post_init__(self):
         check_positive(self, ("kl_step", "min_step_mult", "max_step_mult", "init_eta"))
         check_fraction(self, "exploration_decay")
-        for name in ("adaptive_step", "action_limits"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
+        check_bools(self, ("adaptive_step", "action_limits"))
         if self.min_step_mult > self.max_step_mult:
             raise ValueError(f"min_step_mult: must not exceed max_step_mult ({self.max_step_mult}), "
                              f"got {self.min_step_mult}")
@@ -103,13 +101,6 @@ class BestController:
     first_cost: float
     step_mult: float
     eta: float
-
-
-def check_fraction(config, name: str) -> None:
-    """A field that must be a number in (0, 1]."""
-    v = getattr(config, name)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 1:
-        raise ValueError(f"{name}: expected a number in (0, 1], got {v!r}")
 
 
 def judge_batch(best: BestController | None, controller: LinearGaussianController, cost: float,
