@@ -92,14 +92,16 @@ def init_state(config: LQRFLMConfig, controllers: list[LinearGaussianController]
 
 
 def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatch, cost: Cost,
-                     prior: GMMPrior | None, limits=None) -> tuple[ConditionState, dict]:
-    """One LQR-FLM step for one condition; returns the new condition state and diagnostics."""
+                     prior: GMMPrior | None, limits=None, mean_cost: float | None = None) -> tuple[ConditionState, dict]:
+    """One LQR-FLM step for one condition; returns the new condition state and diagnostics.
+    ``mean_cost``: the batch's mean trajectory cost, if the caller has it already."""
     if prior is not None:
         prior.update(batch.X, batch.U)
     step = config.step
     best = cs.best
     if config.fallback:
-        mean_cost = float(cost.evaluate(batch.X, batch.U).sum(axis=1).mean())
+        if mean_cost is None:
+            mean_cost = float(cost.evaluate(batch.X, batch.U).sum(axis=1).mean())
         keep, best = judge_batch(cs.best, cs.controller, mean_cost, cs.step_mult, cs.eta, cs.resampled,
                                  config.fallback_tolerance)
         if not keep:
@@ -153,13 +155,14 @@ def iteration(config: LQRFLMConfig, state: LQRFLMState, batches: list[SampleBatc
     if len(batches) != len(state.conditions) or len(costs) != len(state.conditions):
         raise ValueError(f"batches, costs: expected one per condition ({len(state.conditions)}), "
                          f"got {len(batches)} and {len(costs)}")
+    sums = [c.evaluate(b.X, b.U).sum(axis=1) for b, c in zip(batches, costs)]
     new_conditions, infos = [], []
-    for cs, batch, prior, cost in zip(state.conditions, batches, state.priors, costs):
-        new, info = update_condition(config, cs, batch, cost, prior, limits)
+    for cs, batch, prior, cost, total in zip(state.conditions, batches, state.priors, costs, sums):
+        new, info = update_condition(config, cs, batch, cost, prior, limits, float(total.mean()))
         new_conditions.append(new)
         infos.append(info)
     n = sum(b.N for b in batches)
-    total_cost = np.concatenate([c.evaluate(b.X, b.U).sum(axis=1) for b, c in zip(batches, costs)])
+    total_cost = np.concatenate(sums)
     metrics = {
         "iteration": state.iteration,
         "samples": state.samples + n,
