@@ -19,10 +19,11 @@ import time
 import numpy as np
 
 from gpskit.algorithms.lqr_flm import LQRFLMConfig, init_state, iteration
+from gpskit.costs import QuadraticObsCost
 from gpskit.dynamics import DynamicsConfig
 from gpskit.experiment.runner import sample_seeds
 from gpskit.sampling import Sampler
-from gpskit.tasks.gym_adapter import GymTask, QuadraticObsCost
+from gpskit.tasks.gym_task import GymTask
 from gpskit.types import LinearGaussianController
 
 DIST_WEIGHT = 100.0  # on |fingertip - target|^2 / 2

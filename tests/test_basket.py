@@ -13,7 +13,7 @@ from gpskit.sampling import rollout
 from gpskit.tasks.base import SimulationError
 from gpskit.tasks.basket import (BALL_RADIUS, FLOOR_TOP, INNER_HALF_WIDTH, RIM, SUCCESS_RADIUS, TARGET_OFFSET,
                                  WALL_THICKNESS, BasketIn, BasketOut)
-from gpskit.tasks.gym_env import GymEnv
+from gpskit.tasks.task_env import TaskEnv
 from gpskit.tasks.mujoco_task import mujoco  # imported through gpskit, so MUJOCO_GL is set first
 from gpskit.tasks.registry import make_task
 from gpskit.types import LinearGaussianController
@@ -300,7 +300,7 @@ def test_cost_prefers_the_target_and_counts_the_last_step_most(task):
 def test_gym_env_passes_check_env(task):
     from gymnasium.utils.env_checker import check_env
 
-    env = GymEnv(task)
+    env = TaskEnv(task)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # advice about unbounded / unnormalised Box spaces
         check_env(env, skip_render_check=True)
@@ -309,7 +309,7 @@ def test_gym_env_passes_check_env(task):
 
 
 def test_gym_episode_reports_distance_and_success(task):
-    env = GymEnv(task, condition=1)
+    env = TaskEnv(task, condition=1)
     env.reset(seed=0)
     rewards = []
     for t in range(task.T):

@@ -9,7 +9,7 @@ import pytest
 
 from gpskit.sampling import rollout
 from gpskit.tasks.base import SimulationError
-from gpskit.tasks.gym_env import GymEnv
+from gpskit.tasks.task_env import TaskEnv
 from gpskit.tasks.mujoco_task import mujoco  # imported through gpskit, so MUJOCO_GL is set first
 from gpskit.tasks.peg import Peg2D, Peg3D
 from gpskit.tasks.registry import TASKS, make_task
@@ -111,7 +111,7 @@ def test_site_velocities_match_finite_differences(task):
 def test_gym_env_passes_check_env(task):
     from gymnasium.utils.env_checker import check_env
 
-    env = GymEnv(task)
+    env = TaskEnv(task)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # advice about unbounded / unnormalised Box spaces
         check_env(env, skip_render_check=True)
@@ -122,7 +122,7 @@ def test_gym_env_passes_check_env(task):
 def test_gym_return_is_minus_trajectory_cost(task):
     rng = np.random.default_rng(1)
     U = rng.uniform(-3, 3, (task.T, task.dU))
-    env = GymEnv(task, condition=0)
+    env = TaskEnv(task, condition=0)
     obs, info = env.reset(seed=0)
     rewards, X = [], [info["x"]]
     for t in range(task.T):
@@ -147,13 +147,13 @@ def test_gym_return_is_minus_trajectory_cost(task):
 
 def test_gym_env_conditions():
     task = Peg2D(hole_x=[1.0, 0.8, 1.2])
-    env = GymEnv(task)
+    env = TaskEnv(task)
     _, info = env.reset(seed=0, options={"condition": 2})
     assert info["condition"] == 2 and task.condition == 2
     drawn = {env.reset(seed=s)[1]["condition"] for s in range(30)}
     assert drawn == {0, 1, 2}
     assert env.reset(seed=5)[1]["condition"] == env.reset(seed=5)[1]["condition"]
-    assert GymEnv(task, condition=1).reset(seed=3)[1]["condition"] == 1
+    assert TaskEnv(task, condition=1).reset(seed=3)[1]["condition"] == 1
     with pytest.raises(ValueError, match="condition"):
         env.reset(options={"condition": 3})
     with pytest.raises(ValueError, match="unknown keys"):
@@ -411,7 +411,7 @@ def test_render(task):
     assert img.std() > 1.0
     cam = task.model.cam(0).name
     assert task.render(64, 48, camera=cam).shape == (48, 64, 3)
-    env = GymEnv(task, render_mode="rgb_array", render_size=(32, 24))
+    env = TaskEnv(task, render_mode="rgb_array", render_size=(32, 24))
     env.reset(seed=0)
     assert env.render().shape == (24, 32, 3)
 

@@ -4,7 +4,7 @@ from gpskit.costs.action import ActionCost
 from gpskit.costs.base import Cost, CostDerivatives, quadratic_expansion
 from gpskit.costs.combine import CostSum, FunctionCost
 from gpskit.costs.ramps import RAMP_KINDS, time_ramp
-from gpskit.costs.state import DistanceCost, StateQuadraticCost, StateTargetCost
+from gpskit.costs.state import DistanceCost, QuadraticObsCost, StateQuadraticCost, StateTargetCost
 
 __all__ = [
     "Cost",
@@ -14,6 +14,7 @@ __all__ = [
     "StateTargetCost",
     "StateQuadraticCost",
     "DistanceCost",
+    "QuadraticObsCost",
     "CostSum",
     "FunctionCost",
     "time_ramp",

@@ -1,4 +1,5 @@
-"""State costs: distances of selected points to targets, and a plain quadratic in the state."""
+"""State costs: distances of selected points to targets, a plain quadratic in the state, and a
+quadratic in the state (an observation, for a gymnasium env) and the action."""
 
 from __future__ import annotations
 
@@ -262,3 +263,71 @@ class DistanceCost(Cost):
         out = CostDerivatives(**d)
         ramp = _ramp_for(self.ramp, X.shape[-2])
         return out if ramp is None else out.scale(ramp)
+
+
+class QuadraticObsCost(Cost):
+    """``l_t = ramp_t · ½ (o_t − o*_t)ᵀ Q (o_t − o*_t) + ½ u_tᵀ R u_t``.
+
+    Q: [dO, dO] symmetric positive semi-definite, or a vector [dO] of diagonal weights (zeros
+    leave an observation entry out of the cost). target: [dO] or [T, dO]. R: a scalar, a vector
+    [dU] of diagonal weights or a [dU, dU] matrix, positive semi-definite. ramp: optional per-step
+    multiplier [T] of the observation term (e.g. :func:`gpskit.costs.time_ramp` with a heavier
+    last step); the action term is not ramped.
+    """
+
+    def __init__(self, Q, target, R=0.0, ramp=None):
+        Q = as_array("Q", Q)
+        if Q.ndim == 1:
+            if np.any(Q < 0):
+                raise ValueError(f"Q: diagonal weights must be >= 0, got {Q.tolist()}")
+            Q = np.diag(Q)
+        self._state = StateQuadraticCost(Q, target, ramp=ramp)
+        self.dX = self._state.dX
+        R = as_array("R", R)
+        if R.ndim == 0:
+            if R < 0:
+                raise ValueError(f"R: must be >= 0, got {float(R)}")
+            self.dU = None
+        elif R.ndim == 1:
+            if R.size == 0 or np.any(R < 0):
+                raise ValueError(f"R: diagonal weights must be a non-empty vector >= 0, got {R.tolist()}")
+            self.dU = R.shape[0]
+        elif R.ndim == 2:
+            if R.shape[0] != R.shape[1] or R.shape[0] == 0:
+                raise ValueError(f"R: expected a square matrix [dU, dU], got shape {list(R.shape)}")
+            check_pd("R", R, semi=True)
+            R = 0.5 * (R + R.T)
+            self.dU = R.shape[0]
+        else:
+            raise ValueError(f"R: expected a scalar, [dU] or [dU, dU], got shape {list(R.shape)}")
+        self.R = R
+
+    @property
+    def Q(self) -> np.ndarray:
+        return self._state.Q
+
+    @property
+    def target(self) -> np.ndarray:
+        return self._state.target
+
+    def __repr__(self) -> str:
+        return f"QuadraticObsCost(dX={self.dX}, dU={self.dU}, R shape={list(self.R.shape)})"
+
+    def _R(self, dU: int) -> np.ndarray:
+        if self.R.ndim == 2:
+            return self.R
+        return np.diag(np.broadcast_to(self.R, (dU,)))
+
+    def evaluate(self, X, U) -> np.ndarray:
+        X, U = _check_xu(X, U, dX=self.dX, dU=self.dU)
+        R = self._R(U.shape[-1])
+        return self._state.evaluate(X, U) + 0.5 * np.einsum("...i,ij,...j->...", U, R, U)
+
+    def derivatives(self, X, U) -> CostDerivatives:
+        X, U = _check_xu(X, U, dX=self.dX, dU=self.dU)
+        d = self._state.derivatives(X, U)
+        R = self._R(U.shape[-1])
+        lu = U @ R
+        luu = np.broadcast_to(R, U.shape + (U.shape[-1],)).copy()
+        return CostDerivatives(d.l + 0.5 * np.einsum("...i,...i->...", lu, U), d.lx, d.lu + lu,
+                               d.lxx, d.luu + luu, d.lux)

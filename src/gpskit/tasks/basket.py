@@ -46,6 +46,7 @@ from typing import Sequence
 import numpy as np
 
 from gpskit.tasks.mujoco_task import MujocoTask
+from gpskit.tasks.physics import load_asset
 
 BALL_RADIUS = 0.04
 #: Top of the basket's floor above the table, half the inner width, top of the walls.
@@ -77,8 +78,6 @@ class BasketTask(MujocoTask):
         if bx.ndim != 1 or bx.size < 1 or not np.all(np.isfinite(bx)):
             raise ValueError(f"basket_x: expected a finite number or a sequence of them, got {basket_x!r}")
         self._basket_x = bx
-        from gpskit.tasks.mujoco_task import load_asset
-
         model = load_asset(self.xml)
         qpos0 = self._starts(model, bx)
         super().__init__(model, T=T, substeps=10, sites=("grip", "wrist"), axes=(0, 2), qpos0=qpos0, name=name)

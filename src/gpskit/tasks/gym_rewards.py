@@ -139,14 +139,14 @@ def parse_kwargs(text: str, what: str = "gym.kwargs") -> dict[str, Any]:
 
 def make_gym_task(env_id: str, seeds: Sequence[int] = (0,), env_kwargs: Mapping[str, Any] | None = None,
                   steps: int = 0, smooth: float = 0.0, terminate: str = "hold"):
-    """The task of ``gpskit train gym:ENV_ID``: :class:`~gpskit.tasks.gym_adapter.GymTask` on
+    """The task of ``gpskit train gym:ENV_ID``: :class:`~gpskit.tasks.gym_task.GymTask` on
     ``gymnasium.make(env_id, **env_kwargs)`` with the reward-derived cost, one condition per reset
     seed, ``steps`` env steps per episode (0: the env's ``max_episode_steps``), and the actuated
     joints' observation indices where the observation holds them (for ``--init pd``/``lqr``).
     Errors name the option that caused them."""
     import gymnasium as gym
 
-    from gpskit.tasks.gym_adapter import GymTask
+    from gpskit.tasks.gym_task import GymTask
 
     try:
         env = gym.make(env_id, **dict(env_kwargs or {}))

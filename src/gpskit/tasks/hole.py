@@ -204,7 +204,7 @@ def bevelled_model(xml: str, chamfer: float):
     """
     import mujoco
 
-    from gpskit.tasks.mujoco_task import load_spec
+    from gpskit.tasks.physics import load_spec
 
     spec = load_spec(xml)
     w, c, d = HOLE_HALF_WIDTH, float(chamfer), HOLE_DEPTH

@@ -10,106 +10,21 @@ then their velocities in the same order. Index arrays into the state are exposed
 ``qdot_index``, ``site_pos_index`` and ``site_vel_index`` ([n_sites, n_axes]).
 
 One control step holds the action for ``substeps`` simulator steps. The simulator clips the
-action to the actuators' ``ctrlrange``; an action that is not finite or beyond ``MAX_ACTION``
-(MuJoCo's own bound for a sane control, 1e10) raises :class:`SimulationError`, as does any NaN/inf
-or any MuJoCo warning (bad qpos/qvel/qacc, bad control, full contact or constraint buffers)
-during a step. MuJoCo resets the simulation by itself when its state goes bad; the warning
-counters are how that is detected.
+action to the actuators' ``ctrlrange``; an action that is not finite or beyond
+:data:`~gpskit.tasks.physics.MAX_ACTION` raises :class:`~gpskit.tasks.base.SimulationError`, as
+does any NaN/inf or MuJoCo warning during a step (:class:`~gpskit.tasks.physics.Physics` does the
+simulating, checking, state saving and rendering; this class gives it a state layout and
+conditions).
 """
 
 from __future__ import annotations
 
-import math
-import os
+from typing import Mapping, Sequence
 
-# Headless rendering by default; set MUJOCO_GL yourself (before importing gpskit) to override.
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
 
-from importlib import resources  # noqa: E402
-from typing import Mapping, Sequence  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from gpskit.tasks.base import RenderError, SimulationError, Task  # noqa: E402
-
-try:
-    import mujoco  # noqa: E402
-except RuntimeError as _err:  # mujoco refuses an unknown MUJOCO_GL when it is imported
-    raise RenderError(f"MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: mujoco does not accept it ({_err}); "
-                      "use egl (headless), osmesa, glfw, or disable") from None
-
-#: Largest action magnitude passed to the simulator (MuJoCo calls larger controls bad).
-MAX_ACTION = 1e10
-#: Largest joint position or velocity handed to MuJoCo (its own bound for a sane state, mjMAXVAL).
-MAX_STATE = 1e10
-
-# Warnings that mean the simulation can no longer be trusted (all of MuJoCo's kinds).
-_WARNINGS = {int(getattr(mujoco.mjtWarning, n)): n for n in dir(mujoco.mjtWarning)
-             if n.startswith("mjWARN_")}
-
-_STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
-
-
-def _check_gl_backend() -> None:
-    """Refuse (instead of letting GLFW abort the process) to render headless with GLFW, which
-    happens when ``mujoco`` was imported before gpskit with ``MUJOCO_GL`` unset."""
-    import platform
-
-    from mujoco.rendering.classic import gl_context
-
-    cls = getattr(gl_context, "GLContext", None)
-    headless = not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-    if platform.system() == "Linux" and headless and cls is not None and cls.__module__.startswith("mujoco.glfw"):
-        raise RuntimeError(
-            "rendering: MuJoCo picked its GLFW backend but there is no display; set MUJOCO_GL=egl "
-            "(or osmesa) before mujoco is first imported (gpskit sets it only if mujoco is imported "
-            "after gpskit.tasks.mujoco_task)")
-
-
-def make_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
-    """An offscreen ``mujoco.Renderer``; :class:`RenderError` with the remedy when no OpenGL
-    backend works (MUJOCO_GL=osmesa without OSMesa, glfw without a display, EGL missing, a
-    misspelt value), instead of the backend's own exception or an abort."""
-    try:
-        _check_gl_backend()
-        return mujoco.Renderer(model, height=height, width=width)
-    except Exception as err:  # the GL backends raise RuntimeError, ImportError, OpenGL.error...
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise RenderError(f"rendering: no usable OpenGL with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
-                          f"({type(err).__name__}: {first[:200]}); on a machine without a display use "
-                          "MUJOCO_GL=egl") from None
-
-
-def _read_asset(name: str, reader):
-    """``reader(path)`` on ``gpskit/tasks/assets/<name>`` (shipped as package data)."""
-    ref = resources.files("gpskit.tasks").joinpath("assets", name)
-    if not ref.is_file():
-        raise FileNotFoundError(f"no MuJoCo asset named {name!r} in gpskit/tasks/assets")
-    with resources.as_file(ref) as path:
-        return reader(str(path))
-
-
-def load_asset(name: str) -> mujoco.MjModel:
-    """Load ``gpskit/tasks/assets/<name>`` (shipped as package data) into an ``MjModel``."""
-    return _read_asset(name, mujoco.MjModel.from_xml_path)
-
-
-def load_spec(name: str) -> mujoco.MjSpec:
-    """Parse ``gpskit/tasks/assets/<name>`` into an editable ``MjSpec`` (compile it with ``.compile()``)."""
-    return _read_asset(name, mujoco.MjSpec.from_file)
-
-
-def check_sane(values: np.ndarray, what: str, bound: float = MAX_STATE) -> None:
-    """Raise :class:`SimulationError` unless every entry is finite and at most ``bound`` in size.
-
-    MuJoCo's own checks (``mjWARN_BADQPOS`` ...) run only inside ``mj_step``; ``mj_forward`` and
-    ``mj_kinematics`` on a NaN or huge state can crash the process (a segmentation fault on some
-    models and versions), so every state that did not come out of a step is checked first."""
-    values = np.asarray(values, dtype=float)
-    if not np.abs(values).max(initial=0.0) <= bound:  # also false for NaN
-        bad = np.flatnonzero(~(np.abs(values) <= bound))
-        raise SimulationError(f"{what}: non-finite or beyond {bound:g} at index {int(bad[0])} "
-                              f"({values.reshape(-1)[bad[0]]!r})")
+from gpskit.tasks.base import Task
+from gpskit.tasks.physics import Physics, check_sane, load_asset, mujoco
 
 
 class MujocoTask(Task):
@@ -141,9 +56,7 @@ class MujocoTask(Task):
     def __init__(self, model: mujoco.MjModel | str, *, T: int, substeps: int, sites: Sequence[str],
                  axes: Sequence[int], qpos0: Sequence[Sequence[float]],
                  qvel0: Sequence[Sequence[float]] | None = None, name: str | None = None):
-        self.model = load_asset(model) if isinstance(model, str) else model
-        self.data = mujoco.MjData(self.model)
-        m = self.model
+        m = load_asset(model) if isinstance(model, str) else model
         if int(T) < 2:
             raise ValueError(f"T: expected an integer >= 2, got {T!r}")
         if int(substeps) < 1:
@@ -152,6 +65,8 @@ class MujocoTask(Task):
         self.substeps = int(substeps)
         self.dt = self.substeps * float(m.opt.timestep)
         self.name = name or getattr(self, "name", m.names.split(b"\0", 1)[0].decode() or "mujoco")
+        self.physics = Physics(m, name=self.name)
+        self.model, self.data = m, self.physics.data
 
         self.site_names = tuple(sites)
         self._site_ids = [self._id(mujoco.mjtObj.mjOBJ_SITE, s, "site") for s in self.site_names]
@@ -182,9 +97,7 @@ class MujocoTask(Task):
         self.action_low = m.actuator_ctrlrange[:, 0].copy()
         self.action_high = m.actuator_ctrlrange[:, 1].copy()
         self._jacp = np.zeros((ns, 3, nv))
-        self._warn0 = np.zeros(len(_WARNINGS), dtype=np.int64)
         self._condition: int | None = None
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self.dO = len(self._observe(self._state()))
 
     # ------------------------------------------------------------------ helpers
@@ -215,23 +128,6 @@ class MujocoTask(Task):
     def _configure(self, condition: int) -> None:
         """Change the model for ``condition`` (called by :meth:`reset` before the state is set)."""
 
-    def _warning_counts(self) -> np.ndarray:
-        return np.array(self.data.warning.number, dtype=np.int64)  # indexed by mjtWarning
-
-    def _check(self, what: str) -> None:
-        d = self.data
-        new = np.flatnonzero(self._warning_counts() > self._warn0)
-        if new.size:
-            raise SimulationError(
-                f"{self.name}: MuJoCo warned "
-                + ", ".join(f"{_WARNINGS.get(int(k), k)} (index {int(d.warning[int(k)].lastinfo)})" for k in new)
-                + f" during {what} (condition {self._condition}); the simulation is unstable")
-        # A sum is finite unless an entry is NaN/inf (entries beyond 1e10 are warned above).
-        if not math.isfinite(d.qpos.sum() + d.qvel.sum() + d.qacc.sum()):
-            bad = [f for f in ("qpos", "qvel", "qacc") if not np.all(np.isfinite(getattr(d, f)))]
-            raise SimulationError(f"{self.name}: non-finite {', '.join(bad) or 'state'} during {what} "
-                                  f"(condition {self._condition})")
-
     # ------------------------------------------------------------------ Task API
     @property
     def condition(self) -> int | None:
@@ -250,29 +146,18 @@ class MujocoTask(Task):
         self._configure(condition)
         d.qpos[:] = self._qpos0[condition]
         d.qvel[:] = self._qvel0[condition]
-        mujoco.mj_forward(m, d)
-        self._warn0 = self._warning_counts()
+        self.physics.forward()
+        self.physics.mark()
         x = self._state()
         return x, self._observe(x)
 
     def step(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        m, d = self.model, self.data
         u = np.asarray(u, dtype=float)
         if u.shape != (self.dU,):
             u = u.reshape(-1)
             if u.shape != (self.dU,):
                 raise ValueError(f"u: expected shape [{self.dU}], got {list(np.shape(u))}")
-        if not np.abs(u).max() <= MAX_ACTION:  # also false for NaN
-            raise SimulationError(f"{self.name}: absurd action {u} (non-finite or beyond {MAX_ACTION:g}) "
-                                  f"at time {d.time:.3f} (condition {self._condition})")
-        t0 = d.time
-        d.ctrl[:] = u
-        mujoco.mj_step(m, d, self.substeps)
-        # mj_step leaves positions/velocities of bodies and sites at the start of the last
-        # substep; recompute them (and qacc) at the new state, once it is known to be sane.
-        self._check(f"the step from time {t0:.3f}")
-        mujoco.mj_forward(m, d)
-        self._check(f"the step from time {t0:.3f}")
+        self.physics.step(u, self.substeps, f"the step from time {self.data.time:.3f}", self._condition)
         x = self._state()
         return x, self._observe(x)
 
@@ -286,26 +171,16 @@ class MujocoTask(Task):
         """The simulator's full integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel,
         act, controls, applied forces, warm start), a copy. The model (e.g. the hole position)
         belongs to the condition and is set by :meth:`reset`, not by this state."""
-        m = self.model
-        s = np.empty(mujoco.mj_stateSize(m, _STATE_SPEC))
-        mujoco.mj_getState(m, self.data, s, _STATE_SPEC)
-        return s
+        return self.physics.get_state()
 
     def set_physics_state(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Restore a state from :meth:`get_physics_state`; returns (state, observation).
 
         Raises :class:`SimulationError` if the state is not finite or beyond MuJoCo's bound
         (checked before it reaches the simulator)."""
-        m = self.model
-        state = np.asarray(state, dtype=float)
-        n = mujoco.mj_stateSize(m, _STATE_SPEC)
-        if state.shape != (n,):
-            raise ValueError(f"state: expected shape [{n}], got {list(state.shape)}")
-        check_sane(state, f"{self.name}: set_physics_state: state")
-        mujoco.mj_setState(m, self.data, state, _STATE_SPEC)
-        mujoco.mj_forward(m, self.data)
-        self._warn0 = self._warning_counts()
-        self._check(f"set_physics_state (time {self.data.time:.3f})")
+        self.physics.set_state(state)
+        self.physics.mark()
+        self.physics.check(f"set_physics_state (time {self.data.time:.3f})", self._condition)
         x = self._state()
         return x, self._observe(x)
 
@@ -392,7 +267,7 @@ class MujocoTask(Task):
         u = np.asarray(u, dtype=float).reshape(-1)
         if u.shape != (self.dU,) or not np.all(np.isfinite(u)):
             raise ValueError(f"u: expected {self.dU} finite numbers, got {u!r}")
-        saved, warn0 = self.get_physics_state(), self._warn0.copy()
+        saved, warn0 = self.get_physics_state(), self.physics.warning_mark.copy()
         nv, n = m.nv, 2 * m.nv
         A_tot, B_tot = np.eye(n), np.zeros((n, self.dU))
         A, B = np.zeros((n, n)), np.zeros((n, self.dU))
@@ -403,13 +278,13 @@ class MujocoTask(Task):
                 A_tot = A @ A_tot
                 B_tot = A @ B_tot + B
                 mujoco.mj_step(m, d)
-            mujoco.mj_forward(m, d)
-            self._check("linearize_step")
+            self.physics.forward()
+            self.physics.check("linearize_step", self._condition)
             x_next = self._state()
             qpos, qvel = d.qpos.copy(), d.qvel.copy()
         finally:
             self.set_physics_state(saved)
-            self._warn0 = warn0
+            self.physics.warning_mark = warn0
         scratch = mujoco.MjData(m)
         G = np.empty((self.dX, n))
         h = 1e-6
@@ -429,15 +304,7 @@ class MujocoTask(Task):
     def render(self, width: int = 640, height: int = 480, camera: str | int | None = None) -> np.ndarray:
         """An RGB image [height, width, 3] (uint8) of the current state. ``camera``: a camera
         name or id from the XML, or ``None`` for the default free camera."""
-        key = (int(width), int(height))
-        r = self._renderers.get(key)
-        if r is None:
-            r = make_renderer(self.model, key[0], key[1])
-            self._renderers[key] = r
-        r.update_scene(self.data, camera=-1 if camera is None else camera)
-        return r.render().copy()
+        return self.physics.render(width, height, camera)
 
     def close(self) -> None:
-        for r in self._renderers.values():
-            r.close()
-        self._renderers.clear()
+        self.physics.close()

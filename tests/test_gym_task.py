@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from gpskit.algorithms.lqr_flm import LQRFLMConfig, init_state, iteration
-from gpskit.costs import ActionCost, FunctionCost, StateTargetCost
+from gpskit.costs import ActionCost, FunctionCost, QuadraticObsCost, StateTargetCost
 from gpskit.dynamics import DynamicsConfig
 from gpskit.experiment.runner import sample_seeds
 from gpskit.sampling import Sampler, rollout
 from gpskit.tasks.base import SimulationError
-from gpskit.tasks.gym_adapter import GymTask, QuadraticObsCost
+from gpskit.tasks.gym_task import GymTask
 from gpskit.types import LinearGaussianController
 
 # Reacher-v5: obs = [cos q (2), sin q (2), target xy (2), qdot (2), fingertip - target (2)].
@@ -228,3 +228,9 @@ def test_lqr_flm_lowers_reacher_cost(prior, samples):
     assert last["cost"] < 0.4 * first["cost"]
     assert last["distance"] < 0.5 * first["distance"]
     assert last["samples"] == 10 * 2 * samples
+
+
+def test_the_import_path_of_the_0_1_docs_still_works():
+    from gpskit.tasks import gym_adapter
+
+    assert gym_adapter.GymTask is GymTask and gym_adapter.QuadraticObsCost is QuadraticObsCost

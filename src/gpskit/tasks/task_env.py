@@ -1,4 +1,5 @@
-"""A ``gymnasium.Env`` around any gpskit :class:`~gpskit.tasks.base.Task`.
+"""Any gpskit :class:`~gpskit.tasks.base.Task` as a ``gymnasium.Env`` (the other direction:
+:mod:`gpskit.tasks.gym_task`).
 
 Episodes follow gpskit's rollout exactly: ``reset`` gives x_0; step t applies u_t and returns
 x_{t+1} with reward ``-l_t(x_t, u_t)`` (the task's cost at step t). At the last step (t = T-1)
@@ -17,8 +18,8 @@ from gymnasium import spaces
 from gpskit.tasks.base import Task
 
 
-class GymEnv(gym.Env):
-    """``GymEnv(task, condition=None)``.
+class TaskEnv(gym.Env):
+    """``TaskEnv(task, condition=None)``: a gpskit task as a gymnasium env.
 
     ``condition``: the condition every reset starts from; ``None`` draws one uniformly with the
     env's seeded generator. ``reset(options={"condition": i})`` overrides either for one episode.

@@ -1,0 +1,405 @@
+"""Any gymnasium MuJoCo environment as a gpskit :class:`~gpskit.tasks.base.Task` (the other
+direction: :mod:`gpskit.tasks.task_env`).
+
+``GymTask("Reacher-v5", cost, seeds=(0, 1))`` wraps ``gymnasium.make("Reacher-v5")``:
+
+- **State = observation.** ``dX = dO`` = the size of the (1-d ``Box``) observation; gpskit's
+  dynamics are fitted on it, so it should be (close to) Markov, as the MuJoCo envs' observations
+  are. ``dU`` and ``action_low``/``action_high`` come from the (1-d ``Box``) action space.
+- **Cost: yours.** The env's reward is not optimised (only summed into the episode's return, a
+  metric); :mod:`gpskit.tasks.gym_rewards` builds costs from the rewards of some envs. ``cost`` is
+  a :class:`gpskit.costs.Cost` on (x = observation, u) with exact derivatives, e.g.
+  :class:`gpskit.costs.QuadraticObsCost` (a quadratic form),
+  a sum of gpskit costs, or a differentiable PyTorch function ``fn(x, u)`` / ``fn(x, u, t)``
+  (wrapped in :class:`gpskit.costs.FunctionCost`). It is checked against the observation and
+  action sizes at construction.
+- **Conditions = reset seeds.** At construction each seed ``s`` is reset once
+  (``env.reset(seed=s)``) and the full MuJoCo integration state of ``env.unwrapped``
+  (``mj_getState(..., mjSTATE_INTEGRATION)``: time, qpos, qvel, act, actuator history, warm
+  start, ctrl, applied forces, mocap poses, equality flags, userdata, plugin state) is saved with
+  the observation. :meth:`GymTask.reset` calls ``env.reset(seed=s)`` again (which also puts the
+  env's Python-side attributes, e.g. a goal drawn by ``reset_model``, back where the seed puts
+  them), checks that the observation is bit-for-bit the saved one, then writes the saved physics
+  state back and calls ``mj_forward``. So a condition's start is exact, whatever ran before.
+- **One gymnasium episode per rollout.** gpskit trajectories hold ``T`` states and ``T``
+  actions, of which the first ``T - 1`` are applied (the last is scored but not applied). ``T``
+  defaults to the env's ``max_episode_steps + 1``, so a rollout applies exactly the
+  ``max_episode_steps`` actions of a gymnasium episode and its last state is the episode's last
+  observation.
+- **The env's return.** The rewards ``env.step`` hands back are summed up to the first step at
+  which the env says ``terminated`` (included), as gymnasium counts an episode's return;
+  :meth:`GymTask.episode_return` reports it after a rollout. ``truncated`` is ignored: the
+  horizon is ``T``.
+- **Termination** (``terminate``): ``"hold"`` (default) stops stepping the env at the first
+  ``terminated``; every later step returns that terminal observation again (the action has no
+  effect), so the cost prices the terminal state once per remaining step: falling early costs
+  more than falling late. ``"continue"`` steps the env on (MuJoCo keeps simulating, e.g. the
+  fallen pendulum lies on the ground). Either way :attr:`GymTask.terminated_at` is the step at
+  which the env first said ``terminated``.
+- **Unstable simulation.** A non-finite action, observation or MuJoCo state, or any new MuJoCo
+  warning during a step, raises :class:`~gpskit.tasks.base.SimulationError` (the samplers then
+  replace the rollout).
+
+Not covered: envs that change the *model* (masses, geometry) in ``reset`` in a way that the seed
+does not reproduce, non-MuJoCo envs, and ``Dict``/image observations.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from gpskit.costs import Cost, FunctionCost
+from gpskit.tasks.base import SimulationError, Task
+# mujoco through the physics module: it sets MUJOCO_GL=egl unless the user chose, and turns a
+# value that mujoco refuses into a RenderError.
+from gpskit.tasks.physics import Physics, mujoco
+
+#: What happens after the env says ``terminated`` (see the module docstring).
+TERMINATE = ("hold", "continue")
+
+
+def _env_name(env) -> str:
+    spec = getattr(env, "spec", None)
+    if spec is not None and getattr(spec, "id", None):
+        return spec.id
+    return type(env.unwrapped).__name__
+
+
+def _make_env(env_or_id, env_kwargs):
+    import gymnasium as gym
+
+    if isinstance(env_or_id, str):
+        try:
+            return gym.make(env_or_id, **(env_kwargs or {}))
+        except gym.error.Error as err:  # NameNotFound, VersionNotFound, DependencyNotInstalled, ...
+            raise ValueError(f"env_or_id: cannot make gymnasium environment {env_or_id!r}: {err}") from err
+    if isinstance(env_or_id, gym.Env):
+        if env_kwargs:
+            raise ValueError("env_kwargs: only used with an environment id; this env is already made")
+        return env_or_id
+    raise ValueError(f"env_or_id: expected a gymnasium environment id or a gymnasium.Env, "
+                     f"got {type(env_or_id).__name__}")
+
+
+def _box_size(space, what: str, env_name: str) -> int:
+    from gymnasium import spaces
+
+    if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+        raise ValueError(f"env_or_id: {env_name} has a {type(space).__name__} {what} space "
+                         f"{space}; GymTask needs a 1-d Box")
+    return int(space.shape[0])
+
+
+class GymTask(Task):
+    """A gymnasium MuJoCo environment as a gpskit task (see the module docstring).
+
+    Parameters
+    ----------
+    env_or_id:
+        A gymnasium id (made with ``gymnasium.make(env_or_id, **env_kwargs)``) or an env already
+        made (wrappers allowed; ``env.unwrapped`` must be a MuJoCo env with ``model``/``data``).
+    cost:
+        A :class:`gpskit.costs.Cost` on (observation, action), or a PyTorch function
+        ``fn(x, u) -> l`` / ``fn(x, u, t) -> l`` on batches (wrapped in
+        :class:`gpskit.costs.FunctionCost`).
+    seeds:
+        One reset seed (an integer >= 0) per condition.
+    T:
+        States per episode (``T - 1`` env steps); default: the env's ``max_episode_steps + 1``,
+        one gymnasium episode.
+    env_kwargs:
+        Keyword arguments of ``gymnasium.make`` (with an id only).
+    metric:
+        ``metric(o) -> float`` of the final observation o [dO], reported as the run's
+        ``distance``; default: the cost of the final step with a zero action.
+    q_index, qdot_index:
+        State (observation) indices of the dU actuated joint positions and velocities, for
+        :func:`gpskit.trajopt.init_pd` / ``init_lqr``; only set when given (the observation of
+        many envs holds no joint positions, e.g. Reacher's cos/sin).
+    trace_index:
+        Two observation indices to draw in trace plots (default: the first two).
+    name:
+        The task's name (default: the env id).
+    terminate:
+        ``"hold"`` (default): after the env says ``terminated`` the terminal observation is held
+        for the rest of the horizon; ``"continue"``: the env is stepped on.
+    """
+
+    def __init__(self, env_or_id, cost: Cost | Callable, seeds: Sequence[int] = (0,), T: int | None = None,
+                 env_kwargs: Mapping[str, Any] | None = None, *, metric: Callable[[np.ndarray], float] | None = None,
+                 q_index: Sequence[int] | None = None, qdot_index: Sequence[int] | None = None,
+                 trace_index: Sequence[int] | None = None, name: str | None = None, terminate: str = "hold"):
+        if terminate not in TERMINATE:
+            raise ValueError(f"terminate: expected one of {', '.join(TERMINATE)}, got {terminate!r}")
+        self.terminate = terminate
+        self.env_kwargs = dict(env_kwargs or {})
+        env = _make_env(env_or_id, env_kwargs)
+        try:
+            self._setup(env, cost, seeds, T, metric, q_index, qdot_index, trace_index, name)
+        except BaseException:
+            if isinstance(env_or_id, str):  # ours to close; an env passed in stays the caller's
+                env.close()
+            raise
+
+    def _setup(self, env, cost, seeds, T, metric, q_index, qdot_index, trace_index, name):
+        self.env = env
+        env_name = _env_name(env)
+        self.name = env_name if name is None else str(name)
+        base = env.unwrapped
+        if not (isinstance(getattr(base, "model", None), mujoco.MjModel)
+                and isinstance(getattr(base, "data", None), mujoco.MjData)):
+            raise ValueError(f"env_or_id: {env_name} is not a MuJoCo environment (its unwrapped env has no "
+                             "mujoco.MjModel `model` and MjData `data`); GymTask saves and restores MuJoCo "
+                             "physics states")
+        self.physics = Physics(base.model, base.data, name=self.name)
+        self.model, self.data = base.model, base.data
+        self.dU = _box_size(env.action_space, "action", env_name)
+        self.dO = self.dX = _box_size(env.observation_space, "observation", env_name)
+        self.action_low = np.asarray(env.action_space.low, dtype=np.float64).copy()
+        self.action_high = np.asarray(env.action_space.high, dtype=np.float64).copy()
+        self.dt = float(getattr(base, "dt", self.model.opt.timestep))
+
+        if T is None:
+            spec = getattr(env, "spec", None)
+            T = getattr(spec, "max_episode_steps", None) if spec is not None else None
+            if T is None:
+                raise ValueError(f"T: {env_name} has no max_episode_steps; pass the horizon T (states "
+                                 "per episode) yourself")
+            T = int(T) + 1      # max_episode_steps actions applied: one gymnasium episode
+        if isinstance(T, bool) or not isinstance(T, (int, np.integer)) or T < 2:
+            raise ValueError(f"T: expected an integer >= 2, got {T!r}")
+        self.T = int(T)
+
+        if isinstance(seeds, (int, np.integer)):
+            seeds = [seeds]
+        seeds = list(seeds)
+        if not seeds:
+            raise ValueError("seeds: expected at least one reset seed (one per condition)")
+        for s in seeds:
+            if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
+                raise ValueError(f"seeds: expected integers >= 0, got {s!r}")
+        self.seeds = tuple(int(s) for s in seeds)
+        self.n_conditions = len(self.seeds)
+
+        # Save each condition's start: the observation and the full integration state.
+        self._obs0, self._phys0 = [], []
+        for s in self.seeds:
+            obs, _ = env.reset(seed=s)
+            obs = self._as_obs(obs, f"reset(seed={s})")
+            self._obs0.append(obs)
+            self._phys0.append(self.get_physics_state())
+        for a in self._obs0 + self._phys0:
+            a.setflags(write=False)
+
+        self.cost = self._check_cost(cost, env_name)
+        if metric is not None and not callable(metric):
+            raise ValueError(f"metric: expected a function of the final observation, got {type(metric).__name__}")
+        self.metric = metric
+        if (q_index is None) != (qdot_index is None):
+            raise ValueError("q_index, qdot_index: give both or neither")
+        if q_index is not None:
+            self.q_index = self._check_index("q_index", q_index, self.dU)
+            self.qdot_index = self._check_index("qdot_index", qdot_index, self.dU)
+        self._trace_index = (np.arange(min(2, self.dX)) if trace_index is None
+                             else self._check_index("trace_index", trace_index, 2))
+        self._condition: int | None = None
+        self._t = 0
+        self.terminated_at: int | None = None
+        self._return = 0.0
+        self._held: np.ndarray | None = None
+        self.physics.mark()
+
+    # ------------------------------------------------------------------ checks
+    def _check_index(self, name: str, idx, n: int) -> np.ndarray:
+        arr = np.asarray(idx)
+        if (arr.shape != (n,) or not np.issubdtype(arr.dtype, np.integer) or arr.dtype == bool
+                or np.any(arr < 0) or np.any(arr >= self.dX)):
+            raise ValueError(f"{name}: expected {n} integer observation indices in [0, {self.dX - 1}], "
+                             f"got {np.asarray(idx).tolist()!r}")
+        return arr.astype(np.intp)
+
+    def _check_cost(self, cost, env_name: str) -> Cost:
+        if not isinstance(cost, Cost):
+            if not callable(cost):
+                raise ValueError(f"cost: expected a gpskit.costs.Cost or a torch function fn(x, u), "
+                                 f"got {type(cost).__name__}")
+            cost = FunctionCost(cost, self.dX, self.dU)
+        for attr, size, what in (("dX", self.dX, "observations"), ("dU", self.dU, "actions")):
+            have = getattr(cost, attr, None)
+            if have is not None and int(have) != size:
+                raise ValueError(f"cost: is for {attr}={have} but {env_name} has {what} of size {size}")
+        X = np.repeat(np.asarray(self._obs0[0])[None], self.T, axis=0)
+        U = np.zeros((self.T, self.dU))
+        try:
+            l = np.asarray(cost.evaluate(X, U))
+        except ValueError as err:
+            raise ValueError(f"cost: cannot be evaluated on {env_name}'s observations [T={self.T}, "
+                             f"dO={self.dX}] and actions [T, dU={self.dU}]: {err}") from err
+        if l.shape != (self.T,) or not np.all(np.isfinite(l)):
+            raise ValueError(f"cost: expected finite per-step values [T={self.T}] on {env_name}'s start, "
+                             f"got shape {list(l.shape)}")
+        return cost
+
+    def _as_obs(self, obs, what: str) -> np.ndarray:
+        o = np.array(obs, dtype=np.float64).reshape(-1)
+        if o.shape != (self.dO,):
+            raise SimulationError(f"{self.name}: {what} gave an observation of shape {list(np.shape(obs))}, "
+                                  f"expected [{self.dO}]")
+        if not np.all(np.isfinite(o)):
+            raise SimulationError(f"{self.name}: non-finite observation after {what} "
+                                  f"(condition {getattr(self, '_condition', None)})")
+        return o
+
+    # ------------------------------------------------------------------ Task API
+    @property
+    def condition(self) -> int | None:
+        """The condition of the last :meth:`reset` (``None`` before the first)."""
+        return self._condition
+
+    def reset(self, condition: int) -> tuple[np.ndarray, np.ndarray]:
+        condition = self.check_condition(condition)
+        s = self.seeds[condition]
+        obs, _ = self.env.reset(seed=s)
+        obs = np.array(obs, dtype=np.float64).reshape(-1)
+        if not np.array_equal(obs, self._obs0[condition]):
+            raise RuntimeError(
+                f"{self.name}: reset(seed={s}) gave an observation that differs from the one at "
+                f"construction (largest difference {np.max(np.abs(obs - self._obs0[condition])):.3g}); the "
+                "env's reset is not reproducible from its seed, so condition starts cannot be exact")
+        self.physics.set_state(self._phys0[condition])
+        self._condition = condition
+        self._t = 0
+        self.terminated_at = None
+        self._return = 0.0
+        self._held = None
+        self.physics.mark()
+        x = self._obs0[condition].copy()
+        return x, x.copy()
+
+    def step(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._condition is None:
+            raise RuntimeError(f"{self.name}: step() called before reset()")
+        u = np.asarray(u, dtype=np.float64).reshape(-1)
+        if u.shape != (self.dU,):
+            raise ValueError(f"u: expected shape [{self.dU}], got {list(u.shape)}")
+        if not np.all(np.isfinite(u)):
+            raise SimulationError(f"{self.name}: non-finite action {u} at step {self._t} "
+                                  f"(condition {self._condition})")
+        u = np.clip(u, self.action_low, self.action_high)
+        if self._held is not None:      # terminated, terminate="hold": the episode is over
+            self._t += 1
+            return self._held.copy(), self._held.copy()
+        obs, reward, terminated, _, _ = self.env.step(u)
+        what = f"step {self._t}"
+        self.physics.check(what, self._condition)
+        x = self._as_obs(obs, what)
+        if self.terminated_at is None:
+            self._return += float(reward)
+            if terminated:
+                self.terminated_at = self._t
+                if self.terminate == "hold":
+                    self._held = x.copy()
+        self._t += 1
+        return x, x.copy()
+
+    def episode_return(self) -> float:
+        """The sum of the env's rewards since the last :meth:`reset`, up to and including the step
+        at which the env first said ``terminated``: the episode return gymnasium reports."""
+        return self._return
+
+    def describe(self) -> dict:
+        """The task record (:meth:`Task.describe`) plus the env's id, its ``gymnasium.make``
+        keyword arguments, the reset seeds and the termination rule."""
+        out = super().describe()
+        out.update(env=_env_name(self.env), env_kwargs=self.env_kwargs, seeds=list(self.seeds),
+                   terminate=self.terminate, dO=int(self.dO))
+        return out
+
+    def find_joints(self, joints: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Observation indices (q_index, qdot_index) of hinge or slide joints: by default those
+        the actuators drive, in actuator order. Each joint's position and velocity are found by
+        moving them in the MuJoCo data and seeing which observation entry moves by exactly as
+        much (the env's ``_get_obs``, which gymnasium's MuJoCo envs all have); ValueError names
+        the first joint the observation does not hold. The physics state is restored."""
+        m, base = self.model, self.env.unwrapped
+        get_obs = getattr(base, "_get_obs", None)
+        if get_obs is None:
+            raise ValueError(f"{self.name}: the env has no _get_obs, so the joints cannot be found in its observation")
+        if joints is None:
+            ids = []
+            for a in range(m.nu):
+                if int(m.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT):
+                    raise ValueError(f"{self.name}: actuator {a} does not drive a joint directly")
+                ids.append(int(m.actuator_trnid[a, 0]))
+        else:
+            ids = []
+            for name in joints:
+                j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, str(name))
+                if j < 0:
+                    raise ValueError(f"joints: {self.name} has no joint named {name!r}")
+                ids.append(int(j))
+        saved = self.get_physics_state()
+        q_index, qdot_index = [], []
+        try:
+            for j in ids:
+                name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
+                if int(m.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+                    raise ValueError(f"{self.name}: joint {name!r} is not a hinge or slide joint")
+                found = []
+                for field, adr in (("qpos", m.jnt_qposadr[j]), ("qvel", m.jnt_dofadr[j])):
+                    self.physics.set_state(saved)
+                    before = np.array(get_obs(), dtype=np.float64).reshape(-1)
+                    getattr(self.data, field)[adr] += 0.125
+                    mujoco.mj_forward(m, self.data)
+                    moved = np.array(get_obs(), dtype=np.float64).reshape(-1) - before
+                    hit = np.flatnonzero(np.abs(moved - 0.125) < 1e-9)
+                    if hit.size != 1:
+                        raise ValueError(f"{self.name}: the observation does not hold joint {name!r}'s "
+                                         f"{'position' if field == 'qpos' else 'velocity'}")
+                    found.append(int(hit[0]))
+                q_index.append(found[0])
+                qdot_index.append(found[1])
+        finally:
+            self.physics.set_state(saved)
+        return np.array(q_index, dtype=np.intp), np.array(qdot_index, dtype=np.intp)
+
+    def distance(self, X: np.ndarray) -> np.ndarray:
+        """``metric`` of the final observation of X [..., T, dX]; by default the final step's cost
+        with a zero action. Returns [...]."""
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim < 2 or X.shape[-1] != self.dX:
+            raise ValueError(f"X: expected shape [..., T, {self.dX}], got {list(X.shape)}")
+        if self.metric is None:
+            U = np.zeros(X.shape[:-1] + (self.dU,))
+            return np.asarray(self.cost.evaluate(X, U))[..., -1]
+        final = X[..., -1, :]
+        vals = [float(self.metric(o)) for o in final.reshape(-1, self.dX)]
+        return np.asarray(vals).reshape(final.shape[:-1])
+
+    def trace_index(self) -> np.ndarray:
+        return self._trace_index.copy()
+
+    # ------------------------------------------------------------------ physics state
+    def start_observation(self, condition: int) -> np.ndarray:
+        """The saved start observation of ``condition`` (no reset)."""
+        return self._obs0[self.check_condition(condition)].copy()
+
+    def start_physics_state(self, condition: int) -> np.ndarray:
+        """The saved ``mjSTATE_INTEGRATION`` vector of ``condition``'s start (a copy)."""
+        return self._phys0[self.check_condition(condition)].copy()
+
+    def get_physics_state(self) -> np.ndarray:
+        """The current full integration state of the env's MuJoCo data (``mjSTATE_INTEGRATION``)."""
+        return self.physics.get_state()
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, width: int = 320, height: int = 240, camera: str | int | None = None) -> np.ndarray:
+        """An RGB image [height, width, 3] (uint8) of the current state, rendered offscreen with
+        ``mujoco.Renderer`` (``camera``: a name or id from the env's XML; default the free camera)."""
+        return self.physics.render(width, height, camera)
+
+    def close(self) -> None:
+        self.physics.close()
+        self.env.close()
