@@ -27,3 +27,35 @@ def test_design_names_and_keywords():
     gpskit.LinearGaussianController(K=ctrl.K, k=ctrl.k, covar=ctrl.covar)
     gpskit.LinearGaussianDynamics(Fm=dyn.Fm, fv=dyn.fv, covar=dyn.covar, x0_mean=dyn.x0_mean, x0_covar=dyn.x0_covar)
     gpskit.QuadraticCost(Cm=cost.Cm, cv=cost.cv, cc=cost.cc)
+
+
+def test_the_task_interface_declares_what_its_readers_use():
+    """What the runner, the algorithms, evaluation and the plots read of a task has a default
+    on Task, so a task that sets only the abstract part works with all of them."""
+    import pytest
+
+    from gpskit.tasks.toy import PointMass
+
+    task = PointMass()
+    assert task.dt == 0.05 and task.render_camera is None and task.holes is None and task.joints_missing is None
+    assert np.array_equal(task.observation_index, np.arange(task.dX))
+    assert task.observation_names == ["o0", "o1", "o2", "o3"]
+    assert task.success(np.zeros((2, task.T, task.dX))) is None and task.episode_return() is None
+    for call, match in ((lambda: task.sample_holes(3), "no hole region"), (lambda: task.with_holes([[1.0]]), "no hole"),
+                        (lambda: task.render(), "cannot render"), (lambda: task.linearize_step(np.zeros(2)),
+                                                                   "cannot linearise")):
+        with pytest.raises(ValueError, match=match):
+            call()
+
+
+def test_no_algorithm_imports_a_concrete_task():
+    import ast
+    from pathlib import Path
+
+    root = Path(gpskit.__file__).parent / "algorithms"
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [node.module or ""] if isinstance(node, ast.ImportFrom) else \
+                [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            for name in names:
+                assert not name.startswith("gpskit.tasks") or name == "gpskit.tasks.base", f"{path.name}: {name}"

@@ -43,7 +43,7 @@ def test_shapes_and_defaults_come_from_the_env():
     assert (task.T, task.dX, task.dO, task.dU, task.n_conditions) == (51, 10, 10, 2, 3)
     assert np.array_equal(task.action_low, [-1, -1]) and np.array_equal(task.action_high, [1, 1])
     assert task.dt == pytest.approx(0.02)
-    assert not hasattr(task, "q_index")  # only set when given
+    assert task.q_index is None and task.qdot_index is None  # only set when given
     # Different seeds are different conditions (the target moves).
     starts = [task.start_observation(c) for c in range(3)]
     assert not np.array_equal(starts[0][4:6], starts[1][4:6])

@@ -117,7 +117,7 @@ def plot_policy_holes(task, mean_X: np.ndarray, noisy_X: Sequence[np.ndarray], d
     """
     plt = _pyplot()
     K = len(mean_X)
-    holes = np.asarray(getattr(task, "holes", np.zeros((K, 1))))
+    holes = np.zeros((K, 1)) if task.holes is None else np.asarray(task.holes)
     order = np.lexsort(holes.T[::-1])
     picks = order[np.unique(np.linspace(0, K - 1, min(K, max_panels)).round().astype(int))]
     top = holes.shape[1] > 1

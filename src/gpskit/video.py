@@ -13,11 +13,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 def render_frames(task, actor, condition: int, noisy: bool = False, width: int = 640, height: int = 480):
     """Frames [T, H, W, 3] of one rollout, seen by the task's ``render_camera`` (a named camera of
     its model that frames the scene) where it has one; the task must implement ``render``."""
-    if not hasattr(task, "render"):
-        raise ValueError(f"task {task.name!r} cannot render (it has no simulator view)")
     condition = task.check_condition(condition)
     noise = np.random.default_rng(0).standard_normal((task.T, task.dU)) if noisy else None
-    camera = getattr(task, "render_camera", None)
+    camera = task.render_camera
     x, _ = task.reset(condition)
     frames = [task.render(width, height, camera=camera)]
     for t in range(task.T - 1):
@@ -36,7 +34,7 @@ def render_run(path: Path, out: Path | None = None, condition: int = 0, noisy: b
     frames = render_frames(run.task, actor, condition, noisy=noisy)
     out = Path(out) if out is not None else Path(path) / "plots" / "final.gif"
     out.parent.mkdir(parents=True, exist_ok=True)
-    fps = int(round(1.0 / getattr(run.task, "dt", 0.05)))
+    fps = int(round(1.0 / run.task.dt))
     if out.suffix.lower() == ".gif":
         imageio.mimsave(out, list(frames), duration=1000.0 / fps, loop=0)
     else:

@@ -132,41 +132,11 @@ class GPSConfig:
 
 # ----------------------------------------------------------------------------- task helpers
 
-def observation_index(task) -> np.ndarray:
-    """State indices of the task's observation (``o = x[index]``).
-
-    Tasks whose observation is part of the state say so with an ``observation_index`` attribute;
-    otherwise the observation must be the state itself (checked on the first condition)."""
-    idx = getattr(task, "observation_index", None)
-    if idx is not None:
-        return np.asarray(idx, dtype=int)
-    if task.dO == task.dX:
-        x, o = task.reset(0)
-        if np.array_equal(x, o):
-            return np.arange(task.dX)
-    raise ValueError(f"{task.name}: the policy's observation must be a selection of the state; the task gives "
-                     f"no observation_index and its observation (size {task.dO}) is not its state (size {task.dX})")
-
-
-def observation_names(task) -> list[str]:
-    """Names of the task's observation entries (the layout a policy is checked against)."""
-    names = getattr(task, "observation_names", None)
-    if names is not None:
-        return list(names)
-    from gpskit.tasks.peg import PegTask
-
-    if isinstance(task, PegTask) and task.dO == task.dX:
-        from gpskit.tasks.hole import peg_state_names
-
-        return peg_state_names(task)
-    return [f"o{i}" for i in range(task.dO)]
-
-
 def policy_spec(cfg, task) -> "PolicySpec":
     from gpskit.policies import PolicySpec
 
     return PolicySpec(dO=task.dO, dU=task.dU, hidden_layers=cfg.hidden_layers, hidden_units=cfg.hidden_units,
-                      activation=cfg.activation, obs_names=tuple(observation_names(task)), task=task.name)
+                      activation=cfg.activation, obs_names=tuple(task.observation_names), task=task.name)
 
 
 def check_policy_for(policy: GaussianPolicy, cfg, task) -> None:
@@ -174,7 +144,7 @@ def check_policy_for(policy: GaussianPolicy, cfg, task) -> None:
     from gpskit.policies import check_layout
 
     spec = policy.spec
-    check_layout(spec, observation_names(task), task.name)
+    check_layout(spec, task.observation_names, task.name)
     want = policy_spec(cfg, task)
     for name in ("dU", "hidden_layers", "hidden_units", "activation"):
         if getattr(spec, name) != getattr(want, name):
@@ -405,7 +375,7 @@ class GPS(PolicyAlgorithm):
 
     def __init__(self, config: GPSConfig, task):
         super().__init__(config, task)
-        self.obs_index = observation_index(task)
+        self.obs_index = np.asarray(task.observation_index, dtype=int)
 
     def init_state(self, initial_controllers, seed):
         if not initial_controllers:
@@ -489,5 +459,5 @@ class GPS(PolicyAlgorithm):
 
 
 __all__ = ["GPS", "GPSConfig", "GPSState", "GPSCondition", "PolicyAlgorithm", "guided_step",
-           "policy_trajectory_kl", "dual_update", "observation_index", "observation_names", "policy_spec",
+           "policy_trajectory_kl", "dual_update", "policy_spec",
            "check_policy_for", "train_policy", "policy_training_set", "torch_seed"]

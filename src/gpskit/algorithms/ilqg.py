@@ -29,6 +29,7 @@ from gpskit.algorithms.base import Algorithm, controller_arrays, controller_from
 from gpskit.algorithms.episodic import check_int, check_number
 from gpskit.costs import quadratic_expansion
 from gpskit.sampling import SampleBatch, rollout
+from gpskit.tasks.base import Task
 from gpskit.trajopt import NotPositiveDefiniteError, lqr_backward
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
@@ -77,8 +78,8 @@ class ILQGState:
 
 def linearize(task, controller: LinearGaussianController, condition: int, eps: float):
     """The noiseless rollout of ``controller`` and the true dynamics linearised along it."""
-    if not hasattr(task, "linearize_step"):
-        raise ValueError(f"ilqg: task {getattr(task, 'name', task)!r} cannot linearise its dynamics "
+    if type(task).linearize_step is Task.linearize_step:
+        raise ValueError(f"ilqg: task {task.name!r} cannot linearise its dynamics "
                          "(it needs a linearize_step method, as MujocoTask has)")
     T, dX, dU = task.T, task.dX, task.dU
     X, U = np.empty((T, dX)), np.empty((T, dU))
@@ -175,7 +176,7 @@ class ILQG(Algorithm):
     def init_state(self, initial_controllers, seed):
         if not initial_controllers:
             raise ValueError("controllers: need one initial controller per condition, got none")
-        if not hasattr(self.task, "linearize_step"):
+        if type(self.task).linearize_step is Task.linearize_step:
             linearize(self.task, initial_controllers[0], 0, self.config.fd_eps)  # raises the clear error
         ctrls = [self._nominal(c) for c in initial_controllers]
         return ILQGState(0, 0, 0, ctrls, [float(self.config.mu_init)] * len(ctrls), [None] * len(ctrls))

@@ -34,7 +34,7 @@ from gpskit._checks import check_ints, check_literal, check_positive
 from gpskit.algorithms.base import (controller_arrays, controller_from, inline, load_priors, prior_arrays, step_arrays,
                                     step_fields)
 from gpskit.algorithms.gps import (PolicyAlgorithm, _States, add_extra_metrics, batch_metrics, check_policy_fields,
-                                   observation_index, policy_trajectory_kl, torch_seed, train_policy, update_prior,
+                                   policy_trajectory_kl, torch_seed, train_policy, update_prior,
                                    with_extra)
 from gpskit.costs import quadratic_expansion
 from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
@@ -159,7 +159,7 @@ class MDGPS(PolicyAlgorithm):
 
     def __init__(self, config: MDGPSConfig, task):
         super().__init__(config, task)
-        self.obs_index = observation_index(task)
+        self.obs_index = np.asarray(task.observation_index, dtype=int)
         self._warned_one_rollout = False
 
     def init_state(self, initial_controllers, seed):

@@ -20,12 +20,12 @@ POLICY_FILE = "policy.safetensors"
 def run_policy(run, policy_path: Path | None = None):
     """The policy to evaluate: from ``policy_path`` (checked against the run's task), or the
     run's own (the algorithm must have one)."""
-    from gpskit.algorithms.gps import PolicyAlgorithm, observation_names
+    from gpskit.algorithms.gps import PolicyAlgorithm
     from gpskit.policies import GaussianPolicy, check_layout
 
     if policy_path is not None:
         policy = GaussianPolicy.load(policy_path)
-        check_layout(policy.spec, observation_names(run.task), run.task.name)
+        check_layout(policy.spec, run.task.observation_names, run.task.name)
         if policy.dU != run.task.dU:
             raise ValueError(f"{policy_path}: the policy has {policy.dU} actions, task {run.task.name!r} {run.task.dU}")
         return policy
@@ -83,7 +83,7 @@ def evaluate_policy(run, samples: int = 10, seed: int = 12345, holes: int | None
     out["policy"] = _summary(mean_d, noisy_d)
     if holes is not None:
         task = run.task
-        if not hasattr(task, "sample_holes"):
+        if task.holes is None:
             raise ValueError(f"--holes: task {task.name!r} has no hole region to draw from (use hole2d or hole3d)")
         if not isinstance(holes, int) or holes < 1:
             raise ValueError(f"--holes: expected an integer >= 1, got {holes!r}")

@@ -110,8 +110,8 @@ def initial_controllers(cfg: RunConfig, task: Task):
     ``q_index``/``qdot_index``), or zero-mean Gaussian actions of variance ``init_var``."""
     if cfg.init == "zero":
         return [zero_controller(task.T, task.dU, task.dX, cfg.init_var) for _ in range(task.n_conditions)]
-    if getattr(task, "q_index", None) is None:
-        why = getattr(task, "joints_missing", f"{task.name} does not say where its joints are in the state")
+    if task.q_index is None:
+        why = task.joints_missing or f"{task.name} does not say where its joints are in the state"
         raise ValueError(f"init: {cfg.init} needs the actuated joints' positions and velocities in the "
                          f"state ({why}); use --init zero")
     out = []
@@ -122,7 +122,7 @@ def initial_controllers(cfg: RunConfig, task: Task):
                                kp=cfg.init_kp, kd=cfg.init_kd, init_var=cfg.init_var))
         else:
             out.append(init_lqr(x0, task.q_index[:task.dU], task.qdot_index[:task.dU], task.T,
-                                getattr(task, "dt", 0.05), init_var=cfg.init_var))
+                                task.dt, init_var=cfg.init_var))
     return out
 
 

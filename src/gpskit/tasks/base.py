@@ -30,6 +30,13 @@ class Task(ABC):
     Attributes set by subclasses: ``name``, ``T`` (steps per episode), ``dX`` (state size),
     ``dU`` (action size), ``dO`` (observation size), ``n_conditions``, ``action_low`` and
     ``action_high`` ([dU] arrays), ``cost`` (a :class:`gpskit.costs.Cost` on (x, u)).
+
+    Everything else the runner, the algorithms, evaluation and the plots read of a task is
+    declared here with a default that a task overrides where it has more to say: the control
+    period ``dt``, the joints' place in the state (``q_index``, ``qdot_index``), the
+    observation's place in the state (:attr:`observation_index`, :attr:`observation_names`), a
+    success test, the env's return, a hole region, plots, pictures and the true dynamics'
+    linearisation.
     """
 
     name: str
@@ -41,6 +48,20 @@ class Task(ABC):
     action_low: np.ndarray
     action_high: np.ndarray
     cost: "Cost"
+    #: Seconds per control step: the frame rate of videos, the time step of the LQR initial
+    #: controller's double-integrator model.
+    dt: float = 0.05
+    #: State indices of the actuated joints' positions and velocities (at least dU each), for
+    #: the PD and LQR initial controllers; ``None``: the state does not hold them.
+    q_index: np.ndarray | None = None
+    qdot_index: np.ndarray | None = None
+    #: Why ``q_index`` is ``None``, for the message that refuses ``--init pd`` / ``lqr``.
+    joints_missing: str | None = None
+    #: Hole positions of the conditions, [n_conditions, n] (a copy), for tasks with a hole region
+    #: that :meth:`sample_holes` draws from; ``None`` for the others.
+    holes: np.ndarray | None = None
+    #: A camera of the model that frames the scene, used by videos (``None``: the free camera).
+    render_camera: str | None = None
 
     @abstractmethod
     def reset(self, condition: int) -> tuple[np.ndarray, np.ndarray]:
@@ -68,6 +89,23 @@ class Task(ABC):
         for tasks that wrap an environment with one (None otherwise): reported next to the
         task's metric, never optimised directly."""
         return None
+
+    @property
+    def observation_index(self) -> np.ndarray:
+        """State indices the observation consists of (``o = x[observation_index]``), which the
+        policy algorithms use to read observations from saved states. By default the whole
+        state; a task whose observation is a part of its state overrides this."""
+        if self.dO != self.dX:
+            raise ValueError(f"{self.name}: the policy's observation must be a selection of the state; the task "
+                             f"gives no observation_index and its observation (size {self.dO}) is not its state "
+                             f"(size {self.dX})")
+        return np.arange(self.dX)
+
+    @property
+    def observation_names(self) -> list[str]:
+        """Names of the observation's entries, in order: the layout a saved policy is checked
+        against (default ``o0, o1, ...``)."""
+        return [f"o{i}" for i in range(self.dO)]
 
     def cost_for(self, condition: int) -> "Cost":
         """The cost of ``condition`` (tasks whose target moves per condition override this)."""
@@ -101,6 +139,25 @@ class Task(ABC):
     def outline(self) -> list[np.ndarray]:
         """Polylines [n, 2] of the scene in the plotting plane (walls, hole), for trace plots."""
         return []
+
+    def sample_holes(self, K: int, rng: np.random.Generator | int | None = None) -> np.ndarray:
+        """K hole positions drawn uniformly from the task's hole region, [K, n] (tasks with
+        :attr:`holes` only)."""
+        raise ValueError(f"task {self.name!r} has no hole region to draw from (use hole2d or hole3d)")
+
+    def with_holes(self, holes) -> "Task":
+        """The same task with one condition per given hole position (tasks with :attr:`holes` only)."""
+        raise ValueError(f"task {self.name!r} has no hole to move (use hole2d or hole3d)")
+
+    def render(self, width: int = 640, height: int = 480, camera: str | int | None = None) -> np.ndarray:
+        """An RGB image [height, width, 3] (uint8) of the current state (tasks with a simulator view)."""
+        raise ValueError(f"task {self.name!r} cannot render (it has no simulator view)")
+
+    def linearize_step(self, u: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Jacobians ``(Fx, Fu, x_next)`` of one control step of the true dynamics from the
+        current state (for reference methods that may use them, e.g. iLQG)."""
+        raise ValueError(f"task {self.name!r} cannot linearise its dynamics (it needs a linearize_step method, "
+                         "as MujocoTask has)")
 
     def close(self) -> None:
         """Release resources (renderers, simulators)."""

@@ -66,18 +66,6 @@ import numpy as np
 from gpskit.tasks.peg import HOLE_DEPTH, HOLE_HALF_WIDTH, Peg2D, Peg3D, PegTask
 
 
-def peg_state_names(task: PegTask) -> list[str]:
-    """Names of a peg task's state entries (before any hole entries), in state order."""
-    nq, nv = len(task.q_index), len(task.qdot_index)
-    ax = ["x", "y", "z"]
-    axes = [ax[a] for a in task.axes]
-    names = [f"q{i}" for i in range(nq)] + [f"qdot{i}" for i in range(nv)]
-    for kind in ("", "v"):
-        for site in ("tip", "point"):
-            names += [f"{site}_{kind}{a}" for a in axes]
-    return names
-
-
 class _HoleMixin:
     """Hole entries in the state, the observation map and held-out holes (mixed into a PegTask)."""
 
@@ -112,12 +100,9 @@ class _HoleMixin:
         return np.arange(self._base_dX)
 
     @property
-    def observation_names(self) -> list[str]:
-        return peg_state_names(self)
-
-    @property
     def state_names(self) -> list[str]:
-        return peg_state_names(self) + [f"hole_{a}" for a in "xy"[:self.n_hole]]
+        """Names of the state's entries: the observation's, then the hole's coordinates."""
+        return self.observation_names + [f"hole_{a}" for a in "xy"[:self.n_hole]]
 
     @property
     def holes(self) -> np.ndarray:

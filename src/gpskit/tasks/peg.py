@@ -104,6 +104,18 @@ class PegTask(MujocoTask):
     def _configure(self, condition: int) -> None:
         self.model.body_pos[self._hole_bid] = self.hole_position(condition)
 
+    @property
+    def observation_names(self) -> list[str]:
+        """``q0 ... qdot0 ... tip_x, tip_z, point_x, point_z, tip_vx, ...`` (x, y, z in 3D): the
+        peg task's state, which the hole tasks observe without the hole."""
+        nq, nv = len(self.q_index), len(self.qdot_index)
+        axes = ["xyz"[a] for a in self.axes]
+        names = [f"q{i}" for i in range(nq)] + [f"qdot{i}" for i in range(nv)]
+        for kind in ("", "v"):
+            for site in ("tip", "point"):
+                names += [f"{site}_{kind}{a}" for a in axes]
+        return names
+
     # -- plots -----------------------------------------------------------------------
     def trace_index(self) -> np.ndarray:
         """The tip's x and z (a side view in 3D)."""

@@ -23,7 +23,7 @@ class TaskEnv(gym.Env):
 
     ``condition``: the condition every reset starts from; ``None`` draws one uniformly with the
     env's seeded generator. ``reset(options={"condition": i})`` overrides either for one episode.
-    ``render_mode="rgb_array"`` renders with ``task.render`` where the task has one.
+    ``render_mode="rgb_array"`` renders with ``task.render``.
     Observations are the task's observation (float64); actions are float64 in the task's limits.
     ``info`` holds the state (``"x"``), the condition, the step and, at the end, the task's
     metric over the episode (``"distance"``) and, for a task that defines success, ``"success"``.
@@ -41,9 +41,7 @@ class TaskEnv(gym.Env):
         self.condition = condition
         self.render_mode = render_mode
         self.render_size = render_size
-        dt = getattr(task, "dt", None)
-        if dt:
-            self.metadata = {**self.metadata, "render_fps": max(1, int(round(1.0 / dt)))}
+        self.metadata = {**self.metadata, "render_fps": max(1, int(round(1.0 / task.dt)))}
         self.action_space = spaces.Box(np.asarray(task.action_low, dtype=np.float64),
                                        np.asarray(task.action_high, dtype=np.float64), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(task.dO,), dtype=np.float64)
@@ -53,10 +51,6 @@ class TaskEnv(gym.Env):
         self._cond: int | None = None
         self._cost = None
         self._last_obs = np.zeros(task.dO)
-
-    def _cost_of(self, condition: int):
-        cost_for = getattr(self.task, "cost_for", None)
-        return cost_for(condition) if cost_for is not None else self.task.cost
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -72,7 +66,7 @@ class TaskEnv(gym.Env):
             cond = int(self.np_random.integers(self.task.n_conditions))
         x, o = self.task.reset(cond)
         self._cond, self._t = cond, 0
-        self._cost = self._cost_of(cond)
+        self._cost = self.task.cost_for(cond)
         self._X[:] = 0.0
         self._U[:] = 0.0
         self._X[0] = x
