@@ -161,6 +161,42 @@ def test_cli_help_documents_options(capsys):
         assert text in out
 
 
+@pytest.mark.parametrize("argv, shown, hidden", [
+    (["peg2d", "--algo", "gps"], ["options of --algo gps", "--kl-step", "--lambda-step", "--gps.init-var",
+                                  "--init-var"], ["--gps.kl-step", "--mdgps.", "--lqr-flm.", "--linearization"]),
+    (["hole2d"], ["options of --algo mdgps", "--linearization", "(default for hole2d: mdgps)",
+                  "(default for hole2d: 80)"], ["--lambda-step", "--gps.", "--mdgps.kl-step"]),
+    (["peg2d", "--algo", "cem"], ["options of --algo cem", "--elite-fraction"], ["--kl-step", "--prior "])])
+def test_train_help_shows_the_chosen_algorithms_options_only(argv, shown, hidden, capsys):
+    with pytest.raises(SystemExit):
+        main(["train", *argv, "--help"])
+    out = capsys.readouterr().out
+    for text in shown:
+        assert text in out, text
+    for text in hidden:
+        assert text not in out, text
+
+
+@pytest.mark.parametrize("argv, want", [
+    (["hole2d"], ("mdgps", 80, 5)),
+    (["hole3d"], ("gps", 80, 5)),
+    (["hole2d", "--algo", "gps"], ("gps", 80, 5)),
+    (["hole2d", "--iterations", "3", "--samples", "2"], ("mdgps", 3, 2)),
+    (["peg2d"], ("lqr-flm", 20, 5)),
+    (["peg3d"], ("lqr-flm", 40, 5)),
+    (["peg2d", "--prior", "none"], ("lqr-flm", 20, 20)),
+    (["basket-out"], ("lqr-flm", 40, 5)),
+    (["pointmass", "--algo", "cem"], ("cem", 20, 20))])
+def test_train_starts_from_the_tasks_recommended_settings(argv, want):
+    """gpskit train TASK runs what docs/results.md and BENCHMARKS.md report for TASK; every
+    option given overrides its own setting."""
+    from gpskit.cli import _build_config, _parser
+
+    argv = ["train", *argv]
+    cfg = _build_config(_parser(argv).parse_args(argv))
+    assert (cfg.algo, cfg.iterations, cfg.samples_per_iteration) == want
+
+
 @pytest.mark.slow
 def test_cli_smoke_every_command(tmp_path, capsys):
     d = tmp_path / "peg"

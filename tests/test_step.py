@@ -170,13 +170,34 @@ def test_a_run_directory_from_before_the_stable_step_keeps_its_settings():
      and c.lqr_flm.dynamics.prior == "none"),
     (["--algo", "gps", "--gps.kl-step", "0.1", "--gps.prior-strength", "2", "--gps.epochs", "3"],
      lambda c: c.gps.step.kl_step == 0.1 and c.gps.dynamics.prior_strength == 2.0 and c.gps.epochs == 3),
-    (["--mdgps.kl-step", "0.4", "--no-mdgps.adaptive-step", "--mdgps.regularization", "1e-4"],
+    (["--algo", "mdgps", "--mdgps.kl-step", "0.4", "--no-mdgps.adaptive-step", "--mdgps.regularization", "1e-4"],
      lambda c: c.mdgps.step == TrajectoryStepConfig(kl_step=0.4, adaptive_step=False, max_step_mult=2.0,
                                                     exploration_decay=1.0)
-     and c.mdgps.dynamics.regularization == 1e-4)])
+     and c.mdgps.dynamics.regularization == 1e-4),
+    # The chosen algorithm's options also go without the prefix; one named like a run option
+    # (GPS's init_var, the policy's, against the run's --init-var) keeps it.
+    (["--algo", "gps", "--kl-step", "0.1", "--no-adaptive-step", "--epochs", "3", "--gps.init-var", "0.5",
+      "--init-var", "2"],
+     lambda c: c.gps.step.kl_step == 0.1 and not c.gps.step.adaptive_step and c.gps.epochs == 3
+     and c.gps.init_var == 0.5 and c.init_var == 2.0 and c.lqr_flm.step.kl_step == 0.2)])
 def test_the_options_keep_their_spellings(argv, check):
-    cfg = _build_config(_parser().parse_args(["train", "peg2d", *argv]))
+    argv = ["train", "peg2d", *argv]
+    cfg = _build_config(_parser(argv).parse_args(argv))
     assert check(cfg)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["peg2d", "--gps.kl-step", "0.1"], "--gps.kl-step: an option of --algo gps, and this run's algorithm is "
+                                        "lqr-flm (peg2d's recommendation); give --algo gps"),
+    (["hole2d", "--algo", "lqr-flm", "--lambda-step", "2"], "--lambda-step: an option of --algo gps, and this "
+                                                            "run's algorithm is lqr-flm; give --algo gps"),
+    (["peg2d", "--no-mdgps.adaptive-step"], "--no-mdgps.adaptive-step: an option of --algo mdgps")])
+def test_another_algorithms_option_is_refused_naming_its_algorithm(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["--quiet", "train", *argv, "--out", "/tmp/unused-gpskit"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
 
 
 def test_a_run_written_before_the_newer_fields_resumes(tmp_path):

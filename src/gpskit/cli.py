@@ -1,7 +1,8 @@
 """The ``gpskit`` command: train, resume, eval, plot and video.
 
 Options of ``train`` are generated from the config dataclasses (their field docstrings are the
-help). User errors (unknown task, bad value, missing or corrupt run directory) end in a one-line
+help): the run's, whose defaults are the task's recommended settings, and the chosen algorithm's
+only. User errors (unknown task, bad value, missing or corrupt run directory) end in a one-line
 message and exit status 2, never a traceback.
 
 Every command first sets the math libraries' thread count for the process and the processes it
@@ -17,8 +18,8 @@ import sys
 import typing
 from pathlib import Path
 
-from gpskit.experiment.config import RunConfig, field_docs, flat_hints, from_dict, is_inline
-from gpskit.tasks.base import RenderError, SimulationError
+from gpskit.experiment.config import RunConfig, field_docs, flat_hints, from_dict, is_inline, recommended_settings
+from gpskit.tasks.base import Recommended, RenderError, SimulationError
 
 EXIT_USER_ERROR = 2
 
@@ -27,48 +28,149 @@ class UserError(Exception):
     """An error to report in one line (bad input, missing files)."""
 
 
-#: Nested config fields whose options take no prefix (the main algorithm's).
-FLAT = ("lqr_flm",)
-
-
-def _add_dataclass_options(parser, cls, skip=(), prefix: str = "", opt_prefix: str = "", defaults=None) -> None:
-    """Add one option per field. Nested config dataclasses become ``--field.option`` (or plain
-    ``--option`` for the fields in FLAT, and for inline sections); dests are dotted paths into
-    config.json (:func:`gpskit.experiment.config.to_dict`)."""
-    hints = typing.get_type_hints(cls)
-    docs = field_docs(cls)
+def _leaves(cls, defaults=None, prefix: str = ""):
+    """(dest, type hint, default, docstring) of every option of a config dataclass: the fields of
+    inline sections as the enclosing section's own, nested sections under ``field.``; dests are
+    dotted paths into config.json (:func:`gpskit.experiment.config.to_dict`)."""
+    hints, docs = typing.get_type_hints(cls), field_docs(cls)
     defaults = cls() if defaults is None else defaults
     for f in dataclasses.fields(cls):
-        if f.name in skip:
-            continue
         hint, default = hints[f.name], getattr(defaults, f.name)
         if is_inline(f):
-            _add_dataclass_options(parser, hint, skip, prefix, opt_prefix, default)
+            yield from _leaves(hint, default, prefix)
+        elif dataclasses.is_dataclass(hint):
+            yield from _leaves(hint, default, f"{prefix}{f.name}.")
+        else:
+            yield prefix + f.name, hint, default, docs.get(f.name, "")
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _help(doc: str, default) -> str:
+    # argparse %-formats help strings: escape the docstrings' own percent signs.
+    return f"{doc} (default: {default})".replace("%", "%%")
+
+
+def _add_option(parser, flag: str, dest: str, hint, helptext: str, **kw) -> None:
+    opts = dict(dest=dest, default=argparse.SUPPRESS, help=helptext)
+    if typing.get_origin(hint) is typing.Literal:
+        opts.update(choices=list(typing.get_args(hint)))
+    elif hint is bool:
+        opts.update(action=argparse.BooleanOptionalAction)
+    elif hint in (int, float, str):
+        opts.update(type=hint, metavar=hint.__name__.upper())
+    parser.add_argument(flag, **{**opts, **kw})
+
+
+def add_run_options(parser, names, defaults: RunConfig | None = None, recommended_for: str | None = None) -> None:
+    """One option per field of RunConfig named in ``names`` (a nested section's fields as
+    ``--section.field``, in a group of their own). ``recommended_for``: the task whose
+    recommended settings (:attr:`gpskit.tasks.base.Task.recommended`) the defaults are."""
+    from gpskit.algorithms import ALGORITHMS
+
+    hints, docs = typing.get_type_hints(RunConfig), field_docs(RunConfig)
+    defaults = RunConfig() if defaults is None else defaults
+    for f in dataclasses.fields(RunConfig):
+        if f.name not in names:
             continue
+        hint, default = hints[f.name], getattr(defaults, f.name)
         if dataclasses.is_dataclass(hint):
             group = parser.add_argument_group(docs.get(f.name, f.name))
-            nested_opt = opt_prefix if f.name in FLAT else f"{opt_prefix}{f.name}."
-            _add_dataclass_options(group, hint, skip, f"{prefix}{f.name}.", nested_opt, default)
+            for dest, h, d, doc in _leaves(hint, default, f"{f.name}."):
+                _add_option(group, _flag(dest), dest, h, _help(doc, d))
             continue
-        opt = "--" + (opt_prefix + f.name).replace("_", "-")
-        # argparse %-formats help strings: escape the docstrings' own percent signs.
-        helptext = f"{docs.get(f.name, '')} (default: {default})".replace("%", "%%")
-        kw = dict(dest=prefix + f.name, default=argparse.SUPPRESS, help=helptext)
-        if typing.get_origin(hint) is typing.Literal:
-            kw.update(choices=list(typing.get_args(hint)))
-        elif hint is bool:
-            kw.update(action=argparse.BooleanOptionalAction)
-        elif hint in (int, float, str):
-            kw.update(type=hint, metavar=hint.__name__.upper())
-        if f.name == "algo" and not prefix:
-            from gpskit.algorithms import ALGORITHMS
+        helptext = _help(docs.get(f.name, ""), default)
+        if f.name in RECOMMENDED:
+            helptext = helptext.replace("(default: ", f"(default for {recommended_for}: " if recommended_for
+                                        else "(default: the task's recommendation, else ")
+        _add_option(parser, _flag(f.name), f.name, hint, helptext,
+                    **(dict(choices=sorted(ALGORITHMS), metavar=None) if f.name == "algo" else {}))
 
-            kw.update(choices=sorted(ALGORITHMS), metavar=None)
-        parser.add_argument(opt, **kw)
+
+#: RunConfig fields whose defaults are the task's (Task.recommended).
+RECOMMENDED = tuple(f.name for f in dataclasses.fields(Recommended))
+
+
+class _OtherAlgorithm(argparse.Action):
+    """An option of an algorithm other than the run's: refused, naming the algorithm it is for."""
+
+    def __init__(self, option_strings, dest, owners: str = "", chosen: str = "", **kw):
+        super().__init__(option_strings, dest, **kw)
+        self.owners, self.chosen = owners, chosen
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error(f"{option_string}: an option of --algo {self.owners}, and this run's algorithm is {self.chosen}; "
+                     f"give --algo {self.owners.split(' ')[0]} to set it (gpskit train TASK --algo NAME --help "
+                     "lists that algorithm's options)")
+
+
+def add_train_options(parser, task: str | None, algo: str, algo_given: bool) -> None:
+    """The options of ``gpskit train TASK``: the run's (defaults: the task's recommended
+    settings) and those of the algorithm ``algo`` only, without a prefix (``--kl-step``; an option
+    named like a run option keeps its section's prefix, ``--gps.init-var``). The section-prefixed
+    spelling (``--gps.kl-step``) is accepted too, unlisted; another algorithm's options are
+    refused with a message that names their algorithm."""
+    from gpskit.algorithms import ALGORITHMS
+
+    sections = {cls.config_field: name for name, cls in ALGORITHMS.items()}
+    recommended = recommended_settings(task) if task else {}
+    defaults = from_dict(RunConfig, {"task": task, **recommended}) if task else RunConfig()
+    add_run_options(parser, [f.name for f in dataclasses.fields(RunConfig) if f.name not in sections and f.name != "task"],
+                    defaults, task if recommended else None)
+    hints, docs = typing.get_type_hints(RunConfig), field_docs(RunConfig)
+    run_names = {name for name in flat_hints(RunConfig) if name not in sections}
+    own = ALGORITHMS[algo].config_field
+    group = parser.add_argument_group(f"options of --algo {algo}", docs[own])
+    own_names = set()
+    for dest, hint, default, doc in _leaves(hints[own], getattr(defaults, own), f"{own}."):
+        name = dest.split(".", 1)[1]
+        if name in run_names:
+            _add_option(group, _flag(dest), dest, hint, _help(doc, default))
+            continue
+        own_names.add(name)
+        _add_option(group, _flag(name), dest, hint, _help(doc, default))
+        _add_option(group, _flag(dest), dest, hint, argparse.SUPPRESS)
+    why = "" if algo_given else f" ({task}'s recommendation)" if recommended else " (the default)"
+    others: dict[str, tuple[list[str], bool]] = {}
+    for section, name in sections.items():
+        if section == own:
+            continue
+        for dest, hint, _, _ in _leaves(hints[section], prefix=f"{section}."):
+            others[dest] = ([name], hint is bool)
+            plain = dest.split(".", 1)[1]
+            if plain not in own_names and plain not in run_names:
+                names, is_bool = others.setdefault(plain, ([], False))
+                others[plain] = (names + [name], is_bool or hint is bool)
+    for name, (owners, is_bool) in others.items():
+        flags = [_flag(name)] + (["--no-" + _flag(name)[2:]] if is_bool else [])
+        parser.add_argument(*flags, action=_OtherAlgorithm, nargs=0 if is_bool else None, dest=f"_other_{name}",
+                            default=argparse.SUPPRESS, help=argparse.SUPPRESS,
+                            owners=" or ".join(dict.fromkeys(owners)), chosen=algo + why)
+
+
+def train_choice(argv: list[str]) -> tuple[str | None, str | None]:
+    """(TASK, the --algo value) of a ``gpskit ... train TASK ...`` command line, for building the
+    options of the chosen algorithm before the line is parsed; (None, None) for other commands."""
+    from gpskit.experiment.config import is_gym_task
+    from gpskit.tasks.registry import TASKS
+
+    words = [w for w in argv if not w.startswith("-")]
+    if not words or words[0] != "train":
+        return None, None
+    rest = argv[argv.index("train") + 1:]
+    task = next((w for i, w in enumerate(rest) if (w in TASKS or is_gym_task(w))
+                 and (i == 0 or rest[i - 1] not in ("--algo", "--out"))), None)
+    algo = next((w.split("=", 1)[1] for w in rest if w.startswith("--algo=")), None)
+    if "--algo" in rest[:-1]:
+        algo = rest[rest.index("--algo") + 1]
+    return task, algo
 
 
 def _build_config(args: argparse.Namespace) -> RunConfig:
-    """The RunConfig of the options given (dotted dests, as config.json nests them)."""
+    """The RunConfig of the options given (dotted dests, as config.json nests them), the task's
+    recommended settings where no option sets them."""
     data: dict = {}
     for dest, value in vars(args).items():
         *sections, name = dest.split(".")
@@ -77,7 +179,7 @@ def _build_config(args: argparse.Namespace) -> RunConfig:
             for sec in sections:
                 node = node.setdefault(sec, {})
             node[name] = value
-    return from_dict(RunConfig, data)
+    return from_dict(RunConfig, {**recommended_settings(data.get("task", RunConfig.task)), **data})
 
 
 def _common_options() -> argparse.ArgumentParser:
@@ -106,7 +208,10 @@ def task_name(text: str) -> str:
                                      "or gym:ENV_ID, e.g. gym:Reacher-v5)")
 
 
-def _parser() -> argparse.ArgumentParser:
+def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The command's parser; for ``train``, with the options of the algorithm that ``argv``
+    chooses (``--algo``, else the task's recommendation)."""
+    from gpskit.algorithms import ALGORITHMS
     from gpskit.tasks.registry import TASKS
 
     p = argparse.ArgumentParser(prog="gpskit", description="Guided policy search under unknown dynamics.")
@@ -114,15 +219,21 @@ def _parser() -> argparse.ArgumentParser:
     sub = _CommonSubparsers(p.add_subparsers(dest="command", required=True, metavar="COMMAND"),
                             _common_options())
 
+    task, algo = train_choice(list(sys.argv[1:] if argv is None else argv))
+    chosen = algo if algo in ALGORITHMS else recommended_settings(task).get("algo", RunConfig.algo) if task \
+        else RunConfig.algo
     t = sub.add_parser("train", help="train on a task into a new run directory",
-                       description="Train on TASK; writes config.json, metrics.csv, checkpoint.npz, samples/.")
+                       description=f"Train on TASK; writes config.json, metrics.csv, checkpoint.npz, samples/. With no "
+                                   f"options TASK trains with its recommended settings (docs/tasks.md). The options "
+                                   f"listed are the run's and those of the algorithm chosen, here {chosen}; "
+                                   f"`gpskit train TASK --algo NAME --help` lists another algorithm's.")
     t.add_argument("task", type=task_name, metavar="TASK",
                    help=f"one of: {', '.join(sorted(TASKS))}, or gym:ENV_ID for a gymnasium MuJoCo environment "
                         "(e.g. gym:Reacher-v5; see the --gym.* options)")
     t.add_argument("--out", type=Path, default=None,
                    help="run directory (default: runs/TASK-ALGO-seedS, with gym-ENV_ID for gym:ENV_ID)")
     t.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
-    _add_dataclass_options(t, RunConfig, skip=("task",))
+    add_train_options(t, task, chosen, algo in ALGORITHMS)
 
     r = sub.add_parser("resume", help="continue a run from its last checkpoint")
     r.add_argument("run", type=Path, metavar="RUN")
@@ -166,8 +277,7 @@ def _parser() -> argparse.ArgumentParser:
     _compare_arguments(c)
     from gpskit.experiment.compare import BASE_FIELDS
 
-    _add_dataclass_options(c, RunConfig, skip=tuple(f.name for f in dataclasses.fields(RunConfig)
-                                                    if f.name not in BASE_FIELDS))
+    add_run_options(c, BASE_FIELDS)
     return p
 
 
@@ -193,7 +303,7 @@ def _set_threads(args) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run one command. Sets the process's thread counts (``--threads``), also when called from
     Python."""
-    parser = _parser()
+    parser = _parser(argv)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")

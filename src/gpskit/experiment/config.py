@@ -64,12 +64,14 @@ class GymConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """One training run (defaults reproduce the paper's LQR-FLM setting)."""
+    """One training run (defaults reproduce the paper's LQR-FLM setting; ``gpskit train TASK``
+    starts from the task's recommended algo, iterations and samples instead,
+    :func:`recommended_settings`)."""
 
     task: str = "peg2d"
     """Task to train on: a registered name, or gym:ENV_ID for a gymnasium MuJoCo environment."""
     algo: str = "lqr-flm"
-    """Algorithm (see `gpskit.algorithms.ALGORITHMS`)."""
+    """Algorithm (see `gpskit.algorithms.ALGORITHMS`); its options are listed by --help with --algo NAME."""
     iterations: int = 20
     """Iterations to run (each samples every condition once)."""
     samples: int = 0
@@ -90,23 +92,23 @@ class RunConfig:
     init_kd: float = 0.5
     """Derivative gain of the initial PD controller."""
     lqr_flm: LQRFLMConfig = field(default_factory=LQRFLMConfig)
-    """LQR-FLM settings (its options are given without a prefix: --prior, --kl-step, ...)."""
+    """LQR-FLM settings (--algo lqr-flm)."""
     gps: GPSConfig = field(default_factory=GPSConfig)
-    """GPS settings (--algo gps; options --gps.kl-step, --gps.lambda-step, ...)."""
+    """GPS settings (--algo gps)."""
     mdgps: MDGPSConfig = field(default_factory=MDGPSConfig)
-    """MDGPS settings (--algo mdgps; options --mdgps.kl-step, --mdgps.linearization, ...)."""
+    """MDGPS settings (--algo mdgps)."""
     reps: REPSConfig = field(default_factory=REPSConfig)
-    """REPS settings (--algo reps; options --reps.epsilon, --reps.weighting, ...)."""
+    """REPS settings (--algo reps)."""
     reps_synthetic: REPSSyntheticConfig = field(default_factory=REPSSyntheticConfig)
-    """REPS with synthetic samples (--algo reps-synthetic; --reps-synthetic.synthetic, ...)."""
+    """REPS with synthetic samples (--algo reps-synthetic)."""
     rwr: RWRConfig = field(default_factory=RWRConfig)
-    """RWR settings (--algo rwr; options --rwr.temperature, ...)."""
+    """RWR settings (--algo rwr)."""
     cem: CEMConfig = field(default_factory=CEMConfig)
-    """CEM settings (--algo cem; options --cem.elite-fraction, --cem.extra-noise, ...)."""
+    """CEM settings (--algo cem)."""
     pilco: PILCOConfig = field(default_factory=PILCOConfig)
-    """PILCO settings (--algo pilco; options --pilco.inducing, --pilco.cost-width, ...)."""
+    """PILCO settings (--algo pilco)."""
     ilqg: ILQGConfig = field(default_factory=ILQGConfig)
-    """iLQG with the true dynamics (--algo ilqg; options --ilqg.fd-eps, ...)."""
+    """iLQG with the true dynamics (--algo ilqg)."""
     gym: GymConfig = field(default_factory=GymConfig)
     """The gymnasium environment of a gym:ENV_ID task (--gym.seeds, --gym.kwargs, ...)."""
 
@@ -153,6 +155,16 @@ class RunConfig:
         from gpskit.algorithms import ALGORITHMS
 
         return ALGORITHMS[self.algo].default_samples(self.algo_config)
+
+
+def recommended_settings(task: str) -> dict:
+    """The run settings ``task`` recommends (:attr:`gpskit.tasks.base.Task.recommended`: algo,
+    iterations, samples) as RunConfig fields; none for a gym:ENV_ID task (RunConfig's defaults)."""
+    if is_gym_task(task):
+        return {}
+    from gpskit.tasks.registry import task_class
+
+    return dataclasses.asdict(task_class(task).recommended)
 
 
 @lru_cache(maxsize=None)

@@ -8,6 +8,7 @@ nothing of the algorithms that drive it.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -24,6 +25,19 @@ class RenderError(RuntimeError):
     """No usable OpenGL context for offscreen rendering (MUJOCO_GL unset, wrong or unavailable)."""
 
 
+@dataclass(frozen=True)
+class Recommended:
+    """The settings a task is trained with by default (``gpskit train TASK``); every option
+    given on the command line overrides its own."""
+
+    algo: str = "lqr-flm"
+    """Algorithm (a name of :data:`gpskit.algorithms.ALGORITHMS`)."""
+    iterations: int = 20
+    """Iterations."""
+    samples: int = 0
+    """Rollouts per condition per iteration; 0: the algorithm's choice (5 with the GMM prior)."""
+
+
 class Task(ABC):
     """Episodic task with conditions.
 
@@ -36,7 +50,7 @@ class Task(ABC):
     period ``dt``, the joints' place in the state (``q_index``, ``qdot_index``), the
     observation's place in the state (:attr:`observation_index`, :attr:`observation_names`), a
     success test, the env's return, a hole region, plots, pictures and the true dynamics'
-    linearisation.
+    linearisation; and :attr:`recommended`, the settings that ``gpskit train TASK`` uses.
     """
 
     name: str
@@ -62,6 +76,9 @@ class Task(ABC):
     holes: np.ndarray | None = None
     #: A camera of the model that frames the scene, used by videos (``None``: the free camera).
     render_camera: str | None = None
+    #: What ``gpskit train TASK`` runs when no option says otherwise: the settings docs/results.md
+    #: and BENCHMARKS.md report for the task.
+    recommended: Recommended = Recommended()
 
     @abstractmethod
     def reset(self, condition: int) -> tuple[np.ndarray, np.ndarray]:

@@ -45,6 +45,7 @@ from typing import Sequence
 
 import numpy as np
 
+from gpskit.tasks.base import Recommended
 from gpskit.tasks.mujoco_task import MujocoTask
 from gpskit.tasks.physics import load_asset
 
@@ -71,6 +72,8 @@ class BasketTask(MujocoTask):
 
     xml = "basket2d.xml"
     render_camera = "side"
+    #: LQR-FLM with the GMM prior, 200 samples per condition (BENCHMARKS.md, "Ball into and out of a basket").
+    recommended = Recommended(algo="lqr-flm", iterations=40)
     basket_body = "basket"
 
     def __init__(self, basket_x: float | Sequence[float] = BASKETS, T: int = 50, name: str | None = None):

@@ -63,6 +63,7 @@ from typing import Sequence
 
 import numpy as np
 
+from gpskit.tasks.base import Recommended
 from gpskit.tasks.peg import HOLE_DEPTH, HOLE_HALF_WIDTH, Peg2D, Peg3D, PegTask
 
 
@@ -265,6 +266,8 @@ class Hole2D(_HoleMixin, Peg2D):
     """
 
     name = "hole2d"
+    #: MDGPS, 1600 samples (docs/results.md, "Guided policy search on the hole search").
+    recommended = Recommended(algo="mdgps", iterations=80)
     n_hole = 1
     NOMINAL = (1.0,)
     RADIUS = 0.2
@@ -295,6 +298,8 @@ class Hole3D(_HoleMixin, Peg3D):
     """
 
     name = "hole3d"
+    #: GPS, 1600 samples (docs/results.md, "Guided policy search on the hole search").
+    recommended = Recommended(algo="gps", iterations=80)
     n_hole = 2
     NOMINAL = (1.2, 0.0)
     RADIUS = 0.1

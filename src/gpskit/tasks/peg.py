@@ -23,6 +23,7 @@ from typing import Sequence
 
 import numpy as np
 
+from gpskit.tasks.base import Recommended
 from gpskit.tasks.mujoco_task import MujocoTask
 
 HOLE_DEPTH = 0.5
@@ -190,6 +191,8 @@ class Peg2D(PegTask):
     name = "peg2d"
     xml = "peg2d.xml"
     render_camera = "side"
+    #: LQR-FLM with the GMM prior, 100 samples (BENCHMARKS.md, "Peg insertion").
+    recommended = Recommended(algo="lqr-flm", iterations=20)
     DEFAULT_Q0 = (-0.6, 0.4, 1.3)
 
     def __init__(self, q0: Sequence[float] | Sequence[Sequence[float]] = DEFAULT_Q0,
@@ -217,6 +220,8 @@ class Peg3D(PegTask):
     name = "peg3d"
     xml = "peg3d.xml"
     render_camera = "front"
+    #: LQR-FLM with the GMM prior, 200 samples (BENCHMARKS.md, "Peg insertion").
+    recommended = Recommended(algo="lqr-flm", iterations=40)
     DEFAULT_Q0 = (0.5, -0.8, 0.5, 1.4, 0.0, 0.6, 0.0)
 
     def __init__(self, q0: Sequence[float] | Sequence[Sequence[float]] = DEFAULT_Q0,
