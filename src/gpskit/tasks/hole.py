@@ -1,60 +1,28 @@
 """Peg insertion with the hole at an unknown position: :class:`Hole2D` and :class:`Hole3D`.
 
 The peg tasks of :mod:`gpskit.tasks.peg`, with one condition per hole position and the policy
-kept blind to where the hole is (Levine & Abbeel 2014, Section 6, Figure 2 bottom):
+kept blind to where the hole is (Levine & Abbeel 2014, Section 6, Figure 2 bottom). Hole2D: the
+hole's centre lies within ``RADIUS`` = 0.2 of the nominal x = 1.0 along the floor; Hole3D: in a
+disc of radius 0.1 around the nominal (x, y) = (1.2, 0) on the table.
 
-* Hole2D: the hole's centre lies within ``RADIUS`` = 0.2 of the nominal x = 1.0 along the floor.
-* Hole3D: the hole's centre lies in a disc of radius ``RADIUS`` = 0.1 around the nominal
-  (x, y) = (1.2, 0) on the table.
+- **State and observation.** The state is the peg task's state with the hole's position in the
+  plane of the floor appended (``hole_x``; ``hole_x, hole_y`` in 3D) at ``hole_index``: constant
+  within a condition, so that the trajectory optimiser's state and every saved sample say which
+  hole they belong to. The policy's observation is the state without those entries
+  (``observation_index``, ``observation_names``).
+- **What makes the blind search learnable** (why, with the measurements: docs/tasks.md): the
+  peg and the surface slide with friction ``FRICTION`` = 0.05 (the peg tasks: 0.5), so that
+  pressing down while sliding costs little; the edges of the hole's mouth are bevelled at 45
+  degrees by ``CHAMFER`` = 0.03 (:func:`bevelled_model`), so that a peg sliding over the hole or
+  coming down beside it is led in; hole2d starts with the peg upright left of the region, so
+  that the search is one sweep to the right.
+- **Holes.** ``TRAIN_HOLES`` (4 conditions, as in the paper) cover the region evenly: in 2D the
+  centres of four equal bins of [nominal - 0.2, nominal + 0.2]; in 3D the optimal 4-point
+  covering of the disc, (±0.05, ±0.05) around the nominal. :meth:`sample_holes` draws held-out
+  positions uniformly from the region, :meth:`with_holes` builds the same task with other holes.
 
-State and observation
----------------------
-The *state* is the peg task's state with the hole's position in the plane of the floor appended
-(2D: ``hole_x``, one entry; 3D: ``hole_x, hole_y``, two), at ``hole_index``. Within a condition
-these entries are constant; they are there so that the trajectory optimiser's state, and every
-saved sample, says which hole it belongs to (the local controllers know their hole; their
-feedforward terms absorb it). The *observation* the policy gets (``reset``/``step`` return it,
-``rollout(..., observe=True)`` passes it) is the state without those entries: joint positions and
-velocities, the two peg points and their velocities. ``observation_index`` maps observation
-entries to state entries (``o = x[observation_index]``) and ``observation_names`` names them.
-
-Friction
---------
-The peg and the surface it slides on have a sliding friction coefficient of ``FRICTION`` = 0.05
-(the plain peg tasks: 0.5). The search the policy must learn presses the peg down while it slides
-along the surface until it drops into the hole. With gravity off and friction 0.5 pressing costs
-effort for nothing until the hole is under the peg, so the local controllers skim just above the
-surface instead, and most blind policies learned to press near the middle of the region: on
-hole2d they inserted into about a quarter of the held-out holes at friction 0.5 (BENCHMARKS.md),
-and most seeds learned the slide-and-drop search at 0.05. ``friction`` sets the coefficient (peg,
-floor or table, and the hole's walls alike).
-
-Start (hole2d)
---------------
-hole2d starts with the peg upright, its tip at (0.50, 0.30): above the floor, 0.3 left of the
-region (Peg2D starts up and to the right of its hole, the peg tilted). From there the search is
-one sweep: come down in the left part of the region, then slide right until the peg drops in.
-From Peg2D's start most policies came down inside the region and slid right, so they missed
-every hole left of where they landed (BENCHMARKS.md).
-
-The hole's mouth
-----------------
-The edges of the hole's mouth are bevelled at 45 degrees by ``CHAMFER`` = 0.03
-(:func:`bevelled_model`; the plain peg tasks have sharp edges): the mouth is 0.18 wide at the
-surface and the hole 0.12 wide (0.01 clearance per side of the peg) below depth 0.03. A blind
-policy that slides the peg over the hole, or comes down a little beside it, catches the bevel
-and is led in, where a sharp edge would hold the peg on the rim or let it slide over.
-``chamfer`` sets the size (0: sharp edges).
-
-A run directory records the friction, the bevel and the initial states (``task.json``,
-:meth:`describe`; not the model file itself), so a run trained on other settings, e.g. before a
-default changed, is refused when resumed or evaluated instead of continuing on a different task.
-Runs from before the record existed (all sharp-mouthed hole runs) only get a warning.
-
-Training holes (``TRAIN_HOLES``, 4 conditions as in the paper) cover the region evenly: in 2D
-the centres of four equal bins of [nominal - 0.2, nominal + 0.2]; in 3D the optimal 4-point
-covering of the disc, (±0.05, ±0.05) around the nominal. :meth:`sample_holes` draws held-out
-positions uniformly from the region, and :meth:`with_holes` builds the same task with other holes.
+:meth:`describe` records the friction, the bevel and the initial states, so that a run directory
+is not resumed or evaluated on a task with other settings.
 """
 
 from __future__ import annotations

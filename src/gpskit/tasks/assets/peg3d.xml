@@ -15,11 +15,8 @@
   hole's mouth (moving that body moves the hole). Only the peg and the table collide.
   Gravity off; joint damping 2.5 and armature 0.05; torque motors, gear 1, limits +-10.
   Damping 2.5 (peg2d has 1): the wrist and roll joints are light (inertia 0.05-0.13), and with
-  damping 1 the peg, shaken by the exploration noise, mostly jams part-way down the 0.01
-  clearance. LQR-FLM with the GMM prior, 200 samples, runs whose iteration mean distance got
-  below 0.1: damping 1: 3/5 seeds; 2: 7/10; 2.5: 17/20; 3: 19/20; 3.25: 17/20; 5: 15/20;
-  8: 16/20 (see BENCHMARKS.md). 3 is not used: its impact on the table happens to overshoot the
-  3 mm contact tolerance of tests/test_peg_tasks.py by 2.6 mm.
+  less damping the exploration noise shakes the peg so that it jams part-way down the 0.01
+  clearance (the damping study: docs/notes/2026-12-13-peg-insertion-lqr-flm.md).
 -->
 <mujoco model="peg3d">
   <compiler angle="radian" autolimits="true"/>
