@@ -55,7 +55,7 @@ def _train(job) -> dict:
     t0 = time.perf_counter()
     if not (reuse and (path / CHECKPOINT).exists() and Run.load(path).iteration >= iterations):
         rc = gpskit(["--quiet", "train", task, "--iterations", str(iterations), "--seed", str(seed),
-                     "--out", str(path), "--overwrite", *extra])
+                     "--out", str(path), "--overwrite", "--algo", "lqr-flm", *extra])
         if rc:
             raise SystemExit(f"{task} seed {seed}: gpskit train exited {rc}")
     run = Run.load(path)

@@ -70,7 +70,7 @@ def main(argv=None) -> int:
         path = args.out / f"seed{seed}"
         if not (args.reuse and (path / CHECKPOINT).exists() and Run.load(path).iteration >= args.iterations):
             rc = gpskit(["--quiet", "train", args.task, "--iterations", str(args.iterations), "--seed", str(seed),
-                         "--out", str(path), "--overwrite", *extra])
+                         "--out", str(path), "--overwrite", "--algo", "lqr-flm", *extra])
             if rc:
                 return rc
         run = Run.load(path)

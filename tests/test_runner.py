@@ -186,7 +186,8 @@ def test_train_help_shows_the_chosen_algorithms_options_only(argv, shown, hidden
     (["peg3d"], ("lqr-flm", 40, 5)),
     (["peg2d", "--prior", "none"], ("lqr-flm", 20, 20)),
     (["basket-out"], ("lqr-flm", 40, 5)),
-    (["pointmass", "--algo", "cem"], ("cem", 20, 20))])
+    (["pointmass", "--algo", "cem"], ("cem", 20, 20)),
+    (["--algo", "gps", "hole2d", "--algo=cem"], ("cem", 80, 20))])
 def test_train_starts_from_the_tasks_recommended_settings(argv, want):
     """gpskit train TASK runs what docs/results.md and BENCHMARKS.md report for TASK; every
     option given overrides its own setting."""

@@ -117,8 +117,8 @@ def add_train_options(parser, task: str | None, algo: str, algo_given: bool) -> 
     sections = {cls.config_field: name for name, cls in ALGORITHMS.items()}
     recommended = recommended_settings(task) if task else {}
     defaults = from_dict(RunConfig, {"task": task, **recommended}) if task else RunConfig()
-    add_run_options(parser, [f.name for f in dataclasses.fields(RunConfig) if f.name not in sections and f.name != "task"],
-                    defaults, task if recommended else None)
+    run_fields = [f.name for f in dataclasses.fields(RunConfig) if f.name not in sections and f.name != "task"]
+    add_run_options(parser, run_fields, defaults, task if recommended else None)
     hints, docs = typing.get_type_hints(RunConfig), field_docs(RunConfig)
     run_names = {name for name in flat_hints(RunConfig) if name not in sections}
     own = ALGORITHMS[algo].config_field
@@ -162,9 +162,12 @@ def train_choice(argv: list[str]) -> tuple[str | None, str | None]:
     rest = argv[argv.index("train") + 1:]
     task = next((w for i, w in enumerate(rest) if (w in TASKS or is_gym_task(w))
                  and (i == 0 or rest[i - 1] not in ("--algo", "--out"))), None)
-    algo = next((w.split("=", 1)[1] for w in rest if w.startswith("--algo=")), None)
-    if "--algo" in rest[:-1]:
-        algo = rest[rest.index("--algo") + 1]
+    algo = None
+    for i, w in enumerate(rest):        # the last one counts, as for argparse
+        if w.startswith("--algo="):
+            algo = w.split("=", 1)[1]
+        elif w == "--algo" and i + 1 < len(rest):
+            algo = rest[i + 1]
     return task, algo
 
 

@@ -16,4 +16,5 @@ ALGORITHMS.update({"reps": REPS, "reps-synthetic": REPSSynthetic, "rwr": RWR, "c
                    "pilco": PILCO, "ilqg": ILQG})
 
 __all__ = ["ALGORITHMS", "Algorithm", "LQRFLM", "LQRFLMConfig", "LQRFLMState", "GPS", "GPSConfig", "MDGPS",
-           "MDGPSConfig"]
+           "MDGPSConfig", "REPS", "REPSConfig", "REPSSynthetic", "REPSSyntheticConfig", "RWR", "RWRConfig", "CEM",
+           "CEMConfig", "PILCO", "PILCOConfig", "ILQG", "ILQGConfig"]
