@@ -64,6 +64,10 @@ def _add_option(parser, flag: str, dest: str, hint, helptext: str, **kw) -> None
     parser.add_argument(flag, **{**opts, **kw})
 
 
+#: RunConfig fields whose defaults are the task's (Task.recommended).
+RECOMMENDED = tuple(f.name for f in dataclasses.fields(Recommended))
+
+
 def add_run_options(parser, names, defaults: RunConfig | None = None, recommended_for: str | None = None) -> None:
     """One option per field of RunConfig named in ``names`` (a nested section's fields as
     ``--section.field``, in a group of their own). ``recommended_for``: the task whose
@@ -87,10 +91,6 @@ def add_run_options(parser, names, defaults: RunConfig | None = None, recommende
                                         else "(default: the task's recommendation, else ")
         _add_option(parser, _flag(f.name), f.name, hint, helptext,
                     **(dict(choices=sorted(ALGORITHMS), metavar=None) if f.name == "algo" else {}))
-
-
-#: RunConfig fields whose defaults are the task's (Task.recommended).
-RECOMMENDED = tuple(f.name for f in dataclasses.fields(Recommended))
 
 
 class _OtherAlgorithm(argparse.Action):
