@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from gpskit.algorithms.lqr_flm import LQRFLMConfig, init_state, iteration
-from gpskit.costs import ActionCost, FunctionCost, StateTargetCost
+from gpskit.costs import ActionCost, FunctionCost, QuadraticObsCost, StateTargetCost
 from gpskit.dynamics import DynamicsConfig
 from gpskit.experiment.runner import sample_seeds
 from gpskit.sampling import Sampler, rollout
 from gpskit.tasks.base import SimulationError
-from gpskit.tasks.gym_adapter import GymTask, QuadraticObsCost
+from gpskit.tasks.gym_task import GymTask
 from gpskit.types import LinearGaussianController
 
 # Reacher-v5: obs = [cos q (2), sin q (2), target xy (2), qdot (2), fingertip - target (2)].
@@ -43,7 +43,7 @@ def test_shapes_and_defaults_come_from_the_env():
     assert (task.T, task.dX, task.dO, task.dU, task.n_conditions) == (51, 10, 10, 2, 3)
     assert np.array_equal(task.action_low, [-1, -1]) and np.array_equal(task.action_high, [1, 1])
     assert task.dt == pytest.approx(0.02)
-    assert not hasattr(task, "q_index")  # only set when given
+    assert task.q_index is None and task.qdot_index is None  # only set when given
     # Different seeds are different conditions (the target moves).
     starts = [task.start_observation(c) for c in range(3)]
     assert not np.array_equal(starts[0][4:6], starts[1][4:6])
@@ -228,3 +228,9 @@ def test_lqr_flm_lowers_reacher_cost(prior, samples):
     assert last["cost"] < 0.4 * first["cost"]
     assert last["distance"] < 0.5 * first["distance"]
     assert last["samples"] == 10 * 2 * samples
+
+
+def test_the_import_path_of_the_0_1_docs_still_works():
+    from gpskit.tasks import gym_adapter
+
+    assert gym_adapter.GymTask is GymTask and gym_adapter.QuadraticObsCost is QuadraticObsCost
