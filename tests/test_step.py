@@ -125,7 +125,7 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
     assert d["mdgps"]["prior"] == "none" and d["mdgps"]["max_step_mult"] == 2.0
     assert d["mdgps"]["exploration_decay"] == to_dict(GPSConfig())["exploration_decay"] == 1.0
     assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig()), **to_dict(DynamicsConfig()), "fallback": True,
-                            "fallback_tolerance": 0.1, "fallback_shrink": 0.5}
+                            "fallback_tolerance": 0.1, "fallback_shrink": 0.2}
     assert from_dict(RunConfig, d) == cfg
     # A partial section keeps the section's own defaults (MDGPS's max_step_mult is 2).
     md = from_dict(MDGPSConfig, {"kl_step": 0.5})
@@ -157,7 +157,7 @@ def test_a_run_directory_from_before_the_stable_step_keeps_its_settings():
     old = from_dict(RunConfig, with_earlier_settings(data))
     assert old.lqr_flm.step.exploration_decay == 1.0 and old.lqr_flm.fallback is False
     new = from_dict(RunConfig, {})
-    assert new.lqr_flm.step.exploration_decay == 0.94 and new.lqr_flm.fallback is True
+    assert new.lqr_flm.step.exploration_decay == 0.97 and new.lqr_flm.fallback is True
     # What a config.json says is kept.
     data["lqr_flm"].update(exploration_decay=0.5, fallback=True)
     kept = from_dict(RunConfig, with_earlier_settings(data))

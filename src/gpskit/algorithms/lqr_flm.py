@@ -44,7 +44,7 @@ class LQRFLMConfig:
     fallback_tolerance: float = 0.1
     """How much more than the best controller's mean cost a batch may cost before its controller
     is dropped, as a fraction of the best's improvement over the first batch."""
-    fallback_shrink: float = 0.5
+    fallback_shrink: float = 0.2
     """Factor on the best controller's covariance when a step from it is dropped."""
 
     def __post_init__(self):

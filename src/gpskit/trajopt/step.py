@@ -40,7 +40,7 @@ class TrajectoryStepConfig:
     action_limits: bool = False
     """Control-limited step: the backward pass keeps the mean action at the nominal states
     inside the task's action limits (clamped actions get no feedback gain)."""
-    exploration_decay: float = 0.94
+    exploration_decay: float = 0.97
     """Factor on the covariance of every stepped controller (1: none), so the exploration noise
     falls geometrically over the iterations."""
 
