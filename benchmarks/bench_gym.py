@@ -2,7 +2,7 @@
 that were not used to choose the settings, against the zero-action baseline.
 
     python benchmarks/bench_gym.py [--env Reacher-v5] [--reset-seeds 1001,...,1008] [--noise-seeds 0 1 2] \\
-        [-- --prior gmm --samples 5 --init-var 0.1 --iterations 15]
+        [-- --prior gmm --samples 5 --init-var 0.1 --iterations 15 --exploration-decay 0.94 --fallback-shrink 0.5]
 
 For each noise seed (``--seed`` of the run) it runs ``gpskit train gym:ENV --gym.seeds
 RESET_SEEDS --init zero ARGS`` (one condition per reset seed) and ``gpskit eval`` (the final
@@ -26,7 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_ARGS = ["--prior", "gmm", "--samples", "5", "--init-var", "0.1", "--iterations", "15"]
+# The settings chosen on the tuning reset seeds 0-3, LQR-FLM's exploration decay and fallback
+# shrink included (they were its defaults then; its defaults since are tuned for 80-iteration
+# peg runs, and 15 iterations want the faster decay).
+DEFAULT_ARGS = ["--prior", "gmm", "--samples", "5", "--init-var", "0.1", "--iterations", "15",
+                "--exploration-decay", "0.94", "--fallback-shrink", "0.5"]
 DEFAULT_SEEDS = "1001,1002,1003,1004,1005,1006,1007,1008"
 STUCK = 0.05
 
