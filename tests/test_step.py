@@ -18,6 +18,7 @@ from gpskit.experiment.config import RunConfig, config_digest, from_dict, to_dic
 from gpskit.experiment.storage import load_npz, read_csv, save_npz
 from gpskit.trajopt import (BestController, EtaSearchError, judge_batch, StepAdaptation, TrajectoryStepConfig, adapt_step_mult, expected_cost,
                             forward_pass, kl_constrained_update, trajectory_step)
+from gpskit.types import LinearGaussianDynamics
 
 DATA = Path(__file__).parent / "data"
 
@@ -113,6 +114,25 @@ def test_step_adaptation():
         0.7, expected_cost(before, *prev), expected_cost(after, *prev), expected_cost(other, *new))
     assert adapt_step_mult(cfg, 0.7, prev, new, before, after, measured=other) == want
     assert 0.2 <= want <= 3.0
+
+
+def test_step_adaptation_keeps_the_multiplier_when_a_models_cost_overflows(caplog):
+    """A fitted model whose closed loop explodes (here A = 1e40 I) gives an infinite expected
+    cost: the multiplier is kept and the skip is logged, instead of an error or a NaN step."""
+    rng = np.random.default_rng(5)
+    T, dX, dU = 12, 3, 2
+    old_dyn, old_cost, before = random_problem(rng, T, dX, dU)
+    blown = LinearGaussianDynamics(np.concatenate([np.tile(1e40 * np.eye(dX), (T - 1, 1, 1)),
+                                                   np.zeros((T - 1, dX, dU))], axis=2),
+                                   np.zeros((T - 1, dX)), np.tile(np.eye(dX), (T - 1, 1, 1)),
+                                   np.zeros(dX), np.eye(dX))
+    with np.errstate(over="ignore", invalid="ignore"):
+        assert not np.isfinite(expected_cost(before, blown, old_cost))
+    cfg = TrajectoryStepConfig()
+    with caplog.at_level("WARNING", logger="gpskit.trajopt.step"):
+        assert adapt_step_mult(cfg, 0.7, (old_dyn, old_cost), (blown, old_cost), before, before) == 0.7
+        assert adapt_step_mult(cfg, 0.7, (blown, old_cost), (old_dyn, old_cost), before, before) == 0.7
+    assert sum("step adaptation skipped" in r.getMessage() for r in caplog.records) == 2
 
 
 # ---------------------------------------------------------------------- config.json and options

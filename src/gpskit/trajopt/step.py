@@ -3,6 +3,7 @@ the adaptation of the step size from predicted against actual improvement."""
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -11,6 +12,8 @@ from gpskit._checks import check_bools, check_fraction, check_positive
 from gpskit.trajopt.dual import KLUpdate, kl_constrained_update, policy_constrained_update
 from gpskit.trajopt.lqr import forward_pass
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+
+log = logging.getLogger(__name__)
 
 
 def expected_cost(controller: LinearGaussianController, dynamics: LinearGaussianDynamics,
@@ -145,8 +148,16 @@ def adapt_step_mult(config: TrajectoryStepConfig, step_mult: float, prev_model, 
     if not config.adaptive_step or prev_model[0] is None:
         return step_mult
     adapt = StepAdaptation(mult_min=config.min_step_mult, mult_max=config.max_step_mult)
-    return adapt.update(step_mult, expected_cost(previous, *prev_model), expected_cost(stepped, *prev_model),
-                        expected_cost(stepped if measured is None else measured, *new_model))
+    with np.errstate(over="ignore", invalid="ignore"):
+        costs = (expected_cost(previous, *prev_model), expected_cost(stepped, *prev_model),
+                 expected_cost(stepped if measured is None else measured, *new_model))
+    if not np.all(np.isfinite(costs)):
+        # A fitted model under which a controller's state distribution overflows predicts
+        # nothing; keep the multiplier rather than adapt it on inf or NaN.
+        log.warning("step adaptation skipped: a model's expected cost overflowed "
+                    "(previous, predicted, measured = %s); keeping step_mult %.3g", costs, step_mult)
+        return step_mult
+    return adapt.update(step_mult, *costs)
 
 
 @dataclass(frozen=True)
