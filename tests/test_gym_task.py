@@ -218,15 +218,15 @@ def run_lqr_flm(prior: str, samples: int, iterations: int, seed: int = 0):
 @pytest.mark.parametrize("prior, samples", [("none", 10), ("gmm", 5)])
 def test_lqr_flm_lowers_reacher_cost(prior, samples):
     # Two conditions (reset seeds 0 and 1), starting from a zero-mean controller with variance 0.1,
-    # 10 iterations. Measured with algorithm seed 0 (the one run here): mean trajectory cost
-    # 102.7 -> 19.5 (none) and 102.6 -> 25.0 (gmm); the fingertip's mean final distance to the
-    # target 0.132 -> 0.004 and 0.109 -> 0.009. Over algorithm seeds 0-5 the last/first cost
-    # ratio was 0.17-0.24 (none) and 0.17-0.28 (gmm), the distance ratio at most 0.34.
+    # 10 iterations, LQR-FLM's defaults. Measured over algorithm seeds 0-5 (seed 0 is the one run
+    # here): last/first mean trajectory cost 0.22-0.39 (gmm) and 0.17-0.33 on five seeds (none;
+    # seed 5 stalls at 1.04, one condition's fallbacks), the fingertip's mean final distance
+    # ratio 0.06-0.65 (gmm) and 0.02-0.25 (none). A run that does not learn stays near 1.
     rows = run_lqr_flm(prior, samples, iterations=10)
     first, last = rows[0], rows[-1]
     assert first["cost"] > 80 and first["distance"] > 0.08
-    assert last["cost"] < 0.4 * first["cost"]
-    assert last["distance"] < 0.5 * first["distance"]
+    assert last["cost"] < 0.5 * first["cost"]
+    assert last["distance"] < 0.75 * first["distance"]
     assert last["samples"] == 10 * 2 * samples
 
 

@@ -65,7 +65,8 @@ def test_lqr_flm_respects_kl_bound_each_iteration():
 @pytest.mark.parametrize("kw, field", [
     ({"fallback": "no"}, "fallback"), ({"fallback_tolerance": -0.1}, "fallback_tolerance"),
     ({"fallback_tolerance": float("inf")}, "fallback_tolerance"), ({"fallback_shrink": 0.0}, "fallback_shrink"),
-    ({"fallback_shrink": 2.0}, "fallback_shrink")])
+    ({"fallback_shrink": 2.0}, "fallback_shrink"), ({"fallback_noise": -1.0}, "fallback_noise"),
+    ({"fallback_noise": True}, "fallback_noise")])
 def test_the_fallback_settings_name_the_bad_field(kw, field):
     with pytest.raises(ValueError, match=f"^{field}: "):
         LQRFLMConfig(**kw)

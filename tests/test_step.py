@@ -145,7 +145,7 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
     assert d["mdgps"]["prior"] == "none" and d["mdgps"]["max_step_mult"] == 2.0
     assert d["mdgps"]["exploration_decay"] == to_dict(GPSConfig())["exploration_decay"] == 1.0
     assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig()), **to_dict(DynamicsConfig()), "fallback": True,
-                            "fallback_tolerance": 0.1, "fallback_shrink": 0.2}
+                            "fallback_tolerance": 0.1, "fallback_shrink": 0.2, "fallback_noise": 2.0}
     assert from_dict(RunConfig, d) == cfg
     # A partial section keeps the section's own defaults (MDGPS's max_step_mult is 2).
     md = from_dict(MDGPSConfig, {"kl_step": 0.5})
@@ -176,6 +176,7 @@ def test_a_run_directory_from_before_the_stable_step_keeps_its_settings():
     assert "exploration_decay" not in data["lqr_flm"] and "fallback" not in data["lqr_flm"]
     old = from_dict(RunConfig, with_earlier_settings(data))
     assert old.lqr_flm.step.exploration_decay == 1.0 and old.lqr_flm.fallback is False
+    assert old.lqr_flm.fallback_noise == 0.0 and LQRFLMConfig().fallback_noise == 2.0
     new = from_dict(RunConfig, {})
     assert new.lqr_flm.step.exploration_decay == 0.97 and new.lqr_flm.fallback is True
     # What a config.json says is kept.
@@ -276,3 +277,22 @@ def test_a_batch_is_judged_against_the_best_measured_controller():
     with pytest.raises(ValueError, match="^cost: "):
         judge_batch(None, c, float("nan"), 1.0, 1.0, resampled=False, tolerance=tol)
     assert isinstance(again, BestController)
+
+
+def test_sampling_noise_alone_does_not_drop_a_step():
+    """Before much has been gained (first − best small), the tolerance alone would drop any
+    batch a little worse than the best; the noise term keeps batches within ``noise`` standard
+    errors of the difference (from the best's own spread), and still drops clearly worse ones."""
+    rng = np.random.default_rng(6)
+    a, b, c = (random_controller(rng, 5, 3, 1) for _ in range(3))
+    kw = dict(resampled=False, tolerance=0.1)
+    _, best = judge_batch(None, a, 100.0, 1.0, 1.0, error=5.0, **kw)
+    _, best = judge_batch(best, b, 99.0, 1.0, 1.0, error=4.0, **kw)             # the new best, error 4
+    assert best.controller is b and best.error == 4.0
+    assert not judge_batch(best, c, 105.0, 1.0, 1.0, error=30.0, **kw)[0]         # tolerance: 0.1
+    keep, same = judge_batch(best, c, 105.0, 1.0, 1.0, error=30.0, noise=2.0, **kw)
+    assert keep and same is best                                                  # within 2·√2·4 = 11.3
+    assert not judge_batch(best, c, 111.0, 1.0, 1.0, error=0.1, noise=2.0, **kw)[0]
+    # The best drawn again: the error of its mean over two batches.
+    _, again = judge_batch(best, b, 97.0, 1.0, 1.0, resampled=True, tolerance=0.1, error=3.0, noise=2.0)
+    assert (again.cost, again.count) == (98.0, 2) and again.error == pytest.approx(np.hypot(4.0, 3.0) / 2)

@@ -142,7 +142,7 @@ def best_arrays(cs) -> dict:
     b = cs.best
     return {"resampled": cs.resampled,
             "best": {"controller": controller_arrays(b.controller), "cost": b.cost, "count": b.count,
-                     "first_cost": b.first_cost, "step_mult": b.step_mult, "eta": b.eta}}
+                     "first_cost": b.first_cost, "step_mult": b.step_mult, "eta": b.eta, "error": b.error}}
 
 
 def best_fields(a: dict) -> dict:
@@ -152,7 +152,8 @@ def best_fields(a: dict) -> dict:
     b = a["best"]
     return {"resampled": bool(np.asarray(a["resampled"])),
             "best": BestController(controller_from(b["controller"]), scalar(b["cost"]), int(np.asarray(b["count"])),
-                                   scalar(b["first_cost"]), scalar(b["step_mult"]), scalar(b["eta"]))}
+                                   scalar(b["first_cost"]), scalar(b["step_mult"]), scalar(b["eta"]),
+                                   scalar(b["error"]) if "error" in b else 0.0)}
 
 
 def prior_arrays(priors) -> dict:

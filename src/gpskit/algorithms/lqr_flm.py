@@ -46,6 +46,10 @@ class LQRFLMConfig:
     is dropped, as a fraction of the best's improvement over the first batch."""
     fallback_shrink: float = 0.2
     """Factor on the best controller's covariance when a step from it is dropped."""
+    fallback_noise: float = 2.0
+    """A batch is dropped only if it also costs more than the best's mean by this many standard
+    errors of the difference (from the best's own batch spread), so that sampling noise alone
+    does not drop steps while little has been gained; 0: the tolerance alone."""
 
     def __post_init__(self):
         check_bools(self, ("fallback",))
@@ -53,6 +57,9 @@ class LQRFLMConfig:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v >= 0):
             raise ValueError(f"fallback_tolerance: expected a non-negative number, got {v!r}")
         check_fraction(self, "fallback_shrink")
+        v = self.fallback_noise
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"fallback_noise: expected a non-negative number, got {v!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,18 +99,20 @@ def init_state(config: LQRFLMConfig, controllers: list[LinearGaussianController]
 
 
 def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatch, cost: Cost,
-                     prior: GMMPrior | None, limits=None, mean_cost: float | None = None) -> tuple[ConditionState, dict]:
+                     prior: GMMPrior | None, limits=None, totals: np.ndarray | None = None) -> tuple[ConditionState, dict]:
     """One LQR-FLM step for one condition; returns the new condition state and diagnostics.
-    ``mean_cost``: the batch's mean trajectory cost, if the caller has it already."""
+    ``totals``: the batch's trajectory costs, one per rollout, if the caller has them already."""
     if prior is not None:
         prior.update(batch.X, batch.U)
     step = config.step
     best = cs.best
     if config.fallback:
-        if mean_cost is None:
-            mean_cost = float(cost.evaluate(batch.X, batch.U).sum(axis=1).mean())
-        keep, best = judge_batch(cs.best, cs.controller, mean_cost, cs.step_mult, cs.eta, cs.resampled,
-                                 config.fallback_tolerance)
+        if totals is None:
+            totals = cost.evaluate(batch.X, batch.U).sum(axis=1)
+        error = float(np.std(totals, ddof=1) / np.sqrt(len(totals))) if len(totals) > 1 else 0.0
+        keep, best = judge_batch(cs.best, cs.controller, float(np.mean(totals)), cs.step_mult, cs.eta,
+                                 cs.resampled, config.fallback_tolerance, error if np.isfinite(error) else 0.0,
+                                 config.fallback_noise)
         if not keep:
             return fall_back(config, cs, best, batch.condition)
     dyn = fit_dynamics(batch.X, batch.U, prior=prior, regularization=config.dynamics.regularization)
@@ -158,7 +167,7 @@ def iteration(config: LQRFLMConfig, state: LQRFLMState, batches: list[SampleBatc
     sums = [c.evaluate(b.X, b.U).sum(axis=1) for b, c in zip(batches, costs)]
     new_conditions, infos = [], []
     for cs, batch, prior, cost, total in zip(state.conditions, batches, state.priors, costs, sums):
-        new, info = update_condition(config, cs, batch, cost, prior, limits, float(total.mean()))
+        new, info = update_condition(config, cs, batch, cost, prior, limits, total)
         new_conditions.append(new)
         infos.append(info)
     n = sum(b.N for b in batches)

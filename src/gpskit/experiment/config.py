@@ -220,7 +220,7 @@ def to_dict(cfg) -> dict:
 #: Settings added with a default that changes results, and the value that reproduces a run
 #: written before them: a config.json without the key gets that value, so an older run
 #: directory resumes (and evaluates) as it was trained.
-EARLIER = {"lqr_flm": {"exploration_decay": 1.0, "fallback": False}}
+EARLIER = {"lqr_flm": {"exploration_decay": 1.0, "fallback": False, "fallback_noise": 0.0}}
 
 
 def with_earlier_settings(data: dict) -> dict:

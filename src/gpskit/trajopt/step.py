@@ -95,8 +95,9 @@ def scaled_covariance(controller: LinearGaussianController, factor: float) -> Li
 @dataclass(frozen=True, eq=False)
 class BestController:
     """The best controller measured so far on one condition: its mean batch cost over ``count``
-    batches, the step multiplier and eta it was drawn with, and the first batch's mean cost
-    (the scale of the fallback tolerance)."""
+    batches and the standard error of that mean (``error``, 0 where unknown), the step
+    multiplier and eta it was drawn with, and the first batch's mean cost (the scale of the
+    fallback tolerance)."""
 
     controller: LinearGaussianController
     cost: float
@@ -104,32 +105,39 @@ class BestController:
     first_cost: float
     step_mult: float
     eta: float
+    error: float = 0.0
 
 
 def judge_batch(best: BestController | None, controller: LinearGaussianController, cost: float,
-                step_mult: float, eta: float, resampled: bool, tolerance: float) -> tuple[bool, BestController]:
+                step_mult: float, eta: float, resampled: bool, tolerance: float,
+                error: float = 0.0, noise: float = 0.0) -> tuple[bool, BestController]:
     """Whether to step on from ``controller`` given its batch's mean ``cost``; returns
     ``(keep, best)``.
 
-    ``resampled``: the batch was drawn from ``best.controller`` itself (after a fallback), so it
-    joins the best's mean. A cost below the best's makes ``controller`` the best; one above
-    ``best.cost + tolerance · (first_cost − best.cost)`` drops it (``keep`` false). One
-    batch is weak evidence that a controller is better, and a single missed rollout is strong
-    evidence that it is worse, so the test is asymmetric. A non-finite cost drops a new
+    ``error``: the standard error of ``cost`` (the rollouts' cost spread over √N). ``resampled``:
+    the batch was drawn from ``best.controller`` itself (after a fallback), so it joins the
+    best's mean. A cost below the best's makes ``controller`` the best; one above ``best.cost +
+    max(tolerance · (first_cost − best.cost), noise · √2 · best.error)`` drops it (``keep``
+    false). The second term keeps sampling noise from dropping a step before much has been
+    gained: it is ``noise`` standard errors of the difference of two batch means as noisy as
+    the best's own (the new batch's spread is not used, since one missed rollout inflates it).
+    One batch is weak evidence that a controller is better, and a single missed rollout is
+    strong evidence that it is worse, so the test is asymmetric. A non-finite cost drops a new
     controller (the best's own batches are kept, without joining its mean).
     """
     if best is None:
         if not np.isfinite(cost):
             raise ValueError(f"cost: expected a finite mean batch cost, got {cost!r}")
-        return True, BestController(controller, cost, 1, cost, step_mult, eta)
+        return True, BestController(controller, cost, 1, cost, step_mult, eta, error)
     if not np.isfinite(cost):
         return resampled, best          # no evidence for a controller whose batch cost overflowed
     if resampled:
         n = best.count + 1
-        return True, replace(best, cost=(best.cost * best.count + cost) / n, count=n)
+        joined = float(np.hypot(best.error * best.count, error) / n)
+        return True, replace(best, cost=(best.cost * best.count + cost) / n, count=n, error=joined)
     if cost < best.cost:
-        return True, BestController(controller, cost, 1, best.first_cost, step_mult, eta)
-    margin = tolerance * max(best.first_cost - best.cost, 0.0)
+        return True, BestController(controller, cost, 1, best.first_cost, step_mult, eta, error)
+    margin = max(tolerance * max(best.first_cost - best.cost, 0.0), noise * np.sqrt(2.0) * best.error)
     return cost <= best.cost + margin, best
 
 
