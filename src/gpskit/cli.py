@@ -11,6 +11,7 @@ starts: ``--threads N``, else ``GPSKIT_THREADS``, else 1 (gpskit.threads says wh
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import logging
 import sys
@@ -18,6 +19,7 @@ import typing
 from pathlib import Path
 
 from gpskit.experiment.config import RunConfig, field_docs, flat_hints, from_dict, is_inline
+from gpskit.sampling import WorkersLostError
 from gpskit.tasks.base import RenderError, SimulationError
 
 EXIT_USER_ERROR = 2
@@ -123,10 +125,12 @@ def _parser() -> argparse.ArgumentParser:
                    help="run directory (default: runs/TASK-ALGO-seedS, with gym-ENV_ID for gym:ENV_ID)")
     t.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
     _add_dataclass_options(t, RunConfig, skip=("task",))
+    _add_ray_address(t)
 
     r = sub.add_parser("resume", help="continue a run from its last checkpoint")
     r.add_argument("run", type=Path, metavar="RUN")
     r.add_argument("--iterations", type=int, default=None, help="total iterations (default: the run's)")
+    _add_ray_address(r)
 
     e = sub.add_parser("eval", help="evaluate a run's final controllers; writes RUN/eval.json")
     e.add_argument("run", type=Path, metavar="RUN")
@@ -171,6 +175,27 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _add_ray_address(parser) -> None:
+    parser.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                        help="with --sampler ray: the Ray cluster to sample on (e.g. auto, or ray://HEAD:10001; "
+                             "default: a local Ray started for the run and shut down after it)")
+
+
+def _ray_for(address: str | None, cfg) -> contextlib.AbstractContextManager:
+    """The Ray session of ``--ray-address`` for a run of ``cfg`` (nothing when not given); refuses,
+    before the run starts, a Ray sampler without Ray installed and an address without one."""
+    if cfg.sampler != "ray":
+        if address is not None:
+            raise UserError("--ray-address: the run samples on this machine; add --sampler ray to sample on Ray")
+        return contextlib.nullcontext()
+    from gpskit.sampling_ray import ray_session, require_ray
+
+    if address is None:
+        require_ray("--sampler ray")
+        return contextlib.nullcontext()
+    return ray_session(address)
+
+
 class _CommonSubparsers:
     """``add_parser`` that gives each command the common options."""
 
@@ -206,10 +231,11 @@ def main(argv: list[str] | None = None) -> int:
         print("gpskit: interrupted; `gpskit resume RUN` continues from the last finished iteration",
               file=sys.stderr)
         return 130
-    except (UserError, ValueError, SimulationError, RenderError, OSError) as err:
+    except (UserError, ValueError, SimulationError, RenderError, OSError, WorkersLostError) as err:
         # ValueError covers bad config values and RunDirError (missing or corrupt run files),
-        # OSError the file system's refusals (a path under a file, no permission, a full disk);
-        # anything else is a bug and keeps its traceback.
+        # OSError the file system's refusals (a path under a file, no permission, a full disk),
+        # WorkersLostError sampling workers that kept dying; anything else is a bug and keeps its
+        # traceback.
         print(f"gpskit: error: {err}", file=sys.stderr)
         return EXIT_USER_ERROR
 
@@ -223,11 +249,13 @@ def _dispatch(args) -> int:
         overwrite = args.__dict__.pop("overwrite")
         for k in ("command", "quiet"):
             args.__dict__.pop(k)
+        address = args.__dict__.pop("ray_address")
         cfg = _build_config(args)
         if out is None:
             out = Path("runs") / f"{cfg.task.replace(':', '-')}-{cfg.algo}-seed{cfg.seed}"
-        run = runner.Run.create(out, cfg, overwrite=overwrite)
-        rows = run.train(progress=progress)
+        with _ray_for(address, cfg):
+            run = runner.Run.create(out, cfg, overwrite=overwrite)
+            rows = run.train(progress=progress)
         _report(run, rows)
         return 0
     if args.command == "resume":
@@ -238,7 +266,8 @@ def _dispatch(args) -> int:
         if run.iteration >= total:
             print(f"{args.run}: already finished {run.iteration} iterations")
             return 0
-        rows = run.train(iterations=total, progress=progress)
+        with _ray_for(args.ray_address, run.cfg):
+            rows = run.train(iterations=total, progress=progress)
         _report(run, rows)
         return 0
     if args.command == "eval":

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Callable, Protocol, Sequence
 
@@ -108,13 +109,33 @@ def rollout(task: Task, actor, condition: int, seed: int | None, noisy: bool = T
                       None if ok is None else bool(ok), float("nan") if ret is None else float(ret))
 
 
-def _rollouts_worker(args):
-    task_factory, actor, condition, seeds, noisy, observe = args
-    task = task_factory()
-    try:
-        return [_safe_rollout(task, actor, condition, s, noisy, observe) for s in seeds]
-    finally:
-        task.close()
+#: Deaths of sampling workers one sampler survives (each replaced, its rollouts redrawn with the
+#: same seeds) before it stops the run.
+MAX_WORKER_FAILURES = 3
+
+
+class WorkersLostError(RuntimeError):
+    """Sampling workers died more often than a run survives; the run stops at its last checkpoint."""
+
+
+def split_seeds(seeds: Sequence[int], workers: int) -> list[list[int]]:
+    """The chunks of ``seeds`` (in order, as even as they go) that ``workers`` workers run."""
+    return [[int(s) for s in c] for c in np.array_split(np.asarray(seeds), min(workers, len(seeds))) if len(c)]
+
+
+#: The task of a pool worker process, built once by :func:`_init_pool_worker`.
+_POOL_TASK: Task | None = None
+
+
+def _init_pool_worker(threads, task_factory) -> None:
+    global _POOL_TASK
+    apply_threads(threads)
+    _POOL_TASK = task_factory()
+
+
+def _pool_rollouts(args):
+    actor, condition, seeds, noisy, observe = args
+    return [_safe_rollout(_POOL_TASK, actor, condition, s, noisy, observe) for s in seeds]
 
 
 def _safe_rollout(task, actor, condition, seed, noisy, observe):
@@ -127,20 +148,30 @@ def _safe_rollout(task, actor, condition, seed, noisy, observe):
 class Sampler:
     """Draws N rollouts per condition, serially or in a process pool.
 
-    The pool's workers run their math on the thread count :func:`gpskit.threads.set_threads`
+    Each of the pool's processes builds the task once, when the pool starts, and runs its chunks
+    of every later batch on it, with its math on the thread count :func:`gpskit.threads.set_threads`
     chose in this process when the pool starts (the libraries' defaults if it was never called).
+    A pool whose process dies is replaced and the batch drawn again with the same seeds, up to
+    ``max_worker_failures`` times in the sampler's life; then a :class:`WorkersLostError` stops
+    the run.
 
     Rollouts whose simulation goes unstable are reported (logged and listed in
     ``SampleBatch.failed_seeds``) and replaced by rollouts with fresh seeds, up to
     ``max_failures`` per batch; beyond that a :class:`SimulationError` stops the run.
     """
 
-    def __init__(self, task_factory: Callable[[], Task], workers: int = 1, max_failures: int = 5):
+    def __init__(self, task_factory: Callable[[], Task], workers: int = 1, max_failures: int = 5,
+                 max_worker_failures: int = MAX_WORKER_FAILURES):
         if workers < 1:
             raise ValueError(f"workers: expected an integer >= 1, got {workers}")
+        if max_worker_failures < 0:
+            raise ValueError(f"max_worker_failures: expected an integer >= 0, got {max_worker_failures}")
         self.task_factory = task_factory
         self.workers = workers
         self.max_failures = max_failures
+        self.max_worker_failures = max_worker_failures
+        #: Workers that died during this sampler's life (each replaced, its rollouts redrawn).
+        self.worker_failures = 0
         self._task: Task | None = None
         self._pool: ProcessPoolExecutor | None = None
 
@@ -153,12 +184,27 @@ class Sampler:
     def _run(self, actor, condition, seeds, noisy, observe):
         if self.workers == 1 or len(seeds) == 1:
             return [_safe_rollout(self.task, actor, condition, s, noisy, observe) for s in seeds]
-        if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.workers, initializer=apply_threads,
-                                             initargs=(chosen_threads(),))
-        chunks = [list(c) for c in np.array_split(np.asarray(seeds), min(self.workers, len(seeds))) if len(c)]
-        jobs = [(self.task_factory, actor, condition, [int(s) for s in c], noisy, observe) for c in chunks]
-        return [r for part in self._pool.map(_rollouts_worker, jobs) for r in part]
+        jobs = [(actor, condition, chunk, noisy, observe) for chunk in split_seeds(seeds, self.workers)]
+        while True:
+            if self._pool is None:
+                self._pool = ProcessPoolExecutor(self.workers, initializer=_init_pool_worker,
+                                                 initargs=(chosen_threads(), self.task_factory))
+            try:
+                return [r for part in self._pool.map(_pool_rollouts, jobs) for r in part]
+            except BrokenProcessPool as err:
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = None
+                self.worker_lost(err, seeds)
+
+    def worker_lost(self, err: BaseException, seeds) -> None:
+        """Count a worker that died while running ``seeds``; stop the run past the limit."""
+        self.worker_failures += 1
+        why = " ".join(str(err).split())[:160]
+        if self.worker_failures > self.max_worker_failures:
+            raise WorkersLostError(f"sampler: {self.worker_failures} sampling workers died (more than the "
+                                   f"{self.max_worker_failures} a run survives; last: {type(err).__name__}: {why})")
+        log.warning("sampler: a sampling worker died (%s: %s); starting another, which redraws seeds %s",
+                    type(err).__name__, why, [int(s) for s in seeds])
 
     def sample(self, actor, condition: int, seeds: Sequence[int], noisy: bool = True,
                observe: bool = False) -> SampleBatch:

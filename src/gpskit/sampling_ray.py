@@ -1,50 +1,162 @@
 """Sampling on Ray (the optional ``gpskit[ray]`` extra), for when one machine is not enough.
 
-``RaySampler`` has the interface and the results of :class:`gpskit.sampling.Sampler`: rollouts
-are split into ``workers`` chunks, each a Ray task that builds the task from the (picklable)
-factory and runs its seeds. The caller starts Ray (``ray.init(...)``) or lets the first sample
-start a local instance. Each task runs its math on the thread count
-:func:`gpskit.threads.set_threads` chose in the calling process (Ray's worker defaults if it was
-never called).
+:class:`RaySampler` has the interface and the results of :class:`gpskit.sampling.Sampler`. It
+keeps ``workers`` Ray actors, each of which builds the task (its simulator) once from the
+picklable factory and then runs chunks of rollouts for every iteration and condition until the
+sampler is closed. The seeds of a batch are split into chunks as the process pool splits them, and
+each rollout depends only on its seed, so the three samplers give the same batches bit for bit.
+
+An actor that dies (its process killed, its node lost) is replaced by a new one, which redraws the
+dead actor's chunk with the same seeds: the batch is the one it would have been. After
+``max_worker_failures`` such deaths in one sampler's life a :class:`WorkersLostError` stops the run
+(the runner keeps its last checkpoint, from which ``gpskit resume`` continues).
+
+Ray is started by whoever needs it first: the caller (``ray.init(...)``, or :func:`ray_session`,
+which the command uses for ``--ray-address``), else the first sample, which starts a local Ray of
+``workers`` CPUs and shuts it down on :meth:`RaySampler.close`. Each actor runs its math on the
+thread count :func:`gpskit.threads.set_threads` chose in the calling process (Ray's worker defaults
+if it was never called).
 """
 
 from __future__ import annotations
 
-from gpskit.sampling import Sampler, _rollouts_worker
+import contextlib
+import logging
+
+from gpskit.sampling import MAX_WORKER_FAILURES, Sampler, _safe_rollout, split_seeds
 from gpskit.threads import apply_threads, chosen_threads
 
+log = logging.getLogger(__name__)
 
-def _require_ray():
+#: How to get Ray, in the one line the Ray options print when it is missing.
+INSTALL_HINT = "install the optional extra: pip install 'gpskit[ray]' (or pip install ray)"
+
+
+def require_ray(what: str = "sampler: 'ray'"):
+    """The ``ray`` module, or a one-line ValueError naming ``what`` and how to install Ray."""
     try:
         import ray
     except ImportError:
-        raise ValueError("sampler: 'ray' needs the optional dependency; install gpskit[ray] "
-                         "(pip install ray)") from None
+        raise ValueError(f"{what} needs Ray, which is not installed; {INSTALL_HINT}") from None
     return ray
 
 
-def _ray_rollouts_worker(threads, args):
-    apply_threads(threads)
-    return _rollouts_worker(args)
+def _lost_worker_errors(ray) -> tuple[type[BaseException], ...]:
+    """Ray's exceptions for a worker, actor or node that died (not for an error raised by our code)."""
+    names = ("RayActorError", "ActorUnavailableError", "WorkerCrashedError", "NodeDiedError",
+             "ObjectLostError", "OwnerDiedError", "LocalRayletDiedError")
+    return tuple(getattr(ray.exceptions, n) for n in names if hasattr(ray.exceptions, n))
+
+
+@contextlib.contextmanager
+def ray_session(address: str | None = None, num_cpus: int | None = None, what: str = "--ray-address"):
+    """Ray for the duration of a command: connect to ``address`` (a cluster's, e.g.
+    ``ray://head:10001`` or ``auto``), or without one start a local Ray of ``num_cpus`` CPUs (all
+    of this machine's by default), and shut it down afterwards. A Ray the caller already started is
+    used as it is and left running."""
+    ray = require_ray(what)
+    if ray.is_initialized():
+        yield ray
+        return
+    try:
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as err:
+        msg = " ".join(str(err).split())[:200]
+        raise ValueError(f"{what}: could not {'connect to Ray at ' + repr(address) if address else 'start a local Ray'} "
+                         f"({msg})") from None
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+class _RolloutWorker:
+    """The body of a sampling actor: one task, built once, for every chunk it is sent."""
+
+    def __init__(self, task_factory, threads):
+        apply_threads(threads)
+        self.task = task_factory()
+
+    def run(self, actor, condition, seeds, noisy, observe):
+        return [_safe_rollout(self.task, actor, condition, s, noisy, observe) for s in seeds]
+
+    def pid(self) -> int:
+        import os
+
+        return os.getpid()
 
 
 class RaySampler(Sampler):
-    """Sampler whose chunks of rollouts run as Ray tasks."""
+    """Sampler whose chunks of rollouts run on ``workers`` long-lived Ray actors (1 CPU each)."""
 
-    def __init__(self, task_factory, workers: int = 2, max_failures: int = 5):
-        super().__init__(task_factory, workers=workers, max_failures=max_failures)
-        ray = _require_ray()
-        self._remote = ray.remote(_ray_rollouts_worker)
+    def __init__(self, task_factory, workers: int = 2, max_failures: int = 5,
+                 max_worker_failures: int = MAX_WORKER_FAILURES):
+        super().__init__(task_factory, workers=workers, max_failures=max_failures,
+                         max_worker_failures=max_worker_failures)
+        self._ray = require_ray()
+        self._actor_class = self._ray.remote(num_cpus=1)(_RolloutWorker)
+        self._actors: list = []
+        self._started_ray = False
 
-    def _run(self, actor, condition, seeds, noisy, observe):
-        import numpy as np
-        import ray
+    def _new_actor(self):
+        return self._actor_class.remote(self.task_factory, chosen_threads())
 
+    def _start(self) -> None:
+        ray = self._ray
         if not ray.is_initialized():
             ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False)
-        chunks = [c for c in np.array_split(np.asarray(seeds), min(self.workers, len(seeds))) if len(c)]
-        threads = chosen_threads()
-        refs = [self._remote.remote(threads, (self.task_factory, actor, condition, [int(s) for s in c], noisy,
-                                              observe))
-                for c in chunks]
-        return [r for part in ray.get(refs) for r in part]
+            self._started_ray = True
+        cpus = ray.cluster_resources().get("CPU", 0)
+        if cpus < self.workers:
+            log.warning("sampler: %d Ray workers need %d CPUs but the Ray cluster has %g; the others wait for "
+                        "CPUs to free", self.workers, self.workers, cpus)
+        self._actors = [self._new_actor() for _ in range(self.workers)]
+
+    def _replace(self, i: int, err: BaseException, seeds) -> None:
+        if getattr(err, "actor_init_failed", False):
+            # Not a lost worker: building the task failed, and would fail again.
+            why = " ".join(str(err).split())[-300:]
+            raise ValueError(f"sampler: a Ray worker could not build the task ({why})") from None
+        self.worker_lost(err, seeds)
+        with contextlib.suppress(Exception):
+            self._ray.kill(self._actors[i], no_restart=True)
+        self._actors[i] = self._new_actor()
+
+    def _run(self, actor, condition, seeds, noisy, observe):
+        ray = self._ray
+        if not self._actors:
+            self._start()
+        lost = _lost_worker_errors(ray)
+        actor_ref = ray.put(actor)      # one copy in the object store for every worker
+        pending = dict(enumerate(split_seeds(seeds, self.workers)))
+        done: dict[int, list] = {}
+        while pending:
+            refs = {i: self._actors[i].run.remote(actor_ref, condition, chunk, noisy, observe)
+                    for i, chunk in pending.items()}
+            for i, ref in refs.items():
+                try:
+                    done[i] = ray.get(ref)
+                except lost as err:
+                    self._replace(i, err, pending[i])
+            pending = {i: c for i, c in pending.items() if i not in done}
+        return [r for i in sorted(done) for r in done[i]]
+
+    def worker_pids(self) -> list[int]:
+        """The process ids of the sampling actors (starting them if they are not running)."""
+        if not self._actors:
+            self._start()
+        return self._ray.get([a.pid.remote() for a in self._actors])
+
+    def close(self) -> None:
+        for a in self._actors:
+            with contextlib.suppress(Exception):
+                self._ray.kill(a, no_restart=True)
+        self._actors = []
+        if self._started_ray:
+            self._ray.shutdown()
+            self._started_ray = False
+        super().close()
+

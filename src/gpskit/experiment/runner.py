@@ -33,7 +33,7 @@ from gpskit.algorithms.base import Algorithm
 from gpskit.experiment.config import RunConfig, config_digest, from_dict, to_dict, with_earlier_settings
 from gpskit.experiment.storage import (RunDirError, inside, load_npz, read_csv, read_json,
                                        remove_orphan_temporaries, save_npz, write_csv, write_json)
-from gpskit.sampling import SampleBatch, Sampler
+from gpskit.sampling import SampleBatch, Sampler, WorkersLostError
 from gpskit.tasks.base import Task
 from gpskit.trajopt import init_lqr, init_pd
 
@@ -329,6 +329,10 @@ class Run:
                     row["time_update"] = round(t2 - t1, 4)
                     self._save_iteration(it, batches, row, extra)
                     bar.update(row)
+        except WorkersLostError as err:
+            where = (f"its checkpoint after iteration {self.iteration} is in {self.path}; `gpskit resume "
+                     f"{self.path}` continues from it") if self.iteration else "no iteration had finished"
+            raise WorkersLostError(f"{err}; stopped ({where})") from None
         finally:
             sampler.close()
             self.lock.release()
