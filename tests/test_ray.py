@@ -23,6 +23,7 @@ from gpskit.cli import main
 from gpskit.experiment import runner
 from gpskit.experiment.config import RunConfig
 from gpskit.experiment.runner import Run
+from gpskit.experiment.storage import read_csv
 from gpskit.sampling import Sampler, WorkersLostError
 from gpskit.tasks.registry import make_task
 from gpskit.tasks.toy import PointMass
@@ -162,3 +163,164 @@ def test_actors_that_keep_dying_stop_the_run_at_its_last_checkpoint(ray, tmp_pat
     assert f"its checkpoint after iteration 2 is in {tmp_path / 'doomed'}" in msg
     assert "\n" not in msg
     assert Run.load(tmp_path / "doomed").iteration == 2
+
+
+# ------------------------------------------------------------------------------ compare --ray
+def _compare(out, *extra):
+    return ["--quiet", "compare", "pointmass", "--algos", "lqr-flm,reps@10", "--seeds", "2", "--budget", "40",
+            "--sweep", "reps.epsilon=0.5,1", "--sweep-seeds", "1", "--out", str(out), *extra]
+
+
+def _sweep_rows(path):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in read_csv(path)]
+
+
+@pytest.mark.slow
+def test_compare_on_ray_writes_the_serial_comparison_and_resumes_skipping_finished_runs(ray, tmp_path, capsys):
+    assert main(_compare(tmp_path / "serial")) == 0
+    assert main(_compare(tmp_path / "ray", "--ray")) == 0
+    for name in ("comparison.csv", "summary.csv", "chosen.json"):
+        assert (tmp_path / "ray" / name).read_bytes() == (tmp_path / "serial" / name).read_bytes(), name
+    assert _sweep_rows(tmp_path / "ray" / "sweep.csv") == _sweep_rows(tmp_path / "serial" / "sweep.csv")
+    # Half finished: one run's directory lost. Only that run is trained again; the csv is the same.
+    import shutil
+
+    shutil.rmtree(tmp_path / "ray" / "runs" / "reps_epsilon-1.0@10" / "seed1")
+    capsys.readouterr()
+    assert main(_compare(tmp_path / "ray", "--ray")) == 0
+    out = capsys.readouterr().out
+    assert out.count("(skipped, ") == 2 + 3 and "reps:epsilon=1.0@10 seed 1: 40 samples" in out and "(trained, " in out
+    assert (tmp_path / "ray" / "comparison.csv").read_bytes() == (tmp_path / "serial" / "comparison.csv").read_bytes()
+    status = {(r["algo"], r["seed"]): r["status"] for r in read_csv(tmp_path / "ray" / "runs.csv")}
+    assert status[("reps@10", 1)] == "trained" and status[("lqr-flm@5", 0)].startswith("skipped")
+
+
+def _lock_holder(run_dir: Path) -> int | None:
+    """The process that holds the run's lock (gpskit.experiment.runner.RunLock), by /proc/locks."""
+    try:
+        inode = os.stat(run_dir / ".lock").st_ino
+        lines = Path("/proc/locks").read_text().splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        parts = line.split()
+        if "FLOCK" in parts and parts[-3].split(":")[-1] == str(inode):
+            return int(parts[-4])
+    return None
+
+
+def _kill_mid_run(run_dir: Path, lo: int, hi: int, timeout: float = 120.0) -> int:
+    """SIGKILL the process training ``run_dir`` once it has between ``lo`` and ``hi`` finished
+    iterations; returns the iterations it had."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        metrics = run_dir / "metrics.csv"
+        done = len(read_csv(metrics)) if metrics.exists() else 0
+        if lo <= done <= hi:
+            pid = _lock_holder(run_dir)
+            if pid is not None and pid != os.getpid():
+                os.kill(pid, signal.SIGKILL)
+                return done
+        time.sleep(0.01)
+    raise AssertionError(f"{run_dir} never had {lo}-{hi} iterations with a process holding its lock")
+
+
+def _compare_in_thread(spec):
+    from gpskit.experiment.compare import run_compare
+
+    box = {}
+
+    def target():
+        try:
+            box["result"] = run_compare(spec, report=lambda line: None)
+        except BaseException as err:  # noqa: BLE001 - handed to the test's thread
+            box["error"] = err
+
+    thread = threading.Thread(target=target)
+    thread.start()
+    return thread, box
+
+
+def _spec(out, ray: bool, retries: int = 3):
+    from gpskit.experiment.compare import CompareSpec, parse_methods
+
+    return CompareSpec(task="pointmass", methods=parse_methods("lqr-flm"), seeds={"": 2}, budget={"": 100},
+                       out=out, ray=ray, ray_retries=retries)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/locks").exists(), reason="finds the run's process by /proc/locks (Linux)")
+def test_a_runs_task_killed_mid_way_is_continued_from_its_checkpoint_with_the_same_metrics(ray, tmp_path):
+    from gpskit.experiment.compare import run_compare
+
+    run_compare(_spec(tmp_path / "serial", ray=False), report=lambda line: None)
+    thread, box = _compare_in_thread(_spec(tmp_path / "ray", ray=True))
+    victim = tmp_path / "ray" / "runs" / "lqr-flm@5" / "seed0"
+    done = _kill_mid_run(victim, 2, 15)              # of 20 iterations
+    thread.join(timeout=300)
+    assert "error" not in box, box.get("error")
+    assert 2 <= done <= 15
+    status = {(r["algo"], r["seed"]): r["status"] for r in read_csv(tmp_path / "ray" / "runs.csv")}
+    assert status[("lqr-flm@5", 0)] == "continued"      # the retried task went on from the checkpoint
+    assert (tmp_path / "ray" / "comparison.csv").read_bytes() == \
+        (tmp_path / "serial" / "comparison.csv").read_bytes()
+    assert _strip(read_csv(victim / "metrics.csv")) == \
+        _strip(read_csv(tmp_path / "serial" / "runs" / "lqr-flm@5" / "seed0" / "metrics.csv"))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/locks").exists(), reason="finds the run's process by /proc/locks (Linux)")
+def test_a_runs_task_that_dies_past_its_retries_stops_the_comparison_in_one_line(ray, tmp_path):
+    thread, box = _compare_in_thread(_spec(tmp_path / "ray", ray=True, retries=0))
+    victim = tmp_path / "ray" / "runs" / "lqr-flm@5" / "seed1"
+    done = _kill_mid_run(victim, 2, 15)
+    thread.join(timeout=300)
+    msg = str(box.get("error"))
+    assert f"{victim}: its Ray task was started 1 times and its worker died each time (--ray-retries 0" in msg
+    assert f"its checkpoint holds {done} iterations" in msg and "\n" not in msg
+    # The other run finished and is in the comparison written so far; the killed one resumes.
+    rows = read_csv(tmp_path / "ray" / "comparison.csv")
+    assert {r["seed"] for r in rows} == {0}
+    assert Run.load(victim).iteration == done
+
+
+# ------------------------------------------------------------------------------ the command
+@pytest.mark.slow
+def test_train_on_a_local_ray_the_command_starts_gives_the_serial_metrics(tmp_path):
+    pytest.importorskip("ray", reason=NO_RAY)
+    import subprocess
+
+    def train(out, *extra):
+        subprocess.run([sys.executable, "-m", "gpskit.cli", "--quiet", "train", "pointmass", "--iterations", "3",
+                        "--samples", "4", "--out", str(out), *extra], check=True, timeout=300,
+                       stdout=subprocess.DEVNULL)
+        return _strip(read_csv(out / "metrics.csv"))
+
+    assert train(tmp_path / "ray", "--sampler", "ray", "--workers", "2") == train(tmp_path / "serial")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["train", "pointmass", "--sampler", "ray"], "--sampler ray needs Ray, which is not installed"),
+    (["train", "pointmass", "--sampler", "ray", "--ray-address", "auto"], "--ray-address needs Ray"),
+    (["compare", "pointmass", "--algos", "reps@10", "--budget", "10", "--ray"], "--ray needs Ray"),
+])
+def test_without_ray_the_ray_options_say_how_to_install_it(tmp_path, monkeypatch, capsys, argv, message):
+    monkeypatch.setitem(sys.modules, "ray", None)          # import ray fails as when it is missing
+    monkeypatch.chdir(tmp_path)
+    assert main(["--quiet", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "pip install 'gpskit[ray]'" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists()                 # refused before anything was written
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["train", "pointmass", "--ray-address", "auto"], "--ray-address: the run samples on this machine; add "
+                                                      "--sampler ray"),
+    (["compare", "pointmass", "--ray-retries", "-1"], "--ray-retries: expected an integer >= 0, got -1"),
+])
+def test_bad_ray_options_are_one_line_errors(tmp_path, monkeypatch, capsys, argv, message):
+    monkeypatch.chdir(tmp_path)
+    assert main(["--quiet", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1

@@ -41,7 +41,7 @@ def require_ray(what: str = "sampler: 'ray'"):
     return ray
 
 
-def _lost_worker_errors(ray) -> tuple[type[BaseException], ...]:
+def lost_worker_errors(ray) -> tuple[type[BaseException], ...]:
     """Ray's exceptions for a worker, actor or node that died (not for an error raised by our code)."""
     names = ("RayActorError", "ActorUnavailableError", "WorkerCrashedError", "NodeDiedError",
              "ObjectLostError", "OwnerDiedError", "LocalRayletDiedError")
@@ -60,9 +60,9 @@ def ray_session(address: str | None = None, num_cpus: int | None = None, what: s
         return
     try:
         if address:
-            ray.init(address=address, log_to_driver=False)
+            ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
         else:
-            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
     except (ConnectionError, RuntimeError, ValueError) as err:
         msg = " ".join(str(err).split())[:200]
         raise ValueError(f"{what}: could not {'connect to Ray at ' + repr(address) if address else 'start a local Ray'} "
@@ -107,7 +107,8 @@ class RaySampler(Sampler):
     def _start(self) -> None:
         ray = self._ray
         if not ray.is_initialized():
-            ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False)
+            ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
+                     logging_level=logging.WARNING)
             self._started_ray = True
         cpus = ray.cluster_resources().get("CPU", 0)
         if cpus < self.workers:
@@ -129,7 +130,7 @@ class RaySampler(Sampler):
         ray = self._ray
         if not self._actors:
             self._start()
-        lost = _lost_worker_errors(ray)
+        lost = lost_worker_errors(ray)
         actor_ref = ray.put(actor)      # one copy in the object store for every worker
         pending = dict(enumerate(split_seeds(seeds, self.workers)))
         done: dict[int, list] = {}

@@ -226,6 +226,8 @@ class CompareSpec:
     rerun: bool = False
     workers: int = 1
     base: dict = field(default_factory=dict)     # extra RunConfig fields (init, init_var, ...)
+    ray: bool = False                            # runs as Ray tasks (on the Ray the caller started)
+    ray_retries: int = 3                         # times a run's Ray task is started again after it died
 
 
 def run_config(spec: CompareSpec, method: Method, seed: int, budget: int) -> RunConfig:
@@ -313,19 +315,38 @@ def _relevant(config: dict, cfg: RunConfig) -> dict:
     return relevant_config(config, cfg.algo)
 
 
+def _check_held(path: Path, cfg: RunConfig) -> None:
+    """Refuse a run directory that holds a run with other deciding settings than ``cfg``."""
+    from gpskit.experiment.runner import CONFIG
+
+    # Through RunConfig, so that fields added since the run was written count as the values
+    # that reproduce it (their defaults, or the earlier settings of with_earlier_settings).
+    held = to_dict(from_dict(RunConfig, with_earlier_settings(read_json(path / CONFIG))))
+    diff = _differences(_relevant(held, cfg), _relevant(to_dict(cfg), cfg))
+    if diff:
+        raise CompareError(f"{path}: holds a run with other settings ({'; '.join(diff[:3])}); "
+                           "pass --rerun to replace it or choose another --out")
+
+
+def finished_rows(path: Path, cfg: RunConfig, rerun: bool) -> list[dict] | None:
+    """The rows of the run in ``path`` if it has finished ``cfg``'s iterations (and is not to be
+    rerun), else None; refuses a run with other settings."""
+    from gpskit.experiment.runner import CHECKPOINT, Run
+
+    if rerun or not (path / CHECKPOINT).exists():
+        return None
+    _check_held(path, cfg)
+    run = Run.load(path)
+    return run.rows[:cfg.iterations] if run.iteration >= cfg.iterations else None
+
+
 def train_one(path: Path, cfg: RunConfig, rerun: bool) -> tuple[list[dict], float, str]:
     """Train (or skip, or continue) one run; returns its rows, wall time and what was done."""
-    from gpskit.experiment.runner import CHECKPOINT, CONFIG, Run
+    from gpskit.experiment.runner import CHECKPOINT, Run
 
     t0 = time.perf_counter()
     if (path / CHECKPOINT).exists() and not rerun:
-        # Through RunConfig, so that fields added since the run was written count as the values
-        # that reproduce it (their defaults, or the earlier settings of with_earlier_settings).
-        held = to_dict(from_dict(RunConfig, with_earlier_settings(read_json(path / CONFIG))))
-        diff = _differences(_relevant(held, cfg), _relevant(to_dict(cfg), cfg))
-        if diff:
-            raise CompareError(f"{path}: holds a run with other settings ({'; '.join(diff[:3])}); "
-                               "pass --rerun to replace it or choose another --out")
+        _check_held(path, cfg)
         run = Run.load(path)
         if run.iteration >= cfg.iterations:
             return run.rows[:cfg.iterations], 0.0, "skipped"
@@ -360,39 +381,132 @@ def late_distance(rows: list[dict]) -> float:
     return float(np.mean([r["distance"] for r in rows[-n:]]))
 
 
+# ------------------------------------------------------------------------------------ where runs train
+@dataclass(frozen=True)
+class Job:
+    """One run of the comparison: its directory and config, and what it is to its caller."""
+
+    key: tuple
+    path: Path
+    cfg: RunConfig
+
+
+def run_jobs(spec: CompareSpec, jobs: list[Job], done) -> None:
+    """Train (skip, continue) every job and call ``done(job, rows, wall, what)`` as each finishes:
+    one after another here, or with ``spec.ray`` all at once as Ray tasks, in the order they end."""
+    if spec.ray:
+        _run_on_ray(spec, jobs, done)
+        return
+    for job in jobs:
+        done(job, *train_one(job.path, job.cfg, spec.rerun))
+
+
+def _train_task(path: str, cfg: RunConfig, threads):
+    """The body of a run's Ray task: train it, continuing from its checkpoint when the task is a
+    retry of one whose worker died; bad input comes back as a message, not an exception."""
+    from gpskit.sampling import WorkersLostError
+    from gpskit.threads import apply_threads
+
+    apply_threads(threads)
+    try:
+        return "ok", train_one(Path(path), cfg, rerun=False)
+    except (ValueError, OSError, WorkersLostError) as err:
+        return "error", str(err)
+
+
+def _run_on_ray(spec: CompareSpec, jobs: list[Job], done) -> None:
+    """Each unfinished job as a Ray task that declares its CPUs (the run's sampling workers) and is
+    started again, up to ``spec.ray_retries`` times, when its worker or node dies."""
+    from gpskit.experiment.runner import CHECKPOINT, Run
+    from gpskit.experiment.storage import load_npz
+    from gpskit.sampling_ray import lost_worker_errors, require_ray
+    from gpskit.threads import chosen_threads
+
+    ray = require_ray("--ray")
+    remote = ray.remote(_train_task)
+    threads = chosen_threads()
+    pending = {}
+    for job in jobs:
+        rows = finished_rows(job.path, job.cfg, spec.rerun)
+        if rows is not None:
+            done(job, rows, 0.0, "skipped")
+            continue
+        if spec.rerun:
+            # Replaced here, once, so that a retried task continues the new run's checkpoint.
+            Run.create(job.path, job.cfg, overwrite=True).lock.release()
+        ref = remote.options(num_cpus=job.cfg.workers, max_retries=spec.ray_retries,
+                             retry_exceptions=False).remote(str(job.path), job.cfg, threads)
+        pending[ref] = job
+    lost_errors = lost_worker_errors(ray)
+    lost: list[tuple[Job, BaseException]] = []
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for ref in ready:
+            job = pending.pop(ref)
+            try:
+                status, value = ray.get(ref)
+            except lost_errors as err:
+                lost.append((job, err))
+                continue
+            if status == "error":
+                for other in pending:
+                    ray.cancel(other, force=True)
+                raise CompareError(value)
+            done(job, *value)
+    if lost:
+        job, err = lost[0]
+        held = load_npz(job.path / CHECKPOINT)[1].get("iteration", 0) if (job.path / CHECKPOINT).exists() else 0
+        others = f" (and {len(lost) - 1} other runs)" if len(lost) > 1 else ""
+        raise CompareError(f"{job.path}{others}: its Ray task was started {spec.ray_retries + 1} times and its "
+                           f"worker died each time (--ray-retries {spec.ray_retries}; last: {type(err).__name__}); "
+                           f"its checkpoint holds {held} iterations; run the same command again to continue it")
+
+
 def run_sweeps(spec: CompareSpec, report) -> tuple[dict[str, dict], list[dict]]:
     """Run the sweeps; returns {method label: chosen overrides} and the sweep rows."""
-    chosen: dict[str, dict] = {}
-    rows_out: list[dict] = []
     earlier = {}
     if (spec.out / "sweep.csv").exists():
         earlier = {(str(r.get("variant")), int(r["seed"])): r for r in read_csv(spec.out / "sweep.csv")}
+    jobs, grids = [], []
     for m in spec.methods:
         grid = spec.sweeps.get(m.section)
         if not grid:
             continue
         budget = spec.count("sweep_budget", m)
         names = [g[0] for g in grid]
-        scores = []
-        for combo in itertools.product(*[g[1] for g in grid]):
-            setting = dict(zip(names, combo))
+        settings = [dict(zip(names, combo)) for combo in itertools.product(*[g[1] for g in grid])]
+        grids.append((m, settings))
+        for setting in settings:
             variant = m.with_overrides(setting)
-            finals, late, means = [], [], []
             for s in range(spec.count("sweep_seeds", m)):
                 seed = SWEEP_SEED0 + s
-                cfg = run_config(spec, variant, seed, budget)
-                path = spec.out / "sweep" / variant.slug / f"seed{seed}"
-                rows, wall, what = train_one(path, cfg, spec.rerun)
-                if what == "skipped" and (variant.label, seed) in earlier:
-                    wall = float(earlier[(variant.label, seed)]["wall_s"])
-                finals.append(_final(rows))
+                jobs.append(Job((variant.label, seed), spec.out / "sweep" / variant.slug / f"seed{seed}",
+                                run_config(spec, variant, seed, budget)))
+    results: dict[tuple, tuple[list[dict], float, str]] = {}
+
+    def finished(job, rows, wall, what):
+        if what == "skipped" and job.key in earlier:
+            wall = float(earlier[job.key]["wall_s"])
+        results[job.key] = (rows, wall, what)
+        report(f"sweep {job.key[0]} seed {job.key[1]}: final distance {_final(rows):.3f}, last quarter "
+               f"{late_distance(rows):.3f} ({what}, {wall:.0f} s)")
+
+    run_jobs(spec, jobs, finished)
+    chosen: dict[str, dict] = {}
+    rows_out: list[dict] = []
+    for m, settings in grids:
+        scores = []
+        for setting in settings:
+            variant = m.with_overrides(setting)
+            late, means = [], []
+            for s in range(spec.count("sweep_seeds", m)):
+                seed = SWEEP_SEED0 + s
+                rows, wall, _ = results[(variant.label, seed)]
                 late.append(late_distance(rows))
                 means.append(float(np.mean([r["distance"] for r in rows])))
-                report(f"sweep {variant.label} seed {seed}: final distance {finals[-1]:.3f}, last quarter "
-                       f"{late[-1]:.3f} ({what}, {wall:.0f} s)")
                 rows_out.append({"method": m.label, "variant": variant.label,
                                  **{f"{m.section}.{k}": v for k, v in setting.items()},
-                                 "seed": seed, "samples": rows[-1]["samples"], "final_distance": finals[-1],
+                                 "seed": seed, "samples": rows[-1]["samples"], "final_distance": _final(rows),
                                  "last_quarter_distance": late[-1], "mean_distance": means[-1],
                                  "wall_s": round(wall, 1)})
             scores.append((float(np.mean(late)), float(np.mean(means)), setting))
@@ -403,7 +517,11 @@ def run_sweeps(spec: CompareSpec, report) -> tuple[dict[str, dict], list[dict]]:
 
 
 def run_compare(spec: CompareSpec, report=print) -> dict:
-    """Run the comparison described by ``spec``; returns paths and the summary rows."""
+    """Run the comparison described by ``spec``; returns paths and the summary rows.
+
+    comparison.csv and runs.csv are rewritten as each run finishes (holding the runs finished so
+    far, in the order of the methods and seeds), so that a comparison stopped half-way shows what
+    it has; the summary and the figure are written at the end."""
     check_budget(spec)
     for m in spec.methods:                    # refuse bad settings before any training
         run_config(spec, m, 0, spec.count("budget", m))
@@ -412,24 +530,42 @@ def run_compare(spec: CompareSpec, report=print) -> dict:
     if sweep_rows:
         write_csv(spec.out / "sweep.csv", sweep_rows)
         write_json(spec.out / "chosen.json", chosen)
-    rows, runs = [], []
-    final_methods = []
+    final_methods, jobs = [], []
     for m in spec.methods:
         fm = m.with_overrides(chosen.get(m.label, {}))
         final_methods.append((m, fm))
         for seed in range(spec.count("seeds", m)):
-            cfg = run_config(spec, fm, seed, spec.count("budget", m))
-            path = spec.out / "runs" / fm.slug / f"seed{seed}"
-            run_rows, wall, what = train_one(path, cfg, spec.rerun)
-            report(f"{fm.label} seed {seed}: {run_rows[-1]['samples']} samples, final distance "
-                   f"{_final(run_rows):.3f} ({what}, {wall:.0f} s)")
-            runs.append({"algo": m.label, "seed": seed, "run": str(path), "status": what,
+            jobs.append(Job((m.label, seed), spec.out / "runs" / fm.slug / f"seed{seed}",
+                            run_config(spec, fm, seed, spec.count("budget", m))))
+    labels = {m.label: fm.label for m, fm in final_methods}
+    earlier_runs = _read_runs_csv(spec.out / "runs.csv")
+    results: dict[tuple, tuple[list[dict], float, str]] = {}
+
+    def tables():
+        rows, runs = [], []
+        for job in jobs:
+            if job.key not in results:
+                continue
+            (label, seed), (run_rows, wall, what) = job.key, results[job.key]
+            runs.append({"algo": label, "seed": seed, "run": str(job.path), "status": what,
                          "iterations": len(run_rows), "wall_s": round(wall, 1)})
-            for r in run_rows:
-                rows.append({"algo": m.label, "seed": seed, "samples": int(r["samples"]),
-                             "distance": float(r["distance"])})
+            rows += [{"algo": label, "seed": seed, "samples": int(r["samples"]), "distance": float(r["distance"])}
+                     for r in run_rows]
+        return rows, runs
+
+    def finished(job, run_rows, wall, what):
+        label, seed = job.key
+        results[job.key] = (run_rows, wall, what)
+        report(f"{labels[label]} seed {seed}: {run_rows[-1]['samples']} samples, final distance "
+               f"{_final(run_rows):.3f} ({what}, {wall:.0f} s)")
+        rows, runs = tables()
+        write_csv(spec.out / "comparison.csv", rows)
+        _merge_runs_csv(spec.out / "runs.csv", runs, earlier_runs)
+
+    run_jobs(spec, jobs, finished)
+    rows, runs = tables()
     write_csv(spec.out / "comparison.csv", rows)
-    _merge_runs_csv(spec.out / "runs.csv", runs)
+    _merge_runs_csv(spec.out / "runs.csv", runs, earlier_runs)
     failed: dict[str, int] = {}
     for r in runs:
         if r["status"].startswith("failed"):
@@ -441,12 +577,16 @@ def run_compare(spec: CompareSpec, report=print) -> dict:
     return {"csv": spec.out / "comparison.csv", "figure": fig, "summary": summary, "chosen": chosen}
 
 
-def _merge_runs_csv(path: Path, runs: list[dict]) -> None:
-    """Keep the wall time of a run trained earlier when this call only skipped it."""
-    old = {}
-    if path.exists():
-        for r in read_csv(path):
-            old[(str(r["algo"]), int(r["seed"]))] = r
+def _read_runs_csv(path: Path) -> dict:
+    """{(algo, seed): row} of a runs.csv written by an earlier call (empty when there is none)."""
+    if not path.exists():
+        return {}
+    return {(str(r["algo"]), int(r["seed"])): r for r in read_csv(path)}
+
+
+def _merge_runs_csv(path: Path, runs: list[dict], old: dict) -> None:
+    """Write ``runs``, keeping the wall time of a run trained by an earlier call (``old``) when
+    this call only skipped it."""
     for r in runs:
         prev = old.get((r["algo"], r["seed"]))
         if r["status"] == "skipped" and prev is not None:
@@ -590,6 +730,15 @@ def add_arguments(p) -> None:
     p.add_argument("--ilqg-iterations", type=int, default=30, help="iterations of the iLQG reference (default: 30)")
     p.add_argument("--workers", type=int, default=1, help="sampling processes per run (default: 1)")
     p.add_argument("--rerun", action="store_true", help="train again runs that are already finished")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="train the runs as Ray tasks (gpskit[ray]), each declaring its --workers CPUs, on the "
+                        "Ray cluster at ADDRESS (e.g. auto, ray://HEAD:10001); without ADDRESS on a local Ray "
+                        "started for the comparison and shut down after it. --out must be a path every node "
+                        "sees")
+    p.add_argument("--ray-address", default=None, metavar="ADDRESS", help="the same as --ray ADDRESS")
+    p.add_argument("--ray-retries", type=int, default=3, metavar="N",
+                   help="with --ray: times a run's task is started again, from its last checkpoint, after its "
+                        "worker or node died; then the comparison stops (default: 3)")
 
 
 #: RunConfig fields that `gpskit compare` takes as options, the same for every method.
@@ -612,6 +761,11 @@ def main(args) -> int:
     for name in ("ilqg_iterations", "workers"):
         if getattr(args, name) < 1:
             raise CompareError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(args, name)}")
+    if args.ray_retries < 0:
+        raise CompareError(f"--ray-retries: expected an integer >= 0, got {args.ray_retries}")
+    if args.ray is not None and args.ray_address is not None and args.ray and args.ray != args.ray_address:
+        raise CompareError(f"--ray-address: {args.ray_address!r} differs from --ray {args.ray!r}; give one of them")
+    on_ray = args.ray is not None or args.ray_address is not None
     counts = {name: parse_counts("--" + name.replace("_", "-"), getattr(args, name))
               for name in ("seeds", "budget", "sweep_seeds", "sweep_budget")}
     counts["seeds"].setdefault("", 3)
@@ -622,9 +776,16 @@ def main(args) -> int:
     spec = CompareSpec(task=args.task, methods=methods, seeds=counts["seeds"], budget=counts["budget"],
                        base=base, out=args.out or Path("compare") / args.task.replace(":", "-"), sweeps=parse_sweeps(args.sweep, methods),
                        sweep_seeds=counts["sweep_seeds"], sweep_budget=counts["sweep_budget"],
-                       ilqg_iterations=args.ilqg_iterations, rerun=args.rerun, workers=args.workers)
+                       ilqg_iterations=args.ilqg_iterations, rerun=args.rerun, workers=args.workers,
+                       ray=on_ray, ray_retries=args.ray_retries)
     t0 = time.perf_counter()
-    result = run_compare(spec)
+    if on_ray:
+        from gpskit.sampling_ray import ray_session
+
+        with ray_session(args.ray_address or args.ray or None, what="--ray"):
+            result = run_compare(spec)
+    else:
+        result = run_compare(spec)
     print(summary_markdown(result["summary"], spec))
     if result["chosen"]:
         print("chosen by the sweeps: " + json.dumps(result["chosen"]))
