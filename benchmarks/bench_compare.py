@@ -17,7 +17,11 @@ are continued, not restarted).
     python benchmarks/bench_compare.py --tasks peg2d --no-pilco --out /tmp/cmp
 
 Finished (method, seed) runs in ``--out`` are reused, so an interrupted benchmark continues where
-it stopped. Each run's wall time is in ``OUT/TASK/runs.csv``.
+it stopped. Each run's wall time is in ``OUT/TASK/runs.csv``. ``--ray [ADDRESS]`` trains the runs
+as Ray tasks (``gpskit compare --ray``; docs/ray.md), with the same comparison.csv.
+
+    python benchmarks/bench_compare.py --tasks peg3d --ray                  # a local Ray
+    python benchmarks/bench_compare.py --tasks peg3d --ray auto --out /shared/cmp   # a cluster
 """
 
 from __future__ import annotations
@@ -57,6 +61,8 @@ def command(task: str, out: Path, pilco: bool, args) -> list[str]:
                  "--budget", f"pilco={args.pilco_peg2d_budget}"]
     if pilco and task == "peg3d":
         argv += ["--budget", f"pilco={args.pilco_peg3d_budget}", "--seeds", f"pilco={args.pilco_peg3d_seeds}"]
+    if args.ray is not None:
+        argv += ["--ray"] + ([args.ray] if args.ray else [])
     return argv
 
 
@@ -69,6 +75,9 @@ def main(argv=None) -> int:
     p.add_argument("--pilco-peg3d-budget", type=int, default=25, help="PILCO's real samples on peg3d")
     p.add_argument("--pilco-peg3d-seeds", type=int, default=1, help="PILCO's seeds on peg3d")
     p.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run each (method, seed) as a Ray task (gpskit compare --ray): on the cluster at "
+                        "ADDRESS, or on a local Ray; --out must then be a path every node sees")
     args = p.parse_args(argv)
     # One thread per process, as the gpskit command runs (GPSKIT_THREADS chooses another count).
     from gpskit.threads import set_threads, threads_from_env

@@ -1,0 +1,220 @@
+"""What more workers buy: sampling throughput per sampler, and where an iteration's time goes.
+
+``throughput``: rollouts per second on peg3d (a fixed PD controller, one condition, T = 100) for
+the serial sampler, the process pool and the Ray actors with 1 and 2 workers. Each sampler draws
+``--batches`` batches of ``--rollouts`` rollouts; the first (which starts the pool or the
+actors) is timed apart as the start-up, the others give the steady rate. The Ray rows run on a
+local Ray of 2 CPUs started before the timing (its own start-up is reported apart); a process
+pool of 1 worker is the serial sampler (the sampler runs one worker in-process).
+
+``breakdown``: one MDGPS iteration on peg3d split into sampling, dynamics fit (prior update and
+the linear-Gaussian fit), trajectory step (cost expansion, step adaptation and the KL-constrained
+update), policy training (the S-step) and the rest (policy linearisation, the KL and metric
+evaluations), as N (rollouts per condition), T (steps) and the number of conditions (hole
+positions) grow from N = 5, T = 100, 1 condition, serial sampling. The parts are timed by
+wrapping the functions MDGPS calls; iteration 0 (which also fits the first policy) is left out.
+
+    flock /tmp/gpskit-cpu.lock python benchmarks/bench_ray.py throughput --rollouts 20 --batches 6 --repeats 3
+    flock /tmp/gpskit-cpu.lock python benchmarks/bench_ray.py breakdown --iterations 3
+
+Prints markdown tables (the ones in BENCHMARKS.md, "Sampling on Ray"); ``--json FILE`` also
+writes the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _peg3d(T: int = 100, conditions: int = 1):
+    from gpskit.tasks.peg import Peg3D
+
+    holes = [(1.2, 0.0), (1.1, 0.15), (1.25, -0.1), (1.15, -0.2)]
+    if conditions > len(holes):
+        raise SystemExit(f"--conditions: at most {len(holes)}")
+    return Peg3D(hole_xy=holes[:conditions], T=T)
+
+
+# ------------------------------------------------------------------------------ throughput
+def _time_sampler(make, ctrl, rollouts: int, batches: int) -> tuple[float, float]:
+    """(start-up s, steady rollouts/s) of one sampler."""
+    sampler = make()
+    try:
+        t0 = time.perf_counter()
+        sampler.sample(ctrl, 0, list(range(rollouts)))
+        startup = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for b in range(1, batches):
+            sampler.sample(ctrl, 0, list(range(b * rollouts, (b + 1) * rollouts)))
+        rate = (batches - 1) * rollouts / (time.perf_counter() - t0)
+    finally:
+        sampler.close()
+    return startup, rate
+
+
+def throughput(args) -> dict:
+    import ray
+
+    from gpskit.sampling import Sampler
+    from gpskit.sampling_ray import RaySampler
+    from gpskit.trajopt import init_pd
+
+    factory = functools.partial(_peg3d, 100, 1)
+    task = factory()
+    ctrl = init_pd(task.x0(0), task.q_index, task.qdot_index, task.T, init_var=1.0)
+    t0 = time.perf_counter()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning")
+    ray_start = time.perf_counter() - t0
+    cases = [("serial", 1, lambda: Sampler(factory)),
+             ("process", 2, lambda: Sampler(factory, workers=2)),
+             ("ray", 1, lambda: RaySampler(factory, workers=1)),
+             ("ray", 2, lambda: RaySampler(factory, workers=2))]
+    out = {"ray_init_s": ray_start, "rollouts": args.rollouts, "batches": args.batches, "cases": []}
+    try:
+        for name, workers, make in cases:
+            runs = [_time_sampler(make, ctrl, args.rollouts, args.batches) for _ in range(args.repeats)]
+            out["cases"].append({"sampler": name, "workers": workers,
+                                 "startup_s": statistics.median(r[0] for r in runs),
+                                 "rollouts_per_s": statistics.median(r[1] for r in runs),
+                                 "all_rollouts_per_s": [round(r[1], 2) for r in runs]})
+            print(f"{name} x{workers}: {out['cases'][-1]['rollouts_per_s']:.1f} rollouts/s "
+                  f"(runs: {out['cases'][-1]['all_rollouts_per_s']}), start-up {out['cases'][-1]['startup_s']:.2f} s",
+                  file=sys.stderr, flush=True)
+    finally:
+        ray.shutdown()
+    rate = {(c["sampler"], c["workers"]): c["rollouts_per_s"] for c in out["cases"]}
+    serial = rate[("serial", 1)]
+    lines = [f"peg3d, T = 100, batches of {args.rollouts} rollouts ({args.batches - 1} timed after the first), "
+             f"median of {args.repeats}; local Ray start-up {ray_start:.1f} s",
+             "", "| sampler | workers | rollouts/s | vs serial | vs 1 worker | first batch (start-up) s |",
+             "|---|---|---|---|---|---|"]
+    for c in out["cases"]:
+        one = rate.get((c["sampler"], 1), serial)
+        lines.append(f"| {c['sampler']} | {c['workers']} | {c['rollouts_per_s']:.1f} | {c['rollouts_per_s'] / serial:.2f}x "
+                     f"| {c['rollouts_per_s'] / one:.2f}x | {c['startup_s']:.2f} |")
+    ray2, proc2 = rate[("ray", 2)], rate[("process", 2)]
+    lines += ["", f"Ray's overhead against the process pool at 2 workers: {100 * (proc2 / ray2 - 1):+.1f}% time per "
+                  f"rollout ({ray2:.1f} against {proc2:.1f} rollouts/s)."]
+    out["markdown"] = "\n".join(lines)
+    return out
+
+
+# ------------------------------------------------------------------------------ breakdown
+PARTS = ("sampling", "dynamics fit", "trajectory step", "policy training", "other")
+
+
+@contextlib.contextmanager
+def _timed_parts(totals: dict):
+    """Wrap the functions MDGPS calls so that their time adds up in ``totals`` by part."""
+    import gpskit.algorithms.mdgps as mdgps
+
+    names = {"update_prior": "dynamics fit", "fit_dynamics": "dynamics fit",
+             "quadratic_expansion": "trajectory step", "adapt_step_mult": "trajectory step",
+             "trajectory_step": "trajectory step", "train_policy": "policy training"}
+    saved = {n: getattr(mdgps, n) for n in names}
+
+    def wrap(fn, part):
+        def timed(*a, **kw):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                totals[part] += time.perf_counter() - t0
+        return timed
+
+    for n, part in names.items():
+        setattr(mdgps, n, wrap(saved[n], part))
+    try:
+        yield
+    finally:
+        for n, fn in saved.items():
+            setattr(mdgps, n, fn)
+
+
+def _iteration_parts(N: int, T: int, conditions: int, iterations: int) -> dict:
+    from gpskit.experiment.config import RunConfig
+    from gpskit.experiment.runner import initial_controllers, make_algorithm, sample_seeds
+    from gpskit.sampling import Sampler
+
+    cfg = RunConfig(task="peg3d", algo="mdgps", samples=N)
+    factory = functools.partial(_peg3d, T, conditions)
+    task = factory()
+    algo = make_algorithm(cfg, task)
+    state = algo.init_state(initial_controllers(cfg, task), 0)
+    sampler = Sampler(factory)
+    kept = []
+    try:
+        for it in range(iterations):
+            totals = dict.fromkeys(PARTS, 0.0)
+            t0 = time.perf_counter()
+            batches = [sampler.sample(actor, c, sample_seeds(0, it, c, N)) for c, actor in enumerate(algo.actors(state))]
+            t1 = time.perf_counter()
+            with _timed_parts(totals):
+                state, _ = algo.iteration(state, batches)
+            t2 = time.perf_counter()
+            totals["sampling"] = t1 - t0
+            totals["other"] = (t2 - t1) - sum(totals[p] for p in PARTS if p != "sampling")
+            if it > 0:
+                kept.append(totals)
+    finally:
+        sampler.close()
+    return {p: float(np.mean([k[p] for k in kept])) for p in PARTS}
+
+
+def breakdown(args) -> dict:
+    base = dict(N=5, T=100, conditions=1)
+    grid = [dict(base)]
+    grid += [dict(base, N=n) for n in (10, 20)]
+    grid += [dict(base, T=t) for t in (50, 200)]
+    grid += [dict(base, conditions=c) for c in (2, 4)]
+    rows = []
+    for g in grid:
+        parts = _iteration_parts(g["N"], g["T"], g["conditions"], args.iterations)
+        rows.append({**g, **parts, "total": sum(parts.values())})
+        print(f"{g}: " + ", ".join(f"{p} {parts[p]:.2f} s" for p in PARTS), file=sys.stderr, flush=True)
+    lines = [f"MDGPS on peg3d, serial sampling, mean of iterations 1-{args.iterations - 1} (seconds, share of the "
+             "iteration)", "",
+             "| N | T | conditions | " + " | ".join(PARTS) + " | iteration |",
+             "|---|---|---|" + "---|" * (len(PARTS) + 1)]
+    for r in rows:
+        cells = " | ".join(f"{r[p]:.2f} ({100 * r[p] / r['total']:.0f}%)" for p in PARTS)
+        lines.append(f"| {r['N']} | {r['T']} | {r['conditions']} | {cells} | {r['total']:.2f} |")
+    return {"rows": rows, "markdown": "\n".join(lines)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("what", choices=("throughput", "breakdown"))
+    p.add_argument("--rollouts", type=int, default=20, help="rollouts per batch (throughput)")
+    p.add_argument("--batches", type=int, default=6, help="batches per sampler, the first untimed (throughput)")
+    p.add_argument("--repeats", type=int, default=3, help="times each sampler is measured; the median is shown")
+    p.add_argument("--iterations", type=int, default=3, help="MDGPS iterations per setting, the first untimed")
+    p.add_argument("--json", type=Path, default=None, help="also write the numbers to this file")
+    args = p.parse_args(argv)
+    if args.batches < 2 or args.iterations < 2 or args.rollouts < 1 or args.repeats < 1:
+        p.error("--batches and --iterations must be >= 2, --rollouts and --repeats >= 1")
+    from gpskit.threads import set_threads, threads_from_env
+
+    set_threads(threads_from_env())
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    result = throughput(args) if args.what == "throughput" else breakdown(args)
+    print(result["markdown"])
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
