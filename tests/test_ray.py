@@ -54,6 +54,66 @@ def _controller(task, c=0):
     return init_pd(task.x0(c), task.q_index, task.qdot_index, task.T, init_var=0.5)
 
 
+# ------------------------------------------------------------------------------ the command
+# (first: they need no Ray running in this process, which the fixture's stays until the end)
+@pytest.mark.slow
+def test_train_on_a_local_ray_the_command_starts_gives_the_serial_metrics(tmp_path):
+    pytest.importorskip("ray", reason=NO_RAY)
+    import subprocess
+
+    def train(out, *extra):
+        subprocess.run([sys.executable, "-m", "gpskit.cli", "--quiet", "train", "pointmass", "--iterations", "3",
+                        "--samples", "4", "--out", str(out), *extra], check=True, timeout=300,
+                       stdout=subprocess.DEVNULL)
+        return _strip(read_csv(out / "metrics.csv"))
+
+    assert train(tmp_path / "ray", "--sampler", "ray", "--workers", "2") == train(tmp_path / "serial")
+
+
+@pytest.mark.slow
+def test_compare_ray_without_an_address_starts_a_local_ray_and_shuts_it_down(tmp_path):
+    ray = pytest.importorskip("ray", reason=NO_RAY)
+    assert not ray.is_initialized()
+    assert main(["--quiet", "compare", "pointmass", "--algos", "reps@10", "--seeds", "2", "--budget", "20",
+                 "--out", str(tmp_path / "c"), "--ray"]) == 0
+    assert not ray.is_initialized()
+    assert [r["seed"] for r in read_csv(tmp_path / "c" / "runs.csv")] == [0, 1]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["train", "pointmass", "--sampler", "ray"], "--sampler ray needs Ray, which is not installed"),
+    (["train", "pointmass", "--sampler", "ray", "--ray-address", "auto"], "--ray-address needs Ray"),
+    (["compare", "pointmass", "--algos", "reps@10", "--budget", "10", "--ray"], "--ray needs Ray"),
+])
+def test_without_ray_the_ray_options_say_how_to_install_it(tmp_path, monkeypatch, capsys, argv, message):
+    monkeypatch.setitem(sys.modules, "ray", None)          # import ray fails as when it is missing
+    monkeypatch.chdir(tmp_path)
+    assert main(["--quiet", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "pip install 'gpskit[ray]'" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists()                 # refused before anything was written
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["train", "pointmass", "--ray-address", "auto"], "--ray-address: the run samples on this machine; add "
+                                                      "--sampler ray"),
+    (["compare", "pointmass", "--ray-retries", "-1"], "--ray-retries: expected an integer >= 0, got -1"),
+    (["compare", "pointmass", "--algos", "reps@10", "--budget", "10", "--ray", "127.0.0.1:1"],
+     "--ray: nothing answers at '127.0.0.1:1'"),
+    (["train", "pointmass", "--sampler", "ray", "--ray-address", "ray://127.0.0.1:1"],
+     "--ray-address: nothing answers at 'ray://127.0.0.1:1'"),
+])
+def test_bad_ray_options_are_one_line_errors(tmp_path, monkeypatch, capsys, argv, message):
+    if "127.0.0.1:1" in " ".join(argv):
+        pytest.importorskip("ray", reason=NO_RAY)
+    monkeypatch.chdir(tmp_path)
+    assert main(["--quiet", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists()
+
+
 # ------------------------------------------------------------------------------ sampling
 @pytest.mark.slow
 def test_serial_process_and_ray_samplers_give_bit_identical_batches(ray):
@@ -282,45 +342,3 @@ def test_a_runs_task_that_dies_past_its_retries_stops_the_comparison_in_one_line
     rows = read_csv(tmp_path / "ray" / "comparison.csv")
     assert {r["seed"] for r in rows} == {0}
     assert Run.load(victim).iteration == done
-
-
-# ------------------------------------------------------------------------------ the command
-@pytest.mark.slow
-def test_train_on_a_local_ray_the_command_starts_gives_the_serial_metrics(tmp_path):
-    pytest.importorskip("ray", reason=NO_RAY)
-    import subprocess
-
-    def train(out, *extra):
-        subprocess.run([sys.executable, "-m", "gpskit.cli", "--quiet", "train", "pointmass", "--iterations", "3",
-                        "--samples", "4", "--out", str(out), *extra], check=True, timeout=300,
-                       stdout=subprocess.DEVNULL)
-        return _strip(read_csv(out / "metrics.csv"))
-
-    assert train(tmp_path / "ray", "--sampler", "ray", "--workers", "2") == train(tmp_path / "serial")
-
-
-@pytest.mark.parametrize("argv, message", [
-    (["train", "pointmass", "--sampler", "ray"], "--sampler ray needs Ray, which is not installed"),
-    (["train", "pointmass", "--sampler", "ray", "--ray-address", "auto"], "--ray-address needs Ray"),
-    (["compare", "pointmass", "--algos", "reps@10", "--budget", "10", "--ray"], "--ray needs Ray"),
-])
-def test_without_ray_the_ray_options_say_how_to_install_it(tmp_path, monkeypatch, capsys, argv, message):
-    monkeypatch.setitem(sys.modules, "ray", None)          # import ray fails as when it is missing
-    monkeypatch.chdir(tmp_path)
-    assert main(["--quiet", *argv]) == 2
-    err = capsys.readouterr().err
-    assert message in err and "pip install 'gpskit[ray]'" in err
-    assert len(err.strip().splitlines()) == 1
-    assert not (tmp_path / "runs").exists()                 # refused before anything was written
-
-
-@pytest.mark.parametrize("argv, message", [
-    (["train", "pointmass", "--ray-address", "auto"], "--ray-address: the run samples on this machine; add "
-                                                      "--sampler ray"),
-    (["compare", "pointmass", "--ray-retries", "-1"], "--ray-retries: expected an integer >= 0, got -1"),
-])
-def test_bad_ray_options_are_one_line_errors(tmp_path, monkeypatch, capsys, argv, message):
-    monkeypatch.chdir(tmp_path)
-    assert main(["--quiet", *argv]) == 2
-    err = capsys.readouterr().err
-    assert message in err and len(err.strip().splitlines()) == 1

@@ -58,6 +58,8 @@ def ray_session(address: str | None = None, num_cpus: int | None = None, what: s
     if ray.is_initialized():
         yield ray
         return
+    if address:
+        _check_reachable(address, what)
     try:
         if address:
             ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
@@ -71,6 +73,22 @@ def ray_session(address: str | None = None, num_cpus: int | None = None, what: s
         yield ray
     finally:
         ray.shutdown()
+
+
+def _check_reachable(address: str, what: str, timeout: float = 5.0) -> None:
+    """Refuse at once a HOST:PORT (or ray://HOST:PORT) where nothing listens, which Ray itself
+    would retry for minutes; other addresses (``auto``, ``local``) are left to Ray."""
+    import socket
+
+    hostport = address[len("ray://"):] if address.startswith("ray://") else address
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]") or "localhost", int(port)), timeout=timeout).close()
+    except OSError as err:
+        raise ValueError(f"{what}: nothing answers at {address!r} ({err.strerror or err}); start the cluster's head "
+                         "with `ray start --head` and give the address it prints") from None
 
 
 class _RolloutWorker:
@@ -112,8 +130,9 @@ class RaySampler(Sampler):
             self._started_ray = True
         cpus = ray.cluster_resources().get("CPU", 0)
         if cpus < self.workers:
-            log.warning("sampler: %d Ray workers need %d CPUs but the Ray cluster has %g; the others wait for "
-                        "CPUs to free", self.workers, self.workers, cpus)
+            log.warning("sampler: %d Ray workers need %d CPUs but the Ray cluster has %g; sampling waits until "
+                        "it has them (an autoscaling cluster adds nodes; a fixed one needs fewer --workers)",
+                        self.workers, self.workers, cpus)
         self._actors = [self._new_actor() for _ in range(self.workers)]
 
     def _replace(self, i: int, err: BaseException, seeds) -> None:
