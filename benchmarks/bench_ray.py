@@ -11,7 +11,8 @@ pool of 1 worker is the serial sampler (the sampler runs one worker in-process).
 the linear-Gaussian fit), trajectory step (cost expansion, step adaptation and the KL-constrained
 update), policy training (the S-step) and the rest (policy linearisation, the KL and metric
 evaluations), as N (rollouts per condition), T (steps) and the number of conditions (hole
-positions) grow from N = 5, T = 100, 1 condition, serial sampling. The parts are timed by
+positions) grow one at a time from N = 5, T = 100, 1 condition (``--N``, ``--T``,
+``--conditions``: the first value is the base), serial sampling. The parts are timed by
 wrapping the functions MDGPS calls; iteration 0 (which also fits the first policy) is left out.
 
     flock /tmp/gpskit-cpu.lock python benchmarks/bench_ray.py throughput --rollouts 20 --batches 6 --repeats 3
@@ -174,11 +175,11 @@ def _iteration_parts(N: int, T: int, conditions: int, iterations: int) -> dict:
 
 
 def breakdown(args) -> dict:
-    base = dict(N=5, T=100, conditions=1)
+    base = dict(N=args.N[0], T=args.T[0], conditions=args.conditions[0])
     grid = [dict(base)]
-    grid += [dict(base, N=n) for n in (10, 20)]
-    grid += [dict(base, T=t) for t in (50, 200)]
-    grid += [dict(base, conditions=c) for c in (2, 4)]
+    grid += [dict(base, N=n) for n in args.N[1:]]
+    grid += [dict(base, T=t) for t in args.T[1:]]
+    grid += [dict(base, conditions=c) for c in args.conditions[1:]]
     rows = []
     for g in grid:
         parts = _iteration_parts(g["N"], g["T"], g["conditions"], args.iterations)
@@ -201,6 +202,10 @@ def main(argv=None) -> int:
     p.add_argument("--batches", type=int, default=6, help="batches per sampler, the first untimed (throughput)")
     p.add_argument("--repeats", type=int, default=3, help="times each sampler is measured; the median is shown")
     p.add_argument("--iterations", type=int, default=3, help="MDGPS iterations per setting, the first untimed")
+    p.add_argument("--N", type=int, nargs="+", default=[5, 10, 20],
+                   help="rollouts per condition (breakdown; the first is the base the others vary from)")
+    p.add_argument("--T", type=int, nargs="+", default=[100, 50, 200], help="steps per rollout (breakdown)")
+    p.add_argument("--conditions", type=int, nargs="+", default=[1, 2, 4], help="hole positions, at most 4 (breakdown)")
     p.add_argument("--json", type=Path, default=None, help="also write the numbers to this file")
     args = p.parse_args(argv)
     if args.batches < 2 or args.iterations < 2 or args.rollouts < 1 or args.repeats < 1:
