@@ -72,3 +72,39 @@ def test_ray_sampler_matches_serial(tmp_path):
         assert strip(a.train(progress=False)) == strip(b.train(progress=False))
     finally:
         ray.shutdown()
+
+
+class SlowPointMass(PointMass):
+    """A point mass whose steps take a while, so that a batch is long enough to kill a worker in."""
+
+    def step(self, u):
+        import time
+
+        time.sleep(0.01)
+        return super().step(u)
+
+
+@pytest.mark.slow
+def test_a_pool_process_killed_mid_batch_is_replaced_and_the_batch_unchanged(caplog):
+    import os
+    import signal
+    import threading
+
+    ctrl = controller(PointMass())
+    seeds = [21, 22, 23, 24]
+    want = Sampler(PointMass).sample(ctrl, 0, seeds)
+    pool = Sampler(SlowPointMass, workers=2)
+    try:
+        pool.sample(ctrl, 0, [1, 2])                      # starts the pool
+        victim = sorted(pool._pool._processes)[0]
+        killer = threading.Timer(0.3, os.kill, (victim, signal.SIGKILL))
+        killer.start()
+        got = pool.sample(ctrl, 0, seeds)
+        killer.join()
+        assert pool.worker_failures == 1
+        assert victim not in pool._pool._processes
+    finally:
+        pool.close()
+    assert "a sampling worker died" in caplog.text
+    np.testing.assert_array_equal(got.X, want.X)
+    np.testing.assert_array_equal(got.U, want.U)

@@ -733,8 +733,8 @@ def add_arguments(p) -> None:
     p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                    help="train the runs as Ray tasks (gpskit[ray]), each declaring its --workers CPUs, on the "
                         "Ray cluster at ADDRESS (e.g. auto, ray://HEAD:10001); without ADDRESS on a local Ray "
-                        "started for the comparison and shut down after it. --out must be a path every node "
-                        "sees")
+                        "started for the comparison and shut down after it (put a bare --ray after TASK). --out "
+                        "must be a path every node sees")
     p.add_argument("--ray-address", default=None, metavar="ADDRESS", help="the same as --ray ADDRESS")
     p.add_argument("--ray-retries", type=int, default=3, metavar="N",
                    help="with --ray: times a run's task is started again, from its last checkpoint, after its "
