@@ -3,7 +3,8 @@
 ``throughput``: rollouts per second on peg3d (a fixed PD controller, one condition, T = 100) for
 the serial sampler, the process pool and the Ray actors with 1 and 2 workers. Each sampler draws
 ``--batches`` batches of ``--rollouts`` rollouts; the first (which starts the pool or the
-actors) is timed apart as the start-up, the others give the steady rate. The Ray rows run on a
+actors) is timed apart as the start-up, the others give the steady rate; the samplers take turns,
+``--repeats`` rounds, and the median is shown. The Ray rows run on a
 local Ray of 2 CPUs started before the timing (its own start-up is reported apart); a process
 pool of 1 worker is the serial sampler (the sampler runs one worker in-process).
 
@@ -18,8 +19,10 @@ wrapping the functions MDGPS calls; iteration 0 (which also fits the first polic
     flock /tmp/gpskit-cpu.lock python benchmarks/bench_ray.py throughput --rollouts 20 --batches 6 --repeats 3
     flock /tmp/gpskit-cpu.lock python benchmarks/bench_ray.py breakdown --iterations 3
 
-Prints markdown tables (the ones in BENCHMARKS.md, "Sampling on Ray"); ``--json FILE`` also
-writes the numbers.
+The machine may be shared: a round (or a breakdown setting) during which the other processes
+used more than ``--quiet-limit`` cores (from /proc) is measured again, up to ``--quiet-tries``
+times. Prints markdown tables (the ones in BENCHMARKS.md, "Sampling on Ray"); ``--json FILE``
+also writes the numbers.
 """
 
 from __future__ import annotations
@@ -46,6 +49,49 @@ def _peg3d(T: int = 100, conditions: int = 1):
     if conditions > len(holes):
         raise SystemExit(f"--conditions: at most {len(holes)}")
     return Peg3D(hole_xy=holes[:conditions], T=T)
+
+
+# ------------------------------------------------------------------------------ a quiet machine
+def _cpu_seconds_of_others() -> dict[int, float]:
+    """CPU seconds (user + system) of each process that is neither this one nor one it started
+    (Ray's raylet and workers are), from /proc; empty where there is no /proc."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    stats = {}
+    for d in Path("/proc").glob("[0-9]*"):
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        stats[int(d.name)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / ticks)
+    ours = {os.getpid()}
+    grew = True
+    while grew:
+        grew = False
+        for pid, (ppid, _) in stats.items():
+            if ppid in ours and pid not in ours:
+                ours.add(pid)
+                grew = True
+    return {pid: cpu for pid, (_, cpu) in stats.items() if pid not in ours}
+
+
+def quietly(measure, limit: float, tries: int, what: str):
+    """``measure()`` again until the other processes of the machine used at most ``limit`` cores
+    on average while it ran (the machine is shared); returns (its result, the cores the others
+    used, the tries it took). After ``tries`` tries the last result is kept and says so."""
+    for attempt in range(1, tries + 1):
+        before, t0 = _cpu_seconds_of_others(), time.perf_counter()
+        result = measure()
+        after, wall = _cpu_seconds_of_others(), time.perf_counter() - t0
+        others = sum(after[p] - before[p] for p in after if p in before) / wall
+        if others <= limit or attempt == tries:
+            if others > limit:
+                print(f"{what}: other processes used {others:.2f} cores in every one of {tries} tries; kept the "
+                      "last", file=sys.stderr, flush=True)
+            return result, others, attempt
+        print(f"{what}: other processes used {others:.2f} cores (limit {limit}); measuring again in 20 s",
+              file=sys.stderr, flush=True)
+        time.sleep(20)
+    raise AssertionError("unreachable")
 
 
 # ------------------------------------------------------------------------------ throughput
@@ -83,22 +129,32 @@ def throughput(args) -> dict:
              ("ray", 1, lambda: RaySampler(factory, workers=1)),
              ("ray", 2, lambda: RaySampler(factory, workers=2))]
     out = {"ray_init_s": ray_start, "rollouts": args.rollouts, "batches": args.batches, "cases": []}
+    runs: dict[int, list] = {i: [] for i in range(len(cases))}
     try:
-        for name, workers, make in cases:
-            runs = [_time_sampler(make, ctrl, args.rollouts, args.batches) for _ in range(args.repeats)]
-            out["cases"].append({"sampler": name, "workers": workers,
-                                 "startup_s": statistics.median(r[0] for r in runs),
-                                 "rollouts_per_s": statistics.median(r[1] for r in runs),
-                                 "all_rollouts_per_s": [round(r[1], 2) for r in runs]})
-            print(f"{name} x{workers}: {out['cases'][-1]['rollouts_per_s']:.1f} rollouts/s "
-                  f"(runs: {out['cases'][-1]['all_rollouts_per_s']}), start-up {out['cases'][-1]['startup_s']:.2f} s",
-                  file=sys.stderr, flush=True)
+        # Round-robin over the samplers, so that a slow spell of the machine falls on all of them.
+        for r in range(args.repeats):
+            def one_round():
+                return [_time_sampler(make, ctrl, args.rollouts, args.batches) for _, _, make in cases]
+
+            got, others, tries = quietly(one_round, args.quiet_limit, args.quiet_tries, f"round {r}")
+            out.setdefault("rounds", []).append({"others_cores": round(others, 3), "tries": tries})
+            for i, (name, workers, _) in enumerate(cases):
+                runs[i].append(got[i])
+                print(f"round {r}: {name} x{workers}: {got[i][1]:.1f} rollouts/s, start-up {got[i][0]:.2f} s "
+                      f"(others used {others:.2f} cores)", file=sys.stderr, flush=True)
     finally:
         ray.shutdown()
+    for i, (name, workers, _) in enumerate(cases):
+        out["cases"].append({"sampler": name, "workers": workers,
+                             "startup_s": statistics.median(r[0] for r in runs[i]),
+                             "rollouts_per_s": statistics.median(r[1] for r in runs[i]),
+                             "all_rollouts_per_s": [round(r[1], 2) for r in runs[i]]})
     rate = {(c["sampler"], c["workers"]): c["rollouts_per_s"] for c in out["cases"]}
     serial = rate[("serial", 1)]
+    worst = max(r["others_cores"] for r in out["rounds"])
     lines = [f"peg3d, T = 100, batches of {args.rollouts} rollouts ({args.batches - 1} timed after the first), "
-             f"median of {args.repeats}; local Ray start-up {ray_start:.1f} s",
+             f"median of {args.repeats} rounds (other processes used at most {worst:.2f} cores during a kept "
+             f"round); local Ray start-up {ray_start:.1f} s",
              "", "| sampler | workers | rollouts/s | vs serial | vs 1 worker | first batch (start-up) s |",
              "|---|---|---|---|---|---|"]
     for c in out["cases"]:
@@ -182,8 +238,9 @@ def breakdown(args) -> dict:
     grid += [dict(base, conditions=c) for c in args.conditions[1:]]
     rows = []
     for g in grid:
-        parts = _iteration_parts(g["N"], g["T"], g["conditions"], args.iterations)
-        rows.append({**g, **parts, "total": sum(parts.values())})
+        parts, others, _ = quietly(lambda: _iteration_parts(g["N"], g["T"], g["conditions"], args.iterations),
+                                   args.quiet_limit, args.quiet_tries, str(g))
+        rows.append({**g, **parts, "total": sum(parts.values()), "others_cores": round(others, 3)})
         print(f"{g}: " + ", ".join(f"{p} {parts[p]:.2f} s" for p in PARTS), file=sys.stderr, flush=True)
     lines = [f"MDGPS on peg3d, serial sampling, mean of iterations 1-{args.iterations - 1} (seconds, share of the "
              "iteration)", "",
@@ -207,9 +264,13 @@ def main(argv=None) -> int:
     p.add_argument("--T", type=int, nargs="+", default=[100, 50, 200], help="steps per rollout (breakdown)")
     p.add_argument("--conditions", type=int, nargs="+", default=[1, 2, 4], help="hole positions, at most 4 (breakdown)")
     p.add_argument("--json", type=Path, default=None, help="also write the numbers to this file")
+    p.add_argument("--quiet-limit", type=float, default=0.1,
+                   help="measure a round again when the machine's other processes used more cores than this "
+                        "during it (default: 0.1)")
+    p.add_argument("--quiet-tries", type=int, default=10, help="tries per round before keeping a loud one (10)")
     args = p.parse_args(argv)
-    if args.batches < 2 or args.iterations < 2 or args.rollouts < 1 or args.repeats < 1:
-        p.error("--batches and --iterations must be >= 2, --rollouts and --repeats >= 1")
+    if args.batches < 2 or args.iterations < 2 or args.rollouts < 1 or args.repeats < 1 or args.quiet_tries < 1:
+        p.error("--batches and --iterations must be >= 2, --rollouts, --repeats and --quiet-tries >= 1")
     from gpskit.threads import set_threads, threads_from_env
 
     set_threads(threads_from_env())
