@@ -3,10 +3,12 @@
 ``throughput``: rollouts per second on peg3d (a fixed PD controller, one condition, T = 100) for
 the serial sampler, the process pool and the Ray actors with 1 and 2 workers. Each sampler draws
 ``--batches`` batches of ``--rollouts`` rollouts; the first (which starts the pool or the
-actors) is timed apart as the start-up, the others give the steady rate; the samplers take turns,
-``--repeats`` rounds, and the median is shown. The Ray rows run on a
-local Ray of 2 CPUs started before the timing (its own start-up is reported apart); a process
-pool of 1 worker is the serial sampler (the sampler runs one worker in-process).
+actors) is timed apart as the start-up, the others give the steady rate; within a round the
+samplers take turns batch by batch, and the median of ``--repeats`` rounds is shown. The Ray rows
+run on a local Ray started before the timing (its own start-up is reported apart); a process
+pool of 1 worker is the serial sampler (the sampler runs one worker in-process). "2 independent
+processes" runs the serial case in two processes at once that share nothing: what this machine
+gives two busy processes, the ceiling of any 2-worker sampler.
 
 ``breakdown``: one MDGPS iteration on peg3d split into sampling, dynamics fit (prior update and
 the linear-Gaussian fit), trajectory step (cost expansion, step adaptation and the KL-constrained
@@ -43,12 +45,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _peg3d(T: int = 100, conditions: int = 1):
+    """A factory of peg3d with ``T`` steps and ``conditions`` hole positions (a partial of the
+    task's class, so that Ray workers and pool processes import it from gpskit)."""
     from gpskit.tasks.peg import Peg3D
 
     holes = [(1.2, 0.0), (1.1, 0.15), (1.25, -0.1), (1.15, -0.2)]
     if conditions > len(holes):
         raise SystemExit(f"--conditions: at most {len(holes)}")
-    return Peg3D(hole_xy=holes[:conditions], T=T)
+    return functools.partial(Peg3D, hole_xy=holes[:conditions], T=T)
 
 
 # ------------------------------------------------------------------------------ a quiet machine
@@ -95,20 +99,78 @@ def quietly(measure, limit: float, tries: int, what: str):
 
 
 # ------------------------------------------------------------------------------ throughput
-def _time_sampler(make, ctrl, rollouts: int, batches: int) -> tuple[float, float]:
-    """(start-up s, steady rollouts/s) of one sampler."""
-    sampler = make()
-    try:
+def _seeds(b: int, rollouts: int) -> list[int]:
+    return list(range(b * rollouts, (b + 1) * rollouts))
+
+
+class _SamplerCase:
+    """One sampler, its batches timed one at a time."""
+
+    def __init__(self, name: str, workers: int, make, ctrl, rollouts: int):
+        self.name, self.workers, self.make, self.ctrl, self.rollouts = name, workers, make, ctrl, rollouts
+        self.per_step = rollouts
+
+    def start(self) -> float:
         t0 = time.perf_counter()
-        sampler.sample(ctrl, 0, list(range(rollouts)))
-        startup = time.perf_counter() - t0
+        self.sampler = self.make()
+        self.sampler.sample(self.ctrl, 0, _seeds(0, self.rollouts))
+        return time.perf_counter() - t0
+
+    def step(self, b: int) -> float:
         t0 = time.perf_counter()
-        for b in range(1, batches):
-            sampler.sample(ctrl, 0, list(range(b * rollouts, (b + 1) * rollouts)))
-        rate = (batches - 1) * rollouts / (time.perf_counter() - t0)
-    finally:
-        sampler.close()
-    return startup, rate
+        self.sampler.sample(self.ctrl, 0, _seeds(b, self.rollouts))
+        return time.perf_counter() - t0
+
+    def close(self) -> None:
+        self.sampler.close()
+
+
+_ALONE = {}
+
+
+def _alone_init(threads) -> None:
+    from gpskit.threads import apply_threads
+    from gpskit.trajopt import init_pd
+
+    apply_threads(threads)
+    task = _peg3d(100, 1)()
+    _ALONE.update(task=task, ctrl=init_pd(task.x0(0), task.q_index, task.qdot_index, task.T, init_var=1.0))
+
+
+def _alone_batch(b: int, rollouts: int) -> int:
+    from gpskit.sampling import rollout
+
+    for s in _seeds(b, rollouts):
+        rollout(_ALONE["task"], _ALONE["ctrl"], 0, s)
+    return os.getpid()
+
+
+class _Independent:
+    """Two processes that each run a whole batch of the serial case at once, sharing nothing but the
+    start signal: what the machine gives two busy processes, the most a 2-worker sampler reaches."""
+
+    name, workers = "2 independent processes", 2
+
+    def __init__(self, rollouts: int):
+        self.rollouts, self.per_step = rollouts, 2 * rollouts
+
+    def start(self) -> float:
+        from concurrent.futures import ProcessPoolExecutor
+
+        from gpskit.threads import chosen_threads
+
+        self.pool = ProcessPoolExecutor(2, initializer=_alone_init, initargs=(chosen_threads(),))
+        while len(set(self.pool.map(_alone_batch, [0, 0], [1, 1]))) < 2:   # both processes started
+            pass
+        return float("nan")
+
+    def step(self, b: int) -> float:
+        t0 = time.perf_counter()
+        list(self.pool.map(_alone_batch, [b, b], [self.rollouts] * 2))
+        return time.perf_counter() - t0
+
+    def close(self) -> None:
+        self.pool.shutdown()
 
 
 def throughput(args) -> dict:
@@ -118,33 +180,53 @@ def throughput(args) -> dict:
     from gpskit.sampling_ray import RaySampler
     from gpskit.trajopt import init_pd
 
-    factory = functools.partial(_peg3d, 100, 1)
+    factory = _peg3d(100, 1)
     task = factory()
     ctrl = init_pd(task.x0(0), task.q_index, task.qdot_index, task.T, init_var=1.0)
     t0 = time.perf_counter()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="warning")
+    # 4 logical CPUs, so that both Ray samplers' 3 actors can be alive at once; the samplers take
+    # turns, so no more than 2 actors run at any time, on the machine's 2 cores.
+    ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False, logging_level="warning")
     ray_start = time.perf_counter() - t0
-    cases = [("serial", 1, lambda: Sampler(factory)),
-             ("process", 2, lambda: Sampler(factory, workers=2)),
-             ("ray", 1, lambda: RaySampler(factory, workers=1)),
-             ("ray", 2, lambda: RaySampler(factory, workers=2))]
-    out = {"ray_init_s": ray_start, "rollouts": args.rollouts, "batches": args.batches, "cases": []}
-    runs: dict[int, list] = {i: [] for i in range(len(cases))}
-    try:
-        # Round-robin over the samplers, so that a slow spell of the machine falls on all of them.
-        for r in range(args.repeats):
-            def one_round():
-                return [_time_sampler(make, ctrl, args.rollouts, args.batches) for _, _, make in cases]
+    n = args.rollouts
 
+    def cases():
+        return [_SamplerCase("serial", 1, lambda: Sampler(factory), ctrl, n),
+                _SamplerCase("process", 2, lambda: Sampler(factory, workers=2), ctrl, n),
+                _SamplerCase("ray", 1, lambda: RaySampler(factory, workers=1), ctrl, n),
+                _SamplerCase("ray", 2, lambda: RaySampler(factory, workers=2), ctrl, n),
+                _Independent(n)]
+
+    def one_round():
+        cs = cases()
+        startup = [c.start() for c in cs]
+        spent = [0.0] * len(cs)
+        try:
+            # Batch by batch, every case in turn (the order rotating): the machine's speed drifts
+            # over seconds, and so it drifts under all of them alike.
+            for b in range(1, args.batches):
+                for k in range(len(cs)):
+                    i = (b + k) % len(cs)
+                    spent[i] += cs[i].step(b)
+        finally:
+            for c in cs:
+                c.close()
+        return [(startup[i], (args.batches - 1) * cs[i].per_step / spent[i]) for i in range(len(cs))]
+
+    names = [(c.name, c.workers) for c in cases()]
+    runs: dict[int, list] = {i: [] for i in range(len(names))}
+    out = {"ray_init_s": ray_start, "rollouts": n, "batches": args.batches, "cases": [], "rounds": []}
+    try:
+        for r in range(args.repeats):
             got, others, tries = quietly(one_round, args.quiet_limit, args.quiet_tries, f"round {r}")
-            out.setdefault("rounds", []).append({"others_cores": round(others, 3), "tries": tries})
-            for i, (name, workers, _) in enumerate(cases):
+            out["rounds"].append({"others_cores": round(others, 3), "tries": tries})
+            for i, (name, workers) in enumerate(names):
                 runs[i].append(got[i])
                 print(f"round {r}: {name} x{workers}: {got[i][1]:.1f} rollouts/s, start-up {got[i][0]:.2f} s "
                       f"(others used {others:.2f} cores)", file=sys.stderr, flush=True)
     finally:
         ray.shutdown()
-    for i, (name, workers, _) in enumerate(cases):
+    for i, (name, workers) in enumerate(names):
         out["cases"].append({"sampler": name, "workers": workers,
                              "startup_s": statistics.median(r[0] for r in runs[i]),
                              "rollouts_per_s": statistics.median(r[1] for r in runs[i]),
@@ -152,18 +234,31 @@ def throughput(args) -> dict:
     rate = {(c["sampler"], c["workers"]): c["rollouts_per_s"] for c in out["cases"]}
     serial = rate[("serial", 1)]
     worst = max(r["others_cores"] for r in out["rounds"])
-    lines = [f"peg3d, T = 100, batches of {args.rollouts} rollouts ({args.batches - 1} timed after the first), "
-             f"median of {args.repeats} rounds (other processes used at most {worst:.2f} cores during a kept "
-             f"round); local Ray start-up {ray_start:.1f} s",
+    lines = [f"peg3d, T = 100, batches of {n} rollouts ({args.batches - 1} timed after the first, the samplers "
+             f"taking turns batch by batch), median of {args.repeats} rounds (other processes used at most "
+             f"{worst:.2f} cores during a kept round); local Ray start-up {ray_start:.1f} s",
              "", "| sampler | workers | rollouts/s | vs serial | vs 1 worker | first batch (start-up) s |",
              "|---|---|---|---|---|---|"]
     for c in out["cases"]:
         one = rate.get((c["sampler"], 1), serial)
-        lines.append(f"| {c['sampler']} | {c['workers']} | {c['rollouts_per_s']:.1f} | {c['rollouts_per_s'] / serial:.2f}x "
-                     f"| {c['rollouts_per_s'] / one:.2f}x | {c['startup_s']:.2f} |")
-    ray2, proc2 = rate[("ray", 2)], rate[("process", 2)]
-    lines += ["", f"Ray's overhead against the process pool at 2 workers: {100 * (proc2 / ray2 - 1):+.1f}% time per "
-                  f"rollout ({ray2:.1f} against {proc2:.1f} rollouts/s)."]
+        start = "-" if c["startup_s"] != c["startup_s"] else f"{c['startup_s']:.2f}"
+        lines.append(f"| {c['sampler']} | {c['workers']} | {c['rollouts_per_s']:.1f} | "
+                     f"{c['rollouts_per_s'] / serial:.2f}x | {c['rollouts_per_s'] / one:.2f}x | {start} |")
+
+    def ratio(a, b):
+        """Median over the rounds of the ratio within a round."""
+        return statistics.median(x[1] / y[1] for x, y in zip(runs[names.index(a)], runs[names.index(b)]))
+
+    ray2_1 = ratio(("ray", 2), ("ray", 1))
+    ray_proc = ratio(("ray", 2), ("process", 2))
+    proc_serial = ratio(("process", 2), ("serial", 1))
+    ceiling = ratio(("2 independent processes", 2), ("serial", 1))
+    out.update(ray2_over_ray1=ray2_1, ray2_over_process2=ray_proc, process2_over_serial=proc_serial,
+               independent_over_serial=ceiling)
+    lines += ["", f"Within-round ratios, median over the rounds: Ray 2 workers / Ray 1 worker {ray2_1:.2f}x; "
+                  f"process pool 2 / serial {proc_serial:.2f}x; two independent processes / serial {ceiling:.2f}x "
+                  f"(the machine's ceiling for 2 workers); Ray 2 / process pool 2 {ray_proc:.2f}x (Ray's overhead "
+                  f"against the process pool: {100 * (1 / ray_proc - 1):+.1f}% time per rollout)."]
     out["markdown"] = "\n".join(lines)
     return out
 
@@ -206,7 +301,7 @@ def _iteration_parts(N: int, T: int, conditions: int, iterations: int) -> dict:
     from gpskit.sampling import Sampler
 
     cfg = RunConfig(task="peg3d", algo="mdgps", samples=N)
-    factory = functools.partial(_peg3d, T, conditions)
+    factory = _peg3d(T, conditions)
     task = factory()
     algo = make_algorithm(cfg, task)
     state = algo.init_state(initial_controllers(cfg, task), 0)

@@ -138,7 +138,8 @@ class RaySampler(Sampler):
     def _replace(self, i: int, err: BaseException, seeds) -> None:
         if getattr(err, "actor_init_failed", False):
             # Not a lost worker: building the task failed, and would fail again.
-            why = " ".join(str(err).split())[-300:]
+            lines = [ln.strip() for ln in str(err).strip().splitlines() if ln.strip()]
+            why = lines[-1][:300] if lines else type(err).__name__
             raise ValueError(f"sampler: a Ray worker could not build the task ({why})") from None
         self.worker_lost(err, seeds)
         with contextlib.suppress(Exception):
