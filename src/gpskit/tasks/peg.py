@@ -23,6 +23,7 @@ from typing import Sequence
 
 import numpy as np
 
+from gpskit.tasks.base import Recommended
 from gpskit.tasks.mujoco_task import MujocoTask
 
 HOLE_DEPTH = 0.5
@@ -104,6 +105,18 @@ class PegTask(MujocoTask):
     def _configure(self, condition: int) -> None:
         self.model.body_pos[self._hole_bid] = self.hole_position(condition)
 
+    @property
+    def observation_names(self) -> list[str]:
+        """``q0 ... qdot0 ... tip_x, tip_z, point_x, point_z, tip_vx, ...`` (x, y, z in 3D): the
+        peg task's state, which the hole tasks observe without the hole."""
+        nq, nv = len(self.q_index), len(self.qdot_index)
+        axes = ["xyz"[a] for a in self.axes]
+        names = [f"q{i}" for i in range(nq)] + [f"qdot{i}" for i in range(nv)]
+        for kind in ("", "v"):
+            for site in ("tip", "point"):
+                names += [f"{site}_{kind}{a}" for a in axes]
+        return names
+
     # -- plots -----------------------------------------------------------------------
     def trace_index(self) -> np.ndarray:
         """The tip's x and z (a side view in 3D)."""
@@ -178,6 +191,8 @@ class Peg2D(PegTask):
     name = "peg2d"
     xml = "peg2d.xml"
     render_camera = "side"
+    #: LQR-FLM with the GMM prior, 100 samples (BENCHMARKS.md, "Peg insertion").
+    recommended = Recommended(algo="lqr-flm", iterations=20)
     DEFAULT_Q0 = (-0.6, 0.4, 1.3)
 
     def __init__(self, q0: Sequence[float] | Sequence[Sequence[float]] = DEFAULT_Q0,
@@ -205,6 +220,8 @@ class Peg3D(PegTask):
     name = "peg3d"
     xml = "peg3d.xml"
     render_camera = "front"
+    #: LQR-FLM with the GMM prior, 200 samples (BENCHMARKS.md, "Peg insertion").
+    recommended = Recommended(algo="lqr-flm", iterations=40)
     DEFAULT_Q0 = (0.5, -0.8, 0.5, 1.4, 0.0, 0.6, 0.0)
 
     def __init__(self, q0: Sequence[float] | Sequence[Sequence[float]] = DEFAULT_Q0,
