@@ -12,6 +12,7 @@ from gpskit.experiment.runner import sample_seeds
 from gpskit.sampling import Sampler, rollout
 from gpskit.tasks.base import SimulationError
 from gpskit.tasks.gym_task import GymTask
+from gpskit.trajopt import TrajectoryStepConfig
 from gpskit.types import LinearGaussianController
 
 # Reacher-v5: obs = [cos q (2), sin q (2), target xy (2), qdot (2), fingertip - target (2)].
@@ -201,7 +202,10 @@ def test_bad_input_is_refused_with_the_argument_named():
 def run_lqr_flm(prior: str, samples: int, iterations: int, seed: int = 0):
     factory = lambda: GymTask("Reacher-v5", reacher_cost(), seeds=(0, 1), metric=fingertip_distance)  # noqa: E731
     task = factory()
-    cfg = LQRFLMConfig(dynamics=DynamicsConfig(prior=prior))
+    # Reacher's settings (benchmarks/bench_gym.py): a faster decay and a gentler fallback shrink
+    # than the peg-tuned defaults, for runs of 10-15 iterations.
+    cfg = LQRFLMConfig(step=TrajectoryStepConfig(exploration_decay=0.94), dynamics=DynamicsConfig(prior=prior),
+                       fallback_shrink=0.5)
     state = init_state(cfg, [zero_controller(task)] * task.n_conditions, seed)
     sampler = Sampler(factory)
     rows = []
@@ -218,15 +222,15 @@ def run_lqr_flm(prior: str, samples: int, iterations: int, seed: int = 0):
 @pytest.mark.parametrize("prior, samples", [("none", 10), ("gmm", 5)])
 def test_lqr_flm_lowers_reacher_cost(prior, samples):
     # Two conditions (reset seeds 0 and 1), starting from a zero-mean controller with variance 0.1,
-    # 10 iterations, LQR-FLM's defaults. Measured over algorithm seeds 0-5 (seed 0 is the one run
-    # here): last/first mean trajectory cost 0.22-0.39 (gmm) and 0.17-0.33 on five seeds (none;
-    # seed 5 stalls at 1.04, one condition's fallbacks), the fingertip's mean final distance
-    # ratio 0.06-0.65 (gmm) and 0.02-0.25 (none). A run that does not learn stays near 1.
+    # 10 iterations, Reacher's settings. Measured over algorithm seeds 0-5 (seed 0 is the one run
+    # here): last/first mean trajectory cost 0.19-0.45 (gmm) and 0.17-0.26 on five seeds (none;
+    # seed 5: 0.97, one condition stalls after fallbacks); the fingertip's mean final distance
+    # ratio 0.04-0.82 (gmm; 0.19 on seed 0) and 0.03-0.26 on five (none; 0.26 on seed 0).
     rows = run_lqr_flm(prior, samples, iterations=10)
     first, last = rows[0], rows[-1]
     assert first["cost"] > 80 and first["distance"] > 0.08
-    assert last["cost"] < 0.5 * first["cost"]
-    assert last["distance"] < 0.75 * first["distance"]
+    assert last["cost"] < 0.4 * first["cost"]
+    assert last["distance"] < 0.5 * first["distance"]
     assert last["samples"] == 10 * 2 * samples
 
 
