@@ -70,6 +70,14 @@ def check_positive(obj, names) -> None:
             raise ValueError(f"{name}: expected a positive number, got {v!r}")
 
 
+def check_nonnegative(obj, names) -> None:
+    """Refuse fields that are not finite non-negative numbers (booleans included)."""
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+            raise ValueError(f"{name}: expected a non-negative number, got {v!r}")
+
+
 def check_fraction(obj, name: str) -> None:
     """Refuse a field that is not a number in (0, 1]."""
     v = getattr(obj, name)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gpskit._checks import check_bools, check_fraction
+from gpskit._checks import check_bools, check_fraction, check_nonnegative
 from gpskit.algorithms.base import (Algorithm, best_arrays, best_fields, inline, load_priors, prior_arrays, step_arrays,
                                     step_fields)
 from gpskit.costs import Cost, quadratic_expansion
@@ -53,13 +53,8 @@ class LQRFLMConfig:
 
     def __post_init__(self):
         check_bools(self, ("fallback",))
-        v = self.fallback_tolerance
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v >= 0):
-            raise ValueError(f"fallback_tolerance: expected a non-negative number, got {v!r}")
+        check_nonnegative(self, ("fallback_tolerance", "fallback_noise"))
         check_fraction(self, "fallback_shrink")
-        v = self.fallback_noise
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (np.isfinite(v) and v >= 0):
-            raise ValueError(f"fallback_noise: expected a non-negative number, got {v!r}")
 
 
 @dataclass(frozen=True, eq=False)
