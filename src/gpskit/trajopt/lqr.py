@@ -14,8 +14,7 @@ from scipy.linalg import lapack
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
 
-_potrf = lapack.dpotrf
-_potrs = lapack.dpotrs
+_posv = lapack.dposv
 
 
 class NotPositiveDefiniteError(ArithmeticError):
@@ -99,8 +98,8 @@ def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int, limits=None):
     the time step at which Q_uu was not positive definite (the sweep stops there and the other
     outputs are None), or -1.
 
-    Per step: one product F̄ᵀV̄F̄, a LAPACK Cholesky of Q_uu and one triangular solve for
-    [Q_uu⁻¹ | Q_uu⁻¹ Q̄_{u,[x,1]}] together.
+    Per step: one product F̄ᵀV̄F̄ and one LAPACK Cholesky solve for [Q_uu⁻¹ | Q_uu⁻¹ Q̄_{u,[x,1]}]
+    together.
 
     ``limits = (low [dU], high [dU], x_nominal [T, dX])`` makes the step control-limited (as in
     Tassa, Mansard and Todorov 2014): where the unconstrained mean action at the nominal state
@@ -113,41 +112,56 @@ def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int, limits=None):
     """
     T = C.shape[0]
     dXh = C.shape[-1] - dU
-    gains = np.empty((T, dU, dXh))
-    covar = np.empty((T, dU, dU))
-    rhs = np.zeros((dU, dU + dXh), order="F")
-    eye = np.eye(dU)
     if limits is not None:
         lo, hi, x_nom = limits
         z_nom = np.concatenate([x_nom, np.ones((T, 1))], axis=1)
-    V = None
+    # The loop is sequential and its matrices small (34 x 34 at the peg sizes), so its time goes
+    # to the per-call overhead of numpy and LAPACK; each step makes 8 calls, all into buffers
+    # allocated here, with the arithmetic of the plain expressions
+    #     Q̄ = C̄ + (F̄ᵀV̄)F̄,  X = Q_uu⁻¹[I | Q̄_u,z],  G = −X_z,  W = Q̄_zz + Q̄_zu G,  V̄ = ½(W + Wᵀ)
+    # to the bit: one dposv (Cholesky and solve) writes X into sol[t] in place; Q̄_zu G is
+    # −(Q̄_zu X_z), so W = Q̄_zz − Q̄_zu X_z and the gains are negated once after the loop; and the
+    # sweep keeps Vs = W + Wᵀ (= 2V̄) with ½F̄ᵀ precomputed, as scaling by ½ is exact.
+    dZh = C.shape[-1]
+    halfFT = np.ascontiguousarray(np.swapaxes(F, 1, 2)) * 0.5
+    sol = np.empty((T, dZh, dU))           # sol[t].T: the Fortran-ordered [dU, dZh] right side
+    sol[:, :dU] = np.eye(dU)
+    FTV = np.empty((dZh, dXh))
+    Qbuf = np.empty((dZh, dZh))
+    W = np.empty((dXh, dXh))
+    Vs = np.empty((dXh, dXh))
     for t in range(T - 1, -1, -1):
-        Q = C[t] if V is None else C[t] + F[t].T @ V @ F[t]
-        chol, info = _potrf(Q[:dU, :dU], lower=1, clean=0)
+        if t == T - 1:
+            Q = C[t]
+        else:
+            np.matmul(halfFT[t], Vs, out=FTV)
+            np.matmul(FTV, F[t], out=Qbuf)
+            Q = np.add(C[t], Qbuf, out=Qbuf)
+        X = sol[t].T
+        X[:, dU:] = Q[:dU, dU:]
+        _, _, info = _posv(Q[:dU, :dU], X, lower=1, overwrite_b=1)
         if info != 0:
             return None, None, None, None, t
-        rhs[:, :dU] = eye
-        rhs[:, dU:] = Q[:dU, dU:]
-        sol, info = _potrs(chol, rhs, lower=1)
-        covar[t] = sol[:, :dU]
-        G = -sol[:, dU:]
+        Xz = X[:, dU:]
         if limits is not None:
+            G = -Xz
             u_nom = G @ z_nom[t]
             if np.any(u_nom < lo) or np.any(u_nom > hi):
                 # The value of u = G z for a G that is not the unconstrained minimiser.
                 G = _clamped_gains(Q, dU, z_nom[t], lo, hi)
-                gains[t] = G
+                Xz[...] = -G
                 QzuG = Q[dU:, :dU] @ G
-                V = Q[dU:, dU:] + QzuG + QzuG.T + G.T @ Q[:dU, :dU] @ G
-                V += V.T
-                V *= 0.5
+                Wc = Q[dU:, dU:] + QzuG + QzuG.T + G.T @ Q[:dU, :dU] @ G
+                np.add(Wc, Wc.T, out=Vs)
                 continue
-        gains[t] = G
-        V = Q[dU:, dU:] + Q[dU:, :dU] @ G
-        V += V.T
-        V *= 0.5
-    covar += np.swapaxes(covar, 1, 2)
+        np.matmul(Q[dU:, :dU], Xz, out=W)
+        np.subtract(Q[dU:, dU:], W, out=W)
+        np.add(W, W.T, out=Vs)
+    covar = sol[:, :dU]                     # Q_uu⁻¹ transposed; symmetrised below
+    covar = covar + np.swapaxes(covar, 1, 2)
     covar *= 0.5
+    gains = np.negative(np.swapaxes(sol[:, dU:], 1, 2), out=np.empty((T, dU, dXh)))
+    V = Vs * 0.5
     return gains[..., :-1], gains[..., -1], covar, V, -1
 
 
@@ -225,9 +239,13 @@ def state_marginals(K, k, covar, Fm, fv, dyn_covar, x0_mean, x0_covar):
     sig_x = np.empty((T, dX, dX))
     mu_x[0] = x0_mean
     sig_x[0] = x0_covar
+    # Every product writes into its place (the per-call overhead is most of a step's time); the
+    # arithmetic is that of mu_x[t+1] = A_t mu_x[t] + offset_t, sig_x[t+1] = (A_t sig_x[t]) A_tᵀ + N_t.
+    AS = np.empty((dX, dX))
     for t in range(T - 1):
-        mu_x[t + 1] = A[t] @ mu_x[t] + offset[t]
-        sig_x[t + 1] = A[t] @ sig_x[t] @ At[t] + noise[t]
+        np.add(np.matmul(A[t], mu_x[t]), offset[t], out=mu_x[t + 1])
+        np.matmul(A[t], sig_x[t], out=AS)
+        np.add(np.matmul(AS, At[t], out=sig_x[t + 1]), noise[t], out=sig_x[t + 1])
     sig_x += np.swapaxes(sig_x, 1, 2)
     sig_x *= 0.5
     return mu_x, sig_x
