@@ -8,6 +8,8 @@ import pytest
 import plain
 from helpers import explosive_dynamics, random_problem
 from gpskit.algorithms.base import _joint_gains
+from gpskit.dynamics import GaussianMixture
+from gpskit.dynamics import gmm as gmm_module
 from gpskit.trajopt import kl_augmented_cost, lqr_backward
 from gpskit.trajopt.lqr import backward_sweep, homogeneous_cost, homogeneous_dynamics, state_marginals
 
@@ -64,3 +66,73 @@ def test_state_marginals_match_plain(T, dX, dU):
     args = (ctrl.K, ctrl.k, ctrl.covar, dyn.Fm, dyn.fv, dyn.covar, dyn.x0_mean, dyn.x0_covar)
     for a, b in zip(state_marginals(*args), plain.state_marginals(*args)):
         assert_roundoff(a, b)
+
+
+def trajectory_points(seed, n_traj=12, T=60, dX=8, dU=3):
+    """[x_t, u_t, x_{t+1}] points of noisy rollouts of a linear system: tight clusters that move
+    with t, as a dynamics prior sees them."""
+    rng = np.random.default_rng(seed)
+    A = np.eye(dX) + 0.02 * rng.normal(size=(dX, dX))
+    B = 0.2 * rng.normal(size=(dX, dU))
+    X = np.empty((n_traj, T, dX))
+    U = 1.0 + 0.05 * rng.normal(size=(n_traj, T, dU))
+    X[:, 0] = 0.01 * rng.normal(size=(n_traj, dX))
+    for t in range(T - 1):
+        X[:, t + 1] = X[:, t] @ A.T + U[:, t] @ B.T + 0.01 * rng.normal(size=(n_traj, dX))
+    return np.concatenate([X[:, :-1], U[:, :-1], X[:, 1:]], axis=2).reshape(-1, 2 * dX + dU)
+
+
+def test_bounded_e_step_matches_every_pair_computed():
+    pts = trajectory_points(0)
+    gmm = GaussianMixture(seed=0).fit(pts, n_components=8, max_iter=20)
+    Xa = gmm._augmented(pts)
+    fast, dense = gmm._log_joint_bounded(Xa), gmm._log_joint(Xa, None)
+    ref = plain.log_joint(gmm.weights_, gmm.means_, gmm.covars_, pts)
+    assert_roundoff(dense, ref, 1e-9)
+    skipped = ~np.isfinite(fast)
+    assert skipped.mean() > 0.3                               # the bound did skip pairs
+    # Skipped pairs have responsibility exactly 0; the others are the dense values.
+    assert np.all(np.exp(dense - dense.max(axis=1, keepdims=True))[skipped] == 0.0)
+    assert_roundoff(fast[~skipped], dense[~skipped], 1e-13)
+    r_fast, lp_fast = gmm._e_step(Xa, None)
+    top = dense.max(axis=1, keepdims=True)
+    r_dense = np.exp(dense - top) / np.exp(dense - top).sum(axis=1, keepdims=True)
+    np.testing.assert_array_equal(r_fast == 0, r_dense == 0)
+    np.testing.assert_allclose(r_fast, r_dense, rtol=0, atol=1e-12)
+    assert_roundoff(lp_fast, np.log(np.exp(dense - top).sum(axis=1)) + top[:, 0], 1e-13)
+
+
+def test_fit_with_the_bound_matches_dense_fit(monkeypatch):
+    pts = trajectory_points(1)
+    start = GaussianMixture(seed=0).fit(pts, n_components=8, max_iter=3)
+    fast_one, fast = (GaussianMixture.from_state_dict(start.state_dict()) for _ in range(2))
+    fast_one.fit(pts, n_components=8, max_iter=1)
+    fast.fit(pts, n_components=8, max_iter=30)
+    monkeypatch.setattr(GaussianMixture, "_log_joint_bounded", lambda self, Xa: self._log_joint(Xa, None))
+    dense_one, dense = (GaussianMixture.from_state_dict(start.state_dict()) for _ in range(2))
+    dense_one.fit(pts, n_components=8, max_iter=1)
+    dense.fit(pts, n_components=8, max_iter=30)
+    # One EM iteration from the same parameters: the same to round-off.
+    for name in ("weights_", "means_", "covars_"):
+        assert_roundoff(getattr(fast_one, name), getattr(dense_one, name), 1e-12)
+    # A whole fit: the same iterations; EM carries the round-off on, amplified by the
+    # conditioning of the nearly flat covariances (reg_covar 1e-6), so to a wider tolerance.
+    assert fast.n_iter_ == dense.n_iter_ and fast.converged_ == dense.converged_
+    for name in ("weights_", "means_", "covars_"):
+        assert_roundoff(getattr(fast, name), getattr(dense, name), 1e-7)
+    assert abs(fast.lower_bound_ - dense.lower_bound_) <= 1e-9 * abs(dense.lower_bound_)
+
+
+def test_bounded_e_step_with_a_component_of_zero_weight():
+    pts = trajectory_points(2, n_traj=4, T=20)
+    gmm = GaussianMixture(seed=0).fit(pts, n_components=3, max_iter=10)
+    w = gmm.weights_.copy()
+    w[1], w[0] = 0.0, w[0] + w[1]
+    g = GaussianMixture.from_params(w, gmm.means_, gmm.covars_)
+    Xa = g._augmented(pts)
+    fast, dense = g._log_joint_bounded(Xa), g._log_joint(Xa, None)
+    assert np.all(fast[:, 1] == -np.inf) and np.all(dense[:, 1] == -np.inf)
+    assert g.responsibilities(pts)[:, 1].max() == 0.0
+    ok = np.isfinite(fast)
+    assert_roundoff(fast[ok], dense[ok], 1e-13)
+    assert gmm_module._UNDERFLOW > -np.log(np.nextafter(0.0, 1.0))   # below it exp() is exactly 0

@@ -27,6 +27,9 @@ from gpskit._checks import as_array, check_pd, check_shape
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _TINY = 10.0 * np.finfo(np.float64).eps
 _SKIP = 1e-15  # M-step: responsibilities at or below this are treated as 0
+# E-step: a log joint this far below the point's best has responsibility exp(-800) = 0 exactly
+# (float64 underflows to 0 below exp(-745.2)); the margin covers the rounding of the bound.
+_UNDERFLOW = 800.0
 
 
 def _augment(X: np.ndarray, shift: np.ndarray) -> np.ndarray:
@@ -302,17 +305,68 @@ class GaussianMixture:
         Pa[D] = -np.einsum("kd,dke->ke", means - shift, Pa[:D])
         self.weights_, self.means_, self.covars_, self._shift = weights, means, covars, shift
         self._Pa = Pa.reshape(D + 1, K * D)
+        # The maps of the E-step's bound: the first c columns of each P_k use only the first c
+        # coordinates (P_k is upper triangular), plus the shift row.
+        c = self._bound_dims = max(1, D // 3)
+        self._bound_rows = np.r_[0:c, D]
+        self._Pb = np.ascontiguousarray(Pa[self._bound_rows, :, :c]).reshape(c + 1, K * c)
         half_logdet = np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
         with np.errstate(divide="ignore"):
             self._log_norm = np.log(weights) - half_logdet - 0.5 * D * _LOG_2PI  # [K]
 
-    def _e_step(self, Xa: np.ndarray, buf: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Responsibilities [n, K] and log p(x) [n] for augmented points Xa [n, D+1]."""
+    def _log_joint(self, Xa: np.ndarray, buf: np.ndarray | None) -> np.ndarray:
+        """log pi_k N(x | mu_k, Sigma_k) [n, K] for augmented points Xa [n, D+1], every pair
+        computed: one product with all K whitening maps."""
         n = Xa.shape[0]
         K, D = self.n_components, self.dim
         out = None if buf is None else buf.reshape(-1)[:n * K * D].reshape(n, K * D)
         Y = np.matmul(Xa, self._Pa, out=out).reshape(n, K, D)
-        log_joint = self._log_norm - 0.5 * np.vecdot(Y, Y)        # log pi_k N(x | mu_k, Sigma_k)
+        return self._log_norm - 0.5 * np.vecdot(Y, Y)
+
+    def _log_joint_bounded(self, Xa: np.ndarray) -> np.ndarray:
+        """The log joint of :meth:`_log_joint`, with -inf for the pairs whose responsibility is
+        exactly 0 in float64 (those more than ``_UNDERFLOW`` below the point's best).
+
+        Those pairs are found without computing them: the squared whitened distance over the
+        first c = ``_bound_dims`` coordinates (the marginal Mahalanobis distance, as P_k is
+        triangular) is at most the full one, so ``log_norm_k - ½ partial`` bounds the log joint
+        from above. The pair with the highest bound is computed exactly per point, then every
+        pair whose bound is within ``_UNDERFLOW`` of it. On peg-like data (points of one time
+        step close together, components that own stretches of time) about 3 of 8 pairs remain.
+        Each pair's value is the full product's up to the rounding of the BLAS kernel's
+        blocking (a few ulp).
+        """
+        n = Xa.shape[0]
+        K, D = self.n_components, self.dim
+        c = self._bound_dims
+        Yb = np.matmul(Xa[:, self._bound_rows], self._Pb).reshape(n, K, c)
+        bound = self._log_norm - 0.5 * np.vecdot(Yb, Yb)
+        best = np.argmax(bound, axis=1)
+        rows = np.arange(n)
+        log_joint = np.full((n, K), -np.inf)
+
+        def exact(idx: np.ndarray, k: int) -> None:
+            Y = Xa[idx] @ self._Pa[:, k * D:(k + 1) * D]
+            log_joint[idx, k] = self._log_norm[k] - 0.5 * np.vecdot(Y, Y)
+
+        for k in range(K):
+            idx = np.flatnonzero(best == k)
+            if idx.size:
+                exact(idx, k)
+        need = bound >= (log_joint[rows, best] - _UNDERFLOW)[:, None]
+        need[rows, best] = False
+        for k in range(K):
+            idx = np.flatnonzero(need[:, k])
+            if idx.size:
+                exact(idx, k)
+        return log_joint
+
+    def _e_step(self, Xa: np.ndarray, buf: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Responsibilities [n, K] and log p(x) [n] for augmented points Xa [n, D+1]."""
+        if self.n_components > 1 and self._bound_dims < self.dim:
+            log_joint = self._log_joint_bounded(Xa)
+        else:
+            log_joint = self._log_joint(Xa, buf)
         top = log_joint.max(axis=1, keepdims=True)
         top[~np.isfinite(top)] = 0.0
         resp = np.exp(log_joint - top)
