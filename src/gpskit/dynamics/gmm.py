@@ -30,6 +30,7 @@ _SKIP = 1e-15  # M-step: responsibilities at or below this are treated as 0
 # E-step: a log joint this far below the point's best has responsibility exp(-800) = 0 exactly
 # (float64 underflows to 0 below exp(-745.2)); the margin covers the rounding of the bound.
 _UNDERFLOW = 800.0
+_ROW_TILE = 8  # rows per tile of the BLAS kernels' blocking that the bounded E-step keeps whole
 
 
 def _augment(X: np.ndarray, shift: np.ndarray) -> np.ndarray:
@@ -331,29 +332,42 @@ class GaussianMixture:
         first c = ``_bound_dims`` coordinates (the marginal Mahalanobis distance, as P_k is
         triangular) is at most the full one, so ``log_norm_k - ½ partial`` bounds the log joint
         from above. The pair with the highest bound is computed exactly per point, then every
-        pair whose bound is within ``_UNDERFLOW`` of it. On peg-like data (points of one time
-        step close together, components that own stretches of time) about 3 of 8 pairs remain.
-        Each pair's value is the full product's up to the rounding of the BLAS kernel's
-        blocking (a few ulp).
+        pair whose bound is within ``_UNDERFLOW`` of it. On peg data (the points of one time
+        step close together, components that own stretches of time) 2 to 3 of 8 pairs remain.
+
+        The computed pairs are the dense product's to the bit with OpenBLAS, whose kernels give
+        a row the same value in any full tile of ``_ROW_TILE`` rows: each gathered block is
+        padded to whole tiles, and the last ``n % _ROW_TILE`` points, which the dense product
+        computes in its edge kernel, are computed the same way, for every component.
         """
         n = Xa.shape[0]
         K, D = self.n_components, self.dim
         c = self._bound_dims
-        Yb = np.matmul(Xa[:, self._bound_rows], self._Pb).reshape(n, K, c)
+        body = n - n % _ROW_TILE
+        Yb = np.matmul(Xa[:body, self._bound_rows], self._Pb).reshape(body, K, c)
         bound = self._log_norm - 0.5 * np.vecdot(Yb, Yb)
         best = np.argmax(bound, axis=1)
-        rows = np.arange(n)
-        log_joint = np.full((n, K), -np.inf)
+        rows = np.arange(body)
+        log_joint = np.empty((n, K))
+        if body < n:         # with a whole tile before them, so that numpy calls gemm, not gemv
+            start = max(0, body - _ROW_TILE)
+            log_joint[body:] = self._log_joint(Xa[start:], None)[body - start:]
+        lj = log_joint[:body]
+        lj.fill(-np.inf)
 
         def exact(idx: np.ndarray, k: int) -> None:
-            Y = Xa[idx] @ self._Pa[:, k * D:(k + 1) * D]
-            log_joint[idx, k] = self._log_norm[k] - 0.5 * np.vecdot(Y, Y)
+            m = idx.size
+            padded = np.empty(-(-m // _ROW_TILE) * _ROW_TILE, dtype=idx.dtype)
+            padded[:m] = idx
+            padded[m:] = idx[0]
+            Y = (Xa[padded] @ self._Pa[:, k * D:(k + 1) * D])[:m]
+            lj[idx, k] = self._log_norm[k] - 0.5 * np.vecdot(Y, Y)
 
         for k in range(K):
             idx = np.flatnonzero(best == k)
             if idx.size:
                 exact(idx, k)
-        need = bound >= (log_joint[rows, best] - _UNDERFLOW)[:, None]
+        need = bound >= (lj[rows, best] - _UNDERFLOW)[:, None]
         need[rows, best] = False
         for k in range(K):
             idx = np.flatnonzero(need[:, k])
