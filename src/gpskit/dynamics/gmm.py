@@ -360,7 +360,12 @@ class GaussianMixture:
             padded = np.empty(-(-m // _ROW_TILE) * _ROW_TILE, dtype=idx.dtype)
             padded[:m] = idx
             padded[m:] = idx[0]
-            Y = (Xa[padded] @ self._Pa[:, k * D:(k + 1) * D])[:m]
+            # The first c whitened coordinates are the bound's (the same products: the terms
+            # of the rows past c are exact zeros); the product gives the others.
+            Y = np.empty((padded.size, D))
+            Y[:, :c] = Yb[padded, k]
+            np.matmul(Xa[padded], self._Pa[:, k * D + c:(k + 1) * D], out=Y[:, c:])
+            Y = Y[:m]
             lj[idx, k] = self._log_norm[k] - 0.5 * np.vecdot(Y, Y)
 
         for k in range(K):
