@@ -4,7 +4,7 @@ Synthetic data: a random stable time-varying linear system driven by a noisy lin
 (T=100, dX=26, dU=7 by default, the sizes of a 7-DoF arm task). Targets: fit_dynamics with the
 prior <= 10 ms, one EM iteration on the 20*99 points (D=59, K=8) <= 3 ms.
 
-    python benchmarks/bench_dynamics.py [--repeats 50] [--T 100] [--dX 26] [--dU 7]
+    python benchmarks/bench_dynamics.py [--repeats 50] [--T 100] [--dX 26] [--dU 7]   (GPSKIT_THREADS: BLAS threads, 1)
 """
 
 from __future__ import annotations
@@ -90,6 +90,9 @@ def main(argv=None) -> dict[str, tuple[float, float]]:
     parser.add_argument("--dX", type=int, default=26)
     parser.add_argument("--dU", type=int, default=7)
     args = parser.parse_args(argv)
+    from gpskit.threads import set_threads, threads_from_env
+
+    set_threads(threads_from_env())     # one BLAS thread unless GPSKIT_THREADS says otherwise
     results = run(args.repeats, args.T, args.dX, args.dU)
     width = max(map(len, results))
     print(f"{'measurement':<{width}}  {'median ms':>10}  {'min ms':>8}")

@@ -7,7 +7,7 @@ controller. Reported: one max-entropy backward pass, one forward pass, and a ful
 KL-constrained update (the eta search included, started from eta=1 and from a warm eta).
 Targets (issue 2): backward <= 1.5 ms, full update <= 20 ms.
 
-    python benchmarks/bench_trajopt.py [--repeats 30] [--N 5 10 20]
+    python benchmarks/bench_trajopt.py [--repeats 30] [--N 5 10 20]     (GPSKIT_THREADS: BLAS threads, 1)
 """
 
 from __future__ import annotations
@@ -69,6 +69,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--N", type=int, nargs="+", default=[5, 10, 20])
     args = ap.parse_args()
+    from gpskit.threads import set_threads, threads_from_env
+
+    set_threads(threads_from_env())     # one BLAS thread unless GPSKIT_THREADS says otherwise
     print(f"{'measurement':48s} {'median ms':>10s} {'min ms':>8s}  notes")
     for name, med, lo, note in run(args.repeats, args.N):
         print(f"{name:48s} {med:10.2f} {lo:8.2f}  {note}")

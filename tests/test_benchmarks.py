@@ -49,3 +49,28 @@ def test_bench_basket_summary_and_a_tiny_run(tmp_path, capsys):
     assert bench.main(["--tasks", "basket-in", "--seeds", "0", "--iterations", "1", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "| basket-in | 0 |" in text and (out / "basket-in-seed0" / "eval.json").exists()
+
+
+def test_bench_iteration_times_every_part_on_a_small_synthetic_problem(capsys, monkeypatch):
+    spec = importlib.util.spec_from_file_location("bench_iteration", BENCH.with_name("bench_iteration.py"))
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    import argparse
+
+    args = argparse.Namespace(data="synthetic", warmup=2)
+    gp = bench.load_gpskit(None)
+    p = bench.make_problem(gp, args, 4, T=20, dX=8, dU=2)
+    (r,) = bench.time_iterations([p], 2)
+    assert all(r[k] > 0 for k in bench.PARTS) and r["min"] <= r["total"]
+    # Every call starts from the checkpointed state: the prior's buffer does not grow.
+    before = p.fresh().priors[0].n_trajectories
+    state = p.fresh()
+    p.call(state)
+    assert state.priors[0].n_trajectories == min(before + 4, 20) and p.fresh().priors[0].n_trajectories == before
+    em, K = bench.em_count(p)
+    assert em >= 1 and K >= 1
+    import gpskit.threads
+
+    monkeypatch.setattr(gpskit.threads, "set_threads", lambda n: None)   # leave this process's threads
+    assert bench.main(["--data", "synthetic", "--N", "3", "--repeats", "1", "--warmup", "1"]) == 0
+    assert "| 3 | this tree |" in capsys.readouterr().out

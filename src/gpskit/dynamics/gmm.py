@@ -1,8 +1,11 @@
 """Weighted EM for a full-covariance Gaussian mixture, vectorised over points and components.
 
-Per EM iteration: the E-step is one matrix product of the shifted, augmented points
-``[x - shift, 1]`` [n, D+1] with all K whitening maps ``[[L_k^{-T}], [-(mu_k - shift) L_k^{-T}]]``
-stacked side by side [D+1, K*D], then a row-wise sum of squares and a log-sum-exp over K. The
+Per EM iteration: the E-step multiplies the shifted, augmented points ``[x - shift, 1]``
+[n, D+1] by the K whitening maps ``[[L_k^{-T}], [-(mu_k - shift) L_k^{-T}]]`` [D+1, D], then takes
+a row-wise sum of squares and a log-sum-exp over K. With several components it first bounds
+every pair from the leading third of the coordinates and computes only the pairs whose
+responsibility is not exactly 0 (see ``_log_joint_bounded``); otherwise it is one product with
+all maps stacked side by side [D+1, K*D]. The
 M-step accumulates ``G_k = Σ_i w_i r_ik [x_i; 1][x_i; 1]ᵀ`` (mass, first and second moments at
 once), either as one product over all components (when many responsibilities are non-negligible)
 or per component over only the points whose responsibility exceeds 1e-15 (their contributions
