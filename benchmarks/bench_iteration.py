@@ -244,16 +244,6 @@ def em_count(p: Problem) -> tuple[int, int]:
     return gmm.n_iter_, gmm.n_components
 
 
-def timeit(fn, repeats: int) -> tuple[float, float]:
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts))
-
-
 # --------------------------------------------------------------------------- modes
 
 
@@ -271,31 +261,48 @@ def whole(args, gps) -> None:
                   + " | ".join(f"{r[k]:.1f}" for k in PARTS) + f" | {em} ({K}) |", flush=True)
 
 
+def interleaved(fns, repeats: int) -> list[tuple[float, float]]:
+    """(median, min) ms of each function, called in turn ``repeats`` times after a warm-up."""
+    for fn in fns:
+        fn()
+    ts = [[] for _ in fns]
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            ts[i].append(time.perf_counter() - t0)
+    return [(1e3 * float(np.median(t)), 1e3 * float(np.min(t))) for t in ts]
+
+
 def parts(args, gps) -> None:
-    """One backward pass (the eta search's last eta) and one warm EM iteration of the mixture."""
+    """One backward pass (at the eta the step chose) and one warm EM iteration of the mixture
+    (fit with 11 iterations less fit with 1, over 10), each gpskit interleaved with the others."""
     cache: dict = {}
-    print(f"data {args.data}, {args.repeats} repeats, median (min) ms")
+    print(f"data {args.data}, median (min) ms")
     for N in args.N:
-        problems = [make_problem(gp, args, N, cache=cache) for gp in gps]
-        for p in problems:
-            gp = p.gp
+        backward, em1, em11, labels, sizes = [], [], [], [], ""
+        for gp in gps:
+            p = make_problem(gp, args, N, cache=cache)
             state = p.fresh()
             new, _ = p.call(state)
-            prior = state.priors[0]
-            cs = state.conditions[0]
+            prior, cs = state.priors[0], state.conditions[0]
             dyn = gp.dynamics.fit_dynamics(p.batch.X, p.batch.U, prior=prior)
             qc = gp.costs.quadratic_expansion(p.cost, p.batch.X, p.batch.U)
             aug = gp.trajopt.kl_augmented_cost(qc, cs.controller, new.conditions[0].eta)
-            med, lo = timeit(lambda: gp.trajopt.lqr_backward(dyn, aug), 10 * args.repeats)
-            print(f"N={N} {gp.label}: lqr_backward {med:.3f} ({lo:.3f})")
-            gmm = prior.gmm
+            backward.append(lambda gp=gp, dyn=dyn, aug=aug: gp.trajopt.lqr_backward(dyn, aug))
             pts = prior._buffer.reshape(-1, prior._buffer.shape[2])
-            K = gmm.n_components
-            g1, g11 = copy.deepcopy(gmm), copy.deepcopy(gmm)
-            t1 = timeit(lambda: g1.fit(pts, n_components=K, max_iter=1, tol=0.0), 5 * args.repeats)
-            t11 = timeit(lambda: g11.fit(pts, n_components=K, max_iter=11, tol=0.0), args.repeats)
-            print(f"N={N} {gp.label}: one EM iteration ({pts.shape[0]} points, D={pts.shape[1]}, K={K}) "
-                  f"{(t11[0] - t1[0]) / 10:.3f} ({(t11[1] - t1[1]) / 10:.3f})", flush=True)
+            K = prior.gmm.n_components
+            g1, g11 = copy.deepcopy(prior.gmm), copy.deepcopy(prior.gmm)
+            em1.append(lambda g=g1, pts=pts, K=K: g.fit(pts, n_components=K, max_iter=1, tol=0.0))
+            em11.append(lambda g=g11, pts=pts, K=K: g.fit(pts, n_components=K, max_iter=11, tol=0.0))
+            labels.append(gp.label)
+            sizes = f"{pts.shape[0]} points, D={pts.shape[1]}, K={K}"
+        tb = interleaved(backward, 10 * args.repeats)
+        t1 = interleaved(em1, 5 * args.repeats)
+        t11 = interleaved(em11, args.repeats)
+        for label, b, a1, a11 in zip(labels, tb, t1, t11):
+            print(f"N={N} {label}: lqr_backward {b[0]:.3f} ({b[1]:.3f}); one EM iteration ({sizes}) "
+                  f"{(a11[0] - a1[0]) / 10:.3f} ({(a11[1] - a1[1]) / 10:.3f})", flush=True)
 
 
 def scaling(args, gps) -> None:

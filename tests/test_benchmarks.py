@@ -74,3 +74,5 @@ def test_bench_iteration_times_every_part_on_a_small_synthetic_problem(capsys, m
     monkeypatch.setattr(gpskit.threads, "set_threads", lambda n: None)   # leave this process's threads
     assert bench.main(["--data", "synthetic", "--N", "3", "--repeats", "1", "--warmup", "1"]) == 0
     assert "| 3 | this tree |" in capsys.readouterr().out
+    assert bench.main(["--parts", "--data", "synthetic", "--N", "3", "--repeats", "1", "--warmup", "1"]) == 0
+    assert "N=3 this tree: lqr_backward" in capsys.readouterr().out
