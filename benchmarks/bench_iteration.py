@@ -250,15 +250,16 @@ def em_count(p: Problem) -> tuple[int, int]:
 def whole(args, gps) -> None:
     cache: dict = {}
     print(f"data {args.data}, {args.repeats} repeats, median ms (min of the total)")
-    print(f"| N | gpskit | total | {' | '.join(PARTS)} | EM iterations (K) |")
-    print("|---|---|---|" + "---|" * len(PARTS) + "---|")
+    print(f"| N | gpskit | total | {' | '.join(PARTS)} | EM iterations (K) | mixture per EM iteration |")
+    print("|---|---|---|" + "---|" * len(PARTS) + "---|---|")
     for N in args.N:
         problems = [make_problem(gp, args, N, cache=cache) for gp in gps]
         results = time_iterations(problems, args.repeats)
         for p, r in zip(problems, results):
             em, K = em_count(p)
             print(f"| {N} | {p.gp.label} | {r['total']:.1f} ({r['min']:.1f}) | "
-                  + " | ".join(f"{r[k]:.1f}" for k in PARTS) + f" | {em} ({K}) |", flush=True)
+                  + " | ".join(f"{r[k]:.1f}" for k in PARTS) + f" | {em} ({K}) | {r['mixture'] / em:.2f} |",
+                  flush=True)
 
 
 def interleaved(fns, repeats: int) -> list[tuple[float, float]]:
@@ -312,14 +313,15 @@ def scaling(args, gps) -> None:
             + [("dX", 100, dX, 5) for dX in (14, 26, 52, 104)]
             + [("N", 100, 26, N) for N in (5, 10, 20, 40)])
     print(f"synthetic data, dU=7, {args.repeats} repeats, median ms")
-    print(f"| varied | T | dX | N | gpskit | total | {' | '.join(PARTS)} | EM iterations (K) |")
-    print("|---|---|---|---|---|---|" + "---|" * len(PARTS) + "---|")
+    print(f"| varied | T | dX | N | gpskit | total | {' | '.join(PARTS)} | EM iterations (K) | mixture per EM iteration |")
+    print("|---|---|---|---|---|---|" + "---|" * len(PARTS) + "---|---|")
     for what, T, dX, N in grid:
         problems = [make_problem(gp, args, N, T, dX, 7) for gp in gps]
         for p, r in zip(problems, time_iterations(problems, args.repeats)):
             em, K = em_count(p)
             print(f"| {what} | {T} | {dX} | {N} | {p.gp.label} | {r['total']:.1f} | "
-                  + " | ".join(f"{r[k]:.1f}" for k in PARTS) + f" | {em} ({K}) |", flush=True)
+                  + " | ".join(f"{r[k]:.1f}" for k in PARTS) + f" | {em} ({K}) | {r['mixture'] / em:.2f} |",
+                  flush=True)
 
 
 def main(argv=None) -> int:
