@@ -136,3 +136,16 @@ def test_bounded_e_step_with_a_component_of_zero_weight():
     ok = np.isfinite(fast)
     assert_roundoff(fast[ok], dense[ok], 1e-13)
     assert gmm_module._UNDERFLOW > -np.log(np.nextafter(0.0, 1.0))   # below it exp() is exactly 0
+
+
+@pytest.mark.parametrize("n", [1, 5, 8, 13])
+def test_bounded_e_step_on_fewer_points_than_a_tile(n):
+    """Points past the last whole tile (all of them when n < 8) are computed densely."""
+    pts = trajectory_points(3, n_traj=6, T=30)
+    gmm = GaussianMixture(seed=0).fit(pts, n_components=4, max_iter=10)
+    Xa = gmm._augmented(pts[:n])
+    fast, dense = gmm._log_joint_bounded(Xa), gmm._log_joint(Xa, None)
+    ok = np.isfinite(fast)
+    assert ok[n - n % gmm_module._ROW_TILE:].all()
+    assert np.all(np.exp(dense - dense.max(axis=1, keepdims=True))[~ok] == 0.0)
+    assert_roundoff(fast[ok], dense[ok], 1e-13)
