@@ -26,6 +26,9 @@ One BLAS thread (gpskit.threads), as the gpskit command runs.
     python benchmarks/bench_iteration.py --scaling [--repeats 5]          over T, dX and N (synthetic)
     python benchmarks/bench_iteration.py --baseline OLD/src ...           OLD/src's gpskit beside this
                                                                           one, interleaved call by call
+
+The baseline starts from this tree's state through a checkpoint round trip (``state_arrays``,
+then its own ``load_state``), so it must read this tree's checkpoint format.
 """
 
 from __future__ import annotations

@@ -7,7 +7,6 @@ import pytest
 
 import plain
 from helpers import explosive_dynamics, random_problem
-from gpskit.algorithms.base import _joint_gains
 from gpskit.dynamics import GaussianMixture
 from gpskit.dynamics import gmm as gmm_module
 from gpskit.trajopt import kl_augmented_cost, lqr_backward
@@ -56,7 +55,11 @@ def test_backward_sweep_fails_where_plain_fails():
 def test_lqr_backward_gains_share_one_array():
     """K and k are views of one [T, dU, dX+1] array, the layout checkpoints store as one."""
     _, _, dyn, aug = sweep_inputs(3, 20, 5, 2)
-    assert _joint_gains(lqr_backward(dyn, aug))
+    c = lqr_backward(dyn, aug)
+    base = c.K.base
+    assert base is not None and c.k.base is base and base.shape == (20, 2, 6)
+    assert c.K.strides == base.strides and c.k.strides == base.strides[:2]
+    assert base.flags["C_CONTIGUOUS"]
 
 
 @pytest.mark.parametrize("T, dX, dU", [(2, 1, 1), (40, 6, 3), (100, 26, 7)])
