@@ -31,7 +31,8 @@ _LOG_2PI = float(np.log(2.0 * np.pi))
 _TINY = 10.0 * np.finfo(np.float64).eps
 _SKIP = 1e-15  # M-step: responsibilities at or below this are treated as 0
 # E-step: a log joint this far below the point's best has responsibility exp(-800) = 0 exactly
-# (float64 underflows to 0 below exp(-745.2)); the margin covers the rounding of the bound.
+# (float64 underflows to 0 below exp(-745.2)); the margin, widened by 1e-12 of the best's size,
+# covers the rounding of the bound.
 _UNDERFLOW = 800.0
 _ROW_TILE = 8  # rows per tile of the BLAS kernels' blocking that the bounded E-step keeps whole
 
@@ -375,7 +376,8 @@ class GaussianMixture:
             idx = np.flatnonzero(best == k)
             if idx.size:
                 exact(idx, k)
-        need = bound >= (lj[rows, best] - _UNDERFLOW)[:, None]
+        best_lj = lj[rows, best]
+        need = bound >= (best_lj - (_UNDERFLOW + 1e-12 * np.abs(best_lj)))[:, None]
         need[rows, best] = False
         for k in range(K):
             idx = np.flatnonzero(need[:, k])
