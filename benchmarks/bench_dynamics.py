@@ -90,9 +90,6 @@ def main(argv=None) -> dict[str, tuple[float, float]]:
     parser.add_argument("--dX", type=int, default=26)
     parser.add_argument("--dU", type=int, default=7)
     args = parser.parse_args(argv)
-    from gpskit.threads import set_threads, threads_from_env
-
-    set_threads(threads_from_env())     # one BLAS thread unless GPSKIT_THREADS says otherwise
     results = run(args.repeats, args.T, args.dX, args.dU)
     width = max(map(len, results))
     print(f"{'measurement':<{width}}  {'median ms':>10}  {'min ms':>8}")
@@ -102,4 +99,7 @@ def main(argv=None) -> dict[str, tuple[float, float]]:
 
 
 if __name__ == "__main__":
+    from gpskit.threads import set_threads, threads_from_env
+
+    set_threads(threads_from_env())     # one BLAS thread unless GPSKIT_THREADS says otherwise
     main()

@@ -341,9 +341,6 @@ def main(argv=None) -> int:
     if args.repeats < 1 or args.warmup < 1 or min(args.N) < 2:
         ap.error("--repeats and --warmup must be >= 1 and every --N >= 2")
 
-    from gpskit.threads import set_threads, threads_from_env
-
-    set_threads(threads_from_env())
     gps = [load_gpskit(None)]
     if args.baseline:
         gps.insert(0, load_gpskit(args.baseline))
@@ -352,4 +349,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from gpskit.threads import set_threads, threads_from_env
+
+    set_threads(threads_from_env())     # one BLAS thread unless GPSKIT_THREADS says otherwise
     sys.exit(main())

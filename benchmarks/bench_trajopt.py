@@ -69,13 +69,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--N", type=int, nargs="+", default=[5, 10, 20])
     args = ap.parse_args()
-    from gpskit.threads import set_threads, threads_from_env
-
-    set_threads(threads_from_env())     # one BLAS thread unless GPSKIT_THREADS says otherwise
     print(f"{'measurement':48s} {'median ms':>10s} {'min ms':>8s}  notes")
     for name, med, lo, note in run(args.repeats, args.N):
         print(f"{name:48s} {med:10.2f} {lo:8.2f}  {note}")
 
 
 if __name__ == "__main__":
+    from gpskit.threads import set_threads, threads_from_env
+
+    set_threads(threads_from_env())     # one BLAS thread unless GPSKIT_THREADS says otherwise
     main()

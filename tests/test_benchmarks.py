@@ -51,7 +51,7 @@ def test_bench_basket_summary_and_a_tiny_run(tmp_path, capsys):
     assert "| basket-in | 0 |" in text and (out / "basket-in-seed0" / "eval.json").exists()
 
 
-def test_bench_iteration_times_every_part_on_a_small_synthetic_problem(capsys, monkeypatch):
+def test_bench_iteration_times_every_part_on_a_small_synthetic_problem(capsys):
     spec = importlib.util.spec_from_file_location("bench_iteration", BENCH.with_name("bench_iteration.py"))
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
@@ -69,9 +69,6 @@ def test_bench_iteration_times_every_part_on_a_small_synthetic_problem(capsys, m
     assert state.priors[0].n_trajectories == min(before + 4, 20) and p.fresh().priors[0].n_trajectories == before
     em, K = bench.em_count(p)
     assert em >= 1 and K >= 1
-    import gpskit.threads
-
-    monkeypatch.setattr(gpskit.threads, "set_threads", lambda n: None)   # leave this process's threads
     assert bench.main(["--data", "synthetic", "--N", "3", "--repeats", "1", "--warmup", "1"]) == 0
     assert "| 3 | this tree |" in capsys.readouterr().out
     assert bench.main(["--parts", "--data", "synthetic", "--N", "3", "--repeats", "1", "--warmup", "1"]) == 0
