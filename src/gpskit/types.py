@@ -88,8 +88,29 @@ class LinearGaussianController:
         maha = np.einsum("...tu,tuv,...tv->...t", diff, self.inv_covar, diff)
         return -0.5 * (maha + self.logdet_covar + self.dU * np.log(2 * np.pi))
 
+    def _joint_gains(self) -> bool:
+        """Whether K and k are views of one [T, dU, dX+1] array, as the backward pass makes them."""
+        base = self.K.base
+        return (base is not None and self.k.base is base and getattr(base, "shape", None) == self.K.shape[:2] +
+                (self.K.shape[2] + 1,) and self.K.strides == base.strides and self.k.strides == base.strides[:2])
+
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {"K": self.K, "k": self.k, "covar": self.covar}
+        """K, k, covar and ``joint_gains``, the memory layout of K and k (for an exact resume)."""
+        return {"K": self.K, "k": self.k, "covar": self.covar, "joint_gains": np.array(self._joint_gains())}
+
+    @classmethod
+    def from_arrays(cls, a) -> "LinearGaussianController":
+        """Inverse of :meth:`to_arrays`, laid out in memory as the controller was: K and k as views
+        of one [T, dU, dX+1] array (also where ``joint_gains`` is missing) or contiguous. numpy
+        rounds products of strided and of contiguous arrays differently, and a resumed run must
+        take the same paths as an uninterrupted one."""
+        c = cls(a["K"], a["k"], a["covar"])
+        if not bool(np.asarray(a.get("joint_gains", True))):
+            return c
+        gains = np.empty(c.K.shape[:2] + (c.K.shape[2] + 1,))
+        gains[..., :-1] = c.K
+        gains[..., -1] = c.k
+        return cls._unchecked(gains[..., :-1], gains[..., -1], c.covar)
 
 
 @dataclass(frozen=True, eq=False)

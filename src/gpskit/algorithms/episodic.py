@@ -36,7 +36,9 @@ from typing import Literal
 import numpy as np
 
 from gpskit._checks import check_literal
-from gpskit.algorithms.base import Algorithm, controller_arrays, controller_from, scalar
+from gpskit._arrays import stored_as
+from gpskit.algorithms.base import Algorithm
+from gpskit.dynamics import GMMPrior
 from gpskit.sampling import SampleBatch
 from gpskit.types import LinearGaussianController
 
@@ -268,22 +270,23 @@ def check_int(cfg, name: str, lo: int = 0) -> None:
 @dataclass(eq=False)
 class EpisodicState:
     """State of an episodic baseline: the controller to sample next per condition, the ones that
-    drew the last batch, and the counters. ``extra`` holds per-algorithm arrays (by name) that
-    are checkpointed as they are."""
+    drew the last batch, and the counters."""
 
     iteration: int
     samples: int
     seed: int
-    controllers: list[LinearGaussianController]
-    prev_controllers: list[LinearGaussianController | None] = field(default_factory=list)
-    extra: dict = field(default_factory=dict)
-    priors: list = field(default_factory=list)
+    controllers: list[LinearGaussianController] = field(metadata=stored_as("cond{}/controller"))
+    prev_controllers: list[LinearGaussianController | None] = field(default_factory=list,
+                                                                    metadata=stored_as("cond{}/prev_controller"))
+    priors: list[GMMPrior | None] = field(default_factory=list, metadata=stored_as("prior{}"))
     """Per-condition dynamics priors (reps-synthetic with the GMM prior), updated in place."""
 
 
 class EpisodicAlgorithm(Algorithm):
     """Runner adapter shared by REPS, RWR and CEM: sample each condition's controller, weight the
     samples (:meth:`weights`), refit (:func:`weighted_refit`), then :meth:`post_refit`."""
+
+    state_class = EpisodicState
 
     @staticmethod
     def default_samples(config) -> int:
@@ -347,20 +350,3 @@ class EpisodicAlgorithm(Algorithm):
         new_state = replace(state, iteration=state.iteration + 1, samples=state.samples + n,
                             controllers=new, prev_controllers=list(state.controllers))
         return new_state, metrics
-
-    def state_arrays(self, state: EpisodicState) -> dict:
-        out = {"iteration": state.iteration, "samples": state.samples, "seed": state.seed}
-        for i, (c, p) in enumerate(zip(state.controllers, state.prev_controllers)):
-            out[f"cond{i}"] = {"controller": controller_arrays(c), "prev_controller": controller_arrays(p)}
-        if state.extra:
-            out["extra"] = state.extra
-        return out
-
-    def load_state(self, arrays: dict) -> EpisodicState:
-        n = sum(1 for k in arrays if k.startswith("cond"))
-        if n == 0:
-            raise KeyError("cond0")
-        ctrls = [controller_from(arrays[f"cond{i}"]["controller"]) for i in range(n)]
-        prev = [controller_from(arrays[f"cond{i}"].get("prev_controller")) for i in range(n)]
-        return EpisodicState(int(arrays["iteration"]), int(arrays["samples"]), int(scalar(arrays["seed"])),
-                             ctrls, prev, dict(arrays.get("extra", {})))

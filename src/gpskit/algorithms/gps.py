@@ -42,7 +42,8 @@ from typing import Literal
 import numpy as np
 
 from gpskit._checks import check_ints, check_literal, check_positive
-from gpskit.algorithms.base import Algorithm, inline, load_priors, prior_arrays, step_arrays, step_fields
+from gpskit._arrays import stored_as
+from gpskit.algorithms.base import Algorithm, inline
 from gpskit.costs import quadratic_expansion
 from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
@@ -257,9 +258,9 @@ class GPSState:
     iteration: int
     samples: int
     seed: int
-    conditions: list[GPSCondition]
+    conditions: list[GPSCondition] = field(metadata=stored_as("cond{}"))
     policy: GaussianPolicy
-    priors: list[GMMPrior | None] = field(default_factory=list)
+    priors: list[GMMPrior | None] = field(default_factory=list, metadata=stored_as("prior{}"))
 
 
 @dataclass(frozen=True, eq=False)
@@ -359,6 +360,9 @@ class PolicyAlgorithm(Algorithm):
             return None
         return [ObservationActor(state.policy, self.obs_index)] * len(state.conditions), m
 
+    def state_loaders(self) -> dict:
+        return {"policy": self._load_policy}
+
     def _load_policy(self, arrays) -> GaussianPolicy:
         from gpskit.policies import GaussianPolicy
 
@@ -372,6 +376,7 @@ class GPS(PolicyAlgorithm):
 
     name = "gps"
     config_field = "gps"
+    state_class = GPSState
 
     def __init__(self, config: GPSConfig, task):
         super().__init__(config, task)
@@ -442,20 +447,6 @@ class GPS(PolicyAlgorithm):
             "policy_loss": fit.loss_after,
         })
         return replace(state, iteration=state.iteration + 1, samples=row["samples"], conditions=conds), row
-
-    # -- checkpoints -------------------------------------------------------------------
-    def state_arrays(self, state: GPSState) -> dict:
-        return {"iteration": state.iteration, "samples": state.samples, "seed": state.seed,
-                "policy": state.policy.to_arrays(),
-                **{f"cond{i}": step_arrays(cs, lam=cs.lam) for i, cs in enumerate(state.conditions)},
-                **prior_arrays(state.priors)}
-
-    def load_state(self, arrays: dict) -> GPSState:
-        n = sum(1 for k in arrays if k.startswith("cond"))
-        conds = [GPSCondition(lam=np.array(arrays[f"cond{i}"]["lam"], dtype=np.float64),
-                              **step_fields(arrays[f"cond{i}"])) for i in range(n)]
-        return GPSState(int(arrays["iteration"]), int(arrays["samples"]), int(arrays["seed"]), conds,
-                        self._load_policy(arrays["policy"]), load_priors(self.config.dynamics, arrays, n))
 
 
 __all__ = ["GPS", "GPSConfig", "GPSState", "GPSCondition", "PolicyAlgorithm", "guided_step",

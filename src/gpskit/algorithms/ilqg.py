@@ -21,11 +21,12 @@ learning methods' and the comparison draws it as a horizontal line at its final 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gpskit.algorithms.base import Algorithm, controller_arrays, controller_from, scalar
+from gpskit._arrays import stored_as
+from gpskit.algorithms.base import Algorithm
 from gpskit.algorithms.episodic import check_int, check_number
 from gpskit.costs import quadratic_expansion
 from gpskit.sampling import SampleBatch, rollout
@@ -71,9 +72,9 @@ class ILQGState:
     iteration: int
     samples: int
     rollouts: int
-    controllers: list[LinearGaussianController]
-    mu: list[float]
-    prev_controllers: list[LinearGaussianController | None]
+    controllers: list[LinearGaussianController] = field(metadata=stored_as("cond{}/controller"))
+    mu: list[float] = field(metadata=stored_as("cond{}/mu"))
+    prev_controllers: list[LinearGaussianController | None] = field(metadata=stored_as("cond{}/prev_controller"))
 
 
 def linearize(task, controller: LinearGaussianController, condition: int, eps: float):
@@ -163,6 +164,7 @@ class ILQG(Algorithm):
 
     name = "ilqg"
     config_field = "ilqg"
+    state_class = ILQGState
 
     @staticmethod
     def default_samples(config) -> int:
@@ -215,18 +217,3 @@ class ILQG(Algorithm):
         return replace(state, iteration=state.iteration + 1, samples=state.samples + n,
                        rollouts=state.rollouts + used + n, controllers=new, mu=mus,
                        prev_controllers=list(state.controllers)), metrics
-
-    def state_arrays(self, state: ILQGState) -> dict:
-        out = {"iteration": state.iteration, "samples": state.samples, "rollouts": state.rollouts}
-        for i, (c, mu, p) in enumerate(zip(state.controllers, state.mu, state.prev_controllers)):
-            out[f"cond{i}"] = {"controller": controller_arrays(c), "mu": mu, "prev_controller": controller_arrays(p)}
-        return out
-
-    def load_state(self, arrays: dict) -> ILQGState:
-        n = sum(1 for k in arrays if k.startswith("cond"))
-        if n == 0:
-            raise KeyError("cond0")
-        conds = [arrays[f"cond{i}"] for i in range(n)]
-        return ILQGState(int(arrays["iteration"]), int(arrays["samples"]), int(arrays["rollouts"]),
-                         [controller_from(a["controller"]) for a in conds], [scalar(a["mu"]) for a in conds],
-                         [controller_from(a.get("prev_controller")) for a in conds])

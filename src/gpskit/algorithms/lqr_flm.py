@@ -17,8 +17,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from gpskit._checks import check_bools, check_fraction, check_nonnegative
-from gpskit.algorithms.base import (Algorithm, best_arrays, best_fields, inline, load_priors, prior_arrays, step_arrays,
-                                    step_fields)
+from gpskit._arrays import stored_as
+from gpskit.algorithms.base import Algorithm, inline
 from gpskit.costs import Cost, quadratic_expansion
 from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
@@ -78,8 +78,8 @@ class LQRFLMState:
 
     iteration: int
     samples: int
-    conditions: list[ConditionState]
-    priors: list[GMMPrior | None] = field(default_factory=list)
+    conditions: list[ConditionState] = field(metadata=stored_as("cond{}"))
+    priors: list[GMMPrior | None] = field(default_factory=list, metadata=stored_as("prior{}"))
 
 
 def init_state(config: LQRFLMConfig, controllers: list[LinearGaussianController], seed: int = 0) -> LQRFLMState:
@@ -191,6 +191,7 @@ class LQRFLM(Algorithm):
 
     name = "lqr-flm"
     config_field = "lqr_flm"
+    state_class = LQRFLMState
 
     @staticmethod
     def default_samples(config: LQRFLMConfig) -> int:
@@ -212,15 +213,3 @@ class LQRFLM(Algorithm):
     def iteration(self, state, batches):
         costs = [self.task.cost_for(b.condition) for b in batches]
         return iteration(self.config, state, batches, costs, (self.task.action_low, self.task.action_high))
-
-    def state_arrays(self, state: LQRFLMState) -> dict:
-        return {"iteration": state.iteration, "samples": state.samples,
-                **{f"cond{i}": step_arrays(cs, **best_arrays(cs)) for i, cs in enumerate(state.conditions)},
-                **prior_arrays(state.priors)}
-
-    def load_state(self, arrays: dict) -> LQRFLMState:
-        n = sum(1 for k in arrays if k.startswith("cond"))
-        conditions = [ConditionState(**step_fields(arrays[f"cond{i}"]), **best_fields(arrays[f"cond{i}"]))
-                      for i in range(n)]
-        return LQRFLMState(int(arrays["iteration"]), int(arrays["samples"]), conditions,
-                           load_priors(self.config.dynamics, arrays, n))

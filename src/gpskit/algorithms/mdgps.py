@@ -31,8 +31,8 @@ from typing import Literal
 import numpy as np
 
 from gpskit._checks import check_ints, check_literal, check_positive
-from gpskit.algorithms.base import (controller_arrays, controller_from, inline, load_priors, prior_arrays, step_arrays,
-                                    step_fields)
+from gpskit._arrays import stored_as
+from gpskit.algorithms.base import inline
 from gpskit.algorithms.gps import (PolicyAlgorithm, _States, add_extra_metrics, batch_metrics, check_policy_fields,
                                    policy_trajectory_kl, torch_seed, train_policy, update_prior,
                                    with_extra)
@@ -145,9 +145,9 @@ class MDGPSState:
     iteration: int
     samples: int
     seed: int
-    conditions: list[MDGPSCondition]
+    conditions: list[MDGPSCondition] = field(metadata=stored_as("cond{}"))
     policy: "GaussianPolicy"
-    priors: list[GMMPrior | None] = field(default_factory=list)
+    priors: list[GMMPrior | None] = field(default_factory=list, metadata=stored_as("prior{}"))
     policy_prior: "PolicyPrior | None" = None
 
 
@@ -156,6 +156,7 @@ class MDGPS(PolicyAlgorithm):
 
     name = "mdgps"
     config_field = "mdgps"
+    state_class = MDGPSState
 
     def __init__(self, config: MDGPSConfig, task):
         super().__init__(config, task)
@@ -245,26 +246,13 @@ class MDGPS(PolicyAlgorithm):
         })
         return replace(state, iteration=state.iteration + 1, samples=row["samples"], conditions=conds), row
 
-    # -- checkpoints -------------------------------------------------------------------
-    def state_arrays(self, state: MDGPSState) -> dict:
-        out = {"iteration": state.iteration, "samples": state.samples, "seed": state.seed,
-               "policy": state.policy.to_arrays(),
-               **{f"cond{i}": step_arrays(cs, prev_policy_lin=controller_arrays(cs.prev_policy_lin))
-                  for i, cs in enumerate(state.conditions)}, **prior_arrays(state.priors)}
-        if state.policy_prior is not None:
-            out["policy_prior"] = state.policy_prior.state_dict()
-        return out
+    def state_loaders(self) -> dict:
+        return {**super().state_loaders(), "policy_prior": self._load_policy_prior}
 
-    def load_state(self, arrays: dict) -> MDGPSState:
-        n = sum(1 for k in arrays if k.startswith("cond"))
-        conds = [MDGPSCondition(prev_policy_lin=controller_from(arrays[f"cond{i}"].get("prev_policy_lin")),
-                                **step_fields(arrays[f"cond{i}"])) for i in range(n)]
-        priors = load_priors(self.config.dynamics, arrays, n)
-        policy_prior = self.config.make_policy_prior(0)
-        if policy_prior is not None and "policy_prior" in arrays:
-            policy_prior.load_state_dict(arrays["policy_prior"])
-        return MDGPSState(int(arrays["iteration"]), int(arrays["samples"]), int(arrays["seed"]), conds,
-                          self._load_policy(arrays["policy"]), priors, policy_prior)
+    def _load_policy_prior(self, arrays) -> "PolicyPrior":
+        from gpskit.policies import PolicyPrior
+
+        return PolicyPrior().load_state_dict(arrays)
 
 
 __all__ = ["MDGPS", "MDGPSConfig", "MDGPSState", "MDGPSCondition"]

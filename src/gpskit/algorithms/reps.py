@@ -141,20 +141,3 @@ class REPSSynthetic(REPS):
             Xs, Us, sc = Xs[ok], Us[ok], sc[ok]
         return (np.concatenate([batch.X, Xs]), np.concatenate([batch.U, Us]),
                 np.concatenate([step_costs, sc]))
-
-    def state_arrays(self, state):
-        out = super().state_arrays(state)
-        for i, prior in enumerate(state.priors):
-            if prior is not None:
-                out[f"prior{i}"] = prior.state_dict()
-        return out
-
-    def load_state(self, arrays):
-        state = super().load_state(arrays)
-        state.priors = []
-        for i in range(len(state.controllers)):
-            prior = self._make_prior(int(state.seed) + i)
-            if prior is not None and f"prior{i}" in arrays:
-                prior.load_state_dict(arrays[f"prior{i}"])
-            state.priors.append(prior)
-        return state

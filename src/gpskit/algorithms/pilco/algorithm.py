@@ -48,11 +48,12 @@ made to keep the method tractable on two CPU cores and comparable to the other b
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gpskit.algorithms.base import Algorithm, controller_arrays, controller_from
+from gpskit._arrays import stored_as
+from gpskit.algorithms.base import Algorithm
 from gpskit.algorithms.episodic import check_int, check_number
 from gpskit.sampling import SampleBatch
 from gpskit.types import LinearGaussianController
@@ -66,9 +67,6 @@ class GPHyper:
     log_ell: np.ndarray
     log_sf: np.ndarray
     log_sn: np.ndarray
-
-    def to_arrays(self) -> dict:
-        return {"log_ell": self.log_ell, "log_sf": self.log_sf, "log_sn": self.log_sn}
 
 
 @dataclass(frozen=True)
@@ -109,11 +107,11 @@ class PILCOState:
     iteration: int
     samples: int
     seed: int
-    controllers: list[LinearGaussianController]
-    prev_controllers: list[LinearGaussianController | None]
-    data_X: list[np.ndarray | None]     # per condition [n_rollouts, T, dX]
-    data_U: list[np.ndarray | None]
-    hyper: list[GPHyper | None]
+    controllers: list[LinearGaussianController] = field(metadata=stored_as("cond{}/controller"))
+    prev_controllers: list[LinearGaussianController | None] = field(metadata=stored_as("cond{}/prev_controller"))
+    data_X: list[np.ndarray | None] = field(metadata=stored_as("cond{}/X"))     # per condition [n_rollouts, T, dX]
+    data_U: list[np.ndarray | None] = field(metadata=stored_as("cond{}/U"))
+    hyper: list[GPHyper | None] = field(metadata=stored_as("cond{}/hyper"))
 
 
 def transitions(X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -128,6 +126,7 @@ class PILCO(Algorithm):
 
     name = "pilco"
     config_field = "pilco"
+    state_class = PILCOState
 
     @staticmethod
     def default_samples(config) -> int:
@@ -193,28 +192,3 @@ class PILCO(Algorithm):
         return replace(state, iteration=state.iteration + 1, samples=state.samples + n, controllers=new,
                        prev_controllers=list(state.controllers), data_X=dX_list, data_U=dU_list,
                        hyper=hypers), metrics
-
-    def state_arrays(self, state: PILCOState) -> dict:
-        out = {"iteration": state.iteration, "samples": state.samples, "seed": state.seed}
-        for i in range(len(state.controllers)):
-            out[f"cond{i}"] = {
-                "controller": controller_arrays(state.controllers[i]),
-                "prev_controller": controller_arrays(state.prev_controllers[i]),
-                "X": state.data_X[i], "U": state.data_U[i],
-                "hyper": None if state.hyper[i] is None else state.hyper[i].to_arrays(),
-            }
-        return out
-
-    def load_state(self, arrays: dict) -> PILCOState:
-        n = sum(1 for k in arrays if k.startswith("cond"))
-        if n == 0:
-            raise KeyError("cond0")
-        conds = [arrays[f"cond{i}"] for i in range(n)]
-        hyper = [None if "hyper" not in a else GPHyper(np.asarray(a["hyper"]["log_ell"]),
-                                                       np.asarray(a["hyper"]["log_sf"]),
-                                                       np.asarray(a["hyper"]["log_sn"])) for a in conds]
-        return PILCOState(int(arrays["iteration"]), int(arrays["samples"]), int(np.asarray(arrays["seed"])),
-                          [controller_from(a["controller"]) for a in conds],
-                          [controller_from(a.get("prev_controller")) for a in conds],
-                          [None if "X" not in a else np.asarray(a["X"]) for a in conds],
-                          [None if "U" not in a else np.asarray(a["U"]) for a in conds], hyper)
