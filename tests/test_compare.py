@@ -43,7 +43,7 @@ def test_compare_tiny_budget_writes_csv_summary_and_figure(tmp_path, capsys):
     import json as _json
     cfg_path = out / "runs" / "reps@10" / "seed0" / "config.json"
     cfg = _json.loads(cfg_path.read_text())
-    cfg["cem"]["elite_fraction"] = 0.5
+    cfg["cem"] = {"elite_fraction": 0.5}        # as config.json files with every section hold it
     cfg_path.write_text(_json.dumps(cfg))
     assert main(argv) == 0
     cfg["reps"]["epsilon"] = 3.0

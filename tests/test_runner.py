@@ -266,8 +266,11 @@ def test_files_of_a_run_are_tied_to_its_checkpoint(tmp_path, capsys):
     cfg_path = d / "config.json"
     original = cfg_path.read_text()
     cfg = json.loads(original)
-    # Another algorithm's section and the iteration count do not decide this run: accepted.
-    cfg["cem"]["elite_fraction"] = 0.5
+    # config.json holds the run's own algorithm section only.
+    assert "lqr_flm" in cfg and not {"gps", "mdgps", "cem", "reps"} & set(cfg)
+    # Another algorithm's section (as older files hold them all) and the iteration count do not
+    # decide this run: accepted.
+    cfg["cem"] = {"elite_fraction": 0.5}
     cfg["iterations"] = 7
     cfg_path.write_text(json.dumps(cfg))
     assert main(["--quiet", "resume", str(d), "--iterations", "3"]) == 0

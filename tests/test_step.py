@@ -229,8 +229,7 @@ def test_a_run_written_before_the_newer_fields_resumes(tmp_path):
     assert main(["--quiet", "train", "pointmass", "--algo", "gps", "--iterations", "2", "--out", str(ref)] + small) == 0
     assert main(["--quiet", "train", "pointmass", "--algo", "gps", "--iterations", "1", "--out", str(old)] + small) == 0
     data = json.loads((old / "config.json").read_text())
-    for section in ("gps", "mdgps"):
-        del data[section]["action_limits"]
+    del data["gps"]["action_limits"]
     (old / "config.json").write_text(json.dumps(data))
     arrays, meta = load_npz(old / "checkpoint.npz")
     save_npz(old / "checkpoint.npz", arrays, meta={**meta, "config_sha256": config_digest(data)})

@@ -217,6 +217,15 @@ def to_dict(cfg) -> dict:
     return out
 
 
+def config_file_dict(cfg) -> dict:
+    """What config.json holds of a RunConfig: :func:`to_dict` without the sections of the
+    algorithms the run does not use (a file that has them, as earlier ones do, still loads)."""
+    from gpskit.algorithms import ALGORITHMS
+
+    others = {a.config_field for a in ALGORITHMS.values()} - {ALGORITHMS[cfg.algo].config_field}
+    return {k: v for k, v in to_dict(cfg).items() if k not in others}
+
+
 #: Settings added with a default that changes results, and the value that reproduces a run
 #: written before them: a config.json without the key gets that value, so an older run
 #: directory resumes (and evaluates) as it was trained.

@@ -2,7 +2,7 @@
 
 Layout of a run directory::
 
-    config.json          the RunConfig
+    config.json          the RunConfig (with the run's own algorithm section only)
     task.json            what defines the task (Task.describe()): checked when the run is loaded
     metrics.csv          one row per finished iteration (with a ``success`` column, the share
                          of the iteration's rollouts that succeed, for a task that defines it)
@@ -30,7 +30,7 @@ from typing import Callable
 import numpy as np
 
 from gpskit.algorithms.base import Algorithm
-from gpskit.experiment.config import RunConfig, config_digest, from_dict, to_dict, with_earlier_settings
+from gpskit.experiment.config import RunConfig, config_digest, config_file_dict, from_dict, to_dict, with_earlier_settings
 from gpskit.experiment.storage import (RunDirError, inside, load_npz, read_csv, read_json,
                                        remove_orphan_temporaries, save_npz, write_csv, write_json)
 from gpskit.sampling import SampleBatch, Sampler, WorkersLostError
@@ -207,7 +207,7 @@ class Run:
         run.lock.acquire()
         if overwrite:
             _remove_run_files(path)
-        write_json(path / CONFIG, to_dict(cfg))
+        write_json(path / CONFIG, config_file_dict(cfg))
         write_json(path / TASK, run.task.describe())
         run.state = run.algo.init_state(initial_controllers(cfg, run.task), cfg.seed)
         return run
