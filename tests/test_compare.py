@@ -9,8 +9,9 @@ import pytest
 from gpskit.algorithms import ALGORITHMS
 from gpskit.algorithms.reps import REPS
 from gpskit.cli import main
-from gpskit.experiment.compare import (CompareError, CompareSpec, Method, parse_methods, run_config, samples_to,
-                                       summarize)
+from gpskit.experiment.compare import CompareSpec, run_config
+from gpskit.experiment.methods import CompareError, Method, parse_methods
+from gpskit.experiment.summary import samples_to, summarize
 from gpskit.experiment.storage import read_csv
 
 

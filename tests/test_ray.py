@@ -302,7 +302,8 @@ def _compare_in_thread(spec):
 
 
 def _spec(out, ray: bool, retries: int = 3):
-    from gpskit.experiment.compare import CompareSpec, parse_methods
+    from gpskit.experiment.compare import CompareSpec
+    from gpskit.experiment.methods import parse_methods
 
     return CompareSpec(task="pointmass", methods=parse_methods("lqr-flm"), seeds={"": 2}, budget={"": 100},
                        out=out, ray=ray, ray_retries=retries)

@@ -275,17 +275,114 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     v.add_argument("--condition", type=int, default=0, help="condition to render")
     v.add_argument("--noisy", action="store_true", help="sample the controller's noise (seed 0)")
 
-    from gpskit.experiment.compare import add_arguments as _compare_arguments
-
     c = sub.add_parser("compare", help="compare algorithms over seeds on a sample budget (the paper's figure)",
                        description="Run each method for --seeds seeds on --budget real samples; writes "
                                    "OUT/comparison.csv, summary.md, comparison.png and one run directory per "
                                    "(method, seed) under OUT/runs/.")
-    _compare_arguments(c)
-    from gpskit.experiment.compare import BASE_FIELDS
-
-    add_run_options(c, BASE_FIELDS)
+    _add_compare_arguments(c)
+    add_run_options(c, COMPARE_FIELDS)
     return p
+
+
+def _add_compare_arguments(p) -> None:
+    """The options of `gpskit compare` but the run options of COMPARE_FIELDS."""
+    from gpskit.experiment.methods import DEFAULT_ALGOS
+    from gpskit.tasks.registry import TASKS
+
+    p.add_argument("task", type=task_name, metavar="TASK",
+                   help=f"one of: {', '.join(sorted(TASKS))}, or gym:ENV_ID (with the --gym.* options)")
+    p.add_argument("--algos", default=DEFAULT_ALGOS,
+                   help="methods, comma-separated: ALGO[@SAMPLES][:FIELD=VALUE...]; without @SAMPLES the "
+                        "paper's (lqr-flm 5 with the prior / 20 without, pilco 5, reps/rwr/cem 20 and 100, "
+                        f"reps-synthetic 20, ilqg 1) (default: {DEFAULT_ALGOS})")
+    p.add_argument("--seeds", action="append", metavar="[ALGO=]K",
+                   help="seeds per method, 0..K-1; ALGO=K for one algorithm's methods (repeatable; default: 3)")
+    p.add_argument("--budget", action="append", metavar="[ALGO=]N",
+                   help="real samples per run; ALGO=N for one algorithm's (repeatable; default: 400)")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default: compare/TASK)")
+    p.add_argument("--sweep", action="append", default=[], metavar="SECTION.FIELD=V1,V2,...",
+                   help="hyperparameter values to try for a baseline, e.g. reps.epsilon=0.5,1,2 "
+                        "(repeatable; the value with the lowest mean distance over the last quarter of the "
+                        "iterations on the sweep seeds is used)")
+    p.add_argument("--sweep-seeds", action="append", metavar="[ALGO=]K",
+                   help="seeds per sweep value, numbered from 1000 (repeatable like --seeds; default: 2)")
+    p.add_argument("--sweep-budget", action="append", metavar="[ALGO=]N",
+                   help="real samples per sweep run, e.g. pilco=100 (repeatable; default: the budget)")
+    p.add_argument("--ilqg-iterations", type=int, default=30, help="iterations of the iLQG reference (default: 30)")
+    p.add_argument("--workers", type=int, default=1, help="sampling processes per run (default: 1)")
+    p.add_argument("--rerun", action="store_true", help="train again runs that are already finished")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="train the runs as Ray tasks (gpskit[ray]), each declaring its --workers CPUs, on the "
+                        "Ray cluster at ADDRESS (e.g. auto, ray://HEAD:10001); without ADDRESS on a local Ray "
+                        "started for the comparison and shut down after it (put a bare --ray after TASK). --out "
+                        "must be a path every node sees")
+    p.add_argument("--ray-address", default=None, metavar="ADDRESS", help="the same as --ray ADDRESS")
+    p.add_argument("--ray-retries", type=int, default=3, metavar="N",
+                   help="with --ray: times a run's task is started again, from its last checkpoint, after its "
+                        "worker or node died; then the comparison stops (default: 3)")
+
+
+#: RunConfig fields that `gpskit compare` takes as options, the same for every method.
+COMPARE_FIELDS = ("init", "init_var", "gym")
+
+
+def _compare_base_config(args) -> dict:
+    """The RunConfig fields of COMPARE_FIELDS given as options (``--init``, ``--gym.seeds``, ...)."""
+    from gpskit.experiment.config import GymConfig
+
+    given = {k: v for k, v in vars(args).items() if k.split(".")[0] in COMPARE_FIELDS}
+    base = {k: v for k, v in given.items() if "." not in k}
+    gym = {k.split(".", 1)[1]: v for k, v in given.items() if k.startswith("gym.")}
+    if gym:
+        base["gym"] = GymConfig(**gym)
+    return base
+
+
+def _compare(args) -> int:
+    import json
+    import time
+
+    from gpskit.experiment.compare import CompareSpec, run_compare
+    from gpskit.experiment.methods import parse_counts, parse_methods, parse_sweeps
+    from gpskit.experiment.summary import summary_markdown
+    from gpskit.plots import plot_comparison
+
+    for name in ("ilqg_iterations", "workers"):
+        if getattr(args, name) < 1:
+            raise UserError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(args, name)}")
+    if args.ray_retries < 0:
+        raise UserError(f"--ray-retries: expected an integer >= 0, got {args.ray_retries}")
+    if args.ray is not None and args.ray_address is not None and args.ray and args.ray != args.ray_address:
+        raise UserError(f"--ray-address: {args.ray_address!r} differs from --ray {args.ray!r}; give one of them")
+    on_ray = args.ray is not None or args.ray_address is not None
+    counts = {name: parse_counts("--" + name.replace("_", "-"), getattr(args, name))
+              for name in ("seeds", "budget", "sweep_seeds", "sweep_budget")}
+    counts["seeds"].setdefault("", 3)
+    counts["budget"].setdefault("", 400)
+    counts["sweep_seeds"].setdefault("", 2)
+    methods = parse_methods(args.algos)
+    base = _compare_base_config(args)
+    spec = CompareSpec(task=args.task, methods=methods, seeds=counts["seeds"], budget=counts["budget"],
+                       base=base, out=args.out or Path("compare") / args.task.replace(":", "-"), sweeps=parse_sweeps(args.sweep, methods),
+                       sweep_seeds=counts["sweep_seeds"], sweep_budget=counts["sweep_budget"],
+                       ilqg_iterations=args.ilqg_iterations, rerun=args.rerun, workers=args.workers,
+                       ray=on_ray, ray_retries=args.ray_retries)
+    t0 = time.perf_counter()
+    if on_ray:
+        from gpskit.sampling_ray import ray_session
+
+        with ray_session(args.ray_address or args.ray or None, what="--ray"):
+            result = run_compare(spec)
+    else:
+        result = run_compare(spec)
+    figure = plot_comparison(result["rows"], spec.out / "comparison.png",
+                             title=f"{spec.task}: distance against real samples")
+    print(summary_markdown(result["summary"]))
+    if result["chosen"]:
+        print("chosen by the sweeps: " + json.dumps(result["chosen"]))
+    print(f"wrote {result['csv']}, {spec.out / 'summary.md'} and {figure} "
+          f"({time.perf_counter() - t0:.0f} s)")
+    return 0
 
 
 def _add_ray_address(parser) -> None:
@@ -433,9 +530,7 @@ def _dispatch(args) -> int:
             print(f"wrote {path}")
         return 0
     if args.command == "compare":
-        from gpskit.experiment.compare import main as compare_main
-
-        return compare_main(args)
+        return _compare(args)
     if args.command == "video":
         from gpskit.video import render_run
 

@@ -212,3 +212,36 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
             traces.append((f"iteration {it} ({rows[it]['samples']} samples)", X))
         written.append(plot_traces(run.task, traces, inside(p, p / "plots" / "traces.png"), title=display_name(p)))
     return written
+
+
+def plot_comparison(rows: list[dict], path: Path, title: str = "") -> Path:
+    """Mean (line) and min-max over seeds (band) of distance against real samples per method,
+    iLQG (true dynamics) as a horizontal line at its final distance, and the 0.5 / 0.1 lines."""
+    from gpskit.experiment.summary import curves, final_distances, seed_mean
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9.5, 4.8))
+    xmax = 1
+    data = curves(rows)
+    for algo, (samples, dist) in data.items():
+        if algo.startswith("ilqg"):
+            continue
+        xmax = max(xmax, int(samples[-1]))
+        line, = ax.plot(samples, seed_mean(dist), marker="o", ms=2.5, lw=1.4, label=algo)
+        if dist.shape[0] > 1:
+            ax.fill_between(samples, np.nanmin(dist, 0), np.nanmax(dist, 0), color=line.get_color(), alpha=0.15)
+    for algo, (samples, dist) in data.items():
+        if algo.startswith("ilqg"):
+            level = float(final_distances(dist).mean())
+            ax.axhline(level, color="tab:gray", lw=2, alpha=0.8, label=f"iLQG, true model ({level:.2f})")
+    ax.axhline(0.5, color="k", ls="--", lw=1, label="peg in hole (0.5)")
+    ax.axhline(0.1, color="k", ls=":", lw=1, label="inserted (0.1)")
+    ax.set_xlim(0, xmax)
+    ax.set_ylim(bottom=0)
+    ax.set_xlabel("samples (real rollouts)")
+    ax.set_ylabel("distance to hole bottom")
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=7.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+    ax.grid(alpha=0.3)
+    return save_figure(fig, path)
