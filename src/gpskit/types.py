@@ -7,7 +7,7 @@ and raises ``ValueError`` naming the offending field.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from functools import cached_property
 
 import numpy as np
@@ -15,8 +15,24 @@ import numpy as np
 from gpskit._checks import as_array, check_pd, check_shape, check_symmetric
 
 
+class _Arrays:
+    """What the three dataclasses share: building without validation, and their arrays by name."""
+
+    @classmethod
+    def _unchecked(cls, *values):
+        """Build from the fields' values in order, without validation; for arrays the math
+        layer produced itself."""
+        obj = object.__new__(cls)
+        for f, v in zip(fields(cls), values):
+            object.__setattr__(obj, f.name, v)
+        return obj
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
 @dataclass(frozen=True, eq=False)
-class LinearGaussianController:
+class LinearGaussianController(_Arrays):
     """Time-varying linear-Gaussian controller: ``u_t ~ N(K_t x_t + k_t, covar_t)``.
 
     K: [T, dU, dX], k: [T, dU], covar: [T, dU, dU] (symmetric positive definite).
@@ -25,15 +41,6 @@ class LinearGaussianController:
     K: np.ndarray
     k: np.ndarray
     covar: np.ndarray
-
-    @classmethod
-    def _unchecked(cls, K, k, covar) -> "LinearGaussianController":
-        """Build without validation; for arrays the math layer produced itself."""
-        obj = object.__new__(cls)
-        object.__setattr__(obj, "K", K)
-        object.__setattr__(obj, "k", k)
-        object.__setattr__(obj, "covar", covar)
-        return obj
 
     def __post_init__(self):
         K = as_array("K", self.K, 3)
@@ -96,7 +103,7 @@ class LinearGaussianController:
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """K, k, covar and ``joint_gains``, the memory layout of K and k (for an exact resume)."""
-        return {"K": self.K, "k": self.k, "covar": self.covar, "joint_gains": np.array(self._joint_gains())}
+        return {**super().to_arrays(), "joint_gains": np.array(self._joint_gains())}
 
     @classmethod
     def from_arrays(cls, a) -> "LinearGaussianController":
@@ -114,7 +121,7 @@ class LinearGaussianController:
 
 
 @dataclass(frozen=True, eq=False)
-class LinearGaussianDynamics:
+class LinearGaussianDynamics(_Arrays):
     """Time-varying linear-Gaussian dynamics ``x_{t+1} ~ N(Fm_t [x_t; u_t] + fv_t, covar_t)``.
 
     Fm: [T-1, dX, dX+dU], fv: [T-1, dX], covar: [T-1, dX, dX] (symmetric PSD),
@@ -126,14 +133,6 @@ class LinearGaussianDynamics:
     covar: np.ndarray
     x0_mean: np.ndarray
     x0_covar: np.ndarray
-
-    @classmethod
-    def _unchecked(cls, Fm, fv, covar, x0_mean, x0_covar) -> "LinearGaussianDynamics":
-        """Build without validation; for arrays the math layer produced itself."""
-        obj = object.__new__(cls)
-        for name, val in zip(("Fm", "fv", "covar", "x0_mean", "x0_covar"), (Fm, fv, covar, x0_mean, x0_covar)):
-            object.__setattr__(obj, name, val)
-        return obj
 
     def __post_init__(self):
         Fm = as_array("Fm", self.Fm, 3)
@@ -168,13 +167,10 @@ class LinearGaussianDynamics:
     def dU(self) -> int:
         return self.Fm.shape[2] - self.Fm.shape[1]
 
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        return {"Fm": self.Fm, "fv": self.fv, "covar": self.covar,
-                "x0_mean": self.x0_mean, "x0_covar": self.x0_covar}
 
 
 @dataclass(frozen=True, eq=False)
-class QuadraticCost:
+class QuadraticCost(_Arrays):
     """Quadratic cost ``l_t(z) = ½ zᵀ Cm_t z + zᵀ cv_t + cc_t`` with ``z = [x; u]`` (absolute).
 
     Cm: [T, dX+dU, dX+dU] (symmetric), cv: [T, dX+dU], cc: [T].
@@ -183,15 +179,6 @@ class QuadraticCost:
     Cm: np.ndarray
     cv: np.ndarray
     cc: np.ndarray = field(default=None)  # type: ignore[assignment]
-
-    @classmethod
-    def _unchecked(cls, Cm, cv, cc) -> "QuadraticCost":
-        """Build without validation; for arrays the math layer produced itself."""
-        obj = object.__new__(cls)
-        object.__setattr__(obj, "Cm", Cm)
-        object.__setattr__(obj, "cv", cv)
-        object.__setattr__(obj, "cc", cc)
-        return obj
 
     def __post_init__(self):
         Cm = as_array("Cm", self.Cm, 3)
