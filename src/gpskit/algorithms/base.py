@@ -74,3 +74,21 @@ class Algorithm(ABC):
     def state_loaders(self) -> dict:
         """{state field: function of its stored arrays} (see :func:`gpskit._arrays.from_tree`)."""
         return {}
+
+
+class ControllerAlgorithm(Algorithm):
+    """An algorithm whose state holds the controller to sample next on each condition
+    (``controllers``) and those that drew the last batch (``prev_controllers``)."""
+
+    def actors(self, state):
+        return list(state.controllers)
+
+    def previous_actors(self, state):
+        if any(c is None for c in state.prev_controllers):
+            return None
+        return list(state.prev_controllers)
+
+    @staticmethod
+    def check_batches(state, batches: list[SampleBatch]) -> None:
+        if len(batches) != len(state.controllers):
+            raise ValueError(f"batches: expected one per condition ({len(state.controllers)}), got {len(batches)}")

@@ -37,7 +37,7 @@ import numpy as np
 
 from gpskit._checks import check_literal
 from gpskit._arrays import stored_as
-from gpskit.algorithms.base import Algorithm
+from gpskit.algorithms.base import ControllerAlgorithm
 from gpskit.dynamics import GMMPrior
 from gpskit.sampling import SampleBatch
 from gpskit.types import LinearGaussianController
@@ -282,7 +282,7 @@ class EpisodicState:
     """Per-condition dynamics priors (reps-synthetic with the GMM prior), updated in place."""
 
 
-class EpisodicAlgorithm(Algorithm):
+class EpisodicAlgorithm(ControllerAlgorithm):
     """Runner adapter shared by REPS, RWR and CEM: sample each condition's controller, weight the
     samples (:meth:`weights`), refit (:func:`weighted_refit`), then :meth:`post_refit`."""
 
@@ -299,14 +299,6 @@ class EpisodicAlgorithm(Algorithm):
         return EpisodicState(0, 0, int(seed), list(initial_controllers),
                              [None] * len(initial_controllers))
 
-    def actors(self, state: EpisodicState):
-        return list(state.controllers)
-
-    def previous_actors(self, state: EpisodicState):
-        if any(c is None for c in state.prev_controllers):
-            return None
-        return list(state.prev_controllers)
-
     # hooks ------------------------------------------------------------------------------
     def weights(self, costs: np.ndarray) -> tuple[np.ndarray, dict]:
         """Normalised weights [B, N] from costs [B, N] (B = 1 episodic, T per step) and
@@ -322,8 +314,7 @@ class EpisodicAlgorithm(Algorithm):
 
     # --------------------------------------------------------------------------------------
     def iteration(self, state: EpisodicState, batches: list[SampleBatch]):
-        if len(batches) != len(state.controllers):
-            raise ValueError(f"batches: expected one per condition ({len(state.controllers)}), got {len(batches)}")
+        self.check_batches(state, batches)
         cfg = self.config
         new, infos, totals = [], [], []
         for c, (ctrl, batch) in enumerate(zip(state.controllers, batches)):

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from gpskit._arrays import stored_as
-from gpskit.algorithms.base import Algorithm
+from gpskit.algorithms.base import ControllerAlgorithm
 from gpskit.algorithms.episodic import check_int, check_number
 from gpskit.costs import quadratic_expansion
 from gpskit.sampling import SampleBatch, rollout
@@ -159,7 +159,7 @@ def ilqg_step(task, cost, controller: LinearGaussianController, condition: int, 
     return controller, config.mu_max, info
 
 
-class ILQG(Algorithm):
+class ILQG(ControllerAlgorithm):
     """Runner adapter for iLQG with the true dynamics (needs ``task.linearize_step``)."""
 
     name = "ilqg"
@@ -183,17 +183,8 @@ class ILQG(Algorithm):
         ctrls = [self._nominal(c) for c in initial_controllers]
         return ILQGState(0, 0, 0, ctrls, [float(self.config.mu_init)] * len(ctrls), [None] * len(ctrls))
 
-    def actors(self, state: ILQGState):
-        return list(state.controllers)
-
-    def previous_actors(self, state: ILQGState):
-        if any(c is None for c in state.prev_controllers):
-            return None
-        return list(state.prev_controllers)
-
     def iteration(self, state: ILQGState, batches: list[SampleBatch]):
-        if len(batches) != len(state.controllers):
-            raise ValueError(f"batches: expected one per condition ({len(state.controllers)}), got {len(batches)}")
+        self.check_batches(state, batches)
         new, mus, infos = [], [], []
         for c, (ctrl, mu) in enumerate(zip(state.controllers, state.mu)):
             cost = self.task.cost_for(c)

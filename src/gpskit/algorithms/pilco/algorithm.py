@@ -53,7 +53,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from gpskit._arrays import stored_as
-from gpskit.algorithms.base import Algorithm
+from gpskit.algorithms.base import ControllerAlgorithm
 from gpskit.algorithms.episodic import check_int, check_number
 from gpskit.sampling import SampleBatch
 from gpskit.types import LinearGaussianController
@@ -121,7 +121,7 @@ def transitions(X: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return Zin, Y
 
 
-class PILCO(Algorithm):
+class PILCO(ControllerAlgorithm):
     """Runner adapter for PILCO on time-varying linear-Gaussian controllers."""
 
     name = "pilco"
@@ -145,17 +145,8 @@ class PILCO(Algorithm):
             return c
         return LinearGaussianController(c.K, c.k, np.tile(self.config.action_var * np.eye(c.dU), (c.T, 1, 1)))
 
-    def actors(self, state: PILCOState):
-        return list(state.controllers)
-
-    def previous_actors(self, state: PILCOState):
-        if any(c is None for c in state.prev_controllers):
-            return None
-        return list(state.prev_controllers)
-
     def iteration(self, state: PILCOState, batches: list[SampleBatch]):
-        if len(batches) != len(state.controllers):
-            raise ValueError(f"batches: expected one per condition ({len(state.controllers)}), got {len(batches)}")
+        self.check_batches(state, batches)
         from gpskit.algorithms.pilco.gp import fit_model, optimise_policy, saturating_cost_for
 
         cfg = self.config
