@@ -41,8 +41,6 @@ def _pattern(f: dataclasses.Field, is_list: bool) -> str:
 
 
 def _value_tree(value):
-    if value is None:
-        return None
     if hasattr(value, "to_arrays"):
         return value.to_arrays()
     if dataclasses.is_dataclass(value):
@@ -122,14 +120,13 @@ def _load_value(hint, tree, where: str):
 
 def _indexes(tree: dict, pattern: str) -> list[int]:
     """The indexes ``i`` for which ``pattern.format(i)`` is stored in ``tree``."""
-    head, _, rest = pattern.partition("/")
-    regex = re.compile(re.escape(head).replace(re.escape("{}"), r"(\d+)"))
-    found = []
-    for name in tree:
-        m = regex.fullmatch(name)
-        if m and (not rest or _get(tree[name], rest) is not None):
-            found.append(int(m.group(1)))
-    return found
+    regex = re.compile(re.escape(pattern.partition("/")[0]).replace(re.escape("{}"), r"(\d+)"))
+    matches = (regex.fullmatch(name) for name in tree)
+    return [int(m.group(1)) for m in matches if m and _get(tree, pattern.format(m.group(1))) is not None]
+
+
+def _required(f: dataclasses.Field) -> bool:
+    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
 
 
 def from_tree(cls, tree: dict, loaders: dict | None = None, where: str = ""):
@@ -147,7 +144,7 @@ def from_tree(cls, tree: dict, loaders: dict | None = None, where: str = ""):
             continue
         stored = _get(tree, _pattern(f, False))
         if stored is None:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            if _required(f):
                 if _strip_optional(hint) is hint and load is None:
                     raise KeyError(f"{where}: {_pattern(f, False)}")
                 kwargs[f.name] = None
@@ -156,8 +153,7 @@ def from_tree(cls, tree: dict, loaders: dict | None = None, where: str = ""):
     n = max([i + 1 for f, _ in lists.values() for i in _indexes(tree, _pattern(f, True))], default=0)
     for name, (f, element) in lists.items():
         pattern = _pattern(f, True)
-        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-        if required and n == 0:
+        if _required(f) and n == 0:
             raise KeyError(f"{where}: {pattern.format(0)}")
         values = []
         for i in range(n):
