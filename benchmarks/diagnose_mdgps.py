@@ -62,22 +62,22 @@ def gains(paths: list[Path]) -> None:
 
 
 def distill(path: Path, epochs: int, last: int, augment: int) -> None:
-    from gpskit.algorithms.gps import train_policy
-    from gpskit.algorithms.mdgps import MDGPS, MDGPSConfig, _Points
+    from gpskit.algorithms.gps import PolicyFitConfig, _States, train_policy
+    from gpskit.algorithms.mdgps import MDGPS, MDGPSConfig
     from gpskit.experiment.runner import Run
     from gpskit.sampling import rollout
 
     run = Run.load(path)
     task = run.task
-    algo = MDGPS(MDGPSConfig(epochs=epochs, augment=augment), task)
+    algo = MDGPS(MDGPSConfig(policy=PolicyFitConfig(epochs=epochs), augment=augment), task)
     policy = algo.new_policy(0)
     controllers = [cs.controller for cs in run.state.conditions]
     rng = np.random.default_rng(0)
 
-    points = [_Points(X, X[..., algo.obs_index]) for X in _last_states(run, last)]
+    points = [_States(X, X[..., algo.obs_index]) for X in _last_states(run, last)]
     if augment:
         points = [algo._augment(p, rng) for p in points]      # as MDGPS's S-step does
-    fit = train_policy(algo.config, policy, points, controllers, None, 0, algo.limits())
+    fit = train_policy(algo.config.policy, policy, points, controllers, None, 0, algo.limits())
     print(f"{path.name}: fitted on the last {last} iteration(s), {epochs} epochs, augment {augment}: "
           f"loss {fit.loss_before:.3g} → {fit.loss_after:.3g}")
     for c, ctrl in enumerate(controllers):

@@ -10,7 +10,7 @@ import torch
 
 from helpers import explosive_dynamics, random_controller, random_cost, random_dynamics
 
-from gpskit.algorithms.gps import GPS, GPSConfig, dual_update, guided_step, policy_trajectory_kl
+from gpskit.algorithms.gps import GPS, GPSConfig, PolicyFitConfig, dual_update, guided_step, policy_trajectory_kl
 from gpskit.algorithms.mdgps import MDGPSConfig
 from gpskit.cli import main
 from gpskit.experiment.runner import Run, sample_seeds
@@ -68,7 +68,7 @@ def test_trajectory_step_with_the_policy_term():
 
 def toy_gps(iterations, seed=0, **kw):
     task = PointMass(T=30, starts=((1.0, -0.8), (-0.9, 0.7), (0.5, 0.9)))
-    cfg = GPSConfig(epochs=20, hidden_units=20, **kw)
+    cfg = GPSConfig(policy=PolicyFitConfig(epochs=20, hidden_units=20), **kw)
     algo = GPS(cfg, task)
     ctrls = [init_pd(task.x0(c), task.q_index, task.qdot_index, task.T) for c in range(task.n_conditions)]
     state = algo.init_state(ctrls, seed)
@@ -243,11 +243,11 @@ def test_gps_and_mdgps_configs_refuse_bad_values():
     with pytest.raises(ValueError, match="init_lambda"):
         GPSConfig(init_lambda=1e9)
     with pytest.raises(ValueError, match="activation"):
-        GPSConfig(activation="sigmoid")
+        PolicyFitConfig(activation="sigmoid")
     with pytest.raises(ValueError, match="linearization"):
         MDGPSConfig(linearization="exact")
     with pytest.raises(ValueError, match="hidden_layers"):
-        MDGPSConfig(hidden_layers=-1)
+        PolicyFitConfig(hidden_layers=-1)
     with pytest.raises(ValueError, match="policy_samples"):
         MDGPSConfig(policy_samples=-1)
     with pytest.raises(ValueError, match="augment"):

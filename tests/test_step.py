@@ -9,7 +9,7 @@ import pytest
 
 from helpers import explosive_dynamics, random_controller, random_cost, random_dynamics, random_problem
 
-from gpskit.algorithms.gps import GPSConfig
+from gpskit.algorithms.gps import GPSConfig, PolicyFitConfig
 from gpskit.algorithms.lqr_flm import LQRFLMConfig
 from gpskit.algorithms.mdgps import MDGPSConfig
 from gpskit.cli import _build_config, _parser, main
@@ -138,7 +138,7 @@ def test_step_adaptation_keeps_the_multiplier_when_a_models_cost_overflows(caplo
 # ---------------------------------------------------------------------- config.json and options
 
 def test_step_settings_are_written_flat_into_each_algorithms_section():
-    cfg = RunConfig(gps=GPSConfig(step=TrajectoryStepConfig(kl_step=0.3), epochs=7),
+    cfg = RunConfig(gps=GPSConfig(step=TrajectoryStepConfig(kl_step=0.3), policy=PolicyFitConfig(epochs=7)),
                     mdgps=MDGPSConfig(dynamics=DynamicsConfig(prior="none")))
     d = to_dict(cfg)
     assert d["gps"]["kl_step"] == 0.3 and d["gps"]["epochs"] == 7 and "step" not in d["gps"]
@@ -190,7 +190,7 @@ def test_a_run_directory_from_before_the_stable_step_keeps_its_settings():
      lambda c: c.lqr_flm.step == TrajectoryStepConfig(kl_step=0.3, max_step_mult=4.0, action_limits=True)
      and c.lqr_flm.dynamics.prior == "none"),
     (["--algo", "gps", "--gps.kl-step", "0.1", "--gps.prior-strength", "2", "--gps.epochs", "3"],
-     lambda c: c.gps.step.kl_step == 0.1 and c.gps.dynamics.prior_strength == 2.0 and c.gps.epochs == 3),
+     lambda c: c.gps.step.kl_step == 0.1 and c.gps.dynamics.prior_strength == 2.0 and c.gps.policy.epochs == 3),
     (["--algo", "mdgps", "--mdgps.kl-step", "0.4", "--no-mdgps.adaptive-step", "--mdgps.regularization", "1e-4"],
      lambda c: c.mdgps.step == TrajectoryStepConfig(kl_step=0.4, adaptive_step=False, max_step_mult=2.0,
                                                     exploration_decay=1.0)
@@ -199,8 +199,8 @@ def test_a_run_directory_from_before_the_stable_step_keeps_its_settings():
     # (GPS's init_var, the policy's, against the run's --init-var) keeps it.
     (["--algo", "gps", "--kl-step", "0.1", "--no-adaptive-step", "--epochs", "3", "--gps.init-var", "0.5",
       "--init-var", "2"],
-     lambda c: c.gps.step.kl_step == 0.1 and not c.gps.step.adaptive_step and c.gps.epochs == 3
-     and c.gps.init_var == 0.5 and c.init_var == 2.0 and c.lqr_flm.step.kl_step == 0.2)])
+     lambda c: c.gps.step.kl_step == 0.1 and not c.gps.step.adaptive_step and c.gps.policy.epochs == 3
+     and c.gps.policy.init_var == 0.5 and c.init_var == 2.0 and c.lqr_flm.step.kl_step == 0.2)])
 def test_the_options_keep_their_spellings(argv, check):
     argv = ["train", "peg2d", *argv]
     cfg = _build_config(_parser(argv).parse_args(argv))

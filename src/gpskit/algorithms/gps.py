@@ -58,24 +58,10 @@ log = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------- config
 
-def check_policy_fields(cfg) -> None:
-    """Checks of the policy fields GPSConfig and MDGPSConfig share."""
-    check_positive(cfg, ("lr", "init_var"))
-    if cfg.weight_decay < 0:
-        raise ValueError(f"weight_decay: expected a non-negative number, got {cfg.weight_decay!r}")
-    check_literal(cfg, "activation")
-    check_ints(cfg, (("hidden_layers", 0), ("hidden_units", 1), ("epochs", 1), ("batch_size", 1)))
-
-
 @dataclass(frozen=True)
-class GPSConfig:
-    """Settings of guided policy search (trajectory step as LQR-FLM, plus the policy and the dual)."""
+class PolicyFitConfig:
+    """The policy network and its supervised fit (GPS's policy step, MDGPS's S-step)."""
 
-    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(exploration_decay=1.0))
-    """The trajectory step (its KL bound to the previous controller; no exploration decay: on
-    hole3d it cost the policy its held-out holes, see docs/algorithms.md)."""
-    dynamics: DynamicsConfig = inline(DynamicsConfig)
-    """The dynamics fit and its prior."""
     hidden_layers: int = 1
     """Hidden layers of the policy's mean network (0: a linear policy)."""
     hidden_units: int = 40
@@ -92,6 +78,26 @@ class GPSConfig:
     """L2 weight decay of the policy step."""
     init_var: float = 1.0
     """Initial policy covariance (times I), before the first fit sets it."""
+
+    def __post_init__(self):
+        check_positive(self, ("lr", "init_var"))
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay: expected a non-negative number, got {self.weight_decay!r}")
+        check_literal(self, "activation")
+        check_ints(self, (("hidden_layers", 0), ("hidden_units", 1), ("epochs", 1), ("batch_size", 1)))
+
+
+@dataclass(frozen=True)
+class GPSConfig:
+    """Settings of guided policy search (trajectory step as LQR-FLM, plus the policy and the dual)."""
+
+    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(exploration_decay=1.0))
+    """The trajectory step (its KL bound to the previous controller; no exploration decay: on
+    hole3d it cost the policy its held-out holes, see docs/algorithms.md)."""
+    dynamics: DynamicsConfig = inline(DynamicsConfig)
+    """The dynamics fit and its prior."""
+    policy: PolicyFitConfig = inline(PolicyFitConfig)
+    """The policy and its fit."""
     init_lambda: float = 1.0
     """Initial Lagrange multiplier lambda_t of every condition and step (chosen on hole2d)."""
     lambda_step: float = 2.0
@@ -117,7 +123,6 @@ class GPSConfig:
     as real samples."""
 
     def __post_init__(self):
-        check_policy_fields(self)
         check_ints(self, (("policy_samples", 0),))
         if self.sample_policy and self.policy_samples:
             raise ValueError(f"policy_samples: must be 0 with sample_policy = true (the policy is then "
@@ -133,14 +138,14 @@ class GPSConfig:
 
 # ----------------------------------------------------------------------------- task helpers
 
-def policy_spec(cfg, task) -> "PolicySpec":
+def policy_spec(cfg: PolicyFitConfig, task) -> "PolicySpec":
     from gpskit.policies import PolicySpec
 
     return PolicySpec(dO=task.dO, dU=task.dU, hidden_layers=cfg.hidden_layers, hidden_units=cfg.hidden_units,
                       activation=cfg.activation, obs_names=tuple(task.observation_names), task=task.name)
 
 
-def check_policy_for(policy: GaussianPolicy, cfg, task) -> None:
+def check_policy_for(policy: GaussianPolicy, cfg: PolicyFitConfig, task) -> None:
     """Refuse a policy whose architecture, observation layout or task does not fit ``cfg``/``task``."""
     from gpskit.policies import check_layout
 
@@ -220,7 +225,7 @@ def policy_training_set(batches, controllers, weights=None, limits=None):
     return np.concatenate(Os), np.concatenate(Us), np.concatenate(Ps), np.concatenate(ws)
 
 
-def train_policy(cfg, policy: GaussianPolicy, batches, controllers, weights, seed: int, limits=None):
+def train_policy(cfg: PolicyFitConfig, policy: GaussianPolicy, batches, controllers, weights, seed: int, limits=None):
     from gpskit.policies import fit_policy
 
     O, U, P, w = policy_training_set(batches, controllers, weights, limits)
@@ -319,7 +324,8 @@ class PolicyAlgorithm(Algorithm):
     def new_policy(self, seed: int) -> GaussianPolicy:
         from gpskit.policies import GaussianPolicy
 
-        return GaussianPolicy(policy_spec(self.config, self.task), seed=seed, init_var=self.config.init_var)
+        cfg = self.config.policy
+        return GaussianPolicy(policy_spec(cfg, self.task), seed=seed, init_var=cfg.init_var)
 
     def check_batches(self, state, batches: list[SampleBatch], name: str = "batches") -> None:
         if len(batches) != len(state.conditions):
@@ -367,7 +373,7 @@ class PolicyAlgorithm(Algorithm):
         from gpskit.policies import GaussianPolicy
 
         policy = GaussianPolicy.from_arrays(arrays)
-        check_policy_for(policy, self.config, self.task)
+        check_policy_for(policy, self.config.policy, self.task)
         return policy
 
 
@@ -412,7 +418,7 @@ class GPS(PolicyAlgorithm):
         sampled = [cs.controller for cs in state.conditions]
         if state.iteration == 0:
             # Catch the fresh policy up with the initial controllers before it guides them.
-            train_policy(cfg, policy, batches, sampled, None, torch_seed(state.seed, 0, 0, 1), self.limits())
+            train_policy(cfg.policy, policy, batches, sampled, None, torch_seed(state.seed, 0, 0, 1), self.limits())
         lams = [cs.lam.copy() for cs in state.conditions]
         etas = [cs.eta for cs in state.conditions]
         before = [policy_trajectory_kl(policy, c, b.X, b.O, self.limits()) for c, b in zip(sampled, batches)]
@@ -426,7 +432,7 @@ class GPS(PolicyAlgorithm):
                 updates.append(upd)
                 etas[i] = upd.eta
             new = [u.controller for u in updates]
-            fit = train_policy(cfg, policy, points, new, lams, torch_seed(state.seed, state.iteration, r, 2),
+            fit = train_policy(cfg.policy, policy, points, new, lams, torch_seed(state.seed, state.iteration, r, 2),
                                self.limits())
             kls = [policy_trajectory_kl(policy, c, b.X, b.O, self.limits()) for c, b in zip(new, batches)]
             lams = [dual_update(l, d, cfg.lambda_step, cfg.kl_target, cfg.lambda_min, cfg.lambda_max)
@@ -449,6 +455,6 @@ class GPS(PolicyAlgorithm):
         return replace(state, iteration=state.iteration + 1, samples=row["samples"], conditions=conds), row
 
 
-__all__ = ["GPS", "GPSConfig", "GPSState", "GPSCondition", "PolicyAlgorithm", "guided_step",
+__all__ = ["GPS", "GPSConfig", "PolicyFitConfig", "GPSState", "GPSCondition", "PolicyAlgorithm", "guided_step",
            "policy_trajectory_kl", "dual_update", "policy_spec",
            "check_policy_for", "train_policy", "policy_training_set", "torch_seed"]

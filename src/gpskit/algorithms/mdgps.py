@@ -33,7 +33,7 @@ import numpy as np
 from gpskit._checks import check_ints, check_literal, check_positive
 from gpskit._arrays import stored_as
 from gpskit.algorithms.base import inline
-from gpskit.algorithms.gps import (PolicyAlgorithm, _States, add_extra_metrics, batch_metrics, check_policy_fields,
+from gpskit.algorithms.gps import (PolicyAlgorithm, PolicyFitConfig, _States, add_extra_metrics, batch_metrics,
                                    policy_trajectory_kl, torch_seed, train_policy, update_prior,
                                    with_extra)
 from gpskit.costs import quadratic_expansion
@@ -58,22 +58,8 @@ class MDGPSConfig:
     policy its held-out holes, see docs/algorithms.md)."""
     dynamics: DynamicsConfig = inline(DynamicsConfig)
     """The dynamics fit and its prior."""
-    hidden_layers: int = 1
-    """Hidden layers of the policy's mean network (0: a linear policy)."""
-    hidden_units: int = 40
-    """Units per hidden layer."""
-    activation: Literal["softplus", "relu", "tanh"] = "softplus"
-    """Nonlinearity of the hidden layers (the paper: soft-plus)."""
-    epochs: int = 100
-    """Passes over the training points per S-step."""
-    batch_size: int = 256
-    """Minibatch size of the S-step."""
-    lr: float = 1e-3
-    """Adam step size of the S-step."""
-    weight_decay: float = 0.0
-    """L2 weight decay of the S-step."""
-    init_var: float = 1.0
-    """Initial policy covariance (times I), before the first fit sets it."""
+    policy: PolicyFitConfig = inline(PolicyFitConfig)
+    """The policy and its fit (the S-step)."""
     linearization: Literal["gmm", "jacobian"] = "gmm"
     """Policy linearisation: regression on the samples with a GMM prior, or the policy's Jacobians."""
     policy_prior_max_clusters: int = 20
@@ -103,7 +89,6 @@ class MDGPSConfig:
     """Size of the S-step's state perturbations, in units of the per-step spread of the samples."""
 
     def __post_init__(self):
-        check_policy_fields(self)
         check_ints(self, (("policy_samples", 0), ("augment", 0)))
         if self.sample_policy and self.policy_samples:
             raise ValueError(f"policy_samples: must be 0 with sample_policy = true (the policy is then "
@@ -203,7 +188,7 @@ class MDGPS(PolicyAlgorithm):
         policy = state.policy
         sampled = [cs.controller for cs in state.conditions]
         if state.iteration == 0:
-            train_policy(cfg, policy, batches, sampled, None, torch_seed(state.seed, 0, 0, 1), self.limits())
+            train_policy(cfg.policy, policy, batches, sampled, None, torch_seed(state.seed, 0, 0, 1), self.limits())
         lins = self.linearize(state, batches)
         updates, conds = [], []
         extra_or_none = extra if extra is not None else [None] * len(batches)
@@ -230,7 +215,7 @@ class MDGPS(PolicyAlgorithm):
         if cfg.augment:
             rng = np.random.default_rng(torch_seed(state.seed, state.iteration, 0, 3))
             points = [self._augment(p, rng) for p in points]
-        fit = train_policy(cfg, policy, points, new, None, torch_seed(state.seed, state.iteration, 0, 2), lim)
+        fit = train_policy(cfg.policy, policy, points, new, None, torch_seed(state.seed, state.iteration, 0, 2), lim)
         after = [policy_trajectory_kl(policy, c, b.X, b.O, lim) for c, b in zip(new, batches)]
         row = batch_metrics(state, batches, costs)
         add_extra_metrics(row, extra)
