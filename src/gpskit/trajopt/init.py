@@ -20,6 +20,13 @@ def _check_positive(name, value):
         raise ValueError(f"{name}: expected a finite positive number, got {value!r}")
 
 
+def _joints(x0, q_index, qdot_index):
+    """x0 as floats and the checked state indices of the dU actuated joints' positions and velocities."""
+    x0, q_index = np.asarray(x0, dtype=float), np.asarray(q_index, dtype=int)
+    dX, dU = x0.shape[0], q_index.shape[0]
+    return x0, _check_indices("q_index", q_index, dX, dU), _check_indices("qdot_index", qdot_index, dX, dU)
+
+
 def init_pd(x0: np.ndarray, q_index, qdot_index, T: int, kp: float = 2.0, kd: float = 0.5,
             init_var: float = 1.0) -> LinearGaussianController:
     """PD controller holding the actuated joints at their start: u = kp (q0 − q) − kd q̇ + noise.
@@ -27,12 +34,8 @@ def init_pd(x0: np.ndarray, q_index, qdot_index, T: int, kp: float = 2.0, kd: fl
     ``q_index``/``qdot_index`` give the state indices of the dU actuated joint positions and
     velocities; the action covariance is ``init_var·I``.
     """
-    x0 = np.asarray(x0, dtype=float)
-    dX = x0.shape[0]
-    q_index = np.asarray(q_index, dtype=int)
-    dU = q_index.shape[0]
-    q_index = _check_indices("q_index", q_index, dX, dU)
-    qdot_index = _check_indices("qdot_index", qdot_index, dX, dU)
+    x0, q_index, qdot_index = _joints(x0, q_index, qdot_index)
+    dX, dU = x0.shape[0], q_index.shape[0]
     for n, v in (("kp", kp), ("init_var", init_var)):
         _check_positive(n, v)
     if kd < 0:
@@ -54,12 +57,8 @@ def init_lqr(x0: np.ndarray, q_index, qdot_index, T: int, dt: float, init_var: f
     ½ stiffness |q − q0|² + ½ damping |q̇|² + ½ action_weight |u|² at every step; the gains come
     from :func:`lqr_backward`, the covariance is ``init_var·I`` (not the LQR's own).
     """
-    x0 = np.asarray(x0, dtype=float)
-    dX = x0.shape[0]
-    q_index = np.asarray(q_index, dtype=int)
-    dU = q_index.shape[0]
-    q_index = _check_indices("q_index", q_index, dX, dU)
-    qdot_index = _check_indices("qdot_index", qdot_index, dX, dU)
+    x0, q_index, qdot_index = _joints(x0, q_index, qdot_index)
+    dX, dU = x0.shape[0], q_index.shape[0]
     for n, v in (("dt", dt), ("init_var", init_var), ("stiffness", stiffness),
                  ("damping", damping), ("action_weight", action_weight), ("x0_var", x0_var)):
         _check_positive(n, v)
