@@ -39,7 +39,8 @@ class DynamicsPrior(Protocol):
 class MixturePriorSettings:
     """The settings a Gaussian-mixture prior keeps and checks (shared by :class:`GMMPrior` and
     :class:`gpskit.policies.PolicyPrior`): ``_configure`` validates and sets them, ``_config``
-    returns them for a state dict."""
+    returns them; ``_mixture_state`` and ``_read_state`` are the part of a state dict they
+    share (settings, buffer, fitted mixture)."""
 
     def _configure(self, *, max_clusters, min_points_per_cluster, max_trajectories, strength,
                    em_iterations, em_tol, reg_covar, seed) -> None:
@@ -58,6 +59,29 @@ class MixturePriorSettings:
                 "max_trajectories": self.max_trajectories, "strength": self.strength,
                 "em_iterations": self.em_iterations, "em_tol": self.em_tol,
                 "reg_covar": self.reg_covar, "seed": self.seed}
+
+    def _mixture_state(self, **extra) -> dict:
+        d = {"version": _STATE_VERSION, **self._config(), "buffer": self._buffer.copy(), **extra,
+             "fitted": self._gmm is not None}
+        if self._gmm is not None:
+            d.update({f"gmm_{k}": v for k, v in self._gmm.state_dict().items()})
+        return d
+
+    def _read_state(self, d: Mapping, what: str):
+        """Check the version of state dict ``d`` and take its settings; returns a reader of its
+        scalars (a missing key: an error naming ``what``) and its mixture (None if unfitted)."""
+        def scalar(key):
+            if key not in d:
+                raise ValueError(f"{what}: missing key {key!r}")
+            return np.asarray(d[key]).item()
+
+        if scalar("version") != _STATE_VERSION:
+            raise ValueError(f"{what}: version {scalar('version')} is not {_STATE_VERSION}")
+        self._configure(**{k: scalar(k) for k in self._config()})
+        gmm = None
+        if bool(scalar("fitted")):
+            gmm = GaussianMixture.from_state_dict({k[4:]: d[k] for k in d.keys() if k.startswith("gmm_")})
+        return scalar, gmm
 
 
 class GMMPrior(MixturePriorSettings):
@@ -159,31 +183,16 @@ class GMMPrior(MixturePriorSettings):
 
     def state_dict(self) -> dict:
         """Configuration, buffer and mixture as plain arrays and scalars (``np.savez``-able)."""
-        d = {"version": _STATE_VERSION, **self._config(), "buffer": self._buffer.copy(),
-             "dX": self._dims[0], "dU": self._dims[1], "fitted": self._gmm is not None}
-        if self._gmm is not None:
-            d.update({f"gmm_{k}": v for k, v in self._gmm.state_dict().items()})
-        return d
+        return self._mixture_state(dX=self._dims[0], dU=self._dims[1])
 
     def load_state_dict(self, d: Mapping) -> "GMMPrior":
         """Restore configuration, buffer and mixture from :meth:`state_dict` output (a dict, or an
         ``np.load``-ed .npz); the configuration given to the constructor is replaced."""
-        def scalar(key):
-            if key not in d:
-                raise ValueError(f"state_dict: missing key {key!r}")
-            return np.asarray(d[key]).item()
-
-        if scalar("version") != _STATE_VERSION:
-            raise ValueError(f"state_dict: version {scalar('version')} is not {_STATE_VERSION}")
-        self._configure(**{k: scalar(k) for k in self._config()})
+        scalar, gmm = self._read_state(d, "state_dict")
         buffer = as_array("buffer", d["buffer"], 3)
         dims = (int(scalar("dX")), int(scalar("dU")))
         if buffer.shape[0] and buffer.shape[2] != 2 * dims[0] + dims[1]:
             raise ValueError(f"state_dict: buffer shape {list(buffer.shape)} does not fit dX, dU = {dims}")
-        gmm = None
-        if bool(scalar("fitted")):
-            gmm = GaussianMixture.from_state_dict(
-                {k[4:]: d[k] for k in d.keys() if k.startswith("gmm_")})
         self._buffer, self._dims, self._gmm = buffer.copy(), dims, gmm
         return self
 

@@ -29,7 +29,6 @@ from gpskit.dynamics.prior import MixturePriorSettings
 from gpskit.policies.gaussian import GaussianPolicy, PolicyError
 from gpskit.types import LinearGaussianController
 
-_STATE_VERSION = 1
 
 
 def _check_XO(policy: GaussianPolicy, X, O, obs_index):
@@ -113,26 +112,12 @@ class PolicyPrior(MixturePriorSettings):
         return mu0, sigma0 * self.strength, np.full(T, self.strength), np.full(T, self.strength)
 
     def state_dict(self) -> dict:
-        d = {"version": _STATE_VERSION, **self._config(), "buffer": self._buffer.copy(),
-             "fitted": self._gmm is not None}
-        if self._gmm is not None:
-            d.update({f"gmm_{k}": v for k, v in self._gmm.state_dict().items()})
-        return d
+        return self._mixture_state()
 
     def load_state_dict(self, d: Mapping) -> "PolicyPrior":
-        def scalar(key):
-            if key not in d:
-                raise ValueError(f"policy prior state: missing key {key!r}")
-            return np.asarray(d[key]).item()
-
-        if scalar("version") != _STATE_VERSION:
-            raise ValueError(f"policy prior state: version {scalar('version')} is not {_STATE_VERSION}")
-        self.__init__(**{k: scalar(k) for k in self._config()})
-        self._buffer = np.asarray(d["buffer"], dtype=np.float64).copy()
-        if self._buffer.ndim != 3:
-            self._buffer = np.zeros((0, 0, 0))
-        if bool(scalar("fitted")):
-            self._gmm = GaussianMixture.from_state_dict({k[4:]: d[k] for k in d.keys() if k.startswith("gmm_")})
+        _, self._gmm = self._read_state(d, "policy prior state")
+        buffer = np.asarray(d["buffer"], dtype=np.float64).copy()
+        self._buffer = buffer if buffer.ndim == 3 else np.zeros((0, 0, 0))
         return self
 
 
