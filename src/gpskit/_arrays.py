@@ -82,12 +82,13 @@ def to_tree(obj) -> dict:
 
 
 def _hint(cls, f: dataclasses.Field):
-    """The field's annotation, evaluated in its class's module (``from __future__ import
-    annotations`` leaves it a string)."""
+    """The field's annotation, evaluated in the module of the class that declares it (``from
+    __future__ import annotations`` leaves it a string)."""
     if not isinstance(f.type, str):
         return f.type
+    owner = next(c for c in cls.__mro__ if f.name in vars(c).get("__annotations__", {}))
     try:
-        return eval(f.type, vars(sys.modules[cls.__module__]))    # what typing.get_type_hints does
+        return eval(f.type, vars(sys.modules[owner.__module__]))    # what typing.get_type_hints does
     except NameError as err:
         raise TypeError(f"{cls.__name__}.{f.name}: cannot resolve its type {f.type!r} ({err}); "
                         "give it a loader") from None

@@ -4,18 +4,33 @@ from __future__ import annotations
 
 import dataclasses
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from typing import Any
 
 from gpskit._arrays import from_tree, to_tree
 from gpskit.sampling import SampleBatch
 from gpskit.tasks.base import Task
-from gpskit.types import LinearGaussianController
+from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
 
 def inline(factory):
     """A nested config field whose own fields are written to config.json and given as options as
     if they were the enclosing config's (see :mod:`gpskit.experiment.config`)."""
     return dataclasses.field(default_factory=factory, metadata={"inline": True})
+
+
+@dataclass(frozen=True, eq=False)
+class StepCondition:
+    """What the trajectory step keeps per condition (LQR-FLM, GPS, MDGPS): the controller to
+    sample next, its step multiplier and eta, and the controller, dynamics and cost the last
+    step used."""
+
+    controller: LinearGaussianController
+    step_mult: float = 1.0
+    eta: float = 1.0
+    prev_controller: LinearGaussianController | None = None
+    prev_dynamics: LinearGaussianDynamics | None = None
+    prev_cost: QuadraticCost | None = None
 
 
 class Algorithm(ABC):

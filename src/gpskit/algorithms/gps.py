@@ -43,12 +43,12 @@ import numpy as np
 
 from gpskit._checks import check_ints, check_literal, check_positive
 from gpskit._arrays import stored_as
-from gpskit.algorithms.base import Algorithm, inline
+from gpskit.algorithms.base import Algorithm, StepCondition, inline
 from gpskit.costs import quadratic_expansion
 from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
 from gpskit.trajopt import EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult, trajectory_step
-from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+from gpskit.types import LinearGaussianController
 
 if typing.TYPE_CHECKING:  # torch is imported only when a policy is built
     from gpskit.policies import GaussianPolicy, PolicySpec
@@ -244,16 +244,10 @@ def batch_metrics(state, batches, costs) -> dict:
 # ----------------------------------------------------------------------------- state
 
 @dataclass(frozen=True, eq=False)
-class GPSCondition:
-    """Per-condition state: the controller to sample next, lambda [T] and what the last update used."""
+class GPSCondition(StepCondition):
+    """Per-condition state: the trajectory step's and the Lagrange multipliers lambda [T]."""
 
-    controller: LinearGaussianController
-    lam: np.ndarray
-    step_mult: float = 1.0
-    eta: float = 1.0
-    prev_controller: LinearGaussianController | None = None
-    prev_dynamics: LinearGaussianDynamics | None = None
-    prev_cost: QuadraticCost | None = None
+    lam: np.ndarray = field(kw_only=True)
 
 
 @dataclass(eq=False)
@@ -392,7 +386,7 @@ class GPS(PolicyAlgorithm):
         if not initial_controllers:
             raise ValueError("controllers: need one initial controller per condition, got none")
         T = initial_controllers[0].T
-        conds = [GPSCondition(c, np.full(T, self.config.init_lambda), eta=self.config.step.init_eta)
+        conds = [GPSCondition(c, eta=self.config.step.init_eta, lam=np.full(T, self.config.init_lambda))
                  for c in initial_controllers]
         priors = [self.config.dynamics.make_prior(seed + i) for i in range(len(conds))]
         return GPSState(0, 0, int(seed), conds, self.new_policy(seed), priors)
@@ -437,7 +431,7 @@ class GPS(PolicyAlgorithm):
             kls = [policy_trajectory_kl(policy, c, b.X, b.O, self.limits()) for c, b in zip(new, batches)]
             lams = [dual_update(l, d, cfg.lambda_step, cfg.kl_target, cfg.lambda_min, cfg.lambda_max)
                     for l, d in zip(lams, kls)]
-        conds = [GPSCondition(u.controller, lams[i], mults[i], u.eta, cs.controller, dyns[i], qcs[i])
+        conds = [GPSCondition(u.controller, mults[i], u.eta, cs.controller, dyns[i], qcs[i], lam=lams[i])
                  for i, (cs, u) in enumerate(zip(state.conditions, updates))]
         row = batch_metrics(state, batches, costs)
         add_extra_metrics(row, extra)

@@ -18,13 +18,13 @@ import numpy as np
 
 from gpskit._checks import check_bools, check_fraction, check_nonnegative
 from gpskit._arrays import stored_as
-from gpskit.algorithms.base import Algorithm, inline
+from gpskit.algorithms.base import Algorithm, StepCondition, inline
 from gpskit.costs import Cost, quadratic_expansion
 from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
 from gpskit.trajopt import (BestController, EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult,
                             judge_batch, scaled_covariance, trajectory_step)
-from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+from gpskit.types import LinearGaussianController
 
 log = logging.getLogger(__name__)
 
@@ -58,15 +58,9 @@ class LQRFLMConfig:
 
 
 @dataclass(frozen=True, eq=False)
-class ConditionState:
-    """Per-condition state: the controller to sample next and what the last update used."""
+class ConditionState(StepCondition):
+    """Per-condition state: the trajectory step's, and the best controller measured so far."""
 
-    controller: LinearGaussianController
-    step_mult: float = 1.0
-    eta: float = 1.0
-    prev_controller: LinearGaussianController | None = None
-    prev_dynamics: LinearGaussianDynamics | None = None
-    prev_cost: QuadraticCost | None = None
     best: BestController | None = None
     resampled: bool = False
     """``controller`` is ``best.controller`` drawn again after a fallback."""

@@ -32,7 +32,7 @@ import numpy as np
 
 from gpskit._checks import check_ints, check_literal, check_positive
 from gpskit._arrays import stored_as
-from gpskit.algorithms.base import inline
+from gpskit.algorithms.base import StepCondition, inline
 from gpskit.algorithms.gps import (PolicyAlgorithm, PolicyFitConfig, _States, add_extra_metrics, batch_metrics,
                                    policy_trajectory_kl, torch_seed, train_policy, update_prior,
                                    with_extra)
@@ -40,7 +40,7 @@ from gpskit.costs import quadratic_expansion
 from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
 from gpskit.trajopt import EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult, trajectory_step
-from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+from gpskit.types import LinearGaussianController
 
 if typing.TYPE_CHECKING:
     from gpskit.policies import GaussianPolicy, PolicyPrior
@@ -110,16 +110,10 @@ class MDGPSConfig:
 
 
 @dataclass(frozen=True, eq=False)
-class MDGPSCondition:
-    """Per-condition state: the controller to sample next and what the last update used
-    (``prev_policy_lin``: the policy linearisation the last C-step was constrained to)."""
+class MDGPSCondition(StepCondition):
+    """Per-condition state: the trajectory step's, and the policy linearisation the last C-step
+    was constrained to (``prev_policy_lin``)."""
 
-    controller: LinearGaussianController
-    step_mult: float = 1.0
-    eta: float = 1.0
-    prev_controller: LinearGaussianController | None = None
-    prev_dynamics: LinearGaussianDynamics | None = None
-    prev_cost: QuadraticCost | None = None
     prev_policy_lin: LinearGaussianController | None = None
 
 
