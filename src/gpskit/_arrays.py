@@ -5,8 +5,9 @@ annotations, so an algorithm's state needs no hand-written save and load. A fiel
 stored by its kind:
 
 * a dataclass: its own fields, as a nested dict;
-* an object with ``to_arrays()`` (and a classmethod ``from_arrays`` to load it): what that gives;
-* an object with ``state_dict()`` and ``load_state_dict()`` (the GMM priors): its state dict,
+* an object with ``to_arrays()``: what that gives, loaded by the class's ``from_arrays`` where it
+  has one (the controller, which records its memory layout), else as a dataclass;
+* an object with ``state_dict()`` and ``load_state_dict()`` (the mixture priors): its state dict,
   loaded into ``cls()``;
 * a list: one entry per element under the key ``pattern.format(i)`` (default ``NAME{}``; a
   pattern such as ``cond{}/controller`` files the element inside a per-condition dict). Elements
@@ -15,8 +16,8 @@ stored by its kind:
 * a dict of arrays, an array or a scalar: as it is. None is not stored and loads as None (a
   field with a default loads as its default when its key is missing).
 
-``field(metadata=stored_as("cond{}"))`` gives a field another key than its name, so that one layout
-of keys serves the states of every algorithm.
+``field(metadata=stored_as("cond{}"))`` gives a field another key than its name, so that one
+layout of keys serves the states of every algorithm.
 """
 
 from __future__ import annotations
