@@ -260,6 +260,21 @@ def test_one_process_at_a_time_writes_a_run_directory(tmp_path, capsys):
     assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
 
 
+def test_a_metrics_file_behind_its_checkpoint_is_completed_on_resume(tmp_path):
+    """A kill after the checkpoint's write and before metrics.csv's leaves the file a row short;
+    resume writes it again from the checkpoint, also for a run that has finished."""
+    d = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "2", "--out", str(d)]) == 0
+    full = (d / "metrics.csv").read_text()
+    (d / "metrics.csv").write_text("".join(full.splitlines(keepends=True)[:2]))     # header and row 0
+    assert main(["--quiet", "resume", str(d)]) == 0
+    assert (d / "metrics.csv").read_text() == full
+    (d / "metrics.csv").unlink()
+    assert main(["--quiet", "resume", str(d), "--iterations", "3"]) == 0
+    rows = read_csv(d / "metrics.csv")
+    assert [r["iteration"] for r in rows] == [0, 1, 2]
+
+
 def test_files_of_a_run_are_tied_to_its_checkpoint(tmp_path, capsys):
     d = tmp_path / "r"
     assert main(["--quiet", "train", "pointmass", "--iterations", "2", "--out", str(d)]) == 0

@@ -474,6 +474,11 @@ def _dispatch(args) -> int:
             raise UserError(f"--iterations: expected an integer >= 1, got {args.iterations}")
         total = args.iterations or run.cfg.iterations
         if run.iteration >= total:
+            run.lock.acquire()
+            try:
+                run.complete_metrics()
+            finally:
+                run.lock.release()
             print(f"{args.run}: already finished {run.iteration} iterations")
             return 0
         with _ray_for(args.ray_address, run.cfg):

@@ -296,6 +296,7 @@ class Run:
             inside(self.path, self.path / "samples" / "x").parent.mkdir(exist_ok=True)
             for tmp in remove_orphan_temporaries(self.path):
                 log.info("removed %s, left by an interrupted write", tmp)
+            self.complete_metrics()
             sampler = make_sampler(self.cfg)
         except BaseException:
             self.lock.release()
@@ -337,6 +338,13 @@ class Run:
             sampler.close()
             self.lock.release()
         return self.rows
+
+    def complete_metrics(self) -> None:
+        """Write metrics.csv from the checkpoint's rows where it has fewer (a kill between writing
+        the checkpoint and metrics.csv); the caller holds the run's lock."""
+        path = self.path / METRICS
+        if self.rows and (not path.exists() or len(read_csv(path)) < len(self.rows)):
+            write_csv(path, self.rows)
 
     def _save_iteration(self, it: int, batches: list[SampleBatch], row: dict,
                         extra: list[SampleBatch] | None = None) -> None:
