@@ -28,7 +28,7 @@ DATA = Path(__file__).parent / "data"
     ({"max_step_mult": True}, "max_step_mult"), ({"min_step_mult": 3.0, "max_step_mult": 2.0}, "min_step_mult"),
     ({"kl_tolerance": 1.0}, "kl_tolerance"), ({"init_eta": 0}, "init_eta"), ({"adaptive_step": 1}, "adaptive_step"),
     ({"action_limits": "yes"}, "action_limits"), ({"exploration_decay": 0.0}, "exploration_decay"),
-    ({"exploration_decay": 1.5}, "exploration_decay")])
+    ({"exploration_decay": 1.5}, "exploration_decay"), ({"actual_improvement": "paper"}, "actual_improvement")])
 def test_step_config_names_the_bad_field(kw, field):
     with pytest.raises(ValueError, match=f"^{field}: ") as err:
         TrajectoryStepConfig(**kw)
@@ -114,6 +114,13 @@ def test_step_adaptation():
         0.7, expected_cost(before, *prev), expected_cost(after, *prev), expected_cost(other, *new))
     assert adapt_step_mult(cfg, 0.7, prev, new, before, after, measured=other) == want
     assert 0.2 <= want <= 3.0
+    # Under the new model alone: the actual cost is prev minus what the new model sees gained.
+    one = TrajectoryStepConfig(min_step_mult=0.2, max_step_mult=3.0, actual_improvement="new-model")
+    prev_cost = expected_cost(before, *prev)
+    want = StepAdaptation(mult_min=0.2, mult_max=3.0).update(
+        0.7, prev_cost, expected_cost(after, *prev),
+        prev_cost - (expected_cost(before, *new) - expected_cost(other, *new)))
+    assert adapt_step_mult(one, 0.7, prev, new, before, after, measured=other) == want
 
 
 def test_step_adaptation_keeps_the_multiplier_when_a_models_cost_overflows(caplog):
@@ -295,3 +302,34 @@ def test_sampling_noise_alone_does_not_drop_a_step():
     # The best drawn again: the error of its mean over two batches.
     _, again = judge_batch(best, b, 97.0, 1.0, 1.0, resampled=True, tolerance=0.1, error=3.0, noise=2.0)
     assert (again.cost, again.count) == (98.0, 2) and again.error == pytest.approx(np.hypot(4.0, 3.0) / 2)
+
+
+def _shifted(cost, offset):
+    """The same cost plus a constant per time step: a model whose estimates all move by T·offset."""
+    from gpskit.types import QuadraticCost
+    return QuadraticCost(cost.Cm, cost.cv, cost.cc + offset)
+
+
+def test_new_model_improvement_ignores_a_shift_of_the_new_models_estimates():
+    """Two fits to two batches can disagree about the level of every controller's cost by more
+    than a small step changes it. Measured across the two models, that level difference swamps
+    the improvement and the multiplier falls to its clip; measured under the new model alone
+    (both controllers), it cancels."""
+    rng = np.random.default_rng(11)
+    T, dX, dU = 10, 3, 2
+    dyn, cost, before = random_problem(rng, T, dX, dU)
+    after = kl_constrained_update(dyn, cost, before, 0.5).controller
+    predicted = expected_cost(before, dyn, cost) - expected_cost(after, dyn, cost)
+    assert predicted > 0
+    paper = TrajectoryStepConfig(min_step_mult=1e-3)
+    new = TrajectoryStepConfig(min_step_mult=1e-3, actual_improvement="new-model")
+    # The same model again: both measures see the actual improvement equal to the predicted one.
+    same = adapt_step_mult(paper, 1.0, (dyn, cost), (dyn, cost), before, after)
+    assert adapt_step_mult(new, 1.0, (dyn, cost), (dyn, cost), before, after) == pytest.approx(same)
+    assert same == pytest.approx(5.0)
+    for offset in (-3.0, 0.7, 10.0):
+        shifted = (dyn, _shifted(cost, offset * predicted / T))
+        assert adapt_step_mult(new, 1.0, (dyn, cost), shifted, before, after) == pytest.approx(same)
+    # Across the models a rise of the level by 10 improvements reads as a step that made things worse.
+    assert adapt_step_mult(paper, 1.0, (dyn, cost), (dyn, _shifted(cost, 10.0 * predicted / T)),
+                           before, after) == pytest.approx(0.1)

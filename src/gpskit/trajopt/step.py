@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import numpy as np
 
-from gpskit._checks import check_bools, check_fraction, check_positive
+from gpskit._checks import check_bools, check_fraction, check_literal, check_positive
 from gpskit.trajopt.dual import KLUpdate, kl_constrained_update, policy_constrained_update
 from gpskit.trajopt.lqr import forward_pass
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
@@ -46,11 +47,17 @@ class TrajectoryStepConfig:
     exploration_decay: float = 0.97
     """Factor on the covariance of every stepped controller (1: none), so the exploration noise
     falls geometrically over the iterations."""
+    actual_improvement: Literal["across-models", "new-model"] = "across-models"
+    """How the step adaptation measures the actual improvement of a step: ``across-models``
+    (the paper's), the previous controller under the previous model against the new one under
+    the new model; ``new-model``, both controllers under the model fitted to the new batch, so
+    that the two fits' disagreement about the level of every cost cancels."""
 
     def __post_init__(self):
         check_positive(self, ("kl_step", "min_step_mult", "max_step_mult", "init_eta"))
         check_fraction(self, "exploration_decay")
         check_bools(self, ("adaptive_step", "action_limits"))
+        check_literal(self, "actual_improvement")
         if self.min_step_mult > self.max_step_mult:
             raise ValueError(f"min_step_mult: must not exceed max_step_mult ({self.max_step_mult}), "
                              f"got {self.min_step_mult}")
@@ -149,16 +156,27 @@ def adapt_step_mult(config: TrajectoryStepConfig, step_mult: float, prev_model, 
 
     ``prev_model``, ``new_model``: the (dynamics, cost) the last step used (None, None before
     the first step) and the new ones. ``previous``: what the last step started from; ``stepped``: what
-    it produced; ``measured``: what the new models judge (default ``stepped``). The costs are
-    ``prev = E[previous | prev_model]``, ``predicted = E[stepped | prev_model]`` and ``actual =
-    E[measured | new_model]``, adapted by :class:`StepAdaptation` within the config's clips.
+    it produced; ``measured``: what the new models judge (default ``stepped``). With ``prev =
+    E[previous | prev_model]`` and ``predicted = E[stepped | prev_model]``, the actual cost is
+    ``E[measured | new_model]`` (``across-models``) or ``prev − (E[previous | new_model] −
+    E[measured | new_model])`` (``new-model``: the improvement the new model sees, so that a
+    shift of the new fit's estimates as a whole does not read as a worse step), adapted by
+    :class:`StepAdaptation` within the config's clips.
+
+    Two fits to two batches of five rollouts can disagree about every controller's cost by more
+    than a small step improves it. Across the models, that noise narrows the step as often as it
+    widens it, and by more (a noisy "worse" reads as a factor near 0.1, a noisy "better" as at
+    most 5), so the multiplier drifts to its lower clip; under one model it cancels.
     """
     if not config.adaptive_step or prev_model[0] is None:
         return step_mult
     adapt = StepAdaptation(mult_min=config.min_step_mult, mult_max=config.max_step_mult)
+    measured = stepped if measured is None else measured
     with np.errstate(over="ignore", invalid="ignore"):
         costs = (expected_cost(previous, *prev_model), expected_cost(stepped, *prev_model),
-                 expected_cost(stepped if measured is None else measured, *new_model))
+                 expected_cost(measured, *new_model))
+        if config.actual_improvement == "new-model":
+            costs = (costs[0], costs[1], costs[0] - (expected_cost(previous, *new_model) - costs[2]))
     if not np.all(np.isfinite(costs)):
         # A fitted model under which a controller's state distribution overflows predicts
         # nothing; keep the multiplier rather than adapt it on inf or NaN.
