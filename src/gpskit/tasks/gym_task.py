@@ -34,8 +34,15 @@ direction: :mod:`gpskit.tasks.task_env`).
   ``terminated``; every later step returns that terminal observation again (the action has no
   effect), so the cost prices the terminal state once per remaining step: falling early costs
   more than falling late. ``"continue"`` steps the env on (MuJoCo keeps simulating, e.g. the
-  fallen pendulum lies on the ground). Either way :attr:`GymTask.terminated_at` is the step at
-  which the env first said ``terminated``.
+  fallen pendulum lies on the ground). ``"restart"`` returns the terminal observation, then, on
+  the next step (whose action is not applied), puts the env back at the condition's start and
+  goes on from there, as often as the env terminates: every later step is again a transition of
+  the system in the regime the task is about (the pendulum up), so the dynamics fitted at each
+  step describe the system the controller must control there; "hold" gives those steps a state
+  that no action moves, "continue" the fallen system. One transition per termination (terminal
+  state to start) is not physical. :attr:`GymTask.restarts` counts the restarts. Whatever the
+  rule, :attr:`GymTask.terminated_at` is the step at which the env first said ``terminated``
+  and the return stops there.
 - **Unstable simulation.** A non-finite action, observation or MuJoCo state, or any new MuJoCo
   warning during a step, raises :class:`~gpskit.tasks.base.SimulationError` (the samplers then
   replace the rollout).
@@ -57,7 +64,7 @@ from gpskit.tasks.base import SimulationError, Task
 from gpskit.tasks.physics import Physics, mujoco
 
 #: What happens after the env says ``terminated`` (see the module docstring).
-TERMINATE = ("hold", "continue")
+TERMINATE = ("hold", "continue", "restart")
 
 
 def _env_name(env) -> str:
@@ -124,7 +131,8 @@ class GymTask(Task):
         The task's name (default: the env id).
     terminate:
         ``"hold"`` (default): after the env says ``terminated`` the terminal observation is held
-        for the rest of the horizon; ``"continue"``: the env is stepped on.
+        for the rest of the horizon; ``"continue"``: the env is stepped on; ``"restart"``: the
+        step after the terminal observation starts the condition again (see the module docstring).
     """
 
     def __init__(self, env_or_id, cost: Cost | Callable, seeds: Sequence[int] = (0,), T: int | None = None,
@@ -209,6 +217,8 @@ class GymTask(Task):
         self.terminated_at: int | None = None
         self._return = 0.0
         self._held: np.ndarray | None = None
+        self.restarts = 0
+        self._restart_next = False
         self.physics.mark()
 
     # ------------------------------------------------------------------ checks
@@ -272,6 +282,8 @@ class GymTask(Task):
         self._condition = condition
         self._t = 0
         self.terminated_at = None
+        self.restarts = 0
+        self._restart_next = False
         self._return = 0.0
         self._held = None
         self.physics.mark()
@@ -291,6 +303,10 @@ class GymTask(Task):
         if self._held is not None:      # terminated, terminate="hold": the episode is over
             self._t += 1
             return self._held.copy(), self._held.copy()
+        if self._restart_next:          # the step after a termination, terminate="restart"
+            x = self._restart()
+            self._t += 1
+            return x, x.copy()
         obs, reward, terminated, _, _ = self.env.step(u)
         what = f"step {self._t}"
         self.physics.check(what, self._condition)
@@ -301,8 +317,21 @@ class GymTask(Task):
                 self.terminated_at = self._t
                 if self.terminate == "hold":
                     self._held = x.copy()
+        if terminated and self.terminate == "restart":
+            self._restart_next = True
         self._t += 1
         return x, x.copy()
+
+    def _restart(self) -> np.ndarray:
+        """terminate="restart": put the env back at the condition's start and return that
+        observation. The step count, ``terminated_at`` and the return are kept."""
+        c = self._condition
+        self.env.reset(seed=self.seeds[c])
+        self.physics.set_state(self._phys0[c])
+        self.physics.mark()
+        self._restart_next = False
+        self.restarts += 1
+        return self._obs0[c].copy()
 
     def episode_return(self) -> float:
         """The sum of the env's rewards since the last :meth:`reset`, up to and including the step
