@@ -126,6 +126,83 @@ def test_terminated_episodes_hold_the_terminal_state_with_its_cost():
     cont.close()
 
 
+def test_pendulum_surrogate_prices_the_cart_at_the_end_of_its_rail_as_a_fall():
+    """The surrogate cost of InvertedPendulum-v5: (cart/rail)² + (angle/0.2)² + 0.01 |velocities|²
+    + 0.01 u² on the steps the reward is paid for; the cart at the end of its rail (the slider's
+    range, ±1) costs as much as the pole at the termination angle, since running into the end
+    knocks the pole over."""
+    task = make_gym_task("InvertedPendulum-v5", seeds=(0,), steps=10)
+    U = np.zeros((task.T, 1))
+    at_end = np.tile([1.0, 0.0, 0.0, 0.0], (task.T, 1))
+    at_limit = np.tile([0.0, 0.2, 0.0, 0.0], (task.T, 1))
+    np.testing.assert_allclose(task.cost.evaluate(at_end, U)[1:], 1.0, rtol=1e-12)
+    np.testing.assert_allclose(task.cost.evaluate(at_limit, U)[1:], 1.0, rtol=1e-12)
+    assert task.cost.evaluate(at_end, U)[0] == 0.0          # x_0: no reward is paid for it
+    x = np.tile([0.3, -0.1, 0.5, 2.0], (task.T, 1))
+    u = np.full((task.T, 1), 1.5)
+    want = 0.3 ** 2 + (0.1 / 0.2) ** 2 + 0.01 * (0.5 ** 2 + 2.0 ** 2) + 0.01 * 1.5 ** 2
+    np.testing.assert_allclose(task.cost.evaluate(x, u)[1:-1], want, rtol=1e-12)
+    task.close()
+
+
+def test_terminate_restart_shows_the_fall_then_starts_the_condition_again():
+    """terminate="restart": the terminating step returns the terminal observation, the next
+    step (its action not applied) the condition's start, exactly, and stepping goes on from
+    there; every later fall restarts again; the return is still gymnasium's (up to the first
+    termination)."""
+    task = make_gym_task("InvertedPendulum-v5", seeds=(3,), steps=60, terminate="restart")
+    assert task.describe()["terminate"] == "restart"
+    x0 = task.start_observation(0)
+    task.reset(0)
+    X = [task.step(np.array([3.0]))[0] for _ in range(task.T - 1)]   # pushes the pole over, again and again
+    k = task.terminated_at
+    assert k is not None and k < 20 and abs(X[k][1]) > 0.2
+    assert np.array_equal(X[k + 1], x0)                               # the start again, bit for bit
+    assert not np.array_equal(X[k + 2], x0)                           # and simulated on from there
+    assert task.restarts >= 2                                         # it fell again within 60 steps
+    assert task.episode_return() == k
+    assert all(abs(x[1]) <= 0.2 or np.array_equal(X[i + 1], x0) for i, x in enumerate(X[:-1]))
+    # The restart puts the whole physics state back, not only the observation.
+    task.reset(0)
+    first = task.get_physics_state()
+    for _ in range(k + 1):
+        task.step(np.array([3.0]))
+    task.step(np.array([-3.0]))                                       # the restart: this action is not applied
+    assert np.array_equal(task.get_physics_state(), first)
+    task.reset(0)
+    assert task.restarts == 0 and task.terminated_at is None
+    task.close()
+
+
+@pytest.mark.slow
+def test_lqr_flm_keeps_the_pendulum_up_with_restart_and_not_with_hold_or_continue():
+    """Why restart exists: on a 150-step InvertedPendulum-v5 episode, LQR-FLM from a zero-mean
+    controller balances the whole episode within 6 iterations of 5 rollouts when each fall
+    restarts the condition. With the terminal state held, the steps after a fall carry dynamics
+    that no action changes; with the fallen pendulum simulated on, those of a pendulum lying
+    down; the controller at those steps is fitted to them, so each iteration gains only the few
+    steps past the latest fall (reset seeds 0, 1, 2: hold 72, 27, 89 steps, continue 19, 74, 22,
+    restart 150 each; docs/notes/2026-12-19-gym-balance-and-push.md)."""
+    from gpskit.algorithms.lqr_flm import LQRFLMConfig, init_state, update_condition
+    from gpskit.sampling import SampleBatch
+
+    survived = {}
+    for rule in ("restart", "hold", "continue"):
+        task = make_gym_task("InvertedPendulum-v5", seeds=(0,), steps=150, terminate=rule)
+        cfg = LQRFLMConfig()
+        ctrl = zero_controller(task.T, task.dU, task.dX, 0.1)
+        state = init_state(cfg, [ctrl])
+        cs, prior = state.conditions[0], state.priors[0]
+        for it in range(6):
+            batch = SampleBatch.stack([rollout(task, cs.controller, 0, seed=10 * it + i) for i in range(5)])
+            cs, _ = update_condition(cfg, cs, batch, task.cost, prior)
+        rollout(task, cs.controller, 0, seed=None)          # the mean, noiseless
+        survived[rule] = task.episode_return()
+        task.close()
+    assert survived["restart"] == 150
+    assert survived["hold"] < 100 and survived["continue"] < 100
+
+
 def test_train_resume_and_eval_a_gym_task(tmp_path, capsys):
     part, full = tmp_path / "part", tmp_path / "full"
     args = ["--gym.seeds", "7,8", "--init", "zero", "--init-var", "0.1", "--samples", "3", "--seed", "2"]

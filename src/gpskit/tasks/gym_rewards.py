@@ -17,9 +17,11 @@ keyword arguments that change them change the cost too.
   three points at obs[14:17] (arm tip), obs[17:20] (object), obs[20:23] (goal).
 - **InvertedPendulum-v5**: r = 1 while the pole's angle obs[1] is within ±0.2 (the env terminates
   otherwise): a step function with no useful derivative. Its cost is a *surrogate*, not minus
-  the reward: (angle/0.2)² + 0.01 (velocities)² + 0.01 u². Its angle term is below 1 while the
-  pole is up and above 1 once it has fallen; with ``terminate="hold"`` the fallen state is held,
-  so each step lost costs more than 1, as each step lost loses a reward of 1.
+  the reward: (cart/rail)² + (angle/0.2)² + 0.01 (velocities)² + 0.01 u², with rail the slider's
+  range (1): the reward ignores the cart, but a cart that reaches the end of its rail (the
+  slider's joint limit) knocks the pole over. The angle term is below 1 while the pole is up
+  and above 1 once it has fallen; with ``terminate="hold"`` the fallen state is held, so each
+  step lost costs more than 1, as each step lost loses a reward of 1.
 
 The distance terms are exact (:class:`gpskit.costs.DistanceCost`, smooth=0) unless ``smooth``
 rounds them off near zero.
@@ -83,7 +85,11 @@ def pusher_distance(o: np.ndarray) -> float:
 
 
 def _inverted_pendulum(env, T: int, smooth: float):
-    Q = np.diag([0.0, 2.0 / 0.2 ** 2, 0.02, 0.02])      # ½ xᵀQx = (angle/0.2)² + 0.01 (velocities)²
+    # ½ xᵀQx = (cart/rail)² + (angle/0.2)² + 0.01 (velocities)². The cart term keeps the cart
+    # off the ends of its rail (the slider's range): running into one knocks the pole over.
+    m = env.unwrapped.model
+    rail = float(np.max(np.abs(m.jnt_range[m.joint("slider").id])))
+    Q = np.diag([2.0 / rail ** 2, 2.0 / 0.2 ** 2, 0.02, 0.02])
     state = StateQuadraticCost(Q, np.zeros(4), ramp=_after(T))
     return state + ActionCost(0.02, ramp=_before(T)), pendulum_angle, False
 
