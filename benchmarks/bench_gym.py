@@ -2,15 +2,17 @@
 that were not used to choose the settings, against the zero-action baseline.
 
     python benchmarks/bench_gym.py [--env Reacher-v5] [--reset-seeds 1001,...,1008] [--noise-seeds 0 1 2] \\
-        [-- --prior gmm --samples 5 --init-var 0.1 --iterations 15 --exploration-decay 0.94 --fallback-shrink 0.5]
+        [-- TRAIN_OPTIONS]
 
 For each noise seed (``--seed`` of the run) it runs ``gpskit train gym:ENV --gym.seeds
-RESET_SEEDS --init zero ARGS`` (one condition per reset seed) and ``gpskit eval`` (the final
-controllers, once without their noise and 5 times with it). Prints one line per run and a
-markdown table: the median and range over (reset seed, noise seed) of the noiseless final
-controller's return, the median of the noisy rollouts' returns, how many (reset seed, noise
-seed) pairs end farther than 0.05 from the target (the task's ``distance``), the training samples
-and wall time per run, and the zero-action return of the same reset seeds.
+RESET_SEEDS --init zero TRAIN_OPTIONS`` (one condition per reset seed; without TRAIN_OPTIONS the
+env's settings in :data:`ENV_ARGS`) and ``gpskit eval`` (the final controllers, once without
+their noise and 5 times with it). Prints one line per run and a markdown table: the median and
+range over (reset seed, noise seed) of the noiseless final controller's return, the median of the
+noisy rollouts' returns, how many (reset seed, noise seed) pairs miss (Reacher, Pusher: end
+farther than 0.05 from the target, the task's ``distance``; InvertedPendulum: the noiseless
+rollout falls before the episode's end), the training samples and wall time per run, and the
+zero-action return of the same reset seeds.
 """
 
 from __future__ import annotations
@@ -26,13 +28,31 @@ from pathlib import Path
 
 import numpy as np
 
-# The settings chosen on the tuning reset seeds 0-3, LQR-FLM's exploration decay and fallback
-# shrink included (they were its defaults then; its defaults since are tuned for 80-iteration
-# peg runs, and 15 iterations want the faster decay).
-DEFAULT_ARGS = ["--prior", "gmm", "--samples", "5", "--init-var", "0.1", "--iterations", "15",
-                "--exploration-decay", "0.94", "--fallback-shrink", "0.5"]
+# Each env's settings, chosen on tuning reset seeds (docs/notes/2026-12-19-gym-balance-and-push.md).
+# Reacher (seeds 0-3): LQR-FLM's exploration decay and fallback shrink included (they were its
+# defaults then; its defaults since are tuned for 80-iteration peg runs, and 15 iterations want
+# the faster decay). InvertedPendulum (seeds 0-7): each fall restarts the condition, so that the
+# dynamics fitted at every step are those of the pendulum up.
+ENV_ARGS = {
+    "Reacher-v5": ["--prior", "gmm", "--samples", "5", "--init-var", "0.1", "--iterations", "15",
+                   "--exploration-decay", "0.94", "--fallback-shrink", "0.5"],
+    "InvertedPendulum-v5": ["--prior", "gmm", "--samples", "5", "--init-var", "0.1", "--iterations", "12",
+                            "--gym.terminate", "restart"],
+}
+DEFAULT_ARGS = ENV_ARGS["Reacher-v5"]
 DEFAULT_SEEDS = "1001,1002,1003,1004,1005,1006,1007,1008"
 STUCK = 0.05
+#: Envs scored by whether the episode runs to its end (the return of a full episode) rather
+#: than by the final distance.
+FULL_RETURN = {"InvertedPendulum-v5": 1000.0}
+
+
+def missed(env_id: str, condition: dict) -> bool:
+    """Whether a condition's noiseless final rollout misses: falls before the episode's end
+    (:data:`FULL_RETURN`), or ends farther than :data:`STUCK` from the target."""
+    if env_id in FULL_RETURN:
+        return condition["return_noiseless"] < FULL_RETURN[env_id]
+    return condition["distance_noiseless"] > STUCK
 
 
 def zero_action_returns(env_id: str, seeds: list[int]) -> list[float]:
@@ -60,7 +80,7 @@ def main(argv=None) -> int:
     p.add_argument("--eval-samples", type=int, default=5)
     p.add_argument("train_args", nargs="*", help="extra options of gpskit train (after --)")
     args = p.parse_args(argv)
-    train_args = args.train_args or DEFAULT_ARGS
+    train_args = args.train_args or ENV_ARGS.get(args.env, DEFAULT_ARGS)
     seeds = [int(s) for s in args.reset_seeds.split(",")]
 
     noiseless, noisy, stuck, walls, samples = [], [], 0, [], None
@@ -79,7 +99,7 @@ def main(argv=None) -> int:
             for c in result["conditions"]:
                 noiseless.append(c["return_noiseless"])
                 noisy.extend(c["returns"])
-                stuck += c["distance_noiseless"] > STUCK
+                stuck += missed(args.env, c)
             per = [round(c["return_noiseless"], 2) for c in result["conditions"]]
             print(f"noise seed {ns}: {samples} samples, {walls[-1]:.1f} s; noiseless return per reset seed {per}")
     zero = zero_action_returns(args.env, seeds)
@@ -89,8 +109,10 @@ def main(argv=None) -> int:
     print(f"{args.env}, reset seeds {args.reset_seeds}, noise seeds {args.noise_seeds}, "
           f"gpskit train ... {' '.join(train_args)}")
     print()
+    miss = (f"falls before step {FULL_RETURN[args.env]:.0f}" if args.env in FULL_RETURN
+            else f"final distance > {STUCK}")
     print("| | median return (noiseless) | range | median return (noisy, "
-          f"{args.eval_samples} per pair) | final distance > {STUCK} | samples per run | wall time per run |")
+          f"{args.eval_samples} per pair) | {miss} | samples per run | wall time per run |")
     print("|---|---|---|---|---|---|---|")
     print(f"| LQR-FLM | {statistics.median(noiseless):.2f} | {min(noiseless):.2f} to {max(noiseless):.2f} | "
           f"{statistics.median(noisy):.2f} | {stuck}/{n} | {samples} | {statistics.median(walls):.1f} s |")
