@@ -45,10 +45,10 @@ class GymConfig:
     """Env steps (actions applied) per episode; 0: the env's max_episode_steps (one gymnasium episode)."""
     smooth: float = 0.0
     """Rounds the reward's distance terms off near zero: sqrt(d^2 + s^2) - s in place of d (0: the reward's own)."""
-    terminate: Literal["hold", "continue", "restart"] = "hold"
-    """After the env says terminated: hold the terminal state for the rest of the episode (its cost
-    counted each step), keep stepping the env, or restart the condition on the next step (so that
-    every step's dynamics are those of the system before it fell)."""
+    terminate: Literal["restart", "hold", "continue"] = "restart"
+    """After the env says terminated: restart the condition on the next step (so that the dynamics
+    fitted at every step are those of the system before it fell), hold the terminal state for the
+    rest of the episode (its cost counted each step), or keep stepping the env."""
 
     def __post_init__(self):
         from gpskit.tasks.gym_rewards import parse_kwargs, parse_seeds

@@ -20,8 +20,8 @@ keyword arguments that change them change the cost too.
   the reward: (cart/rail)² + (angle/0.2)² + 0.01 (velocities)² + 0.01 u², with rail the slider's
   range (1): the reward ignores the cart, but a cart that reaches the end of its rail (the
   slider's joint limit) knocks the pole over. The angle term is below 1 while the pole is up
-  and above 1 once it has fallen; with ``terminate="hold"`` the fallen state is held, so each
-  step lost costs more than 1, as each step lost loses a reward of 1.
+  and above 1 once it has fallen (with ``terminate="hold"`` the fallen state is held, so each
+  step lost costs more than 1, as each step lost loses a reward of 1).
 
 The distance terms are exact (:class:`gpskit.costs.DistanceCost`, smooth=0) unless ``smooth``
 rounds them off near zero.
@@ -144,7 +144,7 @@ def parse_kwargs(text: str, what: str = "gym.kwargs") -> dict[str, Any]:
 
 
 def make_gym_task(env_id: str, seeds: Sequence[int] = (0,), env_kwargs: Mapping[str, Any] | None = None,
-                  steps: int = 0, smooth: float = 0.0, terminate: str = "hold"):
+                  steps: int = 0, smooth: float = 0.0, terminate: str = "restart"):
     """The task of ``gpskit train gym:ENV_ID``: :class:`~gpskit.tasks.gym_task.GymTask` on
     ``gymnasium.make(env_id, **env_kwargs)`` with the reward-derived cost, one condition per reset
     seed, ``steps`` env steps per episode (0: the env's ``max_episode_steps``), and the actuated

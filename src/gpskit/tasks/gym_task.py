@@ -30,19 +30,20 @@ direction: :mod:`gpskit.tasks.task_env`).
   which the env says ``terminated`` (included), as gymnasium counts an episode's return;
   :meth:`GymTask.episode_return` reports it after a rollout. ``truncated`` is ignored: the
   horizon is ``T``.
-- **Termination** (``terminate``): ``"hold"`` (default) stops stepping the env at the first
+- **Termination** (``terminate``): ``"restart"`` (default) returns the terminal observation,
+  then, on the next step (whose action is not applied), puts the env back at the condition's
+  start and goes on from there, as often as the env terminates. Every step after a fall is then
+  again a transition of the system in the regime the task is about (the pendulum up), so the
+  dynamics LQR-FLM fits at each step are those of the system its controller must control there.
+  One transition per termination (terminal state to start) is not physical, and a fall costs
+  only its own states, not the steps it loses (the return, not the cost, counts those).
+  :attr:`GymTask.restarts` counts the restarts. ``"hold"`` stops stepping the env at the first
   ``terminated``; every later step returns that terminal observation again (the action has no
-  effect), so the cost prices the terminal state once per remaining step: falling early costs
-  more than falling late. ``"continue"`` steps the env on (MuJoCo keeps simulating, e.g. the
-  fallen pendulum lies on the ground). ``"restart"`` returns the terminal observation, then, on
-  the next step (whose action is not applied), puts the env back at the condition's start and
-  goes on from there, as often as the env terminates: every later step is again a transition of
-  the system in the regime the task is about (the pendulum up), so the dynamics fitted at each
-  step describe the system the controller must control there; "hold" gives those steps a state
-  that no action moves, "continue" the fallen system. One transition per termination (terminal
-  state to start) is not physical. :attr:`GymTask.restarts` counts the restarts. Whatever the
-  rule, :attr:`GymTask.terminated_at` is the step at which the env first said ``terminated``
-  and the return stops there.
+  effect), so the cost prices the terminal state once per remaining step, but the dynamics
+  fitted after a fall are a state no action moves. ``"continue"`` steps the env on (MuJoCo keeps
+  simulating: the fitted dynamics after a fall are those of the fallen pendulum lying at its
+  joint limit). Whatever the rule, :attr:`GymTask.terminated_at` is the step at which the env
+  first said ``terminated`` and the return stops there.
 - **Unstable simulation.** A non-finite action, observation or MuJoCo state, or any new MuJoCo
   warning during a step, raises :class:`~gpskit.tasks.base.SimulationError` (the samplers then
   replace the rollout).
@@ -130,15 +131,15 @@ class GymTask(Task):
     name:
         The task's name (default: the env id).
     terminate:
-        ``"hold"`` (default): after the env says ``terminated`` the terminal observation is held
-        for the rest of the horizon; ``"continue"``: the env is stepped on; ``"restart"``: the
-        step after the terminal observation starts the condition again (see the module docstring).
+        ``"restart"`` (default): the step after the terminal observation starts the condition
+        again; ``"hold"``: the terminal observation is held for the rest of the horizon;
+        ``"continue"``: the env is stepped on (see the module docstring).
     """
 
     def __init__(self, env_or_id, cost: Cost | Callable, seeds: Sequence[int] = (0,), T: int | None = None,
                  env_kwargs: Mapping[str, Any] | None = None, *, metric: Callable[[np.ndarray], float] | None = None,
                  q_index: Sequence[int] | None = None, qdot_index: Sequence[int] | None = None,
-                 trace_index: Sequence[int] | None = None, name: str | None = None, terminate: str = "hold"):
+                 trace_index: Sequence[int] | None = None, name: str | None = None, terminate: str = "restart"):
         if terminate not in TERMINATE:
             raise ValueError(f"terminate: expected one of {', '.join(TERMINATE)}, got {terminate!r}")
         self.terminate = terminate
