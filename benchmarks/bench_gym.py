@@ -102,6 +102,9 @@ def main(argv=None) -> int:
                 stuck += missed(args.env, c)
             per = [round(c["return_noiseless"], 2) for c in result["conditions"]]
             print(f"noise seed {ns}: {samples} samples, {walls[-1]:.1f} s; noiseless return per reset seed {per}")
+    if args.env in FULL_RETURN:
+        short = sum(r < FULL_RETURN[args.env] for r in noisy)
+        print(f"noisy rollouts that fall before the episode's end: {short}/{len(noisy)}")
     zero = zero_action_returns(args.env, seeds)
     print(f"zero action: return per reset seed {[round(float(z), 2) for z in zero]}")
     n = len(noiseless)

@@ -102,7 +102,7 @@ def test_terminated_episodes_hold_the_terminal_state_with_its_cost():
     """InvertedPendulum-v5 terminates once |angle| > 0.2: with terminate="hold" the terminal
     observation is held for the rest of the horizon, the env is not stepped again, the return is
     gymnasium's (steps survived), and each held step costs at least 1 (the surrogate cost)."""
-    task = make_gym_task("InvertedPendulum-v5", seeds=(0,), steps=60)
+    task = make_gym_task("InvertedPendulum-v5", seeds=(0,), steps=60, terminate="hold")
     assert task.T == 61 and task.describe()["terminate"] == "hold"
     assert np.array_equal(task.q_index, [0]) and np.array_equal(task.qdot_index, [2])
     task.reset(0)
@@ -150,8 +150,9 @@ def test_terminate_restart_shows_the_fall_then_starts_the_condition_again():
     step (its action not applied) the condition's start, exactly, and stepping goes on from
     there; every later fall restarts again; the return is still gymnasium's (up to the first
     termination)."""
-    task = make_gym_task("InvertedPendulum-v5", seeds=(3,), steps=60, terminate="restart")
-    assert task.describe()["terminate"] == "restart"
+    task = make_gym_task("InvertedPendulum-v5", seeds=(3,), steps=60)
+    assert task.describe()["terminate"] == "restart"                  # the default
+    assert RunConfig().gym.terminate == "restart"
     x0 = task.start_observation(0)
     task.reset(0)
     X = [task.step(np.array([3.0]))[0] for _ in range(task.T - 1)]   # pushes the pole over, again and again
@@ -254,3 +255,31 @@ def test_gym_settings_decide_the_run_digest():
     # Other tasks ignore the section.
     p, q = to_dict(RunConfig()), to_dict(RunConfig(gym=type(RunConfig().gym)(seeds="1")))
     assert config_digest(p) == config_digest(q)
+
+
+def _bench_gym():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_gym.py"
+    spec = importlib.util.spec_from_file_location("bench_gym", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_gym_scores_the_pendulum_by_falls_and_the_others_by_distance(capsys):
+    bench = _bench_gym()
+    up = {"return_noiseless": 1000.0, "distance_noiseless": 0.15}
+    fell = {"return_noiseless": 999.0, "distance_noiseless": 0.01}
+    assert not bench.missed("InvertedPendulum-v5", up) and bench.missed("InvertedPendulum-v5", fell)
+    assert bench.missed("Reacher-v5", up) and not bench.missed("Reacher-v5", fell)
+    assert "restart" in bench.ENV_ARGS["InvertedPendulum-v5"]
+    # A tiny run end to end: 30-step episodes never reach the full return of 1000, so the one
+    # pair and both noisy rollouts count as falls.
+    assert bench.main(["--env", "InvertedPendulum-v5", "--reset-seeds", "3", "--noise-seeds", "0",
+                       "--eval-samples", "2", "--", "--iterations", "1", "--samples", "2", "--gym.steps", "30"]) == 0
+    text = capsys.readouterr().out
+    row = next(line for line in text.splitlines() if line.startswith("| LQR-FLM |"))
+    assert "| falls before step 1000 |" in text and row.endswith(" s |") and "| 1/1 | 2 |" in row
+    assert "noisy rollouts that fall before the episode's end: 2/2" in text
