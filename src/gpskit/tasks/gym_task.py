@@ -65,7 +65,7 @@ from gpskit.tasks.base import SimulationError, Task
 from gpskit.tasks.physics import Physics, mujoco
 
 #: What happens after the env says ``terminated`` (see the module docstring).
-TERMINATE = ("hold", "continue", "restart")
+TERMINATE = ("restart", "hold", "continue")
 
 
 def _env_name(env) -> str:
