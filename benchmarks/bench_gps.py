@@ -23,9 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from gpskit.experiment.config import RunConfig, from_dict
-from gpskit.experiment.evaluate import evaluate_run
+from gpskit.experiment.evaluate import evaluate
 from gpskit.experiment.policy_eval import selection_key
 from gpskit.experiment.runner import Run
+from gpskit.experiment.storage import write_json
+from gpskit.plots import draw_evaluation
 
 
 def parse_value(text: str):
@@ -60,7 +62,10 @@ def one(task: str, algo: str, seed: int, iterations: int, overrides: list[str], 
     run = Run.create(path, cfg, overwrite=True)
     rows = run.train(progress=False)
     t1 = time.perf_counter()
-    result = evaluate_run(path, samples=samples, holes=holes if task.startswith("hole") else None)
+    ev = evaluate(path, samples=samples, holes=holes if task.startswith("hole") else None)
+    draw_evaluation(ev, path)                       # RUN/plots/policy_holes.png, as gpskit eval draws it
+    write_json(path / "eval.json", ev.result)
+    result = ev.result
     t2 = time.perf_counter()
     section = result["holes"] if "holes" in result else result["policy"]
     return {"task": task, "algo": algo, "seed": seed, "iterations": iterations,

@@ -59,3 +59,18 @@ def test_no_algorithm_imports_a_concrete_task():
                 [a.name for a in node.names] if isinstance(node, ast.Import) else []
             for name in names:
                 assert not name.startswith("gpskit.tasks") or name == "gpskit.tasks.base", f"{path.name}: {name}"
+
+
+def test_experiment_imports_nothing_of_the_face():
+    """experiment/ returns data; cli.py, plots.py and video.py draw and print it."""
+    import ast
+    from pathlib import Path
+
+    root = Path(gpskit.__file__).parent / "experiment"
+    face = ("gpskit.cli", "gpskit.plots", "gpskit.video")
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [node.module or ""] if isinstance(node, ast.ImportFrom) else \
+                [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            for name in names:
+                assert name not in face, f"experiment/{path.name} imports {name}"

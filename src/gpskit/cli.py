@@ -486,14 +486,18 @@ def _dispatch(args) -> int:
         _report(run, rows)
         return 0
     if args.command == "eval":
-        from gpskit.experiment.evaluate import evaluate_run
+        from gpskit.experiment.evaluate import evaluate
+        from gpskit.experiment.storage import write_json
+        from gpskit.plots import draw_evaluation
 
         if args.samples < 1:
             raise UserError(f"--samples: expected an integer >= 1, got {args.samples}")
         if args.holes is not None and args.holes < 1:
             raise UserError(f"--holes: expected an integer >= 1, got {args.holes}")
-        result = evaluate_run(args.run, samples=args.samples, seed=args.seed, holes=args.holes,
-                              policy=args.policy)
+        ev = evaluate(args.run, samples=args.samples, seed=args.seed, holes=args.holes, policy=args.policy)
+        draw_evaluation(ev, args.run)
+        write_json(args.run / "eval.json", ev.result)
+        result = ev.result
         # Tasks with their own success test (the basket tasks) say "success"; the peg tasks
         # count a final distance below 0.1 as inserted.
         word = "success" if result.get("success_test") == "task" else "inserted"

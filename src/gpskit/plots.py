@@ -168,6 +168,23 @@ def plot_policy_holes(task, mean_X: np.ndarray, noisy_X: Sequence[np.ndarray], d
     return save_figure(fig, path)
 
 
+def draw_evaluation(ev, run_path: Path) -> list[Path]:
+    """The figures of an evaluation (:func:`gpskit.experiment.evaluate.evaluate`): with held-out
+    holes, ``RUN/plots/policy_holes.png`` (:func:`plot_policy_holes` on the run's task moved to
+    those holes), its path recorded in the ``holes`` section as ``figure``. Returns the files."""
+    if ev.held_out is None:
+        return []
+    h = ev.held_out
+    task = ev.task.with_holes(h.positions)
+    try:
+        figure = plot_policy_holes(task, h.mean_X, h.noisy_X, h.distances, Path(run_path) / "plots" / "policy_holes.png",
+                                   title=f"{display_name(Path(run_path))}: policy on held-out holes")
+    finally:
+        task.close()
+    ev.result["holes"]["figure"] = str(figure)
+    return [figure]
+
+
 def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
     """`gpskit plot`: one distance figure over all runs, and each run's trace figure."""
     from gpskit.experiment.runner import Run

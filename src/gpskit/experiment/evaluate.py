@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from gpskit.experiment.policy_eval import HeldOutRollouts
 from gpskit.experiment.runner import Run, sample_seeds
 from gpskit.experiment.storage import check_writable, write_json
 from gpskit.sampling import Sampler
+from gpskit.tasks.base import Task
 
 INSERTED = 0.1
 
@@ -50,10 +53,22 @@ def _evaluate(sampler, actors, samples, seed):
     return out
 
 
-def evaluate_run(path: Path, samples: int = 10, seed: int = 12345, holes: int | None = None,
-                 policy: Path | None = None) -> dict:
+@dataclass
+class Evaluation:
+    """What :func:`evaluate` measured: ``result`` (the content of ``eval.json``), the run's
+    ``task`` and, with held-out holes, the policy's rollouts there (``held_out``), which the face
+    draws (:func:`gpskit.plots.draw_evaluation`)."""
+
+    result: dict
+    task: Task
+    held_out: HeldOutRollouts | None = None
+
+
+def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None = None,
+             policy: Path | None = None) -> Evaluation:
     """Roll out each condition's final controller once without noise and ``samples`` times with
-    its noise; writes and returns ``eval.json``.
+    its noise; returns the numbers of ``eval.json`` (written by :func:`evaluate_run`, or by the
+    caller after it drew the figures).
 
     The top-level numbers are for the *final* controllers (after the last update, which no
     training rollout has tried). ``last_sampled`` holds the same numbers for the controllers
@@ -84,9 +99,19 @@ def evaluate_run(path: Path, samples: int = 10, seed: int = 12345, holes: int | 
         result["last_sampled"] = _evaluate(sampler, previous, samples, seed)
     from gpskit.algorithms.gps import PolicyAlgorithm
 
+    held_out = None
     if policy is not None or holes is not None or isinstance(run.algo, PolicyAlgorithm):
         from gpskit.experiment.policy_eval import evaluate_policy
 
-        result.update(evaluate_policy(run, samples, seed, holes=holes, policy_path=policy))
-    write_json(Path(path) / "eval.json", result)
-    return result
+        section, held_out = evaluate_policy(run, samples, seed, holes=holes, policy_path=policy)
+        result.update(section)
+    return Evaluation(result, run.task, held_out)
+
+
+def evaluate_run(path: Path, samples: int = 10, seed: int = 12345, holes: int | None = None,
+                 policy: Path | None = None) -> dict:
+    """:func:`evaluate`, then writes its numbers to ``eval.json`` and returns them; draws no
+    figure (``gpskit eval`` also draws the held-out holes' figure)."""
+    ev = evaluate(path, samples, seed, holes, policy)
+    write_json(Path(path) / "eval.json", ev.result)
+    return ev.result

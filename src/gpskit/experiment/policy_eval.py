@@ -7,6 +7,7 @@ policy evaluated on a hole task does not know where the hole is. Used by
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,19 @@ def _rollouts(task, policy, samples: int, seed: int):
     return mean_X, mean_d, noisy_X, np.array(noisy_d)
 
 
+@dataclass
+class HeldOutRollouts:
+    """The policy's rollouts on held-out hole positions, for the face to draw
+    (:func:`gpskit.plots.draw_evaluation`): the positions [K, n_hole], the noiseless rollouts'
+    states mean_X [K, T, dX] and final distances [K], and per position the noisy rollouts'
+    states [n, T, dX]."""
+
+    positions: np.ndarray
+    mean_X: np.ndarray
+    noisy_X: list[np.ndarray]
+    distances: np.ndarray
+
+
 def selection_key(success_rate: float, mean_distance: float) -> tuple:
     """Sort key of the rule that chooses among runs without held-out holes (smaller is better):
     the most training conditions inserted by the policy's mean, then its lowest mean distance."""
@@ -70,17 +84,19 @@ def _summary(mean_d, noisy_d) -> dict:
 
 
 def evaluate_policy(run, samples: int = 10, seed: int = 12345, holes: int | None = None,
-                    policy_path: Path | None = None, plot: bool = True) -> dict:
+                    policy_path: Path | None = None) -> tuple[dict, HeldOutRollouts | None]:
     """The ``policy`` section (the run's conditions) and, with ``holes``, the ``holes`` section
     (K positions drawn uniformly from the task's region with ``default_rng(seed)``: the mean
     policy's success rate, final distance < 0.1, its mean distance, the same with the policy's
-    noise over ``samples`` rollouts per position, and the positions). Also draws
-    ``plots/policy_holes.png`` and, for the run's own policy, writes ``policy.safetensors``."""
+    noise over ``samples`` rollouts per position, and the positions), with the held-out rollouts
+    themselves (None without ``holes``) for the figure. For the run's own policy, also writes
+    ``policy.safetensors``."""
     policy = run_policy(run, policy_path)
     path = Path(run.path)
     out: dict = {"policy_source": str(policy_path) if policy_path else str(path / POLICY_FILE)}
     mean_X, mean_d, _, noisy_d = _rollouts(run.task, policy, samples, seed)
     out["policy"] = _summary(mean_d, noisy_d)
+    rollouts = None
     if holes is not None:
         task = run.task
         if task.holes is None:
@@ -91,18 +107,13 @@ def evaluate_policy(run, samples: int = 10, seed: int = 12345, holes: int | None
         held_out = task.with_holes(positions)
         try:
             hX, hd, hnX, hnd = _rollouts(held_out, policy, samples, seed)
-            section = {"positions": positions.tolist(), "K": holes, **_summary(hd, hnd)}
-            out["holes"] = section
-            if plot:
-                from gpskit.plots import display_name, plot_policy_holes
-
-                out["holes"]["figure"] = str(plot_policy_holes(held_out, hX, hnX, hd, path / "plots" / "policy_holes.png",
-                                                               title=f"{display_name(path)}: policy on held-out holes"))
         finally:
             held_out.close()
+        out["holes"] = {"positions": positions.tolist(), "K": holes, **_summary(hd, hnd)}
+        rollouts = HeldOutRollouts(positions, hX, hnX, hd)
     if policy_path is None:
         policy.save(path / POLICY_FILE)
-    return out
+    return out, rollouts
 
 
 def select_run(paths) -> dict:
