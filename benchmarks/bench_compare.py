@@ -15,6 +15,8 @@ are continued, not restarted).
 
     python benchmarks/bench_compare.py                       # both tasks, everything (hours)
     python benchmarks/bench_compare.py --tasks peg2d --no-pilco --out /tmp/cmp
+    python benchmarks/bench_compare.py --tasks peg2d --no-pilco --algos lqr-flm,rwr@5 --seeds 1 \\
+        --budget 10 --sweep-seeds 1 --out /tmp/cmp --figures /tmp/cmp     # a seconds-long check
 
 Finished (method, seed) runs in ``--out`` are reused, so an interrupted benchmark continues where
 it stopped. Each run's wall time is in ``OUT/TASK/runs.csv``. ``--ray [ADDRESS]`` trains the runs
@@ -50,11 +52,14 @@ def pilco_spec(task: str, out: Path) -> str:
 
 
 def command(task: str, out: Path, pilco: bool, args) -> list[str]:
-    algos = BASE_ALGOS + ("," + pilco_spec(task, out) if pilco else "")
-    argv = ["--quiet", "compare", task, "--algos", algos, "--seeds", "3", "--budget", "400",
-            "--out", str(out / task), "--sweep-seeds", "2"]
+    algos = args.algos + ("," + pilco_spec(task, out) if pilco else "")
+    argv = ["--quiet", "compare", task, "--algos", algos, "--seeds", str(args.seeds), "--budget", str(args.budget),
+            "--out", str(out / task), "--sweep-seeds", str(args.sweep_seeds)]
+    # The sweeps of the methods in --algos (gpskit compare refuses a sweep no method uses).
+    names = {m.split("@")[0].split(":")[0] for m in algos.split(",")}
     for s in SWEEPS:
-        argv += ["--sweep", s]
+        if s.split(".")[0] in names:
+            argv += ["--sweep", s]
     if pilco and task == "peg2d":
         argv += ["--sweep", "pilco.inducing=25,50", "--sweep", "pilco.cost_width=0.5,1.0",
                  "--sweep-budget", "pilco=100", "--sweep-seeds", "pilco=1",
@@ -70,6 +75,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tasks", nargs="+", default=["peg2d", "peg3d"])
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "compare")
+    p.add_argument("--algos", default=BASE_ALGOS,
+                   help=f"methods other than PILCO, as gpskit compare --algos (default: {BASE_ALGOS}); the "
+                        "sweeps of the methods left out are left out too")
+    p.add_argument("--seeds", type=int, default=3, help="seeds per method (default: 3)")
+    p.add_argument("--budget", type=int, default=400, help="real samples per run (default: 400)")
+    p.add_argument("--sweep-seeds", type=int, default=2, help="seeds per sweep value (default: 2)")
     p.add_argument("--no-pilco", action="store_true", help="leave PILCO out (the slow part)")
     p.add_argument("--pilco-peg2d-budget", type=int, default=400, help="PILCO's real samples on peg2d (3 seeds)")
     p.add_argument("--pilco-peg3d-budget", type=int, default=25, help="PILCO's real samples on peg3d")

@@ -64,11 +64,11 @@ def run(repeats: int, Ns) -> list[tuple[str, float, float, str]]:
     return rows
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--N", type=int, nargs="+", default=[5, 10, 20])
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     print(f"{'measurement':48s} {'median ms':>10s} {'min ms':>8s}  notes")
     for name, med, lo, note in run(args.repeats, args.N):
         print(f"{name:48s} {med:10.2f} {lo:8.2f}  {note}")
