@@ -1,20 +1,42 @@
-"""The stability benchmark's bookkeeping, and a tiny-budget run of it end to end."""
+"""Every script in benchmarks/ run end to end on a tiny budget (bench_ray.py: test_bench_ray.py),
+each test checking what the script printed or wrote, and the bookkeeping of some of them."""
 
 from __future__ import annotations
 
+import csv
 import importlib.util
+import json
+import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_stability.py"
+REPO = Path(__file__).resolve().parents[1]
+BENCH = REPO / "benchmarks" / "bench_stability.py"
+#: A small policy, so that the GPS and MDGPS runs below take seconds.
+SMALL_GPS = ["gps.epochs=5", "gps.hidden_units=8"]
+SMALL_MDGPS = ["--mdgps.epochs", "5", "--mdgps.hidden-units", "8"]
+
+
+def _load(name: str):
+    """The script benchmarks/NAME.py as a module (the scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    # Registered, as an imported module is: dataclasses (bench_peg's Job) look their module up.
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_stability", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return _load("bench_stability")
+
+
+def test_every_benchmark_script_has_a_smoke_test():
+    here = Path(__file__).read_text() + (REPO / "tests" / "test_bench_ray.py").read_text()
+    for script in sorted((REPO / "benchmarks").glob("*.py")):
+        assert f'"{script.stem}' in here, f"benchmarks/{script.name} has no smoke test"
 
 
 def test_summarize_counts_first_insertion_kept_share_and_climbs():
@@ -49,3 +71,127 @@ def test_bench_basket_summary_and_a_tiny_run(tmp_path, capsys):
     assert bench.main(["--tasks", "basket-in", "--seeds", "0", "--iterations", "1", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "| basket-in | 0 |" in text and (out / "basket-in-seed0" / "eval.json").exists()
+
+
+def test_bench_cli_times_a_tiny_train_command(capsys):
+    bench = _load("bench_cli")
+    assert bench.main(["--threads", "1", "--concurrent", "1", "--repeats", "1", "--", "pointmass",
+                       "--iterations", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "`gpskit train pointmass --iterations 1`" in out and "1 repeats" in out
+    row = next(line for line in out.splitlines() if line.startswith("| 1 | 1 |"))
+    wall = float(row.split("|")[3].split()[0])
+    assert wall > 0
+
+
+def test_bench_compare_runs_the_methods_given_with_their_sweeps_only(tmp_path, capsys):
+    bench = _load("bench_compare")
+    out, figures = tmp_path / "cmp", tmp_path / "figures"
+    assert bench.main(["--tasks", "peg2d", "--no-pilco", "--algos", "lqr-flm,rwr@5", "--seeds", "1",
+                       "--budget", "10", "--sweep-seeds", "1", "--out", str(out), "--figures", str(figures)]) == 0
+    printed = capsys.readouterr().out
+    # Only rwr's sweep goes to gpskit compare: the others name methods left out.
+    assert "--sweep rwr.temperature=0.05,0.1,0.3" in printed and "reps.epsilon" not in printed
+    with open(out / "peg2d" / "summary.csv", newline="") as f:
+        rows = {r["algo"]: r for r in csv.DictReader(f)}
+    assert sorted(rows) == ["lqr-flm@5", "rwr@5"]
+    assert all(r["seeds"] == "1" and r["samples"] == "10" for r in rows.values())
+    chosen = json.loads((out / "peg2d" / "chosen.json").read_text())
+    assert chosen["rwr@5"]["temperature"] in (0.05, 0.1, 0.3)
+    assert rows["rwr@5"]["settings"] == f"temperature={chosen['rwr@5']['temperature']}"
+    assert (figures / "compare_peg2d.png").stat().st_size > 0
+
+
+def test_bench_dynamics_measures_every_fit_on_small_sizes(capsys):
+    results = _load("bench_dynamics").main(["--repeats", "1", "--T", "20", "--dX", "6", "--dU", "2"])
+    for N in (5, 10, 20):
+        assert results[f"fit_dynamics N={N}, prior"][0] > 0 and results[f"fit_dynamics N={N}, no prior"][0] > 0
+    assert any(k.startswith("EM on 380 pts, D=14, K=") for k in results)   # 20 rollouts x 19 steps, 6+2+6
+    assert 0 < results["(fraction of responsibilities > 1e-15)"][0] <= 1
+    assert capsys.readouterr().out.count(" ms") >= 2
+
+
+def test_bench_gps_table_results_and_the_held_out_figure(tmp_path, capsys):
+    bench = _load("bench_gps")
+    out = tmp_path / "runs"
+    assert bench.main(["--tasks", "hole2d", "--seeds", "0", "--iterations", "1", "--samples", "1", "--holes", "2",
+                       "--set", "samples=2", *sum((["--set", s] for s in SMALL_GPS), []), "--out", str(out)]) == 0
+    assert "| hole2d | gps | held-out holes (2) | 1 |" in capsys.readouterr().out
+    (r,) = json.loads((out / "results.json").read_text())["results"]
+    assert r["training_samples"] == 2 * 4 and r["K"] == 2          # 2 samples on each of hole2d's 4 conditions
+    ev = json.loads((out / "hole2d-gps-seed0" / "eval.json").read_text())
+    assert ev["holes"]["success_rate"] == r["success_rate"] and Path(ev["holes"]["figure"]).is_file()
+
+
+def test_bench_gym_against_the_zero_action_on_one_reset_seed(capsys):
+    bench = _load("bench_gym")
+    assert bench.main(["--noise-seeds", "0", "--reset-seeds", "1001", "--eval-samples", "1", "--",
+                       "--iterations", "1", "--samples", "2"]) == 0
+    out = capsys.readouterr().out
+    lqr = next(line for line in out.splitlines() if line.startswith("| LQR-FLM |")).split("|")
+    zero = next(line for line in out.splitlines() if line.startswith("| zero action |")).split("|")
+    assert lqr[5].strip() in ("0/1", "1/1") and lqr[6].strip() == "2"     # one pair; 2 training samples
+    assert np.isfinite(float(lqr[2])) and np.isfinite(float(zero[2]))
+
+
+def test_bench_peg_writes_its_section_elsewhere_than_benchmarks_md(tmp_path, capsys):
+    bench = _load("bench_peg")
+    repo_md = (REPO / "BENCHMARKS.md").read_bytes()
+    md, figures = tmp_path / "B.md", tmp_path / "figures"
+    assert bench.main(["--tasks", "peg2d", "--seeds", "0", "--priors", "gmm", "--budget", "5", "--out",
+                       str(tmp_path / "runs"), "--write-md", "--md", str(md), "--figures", str(figures)]) == 0
+    assert "peg2d-gmm-seed0" in capsys.readouterr().out
+    text = md.read_text()
+    assert bench.SECTION in text and "| peg2d | GMM prior | 5 | 5 | " in text
+    assert (figures / "peg2d_distance.png").is_file() and (figures / "peg2d_traces_seed0.png").is_file()
+    (r,) = json.loads((tmp_path / "runs" / "results.json").read_text())["runs"]
+    assert r["iterations"] == 1 and r["samples"] == [5]
+    assert (REPO / "BENCHMARKS.md").read_bytes() == repo_md
+
+
+def test_bench_trajopt_times_each_step_once(capsys):
+    _load("bench_trajopt").main(["--repeats", "1", "--N", "5"])
+    rows = capsys.readouterr().out.splitlines()[1:]
+    names = [r[:48].strip() for r in rows]
+    assert names == ["lqr_backward (N=5)", "forward_pass (N=5)", "kl_constrained_update, eta0=1 (N=5)",
+                     "kl_constrained_update, warm eta0 (N=5)"]
+    assert all(float(r[48:].split()[0]) > 0 for r in rows) and "evaluations" in rows[2]
+
+
+def test_diagnose_drift_tables_and_the_reuse_of_its_runs(tmp_path, capsys):
+    diag = _load("diagnose_drift")
+    argv = ["--task", "pointmass", "--seeds", "1", "--iterations", "2", "--out", str(tmp_path)]
+    assert diag.main(argv) == 0
+    first = capsys.readouterr().out
+    assert first.count("\n| 0 | ") == 2 and "pointmass, 1 seeds, 2 iterations" in first
+    stamp = (tmp_path / "seed0" / "checkpoint.npz").stat().st_mtime_ns
+    assert diag.main(argv + ["--reuse"]) == 0
+    # The same tables, without the training run's report line: the run was analysed, not retrained.
+    again = capsys.readouterr().out
+    assert again.startswith("| seed |") and first.endswith(again) and "2 iterations, 10 samples" in first
+    assert (tmp_path / "seed0" / "checkpoint.npz").stat().st_mtime_ns == stamp
+
+
+@pytest.fixture(scope="module")
+def mdgps_run(tmp_path_factory):
+    """A one-iteration MDGPS run on hole2d with a small policy."""
+    from gpskit.cli import main as gpskit
+
+    path = tmp_path_factory.mktemp("mdgps") / "run"
+    assert gpskit(["--quiet", "train", "hole2d", "--algo", "mdgps", "--iterations", "1", "--samples", "2",
+                   "--out", str(path), *SMALL_MDGPS]) == 0
+    return path
+
+
+def test_diagnose_mdgps_gains_of_a_finished_run(mdgps_run, capsys):
+    assert _load("diagnose_mdgps").main(["gains", str(mdgps_run)]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith(f"| {mdgps_run.parent.name}/run |")]
+    assert [r.split("|")[2].strip() for r in rows] == ["0", "1", "2", "3"]       # hole2d's 4 conditions
+    assert all(len(r.split("|")[3].split()) == 4 for r in rows)                 # |K_t| at t = 10, 30, 60, 90
+
+
+def test_diagnose_mdgps_distills_the_controllers_into_a_policy(mdgps_run, capsys):
+    assert _load("diagnose_mdgps").main(["distill", str(mdgps_run), "--epochs", "2", "--augment", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "fitted on the last 1 iteration(s), 2 epochs, augment 2" in out
+    assert [line.split(":")[0].strip() for line in out.splitlines()[1:]] == [f"condition {c}" for c in range(4)]
