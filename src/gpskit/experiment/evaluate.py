@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gpskit.experiment.policy_eval import HeldOutRollouts
+from gpskit.experiment.policy_eval import HeldOutRollouts, evaluate_policy
 from gpskit.experiment.runner import Run, sample_seeds
 from gpskit.experiment.storage import check_writable, write_json
 from gpskit.sampling import Sampler
@@ -101,8 +101,6 @@ def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None
 
     held_out = None
     if policy is not None or holes is not None or isinstance(run.algo, PolicyAlgorithm):
-        from gpskit.experiment.policy_eval import evaluate_policy
-
         section, held_out = evaluate_policy(run, samples, seed, holes=holes, policy_path=policy)
         result.update(section)
     return Evaluation(result, run.task, held_out)
