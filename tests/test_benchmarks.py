@@ -1,5 +1,6 @@
-"""Every script in benchmarks/ run end to end on a tiny budget (bench_ray.py: test_bench_ray.py),
-each test checking what the script printed or wrote, and the bookkeeping of some of them."""
+"""Every script in benchmarks/ run end to end on a tiny budget (bench_ray.py in test_bench_ray.py,
+bench_gym.py in test_gym_cli.py), each test checking what the script printed or wrote, and the
+bookkeeping of some of them."""
 
 from __future__ import annotations
 
@@ -34,9 +35,9 @@ def _bench():
 
 
 def test_every_benchmark_script_has_a_smoke_test():
-    here = Path(__file__).read_text() + (REPO / "tests" / "test_bench_ray.py").read_text()
-    for script in sorted((REPO / "benchmarks").glob("*.py")):
-        assert f'"{script.stem}' in here, f"benchmarks/{script.name} has no smoke test"
+    tests = "".join(p.read_text() for p in sorted((REPO / "tests").glob("test_*.py")))
+    untested = [s.name for s in sorted((REPO / "benchmarks").glob("*.py")) if f'"{s.stem}' not in tests]
+    assert untested == []
 
 
 def test_summarize_counts_first_insertion_kept_share_and_climbs():
@@ -121,17 +122,6 @@ def test_bench_gps_table_results_and_the_held_out_figure(tmp_path, capsys):
     assert r["training_samples"] == 2 * 4 and r["K"] == 2          # 2 samples on each of hole2d's 4 conditions
     ev = json.loads((out / "hole2d-gps-seed0" / "eval.json").read_text())
     assert ev["holes"]["success_rate"] == r["success_rate"] and Path(ev["holes"]["figure"]).is_file()
-
-
-def test_bench_gym_against_the_zero_action_on_one_reset_seed(capsys):
-    bench = _load("bench_gym")
-    assert bench.main(["--noise-seeds", "0", "--reset-seeds", "1001", "--eval-samples", "1", "--",
-                       "--iterations", "1", "--samples", "2"]) == 0
-    out = capsys.readouterr().out
-    lqr = next(line for line in out.splitlines() if line.startswith("| LQR-FLM |")).split("|")
-    zero = next(line for line in out.splitlines() if line.startswith("| zero action |")).split("|")
-    assert lqr[5].strip() in ("0/1", "1/1") and lqr[6].strip() == "2"     # one pair; 2 training samples
-    assert np.isfinite(float(lqr[2])) and np.isfinite(float(zero[2]))
 
 
 def test_bench_peg_writes_its_section_elsewhere_than_benchmarks_md(tmp_path, capsys):
