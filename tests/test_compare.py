@@ -9,8 +9,9 @@ import pytest
 from gpskit.algorithms import ALGORITHMS
 from gpskit.algorithms.reps import REPS
 from gpskit.cli import main
-from gpskit.experiment.compare import (CompareError, CompareSpec, Method, parse_methods, run_config, samples_to,
-                                       summarize)
+from gpskit.experiment.compare import CompareSpec, run_config
+from gpskit.experiment.methods import CompareError, Method, parse_methods
+from gpskit.experiment.summary import samples_to, summarize
 from gpskit.experiment.storage import read_csv
 
 
@@ -43,7 +44,7 @@ def test_compare_tiny_budget_writes_csv_summary_and_figure(tmp_path, capsys):
     import json as _json
     cfg_path = out / "runs" / "reps@10" / "seed0" / "config.json"
     cfg = _json.loads(cfg_path.read_text())
-    cfg["cem"]["elite_fraction"] = 0.5
+    cfg["cem"] = {"elite_fraction": 0.5}        # as config.json files with every section hold it
     cfg_path.write_text(_json.dumps(cfg))
     assert main(argv) == 0
     cfg["reps"]["epsilon"] = 3.0

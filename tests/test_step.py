@@ -9,7 +9,7 @@ import pytest
 
 from helpers import explosive_dynamics, random_controller, random_cost, random_dynamics, random_problem
 
-from gpskit.algorithms.gps import GPSConfig
+from gpskit.algorithms.gps import GPSConfig, PolicyFitConfig
 from gpskit.algorithms.lqr_flm import LQRFLMConfig
 from gpskit.algorithms.mdgps import MDGPSConfig
 from gpskit.cli import _build_config, _parser, main
@@ -28,7 +28,7 @@ DATA = Path(__file__).parent / "data"
     ({"max_step_mult": True}, "max_step_mult"), ({"min_step_mult": 3.0, "max_step_mult": 2.0}, "min_step_mult"),
     ({"kl_tolerance": 1.0}, "kl_tolerance"), ({"init_eta": 0}, "init_eta"), ({"adaptive_step": 1}, "adaptive_step"),
     ({"action_limits": "yes"}, "action_limits"), ({"exploration_decay": 0.0}, "exploration_decay"),
-    ({"exploration_decay": 1.5}, "exploration_decay")])
+    ({"exploration_decay": 1.5}, "exploration_decay"), ({"actual_improvement": "paper"}, "actual_improvement")])
 def test_step_config_names_the_bad_field(kw, field):
     with pytest.raises(ValueError, match=f"^{field}: ") as err:
         TrajectoryStepConfig(**kw)
@@ -114,6 +114,13 @@ def test_step_adaptation():
         0.7, expected_cost(before, *prev), expected_cost(after, *prev), expected_cost(other, *new))
     assert adapt_step_mult(cfg, 0.7, prev, new, before, after, measured=other) == want
     assert 0.2 <= want <= 3.0
+    # Under the new model alone: the actual cost is prev minus what the new model sees gained.
+    one = TrajectoryStepConfig(min_step_mult=0.2, max_step_mult=3.0, actual_improvement="new-model")
+    prev_cost = expected_cost(before, *prev)
+    want = StepAdaptation(mult_min=0.2, mult_max=3.0).update(
+        0.7, prev_cost, expected_cost(after, *prev),
+        prev_cost - (expected_cost(before, *new) - expected_cost(other, *new)))
+    assert adapt_step_mult(one, 0.7, prev, new, before, after, measured=other) == want
 
 
 def test_step_adaptation_keeps_the_multiplier_when_a_models_cost_overflows(caplog):
@@ -138,7 +145,7 @@ def test_step_adaptation_keeps_the_multiplier_when_a_models_cost_overflows(caplo
 # ---------------------------------------------------------------------- config.json and options
 
 def test_step_settings_are_written_flat_into_each_algorithms_section():
-    cfg = RunConfig(gps=GPSConfig(step=TrajectoryStepConfig(kl_step=0.3), epochs=7),
+    cfg = RunConfig(gps=GPSConfig(step=TrajectoryStepConfig(kl_step=0.3), policy=PolicyFitConfig(epochs=7)),
                     mdgps=MDGPSConfig(dynamics=DynamicsConfig(prior="none")))
     d = to_dict(cfg)
     assert d["gps"]["kl_step"] == 0.3 and d["gps"]["epochs"] == 7 and "step" not in d["gps"]
@@ -190,7 +197,7 @@ def test_a_run_directory_from_before_the_stable_step_keeps_its_settings():
      lambda c: c.lqr_flm.step == TrajectoryStepConfig(kl_step=0.3, max_step_mult=4.0, action_limits=True)
      and c.lqr_flm.dynamics.prior == "none"),
     (["--algo", "gps", "--gps.kl-step", "0.1", "--gps.prior-strength", "2", "--gps.epochs", "3"],
-     lambda c: c.gps.step.kl_step == 0.1 and c.gps.dynamics.prior_strength == 2.0 and c.gps.epochs == 3),
+     lambda c: c.gps.step.kl_step == 0.1 and c.gps.dynamics.prior_strength == 2.0 and c.gps.policy.epochs == 3),
     (["--algo", "mdgps", "--mdgps.kl-step", "0.4", "--no-mdgps.adaptive-step", "--mdgps.regularization", "1e-4"],
      lambda c: c.mdgps.step == TrajectoryStepConfig(kl_step=0.4, adaptive_step=False, max_step_mult=2.0,
                                                     exploration_decay=1.0)
@@ -199,8 +206,8 @@ def test_a_run_directory_from_before_the_stable_step_keeps_its_settings():
     # (GPS's init_var, the policy's, against the run's --init-var) keeps it.
     (["--algo", "gps", "--kl-step", "0.1", "--no-adaptive-step", "--epochs", "3", "--gps.init-var", "0.5",
       "--init-var", "2"],
-     lambda c: c.gps.step.kl_step == 0.1 and not c.gps.step.adaptive_step and c.gps.epochs == 3
-     and c.gps.init_var == 0.5 and c.init_var == 2.0 and c.lqr_flm.step.kl_step == 0.2)])
+     lambda c: c.gps.step.kl_step == 0.1 and not c.gps.step.adaptive_step and c.gps.policy.epochs == 3
+     and c.gps.policy.init_var == 0.5 and c.init_var == 2.0 and c.lqr_flm.step.kl_step == 0.2)])
 def test_the_options_keep_their_spellings(argv, check):
     argv = ["train", "peg2d", *argv]
     cfg = _build_config(_parser(argv).parse_args(argv))
@@ -229,8 +236,7 @@ def test_a_run_written_before_the_newer_fields_resumes(tmp_path):
     assert main(["--quiet", "train", "pointmass", "--algo", "gps", "--iterations", "2", "--out", str(ref)] + small) == 0
     assert main(["--quiet", "train", "pointmass", "--algo", "gps", "--iterations", "1", "--out", str(old)] + small) == 0
     data = json.loads((old / "config.json").read_text())
-    for section in ("gps", "mdgps"):
-        del data[section]["action_limits"]
+    del data["gps"]["action_limits"]
     (old / "config.json").write_text(json.dumps(data))
     arrays, meta = load_npz(old / "checkpoint.npz")
     save_npz(old / "checkpoint.npz", arrays, meta={**meta, "config_sha256": config_digest(data)})
@@ -296,3 +302,34 @@ def test_sampling_noise_alone_does_not_drop_a_step():
     # The best drawn again: the error of its mean over two batches.
     _, again = judge_batch(best, b, 97.0, 1.0, 1.0, resampled=True, tolerance=0.1, error=3.0, noise=2.0)
     assert (again.cost, again.count) == (98.0, 2) and again.error == pytest.approx(np.hypot(4.0, 3.0) / 2)
+
+
+def _shifted(cost, offset):
+    """The same cost plus a constant per time step: a model whose estimates all move by T·offset."""
+    from gpskit.types import QuadraticCost
+    return QuadraticCost(cost.Cm, cost.cv, cost.cc + offset)
+
+
+def test_new_model_improvement_ignores_a_shift_of_the_new_models_estimates():
+    """Two fits to two batches can disagree about the level of every controller's cost by more
+    than a small step changes it. Measured across the two models, that level difference swamps
+    the improvement and the multiplier falls to its clip; measured under the new model alone
+    (both controllers), it cancels."""
+    rng = np.random.default_rng(11)
+    T, dX, dU = 10, 3, 2
+    dyn, cost, before = random_problem(rng, T, dX, dU)
+    after = kl_constrained_update(dyn, cost, before, 0.5).controller
+    predicted = expected_cost(before, dyn, cost) - expected_cost(after, dyn, cost)
+    assert predicted > 0
+    paper = TrajectoryStepConfig(min_step_mult=1e-3)
+    new = TrajectoryStepConfig(min_step_mult=1e-3, actual_improvement="new-model")
+    # The same model again: both measures see the actual improvement equal to the predicted one.
+    same = adapt_step_mult(paper, 1.0, (dyn, cost), (dyn, cost), before, after)
+    assert adapt_step_mult(new, 1.0, (dyn, cost), (dyn, cost), before, after) == pytest.approx(same)
+    assert same == pytest.approx(5.0)
+    for offset in (-3.0, 0.7, 10.0):
+        shifted = (dyn, _shifted(cost, offset * predicted / T))
+        assert adapt_step_mult(new, 1.0, (dyn, cost), shifted, before, after) == pytest.approx(same)
+    # Across the models a rise of the level by 10 improvements reads as a step that made things worse.
+    assert adapt_step_mult(paper, 1.0, (dyn, cost), (dyn, _shifted(cost, 10.0 * predicted / T)),
+                           before, after) == pytest.approx(0.1)

@@ -168,6 +168,23 @@ def plot_policy_holes(task, mean_X: np.ndarray, noisy_X: Sequence[np.ndarray], d
     return save_figure(fig, path)
 
 
+def draw_evaluation(ev, run_path: Path) -> list[Path]:
+    """The figures of an evaluation (:func:`gpskit.experiment.evaluate.evaluate`): with held-out
+    holes, ``RUN/plots/policy_holes.png`` (:func:`plot_policy_holes` on the run's task moved to
+    those holes), its path recorded in the ``holes`` section as ``figure``. Returns the files."""
+    if ev.held_out is None:
+        return []
+    h = ev.held_out
+    task = ev.task.with_holes(h.positions)
+    try:
+        figure = plot_policy_holes(task, h.mean_X, h.noisy_X, h.distances, Path(run_path) / "plots" / "policy_holes.png",
+                                   title=f"{display_name(Path(run_path))}: policy on held-out holes")
+    finally:
+        task.close()
+    ev.result["holes"]["figure"] = str(figure)
+    return [figure]
+
+
 def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
     """`gpskit plot`: one distance figure over all runs, and each run's trace figure."""
     from gpskit.experiment.runner import Run
@@ -212,3 +229,36 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
             traces.append((f"iteration {it} ({rows[it]['samples']} samples)", X))
         written.append(plot_traces(run.task, traces, inside(p, p / "plots" / "traces.png"), title=display_name(p)))
     return written
+
+
+def plot_comparison(rows: list[dict], path: Path, title: str = "") -> Path:
+    """Mean (line) and min-max over seeds (band) of distance against real samples per method,
+    iLQG (true dynamics) as a horizontal line at its final distance, and the 0.5 / 0.1 lines."""
+    from gpskit.experiment.summary import curves, final_distances, seed_mean
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9.5, 4.8))
+    xmax = 1
+    data = curves(rows)
+    for algo, (samples, dist) in data.items():
+        if algo.startswith("ilqg"):
+            continue
+        xmax = max(xmax, int(samples[-1]))
+        line, = ax.plot(samples, seed_mean(dist), marker="o", ms=2.5, lw=1.4, label=algo)
+        if dist.shape[0] > 1:
+            ax.fill_between(samples, np.nanmin(dist, 0), np.nanmax(dist, 0), color=line.get_color(), alpha=0.15)
+    for algo, (samples, dist) in data.items():
+        if algo.startswith("ilqg"):
+            level = float(final_distances(dist).mean())
+            ax.axhline(level, color="tab:gray", lw=2, alpha=0.8, label=f"iLQG, true model ({level:.2f})")
+    ax.axhline(0.5, color="k", ls="--", lw=1, label="peg in hole (0.5)")
+    ax.axhline(0.1, color="k", ls=":", lw=1, label="inserted (0.1)")
+    ax.set_xlim(0, xmax)
+    ax.set_ylim(bottom=0)
+    ax.set_xlabel("samples (real rollouts)")
+    ax.set_ylabel("distance to hole bottom")
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=7.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+    ax.grid(alpha=0.3)
+    return save_figure(fig, path)

@@ -31,16 +31,16 @@ from typing import Literal
 import numpy as np
 
 from gpskit._checks import check_ints, check_literal, check_positive
-from gpskit.algorithms.base import (controller_arrays, controller_from, inline, load_priors, prior_arrays, step_arrays,
-                                    step_fields)
-from gpskit.algorithms.gps import (PolicyAlgorithm, _States, add_extra_metrics, batch_metrics, check_policy_fields,
+from gpskit._arrays import stored_as
+from gpskit.algorithms.base import StepCondition, inline
+from gpskit.algorithms.gps import (PolicyAlgorithm, PolicyFitConfig, _States, add_extra_metrics, batch_metrics,
                                    policy_trajectory_kl, torch_seed, train_policy, update_prior,
                                    with_extra)
 from gpskit.costs import quadratic_expansion
 from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
 from gpskit.trajopt import EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult, trajectory_step
-from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
+from gpskit.types import LinearGaussianController
 
 if typing.TYPE_CHECKING:
     from gpskit.policies import GaussianPolicy, PolicyPrior
@@ -58,22 +58,8 @@ class MDGPSConfig:
     policy its held-out holes, see docs/algorithms.md)."""
     dynamics: DynamicsConfig = inline(DynamicsConfig)
     """The dynamics fit and its prior."""
-    hidden_layers: int = 1
-    """Hidden layers of the policy's mean network (0: a linear policy)."""
-    hidden_units: int = 40
-    """Units per hidden layer."""
-    activation: Literal["softplus", "relu", "tanh"] = "softplus"
-    """Nonlinearity of the hidden layers (the paper: soft-plus)."""
-    epochs: int = 100
-    """Passes over the training points per S-step."""
-    batch_size: int = 256
-    """Minibatch size of the S-step."""
-    lr: float = 1e-3
-    """Adam step size of the S-step."""
-    weight_decay: float = 0.0
-    """L2 weight decay of the S-step."""
-    init_var: float = 1.0
-    """Initial policy covariance (times I), before the first fit sets it."""
+    policy: PolicyFitConfig = inline(PolicyFitConfig)
+    """The policy and its fit (the S-step)."""
     linearization: Literal["gmm", "jacobian"] = "gmm"
     """Policy linearisation: regression on the samples with a GMM prior, or the policy's Jacobians."""
     policy_prior_max_clusters: int = 20
@@ -103,7 +89,6 @@ class MDGPSConfig:
     """Size of the S-step's state perturbations, in units of the per-step spread of the samples."""
 
     def __post_init__(self):
-        check_policy_fields(self)
         check_ints(self, (("policy_samples", 0), ("augment", 0)))
         if self.sample_policy and self.policy_samples:
             raise ValueError(f"policy_samples: must be 0 with sample_policy = true (the policy is then "
@@ -125,16 +110,10 @@ class MDGPSConfig:
 
 
 @dataclass(frozen=True, eq=False)
-class MDGPSCondition:
-    """Per-condition state: the controller to sample next and what the last update used
-    (``prev_policy_lin``: the policy linearisation the last C-step was constrained to)."""
+class MDGPSCondition(StepCondition):
+    """Per-condition state: the trajectory step's, and the policy linearisation the last C-step
+    was constrained to (``prev_policy_lin``)."""
 
-    controller: LinearGaussianController
-    step_mult: float = 1.0
-    eta: float = 1.0
-    prev_controller: LinearGaussianController | None = None
-    prev_dynamics: LinearGaussianDynamics | None = None
-    prev_cost: QuadraticCost | None = None
     prev_policy_lin: LinearGaussianController | None = None
 
 
@@ -145,9 +124,9 @@ class MDGPSState:
     iteration: int
     samples: int
     seed: int
-    conditions: list[MDGPSCondition]
+    conditions: list[MDGPSCondition] = field(metadata=stored_as("cond{}"))
     policy: "GaussianPolicy"
-    priors: list[GMMPrior | None] = field(default_factory=list)
+    priors: list[GMMPrior | None] = field(default_factory=list, metadata=stored_as("prior{}"))
     policy_prior: "PolicyPrior | None" = None
 
 
@@ -156,6 +135,7 @@ class MDGPS(PolicyAlgorithm):
 
     name = "mdgps"
     config_field = "mdgps"
+    state_class = MDGPSState
 
     def __init__(self, config: MDGPSConfig, task):
         super().__init__(config, task)
@@ -202,7 +182,7 @@ class MDGPS(PolicyAlgorithm):
         policy = state.policy
         sampled = [cs.controller for cs in state.conditions]
         if state.iteration == 0:
-            train_policy(cfg, policy, batches, sampled, None, torch_seed(state.seed, 0, 0, 1), self.limits())
+            train_policy(cfg.policy, policy, batches, sampled, None, torch_seed(state.seed, 0, 0, 1), self.limits())
         lins = self.linearize(state, batches)
         updates, conds = [], []
         extra_or_none = extra if extra is not None else [None] * len(batches)
@@ -229,7 +209,7 @@ class MDGPS(PolicyAlgorithm):
         if cfg.augment:
             rng = np.random.default_rng(torch_seed(state.seed, state.iteration, 0, 3))
             points = [self._augment(p, rng) for p in points]
-        fit = train_policy(cfg, policy, points, new, None, torch_seed(state.seed, state.iteration, 0, 2), lim)
+        fit = train_policy(cfg.policy, policy, points, new, None, torch_seed(state.seed, state.iteration, 0, 2), lim)
         after = [policy_trajectory_kl(policy, c, b.X, b.O, lim) for c, b in zip(new, batches)]
         row = batch_metrics(state, batches, costs)
         add_extra_metrics(row, extra)
@@ -245,26 +225,13 @@ class MDGPS(PolicyAlgorithm):
         })
         return replace(state, iteration=state.iteration + 1, samples=row["samples"], conditions=conds), row
 
-    # -- checkpoints -------------------------------------------------------------------
-    def state_arrays(self, state: MDGPSState) -> dict:
-        out = {"iteration": state.iteration, "samples": state.samples, "seed": state.seed,
-               "policy": state.policy.to_arrays(),
-               **{f"cond{i}": step_arrays(cs, prev_policy_lin=controller_arrays(cs.prev_policy_lin))
-                  for i, cs in enumerate(state.conditions)}, **prior_arrays(state.priors)}
-        if state.policy_prior is not None:
-            out["policy_prior"] = state.policy_prior.state_dict()
-        return out
+    def state_loaders(self) -> dict:
+        return {**super().state_loaders(), "policy_prior": self._load_policy_prior}
 
-    def load_state(self, arrays: dict) -> MDGPSState:
-        n = sum(1 for k in arrays if k.startswith("cond"))
-        conds = [MDGPSCondition(prev_policy_lin=controller_from(arrays[f"cond{i}"].get("prev_policy_lin")),
-                                **step_fields(arrays[f"cond{i}"])) for i in range(n)]
-        priors = load_priors(self.config.dynamics, arrays, n)
-        policy_prior = self.config.make_policy_prior(0)
-        if policy_prior is not None and "policy_prior" in arrays:
-            policy_prior.load_state_dict(arrays["policy_prior"])
-        return MDGPSState(int(arrays["iteration"]), int(arrays["samples"]), int(arrays["seed"]), conds,
-                          self._load_policy(arrays["policy"]), priors, policy_prior)
+    def _load_policy_prior(self, arrays) -> "PolicyPrior":
+        from gpskit.policies import PolicyPrior
+
+        return PolicyPrior().load_state_dict(arrays)
 
 
 __all__ = ["MDGPS", "MDGPSConfig", "MDGPSState", "MDGPSCondition"]

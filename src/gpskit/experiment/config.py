@@ -45,9 +45,10 @@ class GymConfig:
     """Env steps (actions applied) per episode; 0: the env's max_episode_steps (one gymnasium episode)."""
     smooth: float = 0.0
     """Rounds the reward's distance terms off near zero: sqrt(d^2 + s^2) - s in place of d (0: the reward's own)."""
-    terminate: Literal["hold", "continue"] = "hold"
-    """After the env says terminated: hold the terminal state for the rest of the episode (its cost
-    counted each step), or keep stepping the env."""
+    terminate: Literal["restart", "hold", "continue"] = "restart"
+    """After the env says terminated: restart the condition on the next step (so that the dynamics
+    fitted at every step are those of the system before it fell), hold the terminal state for the
+    rest of the episode (its cost counted each step), or keep stepping the env."""
 
     def __post_init__(self):
         from gpskit.tasks.gym_rewards import parse_kwargs, parse_seeds
@@ -215,6 +216,15 @@ def to_dict(cfg) -> dict:
             v = to_dict(v)
         out[f.name] = v
     return out
+
+
+def config_file_dict(cfg) -> dict:
+    """What config.json holds of a RunConfig: :func:`to_dict` without the sections of the
+    algorithms the run does not use (a file that has them, as earlier ones do, still loads)."""
+    from gpskit.algorithms import ALGORITHMS
+
+    others = {a.config_field for a in ALGORITHMS.values()} - {ALGORITHMS[cfg.algo].config_field}
+    return {k: v for k, v in to_dict(cfg).items() if k not in others}
 
 
 #: Settings added with a default that changes results, and the value that reproduces a run

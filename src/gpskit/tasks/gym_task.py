@@ -30,12 +30,20 @@ direction: :mod:`gpskit.tasks.task_env`).
   which the env says ``terminated`` (included), as gymnasium counts an episode's return;
   :meth:`GymTask.episode_return` reports it after a rollout. ``truncated`` is ignored: the
   horizon is ``T``.
-- **Termination** (``terminate``): ``"hold"`` (default) stops stepping the env at the first
+- **Termination** (``terminate``): ``"restart"`` (default) returns the terminal observation,
+  then, on the next step (whose action is not applied), puts the env back at the condition's
+  start and goes on from there, as often as the env terminates. Every step after a fall is then
+  again a transition of the system in the regime the task is about (the pendulum up), so the
+  dynamics LQR-FLM fits at each step are those of the system its controller must control there.
+  One transition per termination (terminal state to start) is not physical, and a fall costs
+  only its own states, not the steps it loses (the return, not the cost, counts those).
+  :attr:`GymTask.restarts` counts the restarts. ``"hold"`` stops stepping the env at the first
   ``terminated``; every later step returns that terminal observation again (the action has no
-  effect), so the cost prices the terminal state once per remaining step: falling early costs
-  more than falling late. ``"continue"`` steps the env on (MuJoCo keeps simulating, e.g. the
-  fallen pendulum lies on the ground). Either way :attr:`GymTask.terminated_at` is the step at
-  which the env first said ``terminated``.
+  effect), so the cost prices the terminal state once per remaining step, but the dynamics
+  fitted after a fall are a state no action moves. ``"continue"`` steps the env on (MuJoCo keeps
+  simulating: the fitted dynamics after a fall are those of the fallen pendulum lying at its
+  joint limit). Whatever the rule, :attr:`GymTask.terminated_at` is the step at which the env
+  first said ``terminated`` and the return stops there.
 - **Unstable simulation.** A non-finite action, observation or MuJoCo state, or any new MuJoCo
   warning during a step, raises :class:`~gpskit.tasks.base.SimulationError` (the samplers then
   replace the rollout).
@@ -57,7 +65,7 @@ from gpskit.tasks.base import SimulationError, Task
 from gpskit.tasks.physics import Physics, mujoco
 
 #: What happens after the env says ``terminated`` (see the module docstring).
-TERMINATE = ("hold", "continue")
+TERMINATE = ("restart", "hold", "continue")
 
 
 def _env_name(env) -> str:
@@ -123,14 +131,15 @@ class GymTask(Task):
     name:
         The task's name (default: the env id).
     terminate:
-        ``"hold"`` (default): after the env says ``terminated`` the terminal observation is held
-        for the rest of the horizon; ``"continue"``: the env is stepped on.
+        ``"restart"`` (default): the step after the terminal observation starts the condition
+        again; ``"hold"``: the terminal observation is held for the rest of the horizon;
+        ``"continue"``: the env is stepped on (see the module docstring).
     """
 
     def __init__(self, env_or_id, cost: Cost | Callable, seeds: Sequence[int] = (0,), T: int | None = None,
                  env_kwargs: Mapping[str, Any] | None = None, *, metric: Callable[[np.ndarray], float] | None = None,
                  q_index: Sequence[int] | None = None, qdot_index: Sequence[int] | None = None,
-                 trace_index: Sequence[int] | None = None, name: str | None = None, terminate: str = "hold"):
+                 trace_index: Sequence[int] | None = None, name: str | None = None, terminate: str = "restart"):
         if terminate not in TERMINATE:
             raise ValueError(f"terminate: expected one of {', '.join(TERMINATE)}, got {terminate!r}")
         self.terminate = terminate
@@ -209,6 +218,8 @@ class GymTask(Task):
         self.terminated_at: int | None = None
         self._return = 0.0
         self._held: np.ndarray | None = None
+        self.restarts = 0
+        self._restart_next = False
         self.physics.mark()
 
     # ------------------------------------------------------------------ checks
@@ -272,6 +283,8 @@ class GymTask(Task):
         self._condition = condition
         self._t = 0
         self.terminated_at = None
+        self.restarts = 0
+        self._restart_next = False
         self._return = 0.0
         self._held = None
         self.physics.mark()
@@ -291,6 +304,10 @@ class GymTask(Task):
         if self._held is not None:      # terminated, terminate="hold": the episode is over
             self._t += 1
             return self._held.copy(), self._held.copy()
+        if self._restart_next:          # the step after a termination, terminate="restart"
+            x = self._restart()
+            self._t += 1
+            return x, x.copy()
         obs, reward, terminated, _, _ = self.env.step(u)
         what = f"step {self._t}"
         self.physics.check(what, self._condition)
@@ -301,8 +318,21 @@ class GymTask(Task):
                 self.terminated_at = self._t
                 if self.terminate == "hold":
                     self._held = x.copy()
+        if terminated and self.terminate == "restart":
+            self._restart_next = True
         self._t += 1
         return x, x.copy()
+
+    def _restart(self) -> np.ndarray:
+        """terminate="restart": put the env back at the condition's start and return that
+        observation. The step count, ``terminated_at`` and the return are kept."""
+        c = self._condition
+        self.env.reset(seed=self.seeds[c])
+        self.physics.set_state(self._phys0[c])
+        self.physics.mark()
+        self._restart_next = False
+        self.restarts += 1
+        return self._obs0[c].copy()
 
     def episode_return(self) -> float:
         """The sum of the env's rewards since the last :meth:`reset`, up to and including the step
