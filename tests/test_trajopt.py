@@ -1,5 +1,7 @@
 """LQR passes, KL and the eta dual against independent references."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
@@ -9,6 +11,8 @@ from gpskit.trajopt import (NotPositiveDefiniteError, StepAdaptation, cost_to_go
                             forward_pass, init_lqr, init_pd, kl_augmented_cost, kl_constrained_update,
                             lqr_backward, trajectory_kl)
 from helpers import random_controller, random_cost, random_dynamics, random_problem, random_spd
+
+DATA = Path(__file__).parent / "data"
 
 
 def lti_problem(rng, T=300, dX=4, dU=2):
@@ -363,3 +367,19 @@ def test_kl_constrained_update_with_action_limits():
     assert np.all(u >= lo - 1e-9) and np.all(u <= hi + 1e-9)
     with pytest.raises(ValueError, match="action_limits"):
         kl_constrained_update(dyn, cost, prev, 2.0, action_limits=(hi, lo))
+
+
+def test_a_clamped_step_with_a_numerically_singular_q_uu_fails_the_step_not_the_run():
+    """tests/data/singular_clamped_step.npz: the Q-function of one step of a control-limited
+    peg2d sweep whose value function had grown to 1e18 (eigenvalues of Q_uu −6.5, 54, 5e18).
+    Its Q_uu passes the Cholesky test, but the box QP cannot solve with it. The sweep reports
+    the step as not positive definite, as the eta search expects, instead of raising."""
+    from gpskit.trajopt.lqr import backward_sweep
+
+    d = np.load(DATA / "singular_clamped_step.npz")
+    Q, z, dU = d["Q"], d["z"], int(d["dU"])
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.solve(Q[:dU, :dU], -Q[:dU, dU:] @ z)
+    F = np.zeros((0, Q.shape[0] - dU, Q.shape[0]))
+    out = backward_sweep(F, Q[None], dU, (d["lo"], d["hi"], z[None, :-1]))
+    assert out[-1] == 0 and out[0] is None

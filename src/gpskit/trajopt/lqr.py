@@ -148,7 +148,12 @@ def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int, limits=None):
             u_nom = G @ z_nom[t]
             if np.any(u_nom < lo) or np.any(u_nom > hi):
                 # The value of u = G z for a G that is not the unconstrained minimiser.
-                G = _clamped_gains(Q, dU, z_nom[t], lo, hi)
+                try:
+                    G = _clamped_gains(Q, dU, z_nom[t], lo, hi)
+                except np.linalg.LinAlgError:
+                    # A Q_uu the Cholesky test passes but the box QP cannot solve with (its
+                    # eigenvalues span 1e17 and more): not positive definite in practice.
+                    return None, None, None, None, t
                 Xz[...] = -G
                 QzuG = Q[dU:, :dU] @ G
                 Wc = Q[dU:, dU:] + QzuG + QzuG.T + G.T @ Q[:dU, :dU] @ G
