@@ -431,3 +431,27 @@ def test_eval_refuses_an_unwritable_result_before_its_rollouts(tmp_path, capsys,
     assert main(["--quiet", "eval", str(d)]) == 2
     assert "eval.json: is a directory" in capsys.readouterr().err
     assert calls == []                                        # no rollout was spent first
+
+
+def test_numerical_failure_is_reported_as_such_not_as_bad_input(tmp_path, monkeypatch, capsys):
+    """A LinAlgError that escapes the math layer is a ValueError to Python; the command says it is
+    a numerical failure and keeps the run's finished iterations."""
+    import numpy as np
+
+    from gpskit.algorithms import lqr_flm
+
+    calls = {"n": 0}
+    real = lqr_flm.fit_dynamics
+
+    def failing(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise np.linalg.LinAlgError("Singular matrix")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(lqr_flm, "fit_dynamics", failing)
+    out = tmp_path / "run"
+    rc = main(["--quiet", "train", "pointmass", "--algo", "lqr-flm", "--iterations", "3", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "numerical failure (Singular matrix)" in err and "resume" in err
+    assert len(read_csv(out / "metrics.csv")) == 1

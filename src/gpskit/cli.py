@@ -19,6 +19,8 @@ import sys
 import typing
 from pathlib import Path
 
+import numpy as np
+
 from gpskit.experiment.config import RunConfig, field_docs, flat_hints, from_dict, is_inline, recommended_settings
 from gpskit.sampling import WorkersLostError
 from gpskit.tasks.base import Recommended, RenderError, SimulationError
@@ -441,6 +443,12 @@ def main(argv: list[str] | None = None) -> int:
         print("gpskit: interrupted; `gpskit resume RUN` continues from the last finished iteration",
               file=sys.stderr)
         return 130
+    except np.linalg.LinAlgError as err:
+        # Numerical trouble the math layer did not turn into a failed step: not the user's
+        # input, so it says so; the run directory keeps its last finished iteration.
+        print(f"gpskit: error: numerical failure ({err}); the last finished iteration is kept, "
+              "`gpskit resume RUN` retries from it", file=sys.stderr)
+        return EXIT_USER_ERROR
     except (UserError, ValueError, SimulationError, RenderError, OSError, WorkersLostError) as err:
         # ValueError covers bad config values and RunDirError (missing or corrupt run files),
         # OSError the file system's refusals (a path under a file, no permission, a full disk),
