@@ -12,13 +12,16 @@ import pytest
 from gpskit.sampling import rollout
 from gpskit.tasks.base import SimulationError
 from gpskit.tasks.basket import (BALL_RADIUS, FLOOR_TOP, INNER_HALF_WIDTH, RIM, SUCCESS_RADIUS, TARGET_OFFSET,
-                                 WALL_THICKNESS, BasketIn, BasketOut)
+                                 WALL_THICKNESS, BasketIn, BasketInVia, BasketOut, BasketOutVia)
 from gpskit.tasks.task_env import TaskEnv
 from gpskit.tasks.mujoco_task import mujoco  # imported through gpskit, so MUJOCO_GL is set first
 from gpskit.tasks.registry import make_task
 from gpskit.types import LinearGaussianController
 
-BASKETS = {"basket-in": BasketIn, "basket-out": BasketOut}
+BASKETS = {"basket-in": BasketIn, "basket-out": BasketOut, "basket-in-via": BasketInVia,
+           "basket-out-via": BasketOutVia}
+#: Each via-point variant and the task whose start, target and success test it keeps.
+VIA_VARIANTS = {BasketInVia: BasketIn, BasketOutVia: BasketOut}
 #: The arm pointing straight up, out of the way of the ball (fingers closed).
 ARM_UP = (-np.pi / 2, 0.0, 0.0)
 
@@ -434,3 +437,88 @@ def test_cli_smoke_run_writes_success(tmp_path):
     assert all(len(c["successes"]) == 2 for c in result["conditions"])
     assert main(["--quiet", "plot", str(out)]) == 0
     assert (out / "plots" / "success.png").is_file() and (out / "plots" / "traces.png").is_file()
+
+
+# ---------------------------------------------------------------------------- the via-point variants
+@pytest.mark.parametrize("variant", sorted(VIA_VARIANTS, key=lambda c: c.name), ids=lambda c: c.name)
+def test_via_variant_keeps_start_target_and_success(variant):
+    base, via = VIA_VARIANTS[variant](), variant()
+    assert make_task(via.name).name == via.name and isinstance(via, type(base))
+    np.testing.assert_array_equal(via.targets, base.targets)
+    rng = np.random.default_rng(0)
+    X = np.tile(base.x0(0), (64, base.T, 1))
+    for c in range(3):
+        np.testing.assert_array_equal(via.x0(c), base.x0(c))
+        # Final ball positions around the basket and the target: the same verdicts.
+        X[:, -1, base.ball_index] = rng.uniform([base.basket_x(c) - 0.6, 0.0], [base.basket_x(c) + 0.2, 0.3], (64, 2))
+        np.testing.assert_array_equal(via.success(X, condition=c), base.success(X, condition=c))
+        assert 0 < base.success(X, condition=c).sum() < 64 or base.name == "basket-out"
+    assert via.describe()["via_points"] == [[bx, RIM + via.VIA_CLEARANCE] for bx in (0.9, 1.05, 1.2)]
+
+
+@pytest.mark.parametrize("variant", sorted(VIA_VARIANTS, key=lambda c: c.name), ids=lambda c: c.name)
+def test_via_point_term_is_active_in_its_window_only(variant):
+    """The variant's cost minus the plain task's is the via-point term: zero before and after
+    its window and at the via-point itself, positive inside the window away from it, and its
+    gradient pulls the ball towards the via-point."""
+    base, via = VIA_VARIANTS[variant](), variant()
+    T = via.T
+    ramp = via.via_ramp()
+    frac = np.arange(1, T + 1) / T
+    lo, hi = via.VIA_WINDOW
+    assert np.all(ramp[(frac <= lo) | (frac >= hi)] == 0) and ramp.max() == pytest.approx(1.0, abs=0.02)
+    assert frac[np.argmax(ramp)] == pytest.approx((lo + hi) / 2, abs=1 / T)
+    assert ramp[-1] == 0 and ramp[0] == 0
+    for c in range(3):
+        X = np.tile(via.x0(c), (2, T, 1))
+        X[1, :, via.ball_index] = via.via_point(c)[:, None]
+        U = np.zeros((2, T, via.dU))
+        extra = via.cost_for(c).evaluate(X, U) - base.cost_for(c).evaluate(X, U)
+        d2 = np.sum((via.x0(c)[via.ball_index] - via.via_point(c)) ** 2)
+        np.testing.assert_allclose(extra[0], ramp * via.VIA_WEIGHT * d2 / 2, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(extra[1], 0.0, atol=1e-12)
+        assert extra[0, :5].max() == 0 and extra[0, -10:].max() == 0 and extra[0].max() > 0.1
+        # The gradient in the ball's position at the window's middle points at the via-point.
+        t = int(np.argmax(ramp))
+        g = via.cost_for(c).derivatives(X[:1], U[:1]).lx[0, t, via.ball_index] \
+            - base.cost_for(c).derivatives(X[:1], U[:1]).lx[0, t, via.ball_index]
+        toward = via.via_point(c) - via.x0(c)[via.ball_index]
+        assert np.dot(-g, toward) > 0.9 * np.linalg.norm(g) * np.linalg.norm(toward)
+
+
+def test_via_point_clears_the_walls():
+    """The straight lines start -> via-point (basket-in) and via-point -> target (basket-out)
+    keep the ball's surface above the walls, while the plain tasks' straight lines from start to
+    target pass through a wall for at least one basket (the plain cost's local optimum)."""
+    def clears(task, a, b, c):
+        bx = task.basket_x(c)
+        s = np.linspace(0, 1, 2001)[:, None]
+        p = a + s * (b - a)
+        for wall in (bx - INNER_HALF_WIDTH - WALL_THICKNESS / 2, bx + INNER_HALF_WIDTH + WALL_THICKNESS / 2):
+            dx = np.maximum(np.abs(p[:, 0] - wall) - WALL_THICKNESS / 2, 0)
+            dz = np.maximum(p[:, 1] - RIM, 0)
+            if (np.hypot(dx, dz) < BALL_RADIUS).any():
+                return False
+        return True
+
+    tin, tout = BasketInVia(), BasketOutVia()
+    for c in range(3):
+        start_in, start_out = tin.x0(c)[tin.ball_index], tout.x0(c)[tout.ball_index]
+        assert clears(tin, start_in, tin.via_point(c), c)
+        assert clears(tout, tout.via_point(c), tout.targets[c], c)
+        # Straight down from the via-point into the basket, straight up out of it.
+        assert clears(tin, tin.via_point(c), tin.targets[c], c)
+    assert not all(clears(tin, tin.x0(c)[tin.ball_index], tin.targets[c], c) for c in range(3))
+    assert not any(clears(tout, tout.x0(c)[tout.ball_index], tout.targets[c], c) for c in range(3))
+
+
+@pytest.mark.parametrize("name", ["basket-in-via", "basket-out-via"])
+def test_via_variant_cli_smoke_run(tmp_path, name):
+    from gpskit.cli import main
+    from gpskit.experiment.storage import read_csv
+
+    out = tmp_path / "run"
+    assert main(["--quiet", "train", name, "--iterations", "2", "--samples", "2", "--out", str(out)]) == 0
+    rows = read_csv(out / "metrics.csv")
+    assert len(rows) == 2 and all(0.0 <= r["success"] <= 1.0 for r in rows)
+    assert json.loads((out / "task.json").read_text())["name"] == name

@@ -164,8 +164,15 @@ class BasketTask(MujocoTask):
             reach = StateQuadraticCost(10.0 * D.T @ D, np.zeros(self.dX), ramp=early)
             place = StateTargetCost([self.ball_index], [self.targets[c]], w_l2=10.0, w_log=1.0, alpha=1e-5,
                                     ramp=time_ramp("quadratic", self.T, final_weight=10.0), dX=self.dX)
-            self._costs[c] = ActionCost(np.full(self.dU, 1e-3)) + reach + place
+            total = ActionCost(np.full(self.dU, 1e-3)) + reach + place
+            for term in self._extra_cost_terms(c):
+                total = total + term
+            self._costs[c] = total
         return self._costs[c]
+
+    def _extra_cost_terms(self, condition: int) -> list:
+        """Cost terms a variant adds to the common ones (none here)."""
+        return []
 
     @property
     def cost(self):
@@ -275,3 +282,61 @@ class BasketOut(BasketTask):
         """Whether the ball lies within ``SUCCESS_RADIUS`` of the target at the last step."""
         ball, c = self._final_ball(X, condition)
         return np.linalg.norm(ball - self.targets[c], axis=-1) < SUCCESS_RADIUS
+
+
+
+class ViaPointMixin:
+    """A via-point for the ball above the basket's opening, for the "-via" variants.
+
+    The cost adds the ball to :meth:`via_point` = (x_basket, ``RIM + VIA_CLEARANCE``),
+    ``VIA_WEIGHT d^2 / 2`` weighted by :meth:`via_ramp`: a sin^2 bump that is zero before
+    ``VIA_WINDOW[0]`` and after ``VIA_WINDOW[1]`` (fractions of T) and 1 at its middle. The
+    start, target, metric and success test are those of the task it is mixed into.
+
+    Why: the plain cost pulls the ball along the straight line to its target, and for both tasks
+    that line passes through a wall of the basket (basket-out: from the floor to the spot on the
+    table; basket-in: from the start at (0.6, 0.4) to the floor of the baskets at 1.05 and 1.2),
+    where the ball stops, a local optimum that LQR-FLM's local models do not leave. Straight from
+    the start to the via-point and straight from it to the target the ball clears the walls.
+    """
+
+    #: Height of the via-point above the walls' top: from there the straight line to
+    #: basket-out's target passes over the near wall with the ball's surface 0.01 above it.
+    VIA_CLEARANCE = 0.15
+    #: The via-point's time window, fractions of T.
+    VIA_WINDOW = (0.15, 0.65)
+    VIA_WEIGHT = 10.0
+
+    def via_point(self, condition: int) -> np.ndarray:
+        """The ball's via-point (x, z) for ``condition``: above the basket's centre."""
+        return np.array([self.basket_x(condition), RIM + self.VIA_CLEARANCE])
+
+    def via_ramp(self) -> np.ndarray:
+        """Per-step weight [T] of the via-point term: sin^2 over the window, 0 outside it."""
+        frac = np.arange(1, self.T + 1) / self.T
+        lo, hi = self.VIA_WINDOW
+        s = (frac - lo) / (hi - lo)
+        # Exactly zero outside the window (sin(pi)^2 is 1.5e-32, not 0).
+        return np.where((s > 0) & (s < 1), np.sin(np.pi * s) ** 2, 0.0)
+
+    def _extra_cost_terms(self, condition):
+        from gpskit.costs import StateTargetCost
+
+        return [StateTargetCost([self.ball_index], [self.via_point(condition)], w_l2=self.VIA_WEIGHT, w_log=0.0,
+                                ramp=self.via_ramp(), dX=self.dX)]
+
+    def describe(self) -> dict:
+        return {**super().describe(), "via_points": [self.via_point(c).tolist() for c in range(self.n_conditions)],
+                "via_window": list(self.VIA_WINDOW), "via_weight": float(self.VIA_WEIGHT)}
+
+
+class BasketInVia(ViaPointMixin, BasketIn):
+    """basket-in with the ball's via-point above the basket's opening ("basket-in-via")."""
+
+    name = "basket-in-via"
+
+
+class BasketOutVia(ViaPointMixin, BasketOut):
+    """basket-out with the ball's via-point above the basket's opening ("basket-out-via")."""
+
+    name = "basket-out-via"

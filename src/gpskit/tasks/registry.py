@@ -21,6 +21,8 @@ TASKS: dict[str, str] = {
     "peg3d-starts": "gpskit.tasks.starts:Peg3DStarts",
     "basket-in": "gpskit.tasks.basket:BasketIn",
     "basket-out": "gpskit.tasks.basket:BasketOut",
+    "basket-in-via": "gpskit.tasks.basket:BasketInVia",
+    "basket-out-via": "gpskit.tasks.basket:BasketOutVia",
 }
 
 
