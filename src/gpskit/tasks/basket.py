@@ -301,11 +301,16 @@ class ViaPointMixin:
     """
 
     #: Height of the via-point above the walls' top: from there the straight line to
-    #: basket-out's target passes over the near wall with the ball's surface 0.01 above it.
-    VIA_CLEARANCE = 0.15
-    #: The via-point's time window, fractions of T.
+    #: basket-out's target passes the near wall's top corner with the ball's surface 0.05 from
+    #: it, room for the fingers beside the ball and for a path that cuts the corner (with 0.15,
+    #: 0.024 of room, the ball catches on that corner: docs/notes/2026-12-19-basket.md).
+    VIA_CLEARANCE = 0.2
+    #: The via-point's time window, fractions of T: up by 1 s, out of the way of the place
+    #: term, which weighs (t/T)^2.
     VIA_WINDOW = (0.15, 0.65)
-    VIA_WEIGHT = 10.0
+    #: 3x the place term's L2 weight, so that the via-point dominates the pull towards the
+    #: target inside the window (with 10 the learned lifts fall short of it: the same note).
+    VIA_WEIGHT = 30.0
 
     def via_point(self, condition: int) -> np.ndarray:
         """The ball's via-point (x, z) for ``condition``: above the basket's centre."""
