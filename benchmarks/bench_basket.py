@@ -4,7 +4,7 @@ succeed, the success share of the last iteration, the final controllers' evaluat
 rollouts and one noiseless per condition) and the final distance; then a summary line per task
 against the issue's target (success in at least 4 of 5 seeds within 200 samples per condition).
 
-    python benchmarks/bench_basket.py [--tasks basket-in basket-out] [--seeds 0-4] \\
+    python benchmarks/bench_basket.py [--tasks basket-in basket-out basket-in-via basket-out-via] [--seeds 0-4] \\
         [--iterations 40] [--workers 1] [--out runs/bench_basket] [--reuse] [-- extra train options]
 
 Each run is ``gpskit train TASK --iterations N --seed S`` with the defaults (LQR-FLM, GMM prior,
@@ -33,6 +33,8 @@ from bench_stability import parse_seeds  # noqa: E402
 
 #: An iteration "succeeds" when at least this share of its rollouts (all conditions) succeed.
 SHARE = 0.8
+#: The tasks measured by default: the plain ones and their via-point variants (docs/tasks.md).
+TASKS = ("basket-in", "basket-out", "basket-in-via", "basket-out-via")
 #: The issue's target: samples per condition, and seeds out of 5.
 TARGET_SAMPLES, TARGET_SEEDS = 200, 4
 
@@ -74,7 +76,8 @@ def main(argv=None) -> int:
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
     argv = argv[:argv.index("--")] if "--" in argv else argv
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--tasks", nargs="+", default=["basket-in", "basket-out"])
+    p.add_argument("--tasks", nargs="+", default=list(TASKS),
+                   help="the plain tasks and their via-point variants by default")
     p.add_argument("--seeds", type=parse_seeds, default=parse_seeds("0-4"))
     p.add_argument("--iterations", type=int, default=40)
     p.add_argument("--workers", type=int, default=1)
