@@ -489,7 +489,7 @@ def test_via_point_term_is_active_in_its_window_only(variant):
 def test_via_point_clears_the_walls():
     """The straight lines start -> via-point (basket-in) and via-point -> target (basket-out)
     keep the ball's surface above the walls, while the plain tasks' straight lines from start to
-    target pass through a wall for at least one basket (the plain cost's local optimum)."""
+    target pass through a wall for every basket (the plain cost's local optimum)."""
     def clears(task, a, b, c):
         bx = task.basket_x(c)
         s = np.linspace(0, 1, 2001)[:, None]
@@ -508,7 +508,7 @@ def test_via_point_clears_the_walls():
         assert clears(tout, tout.via_point(c), tout.targets[c], c)
         # Straight down from the via-point into the basket, straight up out of it.
         assert clears(tin, tin.via_point(c), tin.targets[c], c)
-    assert not all(clears(tin, tin.x0(c)[tin.ball_index], tin.targets[c], c) for c in range(3))
+    assert not any(clears(tin, tin.x0(c)[tin.ball_index], tin.targets[c], c) for c in range(3))
     assert not any(clears(tout, tout.x0(c)[tout.ball_index], tout.targets[c], c) for c in range(3))
 
 

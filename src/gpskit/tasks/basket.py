@@ -25,6 +25,10 @@ Starts (both tasks start with the ball in the closed gripper, the hand pointing 
 * basket-out: the ball rests on the basket's floor with the gripper closed on it; it must lie
   at a spot on the table ``TARGET_OFFSET`` = 0.45 left of the basket's centre at the last step.
 
+Variants (:class:`BasketInVia` "basket-in-via", :class:`BasketOutVia` "basket-out-via"): the
+same tasks whose cost adds the ball to a via-point above the basket's opening in the middle of
+the episode (:class:`ViaPointMixin`).
+
 Conditions: one per basket position (``basket_x``; default ``BASKETS`` = 0.9, 1.05, 1.2); the
 target, the cost and (basket-out) the ball's and arm's start move with it.
 
@@ -284,7 +288,6 @@ class BasketOut(BasketTask):
         return np.linalg.norm(ball - self.targets[c], axis=-1) < SUCCESS_RADIUS
 
 
-
 class ViaPointMixin:
     """A via-point for the ball above the basket's opening, for the "-via" variants.
 
@@ -294,10 +297,10 @@ class ViaPointMixin:
     start, target, metric and success test are those of the task it is mixed into.
 
     Why: the plain cost pulls the ball along the straight line to its target, and for both tasks
-    that line passes through a wall of the basket (basket-out: from the floor to the spot on the
-    table; basket-in: from the start at (0.6, 0.4) to the floor of the baskets at 1.05 and 1.2),
-    where the ball stops, a local optimum that LQR-FLM's local models do not leave. Straight from
-    the start to the via-point and straight from it to the target the ball clears the walls.
+    and every basket that line passes through the basket's near wall (basket-out: from the floor
+    to the spot on the table; basket-in: from the start at (0.6, 0.4) to the floor), where the
+    ball stops, a local optimum that LQR-FLM's local models do not leave. Straight from the start
+    to the via-point and straight from it to the target the ball clears the walls.
     """
 
     #: Height of the via-point above the walls' top: from there the straight line to
@@ -305,8 +308,8 @@ class ViaPointMixin:
     #: it, room for the fingers beside the ball and for a path that cuts the corner (with 0.15,
     #: 0.024 of room, the ball catches on that corner: docs/notes/2026-12-19-basket.md).
     VIA_CLEARANCE = 0.2
-    #: The via-point's time window, fractions of T: up by 1 s, out of the way of the place
-    #: term, which weighs (t/T)^2.
+    #: The via-point's time window, fractions of T: its peak at 0.4 T (1 s), while the place
+    #: term, weighted (t/T)^2, is still small.
     VIA_WINDOW = (0.15, 0.65)
     #: 3x the place term's L2 weight, so that the via-point dominates the pull towards the
     #: target inside the window (with 10 the learned lifts fall short of it: the same note).
