@@ -276,6 +276,14 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     v.add_argument("--out", type=Path, default=None, help="output .gif or .mp4 (default: RUN/plots/final.gif)")
     v.add_argument("--condition", type=int, default=0, help="condition to render")
     v.add_argument("--noisy", action="store_true", help="sample the controller's noise (seed 0)")
+    v.add_argument("--width", type=int, default=640, help="frame width in pixels (default: 640)")
+    v.add_argument("--height", type=int, default=480, help="frame height in pixels (default: 480)")
+    v.add_argument("--stride", type=int, default=1,
+                   help="keep every N-th frame, each shown N times as long, so that the animation still "
+                        "plays in real time and its file is smaller (default: 1, every frame)")
+    v.add_argument("--filmstrip", type=int, default=0, metavar="N",
+                   help="write N frames spread over the rollout (first and last included) side by side "
+                        "as one PNG instead of an animation (default --out: RUN/plots/filmstrip.png)")
 
     c = sub.add_parser("compare", help="compare algorithms over seeds on a sample budget (the paper's figure)",
                        description="Run each method for --seeds seeds on --budget real samples; writes "
@@ -551,7 +559,8 @@ def _dispatch(args) -> int:
     if args.command == "video":
         from gpskit.video import render_run
 
-        path = render_run(args.run, args.out, condition=args.condition, noisy=args.noisy)
+        path = render_run(args.run, args.out, condition=args.condition, noisy=args.noisy, width=args.width,
+                          height=args.height, stride=args.stride, filmstrip_frames=args.filmstrip)
         print(f"wrote {path}")
         return 0
     raise UserError(f"unknown command {args.command!r}")
