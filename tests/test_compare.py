@@ -166,3 +166,21 @@ def test_a_comparison_refuses_methods_whose_rollouts_the_budget_does_not_count()
     with pytest.raises(CompareError, match="policy_samples: must be 0 in a comparison"):
         run_config(spec, method, 0, 400)
     assert run_config(spec, parse_methods("mdgps@5")[0], 0, 400).iterations == 80
+
+
+def test_comparison_figure_marks_the_task_s_own_levels(monkeypatch, tmp_path):
+    """The peg lines ("peg in hole", "inserted") are the peg tasks' levels; a basket comparison
+    is drawn with its own axis label and no peg lines."""
+    import gpskit.plots as plots
+    from gpskit.tasks.registry import task_class
+
+    figures = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path: figures.append(fig) or path)
+    rows = [{"algo": "cem@20", "seed": s, "samples": n, "distance": 1.0 / n} for s in range(2) for n in (20, 40)]
+    for name in ("peg2d", "basket-in"):
+        cls = task_class(name)
+        plots.plot_comparison(rows, tmp_path / "c.png", ylabel=cls.distance_label, levels=cls.distance_levels)
+    peg, basket = ([t.get_text() for t in f.axes[0].get_legend().get_texts()] for f in figures)
+    assert peg == ["cem@20", "peg in hole (0.5)", "inserted (0.1)"]
+    assert basket == ["cem@20"]
+    assert figures[1].axes[0].get_ylabel() == "ball to target at the last step"

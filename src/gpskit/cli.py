@@ -385,8 +385,15 @@ def _compare(args) -> int:
             result = run_compare(spec)
     else:
         result = run_compare(spec)
+    if spec.task.startswith("gym:"):
+        label, levels = "final distance", ()
+    else:
+        from gpskit.tasks.registry import task_class
+
+        cls = task_class(spec.task)
+        label, levels = cls.distance_label, cls.distance_levels
     figure = plot_comparison(result["rows"], spec.out / "comparison.png",
-                             title=f"{spec.task}: distance against real samples")
+                             title=f"{spec.task}: distance against real samples", ylabel=label, levels=levels)
     print(summary_markdown(result["summary"]))
     if result["chosen"]:
         print("chosen by the sweeps: " + json.dumps(result["chosen"]))

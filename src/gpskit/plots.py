@@ -231,9 +231,11 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
     return written
 
 
-def plot_comparison(rows: list[dict], path: Path, title: str = "") -> Path:
+def plot_comparison(rows: list[dict], path: Path, title: str = "", ylabel: str = "distance to hole bottom",
+                    levels: Sequence[tuple[float, str]] = ((0.5, "peg in hole"), (0.1, "inserted"))) -> Path:
     """Mean (line) and min-max over seeds (band) of distance against real samples per method,
-    iLQG (true dynamics) as a horizontal line at its final distance, and the 0.5 / 0.1 lines."""
+    iLQG (true dynamics) as a horizontal line at its final distance, and a dashed / dotted line
+    per level (value, meaning) of the task's distance (the defaults: the peg tasks')."""
     from gpskit.experiment.summary import curves, final_distances, seed_mean
 
     plt = _pyplot()
@@ -251,12 +253,12 @@ def plot_comparison(rows: list[dict], path: Path, title: str = "") -> Path:
         if algo.startswith("ilqg"):
             level = float(final_distances(dist).mean())
             ax.axhline(level, color="tab:gray", lw=2, alpha=0.8, label=f"iLQG, true model ({level:.2f})")
-    ax.axhline(0.5, color="k", ls="--", lw=1, label="peg in hole (0.5)")
-    ax.axhline(0.1, color="k", ls=":", lw=1, label="inserted (0.1)")
+    for (level, meaning), ls in zip(levels, ("--", ":", "-.")):
+        ax.axhline(level, color="k", ls=ls, lw=1, label=f"{meaning} ({level:g})")
     ax.set_xlim(0, xmax)
     ax.set_ylim(bottom=0)
-    ax.set_xlabel("samples (real rollouts)")
-    ax.set_ylabel("distance to hole bottom")
+    ax.set_xlabel("samples (real rollouts, all conditions)")
+    ax.set_ylabel(ylabel)
     if title:
         ax.set_title(title)
     ax.legend(fontsize=7.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)

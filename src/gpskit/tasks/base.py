@@ -74,6 +74,10 @@ class Task(ABC):
     #: Hole positions of the conditions, [n_conditions, n] (a copy), for tasks with a hole region
     #: that :meth:`sample_holes` draws from; ``None`` for the others.
     holes: np.ndarray | None = None
+    #: What :meth:`distance` measures, and levels worth marking on its plots as (value, meaning),
+    #: for figures that compare runs of the task.
+    distance_label: str = "final distance"
+    distance_levels: tuple[tuple[float, str], ...] = ()
     #: A camera of the model that frames the scene, used by videos (``None``: the free camera).
     render_camera: str | None = None
     #: What ``gpskit train TASK`` runs when no option says otherwise: the settings docs/results.md

@@ -76,6 +76,7 @@ class BasketTask(MujocoTask):
 
     xml = "basket2d.xml"
     render_camera = "side"
+    distance_label = "ball to target at the last step"
     #: LQR-FLM with the GMM prior, 200 samples per condition (BENCHMARKS.md, "Ball into and out of a basket").
     recommended = Recommended(algo="lqr-flm", iterations=40)
     basket_body = "basket"

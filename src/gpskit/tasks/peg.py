@@ -54,6 +54,8 @@ class PegTask(MujocoTask):
 
     xml: str
     tip_site = "tip"
+    distance_label = "distance to hole bottom"
+    distance_levels = ((0.5, "peg in hole"), (0.1, "inserted"))
     point_site = "peg_point"
     hole_body = "hole"
     #: Size of the 45-degree bevel on the edges of the hole's mouth (the plain peg tasks: sharp
