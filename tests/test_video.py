@@ -53,3 +53,43 @@ def test_cli_writes_a_filmstrip_and_a_strided_gif(tmp_path):
     frames = imageio.mimread(gif)
     assert len(frames) == 17 and frames[0].shape[:2] == (60, 80)  # frames 0, 3, ..., 48 of 50
     assert main(["--quiet", "video", str(d), "--stride", "0", "--out", str(gif)]) == 2
+
+
+def _project(task, camera, points, width, height):
+    """Pixel coordinates (column, row) and depth of world ``points`` seen by a named pinhole
+    camera (MuJoCo's: looks along its -z axis, y up, vertical field of view ``cam_fovy``)."""
+    import mujoco
+
+    cam = mujoco.mj_name2id(task.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    R = task.data.cam_xmat[cam].reshape(3, 3)
+    local = (points - task.data.cam_xpos[cam]) @ R  # coordinates along the camera's axes
+    depth = -local[:, 2]
+    f = 0.5 * height / np.tan(np.deg2rad(task.model.cam_fovy[cam]) / 2)
+    return np.stack([width / 2 + f * local[:, 0] / depth, height / 2 - f * local[:, 1] / depth], 1), depth, f
+
+
+def test_trace_changes_the_frame_only_near_its_projected_path():
+    from gpskit.tasks.registry import make_task
+
+    task = make_task("basket-in")
+    task.reset(0)
+    W, H, radius = 640, 480, 0.015  # the radius Physics.render draws a trace with
+    ee = task.end_effector_position()
+    # a path in front of the arm's plane (towards the camera), so that no part of it is hidden
+    path = ee + np.array([0.0, -0.3, 0.0]) + np.linspace(0, 1, 12)[:, None] * np.array([0.4, 0.0, -0.2])
+    plain = task.render(W, H, camera="side").astype(int)
+    traced = task.render(W, H, camera="side", trace=path).astype(int)
+    assert (task.render(W, H, camera="side").astype(int) == plain).all()  # the trace does not stay in the scene
+
+    changed = np.abs(traced - plain).sum(-1) > 0
+    uv, depth, f = _project(task, "side", path, W, H)
+    assert (uv[:, 0] > 0).all() and (uv[:, 0] < W).all() and (uv[:, 1] > 0).all() and (uv[:, 1] < H).all()
+    rows, cols = np.nonzero(changed)
+    pix = np.stack([cols + 0.5, rows + 0.5], 1)
+    nearest = np.min(np.linalg.norm(pix[:, None] - uv[None], axis=-1), axis=1)
+    r_px = f * radius / depth.min()
+    print("DBG", r_px, changed.sum(), nearest.max(), len(path)); assert changed.sum() > 0.5 * len(path) * np.pi * r_px ** 2  # most of each sphere's disc is drawn
+    assert nearest.max() < r_px + 2  # and nothing farther than a sphere's radius from the path
+    for p in uv:  # every point of the path is drawn
+        c, r = int(p[0]), int(p[1])
+        assert changed[r - 1:r + 2, c - 1:c + 2].any()

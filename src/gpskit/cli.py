@@ -281,6 +281,8 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     v.add_argument("--stride", type=int, default=1,
                    help="keep every N-th frame, each shown N times as long, so that the animation still "
                         "plays in real time and its file is smaller (default: 1, every frame)")
+    v.add_argument("--trace", action="store_true",
+                   help="draw the end effector's path so far into each frame as small orange spheres")
     v.add_argument("--filmstrip", type=int, default=0, metavar="N",
                    help="write N frames spread over the rollout (first and last included) side by side "
                         "as one PNG instead of an animation (default --out: RUN/plots/filmstrip.png)")
@@ -567,7 +569,8 @@ def _dispatch(args) -> int:
         from gpskit.video import render_run
 
         path = render_run(args.run, args.out, condition=args.condition, noisy=args.noisy, width=args.width,
-                          height=args.height, stride=args.stride, filmstrip_frames=args.filmstrip)
+                          height=args.height, stride=args.stride, filmstrip_frames=args.filmstrip,
+                          trace=args.trace)
         print(f"wrote {path}")
         return 0
     raise UserError(f"unknown command {args.command!r}")

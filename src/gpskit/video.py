@@ -11,17 +11,30 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-def render_frames(task, actor, condition: int, noisy: bool = False, width: int = 640, height: int = 480):
+def render_frames(task, actor, condition: int, noisy: bool = False, width: int = 640, height: int = 480,
+                  trace: bool = False):
     """Frames [T, H, W, 3] of one rollout, seen by the task's ``render_camera`` (a named camera of
-    its model that frames the scene) where it has one; the task must implement ``render``."""
+    its model that frames the scene) where it has one; the task must implement ``render``. With
+    ``trace`` each frame also shows the end effector's path up to that step as small spheres."""
     condition = task.check_condition(condition)
     noise = np.random.default_rng(0).standard_normal((task.T, task.dU)) if noisy else None
     camera = task.render_camera
     x, _ = task.reset(condition)
-    frames = [task.render(width, height, camera=camera)]
+    path: list[np.ndarray] = []
+
+    def frame():
+        if not trace:
+            return task.render(width, height, camera=camera)
+        p = task.end_effector_position()
+        if p is None:
+            raise ValueError(f"--trace: task {task.name!r} has no end effector to trace")
+        path.append(np.asarray(p, dtype=float))
+        return task.render(width, height, camera=camera, trace=np.array(path))
+
+    frames = [frame()]
     for t in range(task.T - 1):
         x, _ = task.step(actor.act(t, x, None if noise is None else noise[t]))
-        frames.append(task.render(width, height, camera=camera))
+        frames.append(frame())
     return np.stack(frames)
 
 
@@ -46,10 +59,12 @@ def filmstrip(frames: np.ndarray, n: int, gap: int = 4) -> np.ndarray:
 
 
 def render_run(path: Path, out: Path | None = None, condition: int = 0, noisy: bool = False,
-               width: int = 640, height: int = 480, stride: int = 1, filmstrip_frames: int = 0) -> Path:
+               width: int = 640, height: int = 480, stride: int = 1, filmstrip_frames: int = 0,
+               trace: bool = False) -> Path:
     """Render ``path``'s final controller on ``condition``. ``stride``: keep every stride-th frame
     of an animation (each shown stride times as long, so it plays in real time); with
-    ``filmstrip_frames`` > 0 write that many frames side by side as one PNG instead."""
+    ``filmstrip_frames`` > 0 write that many frames side by side as one PNG instead; ``trace``:
+    draw the end effector's path into the frames."""
     import imageio.v2 as imageio
 
     from gpskit.experiment.runner import Run
@@ -60,7 +75,8 @@ def render_run(path: Path, out: Path | None = None, condition: int = 0, noisy: b
         raise ValueError(f"--width/--height: expected at least 16 pixels, got {width}x{height}")
     run = Run.load(path)
     actor = run.algo.actors(run.state)[run.task.check_condition(condition)]
-    frames = render_frames(run.task, actor, condition, noisy=noisy, width=width, height=height)
+    frames = render_frames(run.task, actor, condition, noisy=noisy, width=width, height=height,
+                           trace=trace)
     default = "filmstrip.png" if filmstrip_frames else "final.gif"
     out = Path(out) if out is not None else Path(path) / "plots" / default
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -170,9 +170,16 @@ class Task(ABC):
         """The same task with one condition per given hole position (tasks with :attr:`holes` only)."""
         raise ValueError(f"task {self.name!r} has no hole to move (use hole2d or hole3d)")
 
-    def render(self, width: int = 640, height: int = 480, camera: str | int | None = None) -> np.ndarray:
-        """An RGB image [height, width, 3] (uint8) of the current state (tasks with a simulator view)."""
+    def render(self, width: int = 640, height: int = 480, camera: str | int | None = None,
+               trace: np.ndarray | None = None) -> np.ndarray:
+        """An RGB image [height, width, 3] (uint8) of the current state (tasks with a simulator
+        view); ``trace``: world points [N, 3] drawn into the scene as small spheres."""
         raise ValueError(f"task {self.name!r} cannot render (it has no simulator view)")
+
+    def end_effector_position(self) -> np.ndarray | None:
+        """The end effector's world position [3] in the current state, the point a video's trace
+        follows; ``None`` for tasks without one."""
+        return None
 
     def linearize_step(self, u: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Jacobians ``(Fx, Fu, x_next)`` of one control step of the true dynamics from the

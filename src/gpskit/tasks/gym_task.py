@@ -425,10 +425,12 @@ class GymTask(Task):
         return self.physics.get_state()
 
     # ------------------------------------------------------------------ rendering
-    def render(self, width: int = 320, height: int = 240, camera: str | int | None = None) -> np.ndarray:
+    def render(self, width: int = 320, height: int = 240, camera: str | int | None = None,
+               trace: np.ndarray | None = None) -> np.ndarray:
         """An RGB image [height, width, 3] (uint8) of the current state, rendered offscreen with
-        ``mujoco.Renderer`` (``camera``: a name or id from the env's XML; default the free camera)."""
-        return self.physics.render(width, height, camera)
+        ``mujoco.Renderer`` (``camera``: a name or id from the env's XML; default the free camera;
+        ``trace``: world points [N, 3] drawn as small spheres)."""
+        return self.physics.render(width, height, camera, markers=trace)
 
     def close(self) -> None:
         self.physics.close()

@@ -301,10 +301,16 @@ class MujocoTask(Task):
         return Fx, G @ B_tot, x_next
 
     # ------------------------------------------------------------------ rendering
-    def render(self, width: int = 640, height: int = 480, camera: str | int | None = None) -> np.ndarray:
+    def render(self, width: int = 640, height: int = 480, camera: str | int | None = None,
+               trace: np.ndarray | None = None) -> np.ndarray:
         """An RGB image [height, width, 3] (uint8) of the current state. ``camera``: a camera
-        name or id from the XML, or ``None`` for the default free camera."""
-        return self.physics.render(width, height, camera)
+        name or id from the XML, or ``None`` for the default free camera; ``trace``: world points
+        [N, 3] drawn as small spheres."""
+        return self.physics.render(width, height, camera, markers=trace)
+
+    def end_effector_position(self) -> np.ndarray:
+        """World position [3] of the first of :attr:`site_names` (the tip or gripper site)."""
+        return self.data.site_xpos[self._site_ids[0]].copy()
 
     def close(self) -> None:
         self.physics.close()

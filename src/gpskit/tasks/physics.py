@@ -184,15 +184,21 @@ class Physics:
         self.forward()
 
     # ------------------------------------------------------------------ pictures
-    def render(self, width: int, height: int, camera: str | int | None = None) -> np.ndarray:
+    def render(self, width: int, height: int, camera: str | int | None = None,
+               markers: np.ndarray | None = None, marker_radius: float = 0.015,
+               marker_rgba: tuple[float, float, float, float] = (1.0, 0.55, 0.0, 1.0)) -> np.ndarray:
         """An RGB image [height, width, 3] (uint8) of the current state. ``camera``: a camera
-        name or id from the XML, or ``None`` for the default free camera."""
+        name or id from the XML, or ``None`` for the default free camera. ``markers``: world
+        points [N, 3] drawn as small spheres (e.g. a trace of the end effector); they cast no
+        shadow and do not reflect, so the image changes only where they are seen."""
         key = (int(width), int(height))
         r = self._renderers.get(key)
         if r is None:
             r = make_renderer(self.model, key[0], key[1])
             self._renderers[key] = r
         r.update_scene(self.data, camera=-1 if camera is None else camera)
+        if markers is not None:
+            _add_spheres(r.scene, np.asarray(markers, dtype=float).reshape(-1, 3), marker_radius, marker_rgba)
         return r.render().copy()
 
     def close(self) -> None:
@@ -200,3 +206,18 @@ class Physics:
         for r in self._renderers.values():
             r.close()
         self._renderers.clear()
+
+
+def _add_spheres(scene: mujoco.MjvScene, points: np.ndarray, radius: float, rgba) -> None:
+    """Append one decorative sphere per point to ``scene``'s geoms, as many as it has room for
+    (``scene.maxgeom``; the model's own geoms come first)."""
+    size = np.array([radius, 0.0, 0.0])
+    mat = np.eye(3).ravel()
+    color = np.asarray(rgba, dtype=np.float32)
+    for p in points[:max(0, scene.maxgeom - scene.ngeom)]:
+        g = scene.geoms[scene.ngeom]
+        mujoco.mjv_initGeom(g, int(mujoco.mjtGeom.mjGEOM_SPHERE), size, p, mat, color)
+        g.category = int(mujoco.mjtCatBit.mjCAT_DECOR)
+        g.castshadow = 0
+        g.reflectance = 0.0
+        scene.ngeom += 1
