@@ -208,3 +208,25 @@ def test_bench_iteration_times_every_part_on_a_small_synthetic_problem(capsys):
     assert "| 3 | this tree |" in capsys.readouterr().out
     assert bench.main(["--parts", "--data", "synthetic", "--N", "3", "--repeats", "1", "--warmup", "1"]) == 0
     assert "N=3 this tree: lqr_backward" in capsys.readouterr().out
+
+
+def test_compare_success_reads_each_run_s_success_column(tmp_path, capsys):
+    bench = _load("compare_success")
+    rows = []
+    for seed, shares in enumerate([(0.2, 0.9, 0.7), (0.1, 0.3, 0.5)]):
+        run = tmp_path / "runs" / f"seed{seed}"
+        run.mkdir(parents=True)
+        with open(run / "metrics.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["iteration", "samples", "distance", "success"])
+            w.writerows([i, 15 * (i + 1), 0.1, s] for i, s in enumerate(shares))
+        rows.append(["lqr-flm@5", seed, str(run), "trained", 3, 1.0])
+    with open(tmp_path / "runs.csv", "w", newline="") as f:
+        csv.writer(f).writerows([["algo", "seed", "run", "status", "iterations", "wall_s"], *rows])
+    assert bench.main([str(tmp_path), "--conditions", "3"]) == 0
+    text = capsys.readouterr().out
+    # seed 0 first reaches 80 % at its second iteration: 30 samples over 3 conditions
+    assert "| lqr-flm@5 | 0 | 70% | 10 |" in text and "| lqr-flm@5 | 1 | 50% | never |" in text
+    (tmp_path / "runs" / "seed1" / "metrics.csv").write_text("iteration,samples,distance\n0,15,0.1\n")
+    with pytest.raises(SystemExit, match="no success column"):
+        bench.main([str(tmp_path), "--conditions", "3"])
