@@ -508,6 +508,7 @@ def test_via_point_clears_the_walls():
         assert clears(tout, tout.via_point(c), tout.targets[c], c)
         # Straight down from the via-point into the basket, straight up out of it.
         assert clears(tin, tin.via_point(c), tin.targets[c], c)
+        assert clears(tout, start_out, tout.via_point(c), c)
     assert not any(clears(tin, tin.x0(c)[tin.ball_index], tin.targets[c], c) for c in range(3))
     assert not any(clears(tout, tout.x0(c)[tout.ball_index], tout.targets[c], c) for c in range(3))
 
