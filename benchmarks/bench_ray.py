@@ -269,13 +269,15 @@ PARTS = ("sampling", "dynamics fit", "trajectory step", "policy training", "othe
 
 @contextlib.contextmanager
 def _timed_parts(totals: dict):
-    """Wrap the functions MDGPS calls so that their time adds up in ``totals`` by part."""
+    """Wrap the functions MDGPS calls (in its module and in the policy algorithms' base) so that
+    their time adds up in ``totals`` by part."""
     import gpskit.algorithms.mdgps as mdgps
+    import gpskit.algorithms.policy_algorithm as base
 
     names = {"update_prior": "dynamics fit", "fit_dynamics": "dynamics fit",
              "quadratic_expansion": "trajectory step", "adapt_step_mult": "trajectory step",
              "trajectory_step": "trajectory step", "train_policy": "policy training"}
-    saved = {n: getattr(mdgps, n) for n in names}
+    saved = {(m, n): getattr(m, n) for m in (mdgps, base) for n in names if hasattr(m, n)}
 
     def wrap(fn, part):
         def timed(*a, **kw):
@@ -286,13 +288,13 @@ def _timed_parts(totals: dict):
                 totals[part] += time.perf_counter() - t0
         return timed
 
-    for n, part in names.items():
-        setattr(mdgps, n, wrap(saved[n], part))
+    for (m, n), fn in saved.items():
+        setattr(m, n, wrap(fn, names[n]))
     try:
         yield
     finally:
-        for n, fn in saved.items():
-            setattr(mdgps, n, fn)
+        for (m, n), fn in saved.items():
+            setattr(m, n, fn)
 
 
 def _iteration_parts(N: int, T: int, conditions: int, iterations: int) -> dict:

@@ -62,7 +62,7 @@ def gains(paths: list[Path]) -> None:
 
 
 def distill(path: Path, epochs: int, last: int, augment: int) -> None:
-    from gpskit.algorithms.gps import PolicyFitConfig, _States, train_policy
+    from gpskit.algorithms.policy_algorithm import PolicyFitConfig, _States, train_policy
     from gpskit.algorithms.mdgps import MDGPS, MDGPSConfig
     from gpskit.experiment.runner import Run
     from gpskit.sampling import rollout

@@ -30,14 +30,12 @@ from typing import Literal
 
 import numpy as np
 
-from gpskit._checks import check_ints, check_literal, check_positive
 from gpskit._arrays import stored_as
+from gpskit._checks import check_ints, check_literal, check_positive
 from gpskit.algorithms.base import StepCondition, inline
-from gpskit.algorithms.gps import (PolicyAlgorithm, PolicyFitConfig, _States, add_extra_metrics, batch_metrics,
-                                   policy_trajectory_kl, torch_seed, train_policy, update_prior,
-                                   with_extra)
-from gpskit.costs import quadratic_expansion
-from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
+from gpskit.algorithms.policy_algorithm import (PolicyAlgorithm, PolicyFitConfig, _States, check_policy_samples,
+                                                torch_seed, train_policy, with_extra)
+from gpskit.dynamics import DynamicsConfig, GMMPrior
 from gpskit.sampling import SampleBatch
 from gpskit.trajopt import EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult, trajectory_step
 from gpskit.types import LinearGaussianController
@@ -89,10 +87,8 @@ class MDGPSConfig:
     """Size of the S-step's state perturbations, in units of the per-step spread of the samples."""
 
     def __post_init__(self):
-        check_ints(self, (("policy_samples", 0), ("augment", 0)))
-        if self.sample_policy and self.policy_samples:
-            raise ValueError(f"policy_samples: must be 0 with sample_policy = true (the policy is then "
-                             f"sampled already), got {self.policy_samples}")
+        check_policy_samples(self)
+        check_ints(self, (("augment", 0),))
         check_literal(self, "linearization")
         check_ints(self, (("policy_prior_max_clusters", 1), ("policy_prior_min_points", 1),
                           ("policy_prior_max_trajectories", 1)))
@@ -137,18 +133,15 @@ class MDGPS(PolicyAlgorithm):
     config_field = "mdgps"
     state_class = MDGPSState
 
-    def __init__(self, config: MDGPSConfig, task):
-        super().__init__(config, task)
-        self.obs_index = np.asarray(task.observation_index, dtype=int)
-        self._warned_one_rollout = False
+    #: Whether the one-rollout warning of ``augment`` has been given.
+    _warned_one_rollout = False
+
+    def new_condition(self, controller):
+        return MDGPSCondition(controller, eta=self.config.step.init_eta)
 
     def init_state(self, initial_controllers, seed):
-        if not initial_controllers:
-            raise ValueError("controllers: need one initial controller per condition, got none")
-        conds = [MDGPSCondition(c, eta=self.config.step.init_eta) for c in initial_controllers]
-        priors = [self.config.dynamics.make_prior(seed + i) for i in range(len(conds))]
-        return MDGPSState(0, 0, int(seed), conds, self.new_policy(seed), priors,
-                          self.config.make_policy_prior(seed))
+        state = super().init_state(initial_controllers, seed)
+        return replace(state, policy_prior=self.config.make_policy_prior(seed))
 
     def linearize(self, state: MDGPSState, batches) -> list[LinearGaussianController]:
         """The policy's linear-Gaussian approximation around each condition's samples."""
@@ -175,21 +168,12 @@ class MDGPS(PolicyAlgorithm):
 
     def iteration(self, state: MDGPSState, batches: list[SampleBatch], extra: list[SampleBatch] | None = None):
         cfg = self.config
-        self.check_batches(state, batches)
-        if extra is not None:
-            self.check_batches(state, extra, "extra")
-        costs = [self.task.cost_for(b.condition) for b in batches]
-        policy = state.policy
-        sampled = [cs.controller for cs in state.conditions]
-        if state.iteration == 0:
-            train_policy(cfg.policy, policy, batches, sampled, None, torch_seed(state.seed, 0, 0, 1), self.limits())
+        costs, dyns, qcs = self.fit_models(state, batches, extra)
+        self.catch_up(state, batches)
         lins = self.linearize(state, batches)
+        # C-step: each controller as good as it can be within the KL bound of the linearised policy
         updates, conds = [], []
-        extra_or_none = extra if extra is not None else [None] * len(batches)
-        for cs, b, e, prior, cost, lin in zip(state.conditions, batches, extra_or_none, state.priors, costs, lins):
-            update_prior(prior, b, e)
-            dyn = fit_dynamics(b.X, b.U, prior=prior, regularization=cfg.dynamics.regularization)
-            qc = quadratic_expansion(cost, b.X, b.U)
+        for cs, b, dyn, qc, lin in zip(state.conditions, batches, dyns, qcs, lins):
             mult = adapt_step_mult(cfg.step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost), (dyn, qc),
                                    cs.prev_policy_lin, cs.controller, measured=lin)
             try:
@@ -203,27 +187,16 @@ class MDGPS(PolicyAlgorithm):
             updates.append(upd)
             conds.append(MDGPSCondition(upd.controller, mult, upd.eta, cs.controller, dyn, qc, lin))
         new = [u.controller for u in updates]
-        lim = self.limits()
-        before = [policy_trajectory_kl(policy, c, b.X, b.O, lim) for c, b in zip(new, batches)]
+        before = self.policy_kls(state, new, batches)
+        # S-step: the policy fitted to the new controllers on the samples' observations
         points = with_extra(batches, extra)
         if cfg.augment:
             rng = np.random.default_rng(torch_seed(state.seed, state.iteration, 0, 3))
             points = [self._augment(p, rng) for p in points]
-        fit = train_policy(cfg.policy, policy, points, new, None, torch_seed(state.seed, state.iteration, 0, 2), lim)
-        after = [policy_trajectory_kl(policy, c, b.X, b.O, lim) for c, b in zip(new, batches)]
-        row = batch_metrics(state, batches, costs)
-        add_extra_metrics(row, extra)
-        row.update({
-            "kl": float(np.mean([u.kl for u in updates])),
-            "kl_bound": float(np.mean([u.kl_bound for u in updates])),
-            "eta": float(np.mean([u.eta for u in updates])), "step_mult": float(np.mean([c.step_mult for c in conds])),
-            "not_pd": int(sum(u.not_pd for u in updates)),
-            "kl_converged": bool(all(u.converged for u in updates)),
-            "policy_kl_before": float(np.mean([d.mean() for d in before])),
-            "policy_kl": float(np.mean([d.mean() for d in after])),
-            "policy_loss": fit.loss_after,
-        })
-        return replace(state, iteration=state.iteration + 1, samples=row["samples"], conditions=conds), row
+        fit = train_policy(cfg.policy, state.policy, points, new, None, torch_seed(state.seed, state.iteration, 0, 2),
+                           self.limits())
+        after = self.policy_kls(state, new, batches)
+        return self.next_state(state, conds, batches, costs, extra, updates, before, after, fit)
 
     def state_loaders(self) -> dict:
         return {**super().state_loaders(), "policy_prior": self._load_policy_prior}

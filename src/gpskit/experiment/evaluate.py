@@ -97,7 +97,7 @@ def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None
     previous = run.algo.previous_actors(run.state)
     if previous is not None:
         result["last_sampled"] = _evaluate(sampler, previous, samples, seed)
-    from gpskit.algorithms.gps import PolicyAlgorithm
+    from gpskit.algorithms.policy_algorithm import PolicyAlgorithm
 
     held_out = None
     if policy is not None or holes is not None or isinstance(run.algo, PolicyAlgorithm):

@@ -21,7 +21,7 @@ POLICY_FILE = "policy.safetensors"
 def run_policy(run, policy_path: Path | None = None):
     """The policy to evaluate: from ``policy_path`` (checked against the run's task), or the
     run's own (the algorithm must have one)."""
-    from gpskit.algorithms.gps import PolicyAlgorithm
+    from gpskit.algorithms.policy_algorithm import PolicyAlgorithm
     from gpskit.policies import GaussianPolicy, check_layout
 
     if policy_path is not None:
