@@ -6,7 +6,7 @@ import numpy as np
 
 from gpskit._checks import as_array
 from gpskit.costs.base import Cost, CostDerivatives
-from gpskit.costs.ramps import _check_nonneg, _check_ramp, _check_xu, _ramp_for, _zeros_derivs
+from gpskit.costs.ramps import _check_nonneg, _check_ramp, _check_xu, _ramped, _zeros_derivs
 
 
 class ActionCost(Cost):
@@ -35,8 +35,7 @@ class ActionCost(Cost):
         X, U = _check_xu(X, U, dU=self.dU)
         w = self._weights(U.shape[-1])
         l = 0.5 * np.einsum("...i,i->...", U * U, w)
-        ramp = _ramp_for(self.ramp, U.shape[-2])
-        return l if ramp is None else l * ramp
+        return _ramped(l, self.ramp, U.shape[-2])
 
     def derivatives(self, X, U) -> CostDerivatives:
         X, U = _check_xu(X, U, dU=self.dU)
@@ -46,6 +45,4 @@ class ActionCost(Cost):
         d["lu"] = U * w
         d["l"] = 0.5 * np.einsum("...i,...i->...", d["lu"], U)
         d["luu"][...] = np.diag(w)
-        out = CostDerivatives(**d)
-        ramp = _ramp_for(self.ramp, U.shape[-2])
-        return out if ramp is None else out.scale(ramp)
+        return _ramped(CostDerivatives(**d), self.ramp, U.shape[-2])

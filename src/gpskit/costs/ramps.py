@@ -77,11 +77,14 @@ def _check_ramp(ramp) -> np.ndarray | None:
     return r
 
 
-def _ramp_for(ramp: np.ndarray | None, T: int) -> np.ndarray | None:
-    """The ramp checked against the trajectories' length ``T``."""
-    if ramp is not None and ramp.shape[0] != T:
+def _ramped(value, ramp: np.ndarray | None, T: int):
+    """``value`` (costs [..., T], or CostDerivatives) weighted by the ramp, after checking the
+    ramp against the trajectories' length ``T``; ``value`` itself without a ramp."""
+    if ramp is None:
+        return value
+    if ramp.shape[0] != T:
         raise ValueError(f"ramp: has length {ramp.shape[0]} but the trajectories have T={T} steps")
-    return ramp
+    return value.scale(ramp) if hasattr(value, "scale") else value * ramp
 
 
 def _check_xu(X, U, dX: int | None = None, dU: int | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,7 @@ import numpy as np
 
 from gpskit._checks import as_array, check_pd, check_shape
 from gpskit.costs.base import Cost, CostDerivatives
-from gpskit.costs.ramps import _check_nonneg, _check_ramp, _check_xu, _ramp_for, _zeros_derivs
+from gpskit.costs.ramps import _check_nonneg, _check_ramp, _check_xu, _ramped, _zeros_derivs
 
 
 def _check_target(name: str, target, dim: int) -> np.ndarray:
@@ -123,8 +123,7 @@ class StateTargetCost(Cost):
         for p, _, r in self._residuals(X):
             d2 = np.einsum("...i,...i->...", r, r)
             l += 0.5 * self.w_l2[p] * d2 + 0.5 * self.w_log[p] * np.log(d2 + self.alpha[p])
-        ramp = _ramp_for(self.ramp, X.shape[-2])
-        return l if ramp is None else l * ramp
+        return _ramped(l, self.ramp, X.shape[-2])
 
     def derivatives(self, X, U) -> CostDerivatives:
         X, U = self._check(X, U)
@@ -141,9 +140,7 @@ class StateTargetCost(Cost):
             if not self.gauss_newton:
                 H = H - (2.0 * wlog / s**2)[..., None, None] * (r[..., :, None] * r[..., None, :])
             lxx[..., idx[:, None], idx[None, :]] += H
-        out = CostDerivatives(**d)
-        ramp = _ramp_for(self.ramp, X.shape[-2])
-        return out if ramp is None else out.scale(ramp)
+        return _ramped(CostDerivatives(**d), self.ramp, X.shape[-2])
 
 
 class StateQuadraticCost(Cost):
@@ -179,8 +176,7 @@ class StateQuadraticCost(Cost):
     def evaluate(self, X, U) -> np.ndarray:
         X, U, r = self._residual(X, U)
         l = 0.5 * np.einsum("...i,ij,...j->...", r, self.Q, r)
-        ramp = _ramp_for(self.ramp, X.shape[-2])
-        return l if ramp is None else l * ramp
+        return _ramped(l, self.ramp, X.shape[-2])
 
     def derivatives(self, X, U) -> CostDerivatives:
         X, U, r = self._residual(X, U)
@@ -188,9 +184,7 @@ class StateQuadraticCost(Cost):
         d["lx"] = r @ self.Q  # Q symmetric
         d["l"] = 0.5 * np.einsum("...i,...i->...", d["lx"], r)
         d["lxx"][...] = self.Q
-        out = CostDerivatives(**d)
-        ramp = _ramp_for(self.ramp, X.shape[-2])
-        return out if ramp is None else out.scale(ramp)
+        return _ramped(CostDerivatives(**d), self.ramp, X.shape[-2])
 
 
 class DistanceCost(Cost):
@@ -240,8 +234,7 @@ class DistanceCost(Cost):
         X, U, r = self._residual(X, U)
         s = np.sqrt(np.einsum("...i,...i->...", r, r) + self.smooth ** 2)
         l = self.weight * (s - self.smooth)
-        ramp = _ramp_for(self.ramp, X.shape[-2])
-        return l if ramp is None else l * ramp
+        return _ramped(l, self.ramp, X.shape[-2])
 
     def derivatives(self, X, U) -> CostDerivatives:
         X, U, r = self._residual(X, U)
@@ -260,9 +253,7 @@ class DistanceCost(Cost):
             d["lxx"][..., self.b[:, None], self.b[None, :]] += H
             d["lxx"][..., self.a[:, None], self.b[None, :]] -= H
             d["lxx"][..., self.b[:, None], self.a[None, :]] -= H
-        out = CostDerivatives(**d)
-        ramp = _ramp_for(self.ramp, X.shape[-2])
-        return out if ramp is None else out.scale(ramp)
+        return _ramped(CostDerivatives(**d), self.ramp, X.shape[-2])
 
 
 class QuadraticObsCost(Cost):
