@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gpskit._arrays import _put
 from gpskit.experiment.config import RunConfig, field_docs, flat_hints, from_dict, is_inline, recommended_settings
 from gpskit.sampling import WorkersLostError
 from gpskit.tasks.base import Recommended, RenderError, SimulationError
@@ -30,6 +31,14 @@ EXIT_USER_ERROR = 2
 
 class UserError(Exception):
     """An error to report in one line (bad input, missing files)."""
+
+
+def _check_at_least(args, lo: int, *names: str) -> None:
+    """Refuse an integer option below ``lo`` (None: not given)."""
+    for name in names:
+        value = getattr(args, name, None)
+        if value is not None and value < lo:
+            raise UserError(f"--{name.replace('_', '-')}: expected an integer >= {lo}, got {value}")
 
 
 def _leaves(cls, defaults=None, prefix: str = ""):
@@ -180,12 +189,8 @@ def _build_config(args: argparse.Namespace) -> RunConfig:
     recommended settings where no option sets them."""
     data: dict = {}
     for dest, value in vars(args).items():
-        *sections, name = dest.split(".")
-        if sections or name in flat_hints(RunConfig):
-            node = data
-            for sec in sections:
-                node = node.setdefault(sec, {})
-            node[name] = value
+        if "." in dest or dest in flat_hints(RunConfig):
+            _put(data, dest.replace(".", "/"), value)
     return from_dict(RunConfig, {**recommended_settings(data.get("task", RunConfig.task)), **data})
 
 
@@ -359,11 +364,8 @@ def _compare(args) -> int:
     from gpskit.experiment.summary import summary_markdown
     from gpskit.plots import plot_comparison
 
-    for name in ("ilqg_iterations", "workers"):
-        if getattr(args, name) < 1:
-            raise UserError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {getattr(args, name)}")
-    if args.ray_retries < 0:
-        raise UserError(f"--ray-retries: expected an integer >= 0, got {args.ray_retries}")
+    _check_at_least(args, 1, "ilqg_iterations", "workers")
+    _check_at_least(args, 0, "ray_retries")
     if args.ray is not None and args.ray_address is not None and args.ray and args.ray != args.ray_address:
         raise UserError(f"--ray-address: {args.ray_address!r} differs from --ray {args.ray!r}; give one of them")
     on_ray = args.ray is not None or args.ray_address is not None
@@ -438,9 +440,8 @@ class _CommonSubparsers:
 def _set_threads(args) -> None:
     from gpskit.threads import set_threads, threads_from_env
 
+    _check_at_least(args, 1, "threads")
     n = args.__dict__.pop("threads", None)
-    if n is not None and n < 1:
-        raise UserError(f"--threads: expected an integer >= 1, got {n}")
     set_threads(threads_from_env() if n is None else n)
 
 
@@ -495,8 +496,7 @@ def _dispatch(args) -> int:
         return 0
     if args.command == "resume":
         run = runner.Run.load(args.run)
-        if args.iterations is not None and args.iterations < 1:
-            raise UserError(f"--iterations: expected an integer >= 1, got {args.iterations}")
+        _check_at_least(args, 1, "iterations")
         total = args.iterations or run.cfg.iterations
         if run.iteration >= total:
             run.lock.acquire()
@@ -515,10 +515,7 @@ def _dispatch(args) -> int:
         from gpskit.experiment.storage import write_json
         from gpskit.plots import draw_evaluation
 
-        if args.samples < 1:
-            raise UserError(f"--samples: expected an integer >= 1, got {args.samples}")
-        if args.holes is not None and args.holes < 1:
-            raise UserError(f"--holes: expected an integer >= 1, got {args.holes}")
+        _check_at_least(args, 1, "samples", "holes")
         ev = evaluate(args.run, samples=args.samples, seed=args.seed, holes=args.holes, policy=args.policy)
         draw_evaluation(ev, args.run)
         write_json(args.run / "eval.json", ev.result)

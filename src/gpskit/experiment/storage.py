@@ -18,6 +18,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from gpskit._arrays import _put
 from gpskit._files import atomic_write_bytes  # noqa: F401  (part of this module's API)
 
 
@@ -58,13 +59,10 @@ def flatten(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
 
 
 def unflatten(flat: dict[str, np.ndarray]) -> dict:
+    """{'a/b': arr} -> {'a': {'b': arr}}."""
     tree: dict = {}
     for key, value in flat.items():
-        node = tree
-        parts = key.split("/")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-        node[parts[-1]] = value
+        _put(tree, key, value)
     return tree
 
 
