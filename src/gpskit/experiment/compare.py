@@ -356,7 +356,8 @@ def run_compare(spec: CompareSpec, report=print) -> dict:
     earlier_runs = _read_runs_csv(spec.out / "runs.csv")
     results: dict[tuple, tuple[list[dict], float, str]] = {}
 
-    def tables():
+    def write_tables():
+        """comparison.csv and runs.csv of the runs finished so far."""
         rows, runs = [], []
         for job in jobs:
             if job.key not in results:
@@ -366,6 +367,8 @@ def run_compare(spec: CompareSpec, report=print) -> dict:
                          "iterations": len(run_rows), "wall_s": round(wall, 1)})
             rows += [{"algo": label, "seed": seed, "samples": int(r["samples"]), "distance": float(r["distance"])}
                      for r in run_rows]
+        write_csv(spec.out / "comparison.csv", rows)
+        _merge_runs_csv(spec.out / "runs.csv", runs, earlier_runs)
         return rows, runs
 
     def finished(job, run_rows, wall, what):
@@ -373,14 +376,10 @@ def run_compare(spec: CompareSpec, report=print) -> dict:
         results[job.key] = (run_rows, wall, what)
         report(f"{labels[label]} seed {seed}: {run_rows[-1]['samples']} samples, final distance "
                f"{_final(run_rows):.3f} ({what}, {wall:.0f} s)")
-        rows, runs = tables()
-        write_csv(spec.out / "comparison.csv", rows)
-        _merge_runs_csv(spec.out / "runs.csv", runs, earlier_runs)
+        write_tables()
 
     run_jobs(spec, jobs, finished)
-    rows, runs = tables()
-    write_csv(spec.out / "comparison.csv", rows)
-    _merge_runs_csv(spec.out / "runs.csv", runs, earlier_runs)
+    rows, runs = write_tables()
     failed: dict[str, int] = {}
     for r in runs:
         if r["status"].startswith("failed"):
@@ -408,5 +407,3 @@ def _merge_runs_csv(path: Path, runs: list[dict], old: dict) -> None:
             r["status"] = f"skipped (trained earlier: {prev['status']})" if "skipped" not in str(prev["status"]) \
                 else prev["status"]
     write_csv(path, runs)
-
-# ------------------------------------------------------------------------------------ CLI
