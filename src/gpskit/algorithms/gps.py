@@ -43,10 +43,11 @@ import numpy as np
 from gpskit._arrays import stored_as
 from gpskit._checks import check_ints, check_positive
 from gpskit.algorithms.base import StepCondition, inline
-from gpskit.algorithms.policy_algorithm import (PolicyAlgorithm, PolicyFitConfig, check_policy_for,  # noqa: F401
-                                                check_policy_samples, policy_spec, policy_trajectory_kl,
-                                                policy_training_set, torch_seed, train_policy, with_extra)
-from gpskit.dynamics import DynamicsConfig, GMMPrior
+from gpskit.algorithms.policy_algorithm import (PolicyAlgorithm, PolicyAlgorithmConfig,  # noqa: F401
+                                                PolicyFitConfig, check_policy_for, policy_spec,
+                                                policy_trajectory_kl, policy_training_set, torch_seed,
+                                                train_policy, with_extra)
+from gpskit.dynamics import GMMPrior
 from gpskit.sampling import SampleBatch
 from gpskit.trajopt import EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult, trajectory_step
 
@@ -57,16 +58,12 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class GPSConfig:
+class GPSConfig(PolicyAlgorithmConfig):
     """Settings of guided policy search (trajectory step as LQR-FLM, plus the policy and the dual)."""
 
     step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(exploration_decay=1.0))
     """The trajectory step (its KL bound to the previous controller; no exploration decay: on
     hole3d it cost the policy its held-out holes, see docs/algorithms.md)."""
-    dynamics: DynamicsConfig = inline(DynamicsConfig)
-    """The dynamics fit and its prior."""
-    policy: PolicyFitConfig = inline(PolicyFitConfig)
-    """The policy and its fit."""
     init_lambda: float = 1.0
     """Initial Lagrange multiplier lambda_t of every condition and step (chosen on hole2d)."""
     lambda_step: float = 2.0
@@ -79,20 +76,9 @@ class GPSConfig:
     """Upper clip of lambda_t."""
     inner_iterations: int = 1
     """Trajectory/policy/dual rounds per iteration on the same samples."""
-    clip_targets: bool = True
-    """Clip the controllers' mean actions to the action limits when training the policy on them
-    and when measuring the policy-trajectory KL."""
-    sample_policy: bool = False
-    """Sample the policy (on observations) instead of the local controllers after the first iteration."""
-    policy_samples: int = 0
-    """Rollouts of the policy (on observations) per condition per iteration besides the
-    controllers', from the second iteration on (DAgger-style): the policy step also trains on the
-    states they visit, labelled by the condition's new local controller (weighted by its lambda
-    like the controllers' own states), and the dynamics prior sees their transitions. They count
-    as real samples."""
 
     def __post_init__(self):
-        check_policy_samples(self)
+        super().__post_init__()
         check_positive(self, ("init_lambda", "lambda_step", "lambda_min", "lambda_max"))
         if self.kl_target < 0:
             raise ValueError(f"kl_target: expected a non-negative number, got {self.kl_target!r}")

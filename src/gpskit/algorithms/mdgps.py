@@ -33,9 +33,9 @@ import numpy as np
 from gpskit._arrays import stored_as
 from gpskit._checks import check_ints, check_literal, check_positive
 from gpskit.algorithms.base import StepCondition, inline
-from gpskit.algorithms.policy_algorithm import (PolicyAlgorithm, PolicyFitConfig, _States, check_policy_samples,
-                                                torch_seed, train_policy, with_extra)
-from gpskit.dynamics import DynamicsConfig, GMMPrior
+from gpskit.algorithms.policy_algorithm import (PolicyAlgorithm, PolicyAlgorithmConfig, _States, torch_seed,
+                                                train_policy, with_extra)
+from gpskit.dynamics import GMMPrior
 from gpskit.sampling import SampleBatch
 from gpskit.trajopt import EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult, trajectory_step
 from gpskit.types import LinearGaussianController
@@ -47,17 +47,13 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class MDGPSConfig:
+class MDGPSConfig(PolicyAlgorithmConfig):
     """Settings of mirror-descent GPS (C-step as LQR-FLM but against the linearised policy)."""
 
     step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(max_step_mult=2.0, exploration_decay=1.0))
     """The C-step (its KL bound to the linearised policy; max_step_mult 2: larger C-steps let
     the controllers go where the policy has no data; no exploration decay: on hole2d it cost the
     policy its held-out holes, see docs/algorithms.md)."""
-    dynamics: DynamicsConfig = inline(DynamicsConfig)
-    """The dynamics fit and its prior."""
-    policy: PolicyFitConfig = inline(PolicyFitConfig)
-    """The policy and its fit (the S-step)."""
     linearization: Literal["gmm", "jacobian"] = "gmm"
     """Policy linearisation: regression on the samples with a GMM prior, or the policy's Jacobians."""
     policy_prior_max_clusters: int = 20
@@ -68,17 +64,6 @@ class MDGPSConfig:
     """Trajectories (of all conditions) kept in the policy-linearisation prior's buffer."""
     policy_prior_strength: float = 1.0
     """Strength of the normal-inverse-Wishart policy-linearisation prior."""
-    clip_targets: bool = True
-    """Clip the controllers' mean actions to the action limits when training the policy on them."""
-    sample_policy: bool = False
-    """Sample the policy (on observations) instead of the local controllers after the first
-    iteration (on-policy MDGPS: the dynamics, the linearisation and the S-step's data all come
-    from the policy's own state distribution)."""
-    policy_samples: int = 0
-    """Rollouts of the policy (on observations) per condition per iteration besides the
-    controllers', from the second iteration on (DAgger-style): the S-step also trains on the
-    states they visit, labelled by the condition's new local controller, and the dynamics prior
-    sees their transitions. They count as real samples."""
     augment: int = 0
     """Perturbed copies of each S-step state (observed entries only, each perturbed by
     ``augment_scale`` times its spread over the condition's rollouts at that step), labelled by
@@ -87,7 +72,7 @@ class MDGPSConfig:
     """Size of the S-step's state perturbations, in units of the per-step spread of the samples."""
 
     def __post_init__(self):
-        check_policy_samples(self)
+        super().__post_init__()
         check_ints(self, (("augment", 0),))
         check_literal(self, "linearization")
         check_ints(self, (("policy_prior_max_clusters", 1), ("policy_prior_min_points", 1),

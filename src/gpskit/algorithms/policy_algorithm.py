@@ -11,10 +11,11 @@ from typing import Literal
 import numpy as np
 
 from gpskit._checks import check_ints, check_literal, check_positive
-from gpskit.algorithms.base import Algorithm
+from gpskit.algorithms.base import Algorithm, inline
 from gpskit.costs import quadratic_expansion
-from gpskit.dynamics import fit_dynamics
+from gpskit.dynamics import DynamicsConfig, fit_dynamics
 from gpskit.sampling import SampleBatch
+from gpskit.trajopt import TrajectoryStepConfig
 from gpskit.types import LinearGaussianController
 
 if typing.TYPE_CHECKING:  # torch is imported only when a policy is built
@@ -50,12 +51,36 @@ class PolicyFitConfig:
         check_ints(self, (("hidden_layers", 0), ("hidden_units", 1), ("epochs", 1), ("batch_size", 1)))
 
 
-def check_policy_samples(cfg) -> None:
-    """``policy_samples`` (GPS's and MDGPS's) is a count, and 0 when the policy is sampled already."""
-    check_ints(cfg, (("policy_samples", 0),))
-    if cfg.sample_policy and cfg.policy_samples:
-        raise ValueError(f"policy_samples: must be 0 with sample_policy = true (the policy is then "
-                         f"sampled already), got {cfg.policy_samples}")
+@dataclass(frozen=True)
+class PolicyAlgorithmConfig:
+    """The settings GPS and MDGPS share: the trajectory step, the dynamics, the policy and the
+    rollouts the policy step trains on."""
+
+    step: TrajectoryStepConfig = inline(TrajectoryStepConfig)
+    """The trajectory step."""
+    dynamics: DynamicsConfig = inline(DynamicsConfig)
+    """The dynamics fit and its prior."""
+    policy: PolicyFitConfig = inline(PolicyFitConfig)
+    """The policy and its fit."""
+    clip_targets: bool = True
+    """Clip the controllers' mean actions to the action limits when training the policy on them
+    and when measuring the policy-trajectory KL."""
+    sample_policy: bool = False
+    """Sample the policy (on observations) instead of the local controllers after the first
+    iteration (on-policy: the dynamics, the linearisation and the policy step's data all come
+    from the policy's own state distribution)."""
+    policy_samples: int = 0
+    """Rollouts of the policy (on observations) per condition per iteration besides the
+    controllers', from the second iteration on (DAgger-style): the policy step also trains on the
+    states they visit, labelled by the condition's new local controller (GPS: weighted by its
+    lambda like the controllers' own states), and the dynamics prior sees their transitions. They
+    count as real samples."""
+
+    def __post_init__(self):
+        check_ints(self, (("policy_samples", 0),))
+        if self.sample_policy and self.policy_samples:
+            raise ValueError(f"policy_samples: must be 0 with sample_policy = true (the policy is then "
+                             f"sampled already), got {self.policy_samples}")
 
 
 # ----------------------------------------------------------------------------- the policy
@@ -178,8 +203,7 @@ def update_prior(prior, batch, extra=None) -> None:
 class PolicyAlgorithm(Algorithm):
     """An algorithm that trains a policy on observations besides its local controllers.
 
-    Its config has ``step``, ``dynamics``, ``policy`` (:class:`PolicyFitConfig`), ``clip_targets``,
-    ``sample_policy`` and ``policy_samples``; its state ``iteration``, ``samples``, ``seed``,
+    Its config is a :class:`PolicyAlgorithmConfig`; its state ``iteration``, ``samples``, ``seed``,
     ``conditions`` (:class:`~gpskit.algorithms.base.StepCondition`), ``policy`` and ``priors``.
     ``policy(state)`` is the actor that evaluation runs with ``observe=True``."""
 
@@ -315,4 +339,4 @@ class PolicyAlgorithm(Algorithm):
 
 __all__ = ["PolicyAlgorithm", "PolicyFitConfig", "ObservationActor", "policy_spec", "check_policy_for",
            "torch_seed", "policy_trajectory_kl", "policy_training_set", "train_policy", "with_extra",
-           "update_prior", "check_policy_samples"]
+           "update_prior", "PolicyAlgorithmConfig"]
