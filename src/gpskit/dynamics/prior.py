@@ -36,11 +36,12 @@ class DynamicsPrior(Protocol):
     def niw(self, XUX: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]: ...
 
 
-class MixturePriorSettings:
-    """The settings a Gaussian-mixture prior keeps and checks (shared by :class:`GMMPrior` and
-    :class:`gpskit.policies.PolicyPrior`): ``_configure`` validates and sets them, ``_config``
-    returns them; ``_mixture_state`` and ``_read_state`` are the part of a state dict they
-    share (settings, buffer, fitted mixture)."""
+class MixturePrior:
+    """What :class:`GMMPrior` and :class:`gpskit.policies.PolicyPrior` share: the settings
+    (``_configure`` validates and sets them, ``_config`` returns them), the buffer of recent
+    trajectories' points and the mixture fitted to it (``_add_and_refit``), the NIW parameters
+    per step (``_niw``), and the part of a state dict they share (``_mixture_state``,
+    ``_read_state``: settings, buffer, fitted mixture)."""
 
     def _configure(self, *, max_clusters, min_points_per_cluster, max_trajectories, strength,
                    em_iterations, em_tol, reg_covar, seed) -> None:
@@ -59,6 +60,32 @@ class MixturePriorSettings:
                 "max_trajectories": self.max_trajectories, "strength": self.strength,
                 "em_iterations": self.em_iterations, "em_tol": self.em_tol,
                 "reg_covar": self.reg_covar, "seed": self.seed}
+
+    @property
+    def n_trajectories(self) -> int:
+        return self._buffer.shape[0]
+
+    def _add_and_refit(self, pts: np.ndarray) -> None:
+        """Add the points of trajectories, pts [N, steps, D], to the buffer of the newest
+        ``max_trajectories`` and refit the mixture: K = clip(points // min_points_per_cluster, 1,
+        max_clusters), warm-started from the previous fit when K is unchanged."""
+        buf = pts if not self.n_trajectories else np.concatenate([self._buffer, pts])
+        self._buffer = np.ascontiguousarray(buf[-self.max_trajectories:])
+        n = self._buffer.shape[0] * self._buffer.shape[1]
+        K = int(np.clip(n // self.min_points_per_cluster, 1, self.max_clusters))
+        if self._gmm is None:
+            self._gmm = GaussianMixture(reg_covar=self.reg_covar, seed=self.seed)
+        self._gmm.fit(self._buffer.reshape(n, -1), n_components=K, max_iter=self.em_iterations,
+                      tol=self.em_tol, warm_start=True)
+
+    def _niw(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """NIW parameters per step for points Z [steps, N, D]: the mixture's moments with the
+        components weighted by the mean responsibility of the step's points, ``m = n0 =
+        strength`` and ``Phi = n0 sigma0``."""
+        S, N, D = Z.shape
+        resp = self._gmm.responsibilities(Z.reshape(S * N, D)).reshape(S, N, -1).mean(axis=1)
+        mu0, sigma0 = self._gmm.moments(resp)
+        return mu0, sigma0 * self.strength, np.full(S, self.strength), np.full(S, self.strength)
 
     def _mixture_state(self, **extra) -> dict:
         d = {"version": _STATE_VERSION, **self._config(), "buffer": self._buffer.copy(), **extra,
@@ -84,7 +111,7 @@ class MixturePriorSettings:
         return scalar, gmm
 
 
-class GMMPrior(MixturePriorSettings):
+class GMMPrior(MixturePrior):
     """Gaussian-mixture dynamics prior, refitted on each batch with ``update(X, U)``.
 
     Parameters
@@ -127,10 +154,6 @@ class GMMPrior(MixturePriorSettings):
         return self._gmm
 
     @property
-    def n_trajectories(self) -> int:
-        return self._buffer.shape[0]
-
-    @property
     def n_points(self) -> int:
         return self._buffer.shape[0] * self._buffer.shape[1]
 
@@ -149,23 +172,13 @@ class GMMPrior(MixturePriorSettings):
             raise ValueError(
                 f"X, U: expected T={self._buffer.shape[1] + 1}, dX={self._dims[0]}, dU={self._dims[1]} "
                 f"as in earlier updates, got T={X.shape[1]}, dX={dims[0]}, dU={dims[1]}")
-        buf = pts if not self.n_trajectories else np.concatenate([self._buffer, pts])
-        self._buffer = np.ascontiguousarray(buf[-self.max_trajectories:])
+        self._add_and_refit(pts)
         self._dims = dims
-        n_points = self.n_points
-        K = int(np.clip(n_points // self.min_points_per_cluster, 1, self.max_clusters))
-        if self._gmm is None:
-            self._gmm = GaussianMixture(reg_covar=self.reg_covar, seed=self.seed)
-        self._gmm.fit(self._buffer.reshape(n_points, -1), n_components=K,
-                      max_iter=self.em_iterations, tol=self.em_tol, warm_start=True)
         return self
 
     def niw(self, XUX) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Normal-inverse-Wishart prior per step for points XUX [T-1, N, D] (see DynamicsPrior).
-
-        mu0_t, sigma0_t are the mixture's moments with the components weighted by the mean
-        responsibility of step t's N points; ``m = n0 = strength`` and ``Phi = n0 sigma0``.
-        """
+        """Normal-inverse-Wishart prior per step for points XUX [T-1, N, D] (see DynamicsPrior
+        and ``_niw``)."""
         if self._gmm is None:
             raise RuntimeError("GMMPrior.niw: the prior has no data yet; call update(X, U) first")
         Z = as_array("XUX", XUX, 3)
@@ -173,11 +186,7 @@ class GMMPrior(MixturePriorSettings):
         if D != self._gmm.dim or N < 1:
             raise ValueError(f"XUX: expected shape [T-1, N>=1, {self._gmm.dim}] "
                              f"(dX={self._dims[0]}, dU={self._dims[1]}), got {list(Z.shape)}")
-        resp = self._gmm.responsibilities(Z.reshape(Tm1 * N, D))
-        w = resp.reshape(Tm1, N, -1).mean(axis=1)
-        mu0, sigma0 = self._gmm.moments(w)
-        sigma0 *= self.strength                                     # Phi = n0 * sigma0
-        return mu0, sigma0, np.full(Tm1, self.strength), np.full(Tm1, self.strength)
+        return self._niw(Z)
 
     # ----------------------------------------------------------------- checkpoints
 

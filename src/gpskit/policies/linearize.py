@@ -25,7 +25,7 @@ import numpy as np
 from gpskit._checks import as_array
 from gpskit.dynamics.fit import condition
 from gpskit.dynamics.gmm import GaussianMixture
-from gpskit.dynamics.prior import MixturePriorSettings
+from gpskit.dynamics.prior import MixturePrior
 from gpskit.policies.gaussian import GaussianPolicy, PolicyError
 from gpskit.types import LinearGaussianController
 
@@ -56,7 +56,7 @@ def linearize_policy(policy: GaussianPolicy, X, O, obs_index) -> LinearGaussianC
     return LinearGaussianController._unchecked(K, k, covar)
 
 
-class PolicyPrior(MixturePriorSettings):
+class PolicyPrior(MixturePrior):
     """Gaussian-mixture prior over (x, mu(o)) pairs for :func:`fit_policy_linearization`.
 
     ``update(X, U)`` adds trajectories (states X [N, T, dX], policy mean actions U [N, T, dU]; all
@@ -76,10 +76,6 @@ class PolicyPrior(MixturePriorSettings):
         self._buffer = np.zeros((0, 0, 0))            # [n_traj, T, D]
         self._gmm: GaussianMixture | None = None
 
-    @property
-    def n_trajectories(self) -> int:
-        return self._buffer.shape[0]
-
     def update(self, X, U) -> "PolicyPrior":
         X = as_array("X", X, 3)
         U = as_array("U", U, 3)
@@ -89,14 +85,7 @@ class PolicyPrior(MixturePriorSettings):
         if self.n_trajectories and pts.shape[1:] != self._buffer.shape[1:]:
             raise ValueError(f"X, U: expected [*, {self._buffer.shape[1]}, D={self._buffer.shape[2]}] as in "
                              f"earlier updates, got {list(pts.shape)}")
-        buf = pts if not self.n_trajectories else np.concatenate([self._buffer, pts])
-        self._buffer = np.ascontiguousarray(buf[-self.max_trajectories:])
-        n = self._buffer.shape[0] * self._buffer.shape[1]
-        K = int(np.clip(n // self.min_points_per_cluster, 1, self.max_clusters))
-        if self._gmm is None:
-            self._gmm = GaussianMixture(reg_covar=self.reg_covar, seed=self.seed)
-        self._gmm.fit(self._buffer.reshape(n, -1), n_components=K, max_iter=self.em_iterations,
-                      tol=self.em_tol, warm_start=True)
+        self._add_and_refit(pts)
         return self
 
     def niw(self, XU) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -104,12 +93,9 @@ class PolicyPrior(MixturePriorSettings):
         if self._gmm is None:
             raise RuntimeError("PolicyPrior.niw: the prior has no data yet; call update(X, U) first")
         Z = as_array("XU", XU, 3)
-        T, N, D = Z.shape
-        if D != self._gmm.dim:
-            raise ValueError(f"XU: expected points of dimension {self._gmm.dim}, got {D}")
-        resp = self._gmm.responsibilities(Z.reshape(T * N, D)).reshape(T, N, -1).mean(axis=1)
-        mu0, sigma0 = self._gmm.moments(resp)
-        return mu0, sigma0 * self.strength, np.full(T, self.strength), np.full(T, self.strength)
+        if Z.shape[2] != self._gmm.dim:
+            raise ValueError(f"XU: expected points of dimension {self._gmm.dim}, got {Z.shape[2]}")
+        return self._niw(Z)
 
     def state_dict(self) -> dict:
         return self._mixture_state()
