@@ -83,6 +83,8 @@ class Task(ABC):
     #: What ``gpskit train TASK`` runs when no option says otherwise: the settings docs/results.md
     #: and BENCHMARKS.md report for the task.
     recommended: Recommended = Recommended()
+    #: The condition of the last :meth:`reset`, for tasks that keep it (``None`` before the first).
+    _condition: int | None = None
 
     @abstractmethod
     def reset(self, condition: int) -> tuple[np.ndarray, np.ndarray]:
@@ -96,6 +98,11 @@ class Task(ABC):
     @abstractmethod
     def distance(self, X: np.ndarray) -> np.ndarray:
         """The task's metric on state trajectories X [..., T, dX]; returns [...]."""
+
+    @property
+    def condition(self) -> int | None:
+        """The condition of the last :meth:`reset` (``None`` before the first)."""
+        return self._condition
 
     def success(self, X: np.ndarray) -> np.ndarray | None:
         """Whether each state trajectory X [..., T, dX] ends in success (a bool array [...]), for

@@ -213,14 +213,7 @@ class GymTask(Task):
             self.qdot_index = self._check_index("qdot_index", qdot_index, self.dU)
         self._trace_index = (np.arange(min(2, self.dX)) if trace_index is None
                              else self._check_index("trace_index", trace_index, 2))
-        self._condition: int | None = None
-        self._t = 0
-        self.terminated_at: int | None = None
-        self._return = 0.0
-        self._held: np.ndarray | None = None
-        self.restarts = 0
-        self._restart_next = False
-        self.physics.mark()
+        self._begin_episode(None)
 
     # ------------------------------------------------------------------ checks
     def _check_index(self, name: str, idx, n: int) -> np.ndarray:
@@ -260,15 +253,10 @@ class GymTask(Task):
                                   f"expected [{self.dO}]")
         if not np.all(np.isfinite(o)):
             raise SimulationError(f"{self.name}: non-finite observation after {what} "
-                                  f"(condition {getattr(self, '_condition', None)})")
+                                  f"(condition {self._condition})")
         return o
 
     # ------------------------------------------------------------------ Task API
-    @property
-    def condition(self) -> int | None:
-        """The condition of the last :meth:`reset` (``None`` before the first)."""
-        return self._condition
-
     def reset(self, condition: int) -> tuple[np.ndarray, np.ndarray]:
         condition = self.check_condition(condition)
         s = self.seeds[condition]
@@ -280,16 +268,21 @@ class GymTask(Task):
                 f"construction (largest difference {np.max(np.abs(obs - self._obs0[condition])):.3g}); the "
                 "env's reset is not reproducible from its seed, so condition starts cannot be exact")
         self.physics.set_state(self._phys0[condition])
-        self._condition = condition
-        self._t = 0
-        self.terminated_at = None
-        self.restarts = 0
-        self._restart_next = False
-        self._return = 0.0
-        self._held = None
-        self.physics.mark()
+        self._begin_episode(condition)
         x = self._obs0[condition].copy()
         return x, x.copy()
+
+    def _begin_episode(self, condition: int | None) -> None:
+        """Reset the episode's bookkeeping (step, termination, return, restarts) for ``condition``
+        (None: before the first reset), and count MuJoCo's warnings from now on."""
+        self._condition = condition
+        self._t = 0
+        self.terminated_at: int | None = None
+        self._return = 0.0
+        self._held: np.ndarray | None = None
+        self.restarts = 0
+        self._restart_next = False
+        self.physics.mark()
 
     def step(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._condition is None:

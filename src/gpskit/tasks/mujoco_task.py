@@ -50,9 +50,6 @@ class MujocoTask(Task):
     condition, e.g. move a hole) and :meth:`_observe` (observation from state).
     """
 
-    #: A camera of the model that frames the scene, used by videos (``None``: the free camera).
-    render_camera: str | None = None
-
     def __init__(self, model: mujoco.MjModel | str, *, T: int, substeps: int, sites: Sequence[str],
                  axes: Sequence[int], qpos0: Sequence[Sequence[float]],
                  qvel0: Sequence[Sequence[float]] | None = None, name: str | None = None):
@@ -97,7 +94,6 @@ class MujocoTask(Task):
         self.action_low = m.actuator_ctrlrange[:, 0].copy()
         self.action_high = m.actuator_ctrlrange[:, 1].copy()
         self._jacp = np.zeros((ns, 3, nv))
-        self._condition: int | None = None
         self.dO = len(self._observe(self._state()))
 
     # ------------------------------------------------------------------ helpers
@@ -129,11 +125,6 @@ class MujocoTask(Task):
         """Change the model for ``condition`` (called by :meth:`reset` before the state is set)."""
 
     # ------------------------------------------------------------------ Task API
-    @property
-    def condition(self) -> int | None:
-        """The condition of the last :meth:`reset` (``None`` before the first)."""
-        return self._condition
-
     def q0(self, condition: int) -> np.ndarray:
         """Initial joint positions of ``condition``."""
         return self._qpos0[self.check_condition(condition)].copy()
@@ -148,8 +139,7 @@ class MujocoTask(Task):
         d.qvel[:] = self._qvel0[condition]
         self.physics.forward()
         self.physics.mark()
-        x = self._state()
-        return x, self._observe(x)
+        return self.state()
 
     def step(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         u = np.asarray(u, dtype=float)
@@ -158,8 +148,7 @@ class MujocoTask(Task):
             if u.shape != (self.dU,):
                 raise ValueError(f"u: expected shape [{self.dU}], got {list(np.shape(u))}")
         self.physics.step(u, self.substeps, f"the step from time {self.data.time:.3f}", self._condition)
-        x = self._state()
-        return x, self._observe(x)
+        return self.state()
 
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """Current (state, observation) of the simulation."""
@@ -181,8 +170,7 @@ class MujocoTask(Task):
         self.physics.set_state(state)
         self.physics.mark()
         self.physics.check(f"set_physics_state (time {self.data.time:.3f})", self._condition)
-        x = self._state()
-        return x, self._observe(x)
+        return self.state()
 
     # ------------------------------------------------------------------ kinematics
     def forward_kinematics(self, q: np.ndarray, condition: int | None = None) -> np.ndarray:
