@@ -40,6 +40,16 @@ def save_figure(fig, path: Path) -> Path:
     return path
 
 
+def _label_axes(ax, xlabel: str, ylabel: str, title: str, **legend) -> None:
+    """Axis labels, the title (if any), the legend and a light grid: the curve figures' frame."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.legend(**legend)
+    ax.grid(alpha=0.3)
+
+
 def plot_distance(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path: Path, title: str = "") -> Path:
     """curves: (label, samples [n], distance [n]) or (label, samples [n], distance [seeds, n]).
 
@@ -55,13 +65,8 @@ def plot_distance(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path: Pa
             ax.fill_between(samples, dist.min(0), dist.max(0), color=line.get_color(), alpha=0.2)
     ax.axhline(0.5, color="k", ls="--", lw=1, label="peg in hole (0.5)")
     ax.axhline(0.1, color="k", ls=":", lw=1, label="inserted (0.1)")
-    ax.set_xlabel("samples (real rollouts)")
-    ax.set_ylabel("distance to hole bottom")
     ax.set_ylim(bottom=0)
-    if title:
-        ax.set_title(title)
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    _label_axes(ax, "samples (real rollouts)", "distance to hole bottom", title, fontsize=8)
     return save_figure(fig, path)
 
 
@@ -72,13 +77,8 @@ def plot_success(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path: Pat
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, samples, share in curves:
         ax.plot(samples, 100 * np.asarray(share), marker="o", ms=3, label=label)
-    ax.set_xlabel("samples (real rollouts)")
-    ax.set_ylabel("rollouts that succeed (%)")
     ax.set_ylim(-3, 103)
-    if title:
-        ax.set_title(title)
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    _label_axes(ax, "samples (real rollouts)", "rollouts that succeed (%)", title, fontsize=8)
     return save_figure(fig, path)
 
 
@@ -257,10 +257,6 @@ def plot_comparison(rows: list[dict], path: Path, title: str = "", ylabel: str =
         ax.axhline(level, color="k", ls=ls, lw=1, label=f"{meaning} ({level:g})")
     ax.set_xlim(0, xmax)
     ax.set_ylim(bottom=0)
-    ax.set_xlabel("samples (real rollouts, all conditions)")
-    ax.set_ylabel(ylabel)
-    if title:
-        ax.set_title(title)
-    ax.legend(fontsize=7.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
-    ax.grid(alpha=0.3)
+    _label_axes(ax, "samples (real rollouts, all conditions)", ylabel, title,
+                fontsize=7.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     return save_figure(fig, path)
