@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Literal
 
-from gpskit._checks import check_literal
+from gpskit._checks import check_ints, check_literal, check_nonnegative, check_positive
 from gpskit.algorithms.gps import GPSConfig
 from gpskit.algorithms.lqr_flm import LQRFLMConfig
 from gpskit.algorithms.mdgps import MDGPSConfig
@@ -127,20 +127,13 @@ class RunConfig:
             raise ValueError(f"algo: unknown algorithm {self.algo!r}; allowed: {', '.join(sorted(ALGORITHMS))}")
         check_literal(self, "init")
         check_literal(self, "sampler")
-        for name, lo in (("iterations", 1), ("samples", 0), ("workers", 1), ("seed", 0)):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-                raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
+        check_ints(self, (("iterations", 1), ("samples", 0), ("workers", 1), ("seed", 0)))
         # Checkpoints store the seed as an int64 (a larger one would be saved as an object array
         # that cannot be loaded back), and seeds also feed per-condition offsets.
         if self.seed >= MAX_SEED:
             raise ValueError(f"seed: expected an integer below 2**62, got {self.seed!r}")
-        for name in ("init_var", "init_kp"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not v > 0:
-                raise ValueError(f"{name}: expected a positive number, got {v!r}")
-        if not isinstance(self.init_kd, (int, float)) or self.init_kd < 0:
-            raise ValueError(f"init_kd: expected a non-negative number, got {self.init_kd!r}")
+        check_positive(self, ("init_var", "init_kp"))
+        check_nonnegative(self, ("init_kd",))
 
     @property
     def algo_config(self):

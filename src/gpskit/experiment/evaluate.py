@@ -7,13 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from gpskit.experiment.policy_eval import HeldOutRollouts, evaluate_policy
+from gpskit.experiment.policy_eval import INSERTED, HeldOutRollouts, evaluate_policy
 from gpskit.experiment.runner import Run, sample_seeds
 from gpskit.experiment.storage import check_writable, write_json
 from gpskit.sampling import Sampler
 from gpskit.tasks.base import Task
-
-INSERTED = 0.1
 
 
 def _evaluate(sampler, actors, samples, seed):

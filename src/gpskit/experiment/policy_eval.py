@@ -14,6 +14,7 @@ import numpy as np
 
 from gpskit.sampling import Sampler
 
+#: The final distance below which a peg counts as inserted (tasks without their own success test).
 INSERTED = 0.1
 POLICY_FILE = "policy.safetensors"
 
