@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
 import logging
 import sys
 import typing
@@ -228,17 +229,18 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="gpskit", description="Guided policy search under unknown dynamics.")
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    sub = _CommonSubparsers(p.add_subparsers(dest="command", required=True, metavar="COMMAND"),
-                            _common_options())
+    # Every command takes the common options.
+    command = functools.partial(p.add_subparsers(dest="command", required=True, metavar="COMMAND").add_parser,
+                                parents=[_common_options()])
 
     task, algo = train_choice(list(sys.argv[1:] if argv is None else argv))
     chosen = algo if algo in ALGORITHMS else recommended_settings(task).get("algo", RunConfig.algo) if task \
         else RunConfig.algo
-    t = sub.add_parser("train", help="train on a task into a new run directory",
-                       description=f"Train on TASK; writes config.json, metrics.csv, checkpoint.npz, samples/. With no "
-                                   f"options TASK trains with its recommended settings (docs/tasks.md). The options "
-                                   f"listed are the run's and those of the algorithm chosen, here {chosen}; "
-                                   f"`gpskit train TASK --algo NAME --help` lists another algorithm's.")
+    t = command("train", help="train on a task into a new run directory",
+                description=f"Train on TASK; writes config.json, metrics.csv, checkpoint.npz, samples/. With no "
+                            f"options TASK trains with its recommended settings (docs/tasks.md). The options "
+                            f"listed are the run's and those of the algorithm chosen, here {chosen}; "
+                            f"`gpskit train TASK --algo NAME --help` lists another algorithm's.")
     t.add_argument("task", type=task_name, metavar="TASK",
                    help=f"one of: {', '.join(sorted(TASKS))}, or gym:ENV_ID for a gymnasium MuJoCo environment "
                         "(e.g. gym:Reacher-v5; see the --gym.* options)")
@@ -248,12 +250,12 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     add_train_options(t, task, chosen, algo in ALGORITHMS)
     _add_ray_address(t)
 
-    r = sub.add_parser("resume", help="continue a run from its last checkpoint")
+    r = command("resume", help="continue a run from its last checkpoint")
     r.add_argument("run", type=Path, metavar="RUN")
     r.add_argument("--iterations", type=int, default=None, help="total iterations (default: the run's)")
     _add_ray_address(r)
 
-    e = sub.add_parser("eval", help="evaluate a run's final controllers; writes RUN/eval.json")
+    e = command("eval", help="evaluate a run's final controllers; writes RUN/eval.json")
     e.add_argument("run", type=Path, metavar="RUN")
     e.add_argument("--samples", type=int, default=10, help="noisy rollouts per condition (default: 10)")
     e.add_argument("--seed", type=int, default=12345, help="seed of the evaluation noise")
@@ -263,20 +265,20 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     e.add_argument("--policy", type=Path, default=None, metavar="FILE",
                    help="evaluate this policy file (.safetensors) on the run's task instead of the run's policy")
 
-    s = sub.add_parser("select", help="rank runs (seeds) by their policy on their own training conditions",
-                       description="Roll out each run's policy mean once per training condition and rank the "
-                                   "runs: most conditions inserted (final distance < 0.1), then the lowest mean "
-                                   "distance. Held-out holes are not used. Prints the ranking; --out writes it "
-                                   "as JSON.")
+    s = command("select", help="rank runs (seeds) by their policy on their own training conditions",
+                description="Roll out each run's policy mean once per training condition and rank the "
+                            "runs: most conditions inserted (final distance < 0.1), then the lowest mean "
+                            "distance. Held-out holes are not used. Prints the ranking; --out writes it "
+                            "as JSON.")
     s.add_argument("runs", type=Path, nargs="+", metavar="RUN")
     s.add_argument("--out", type=Path, default=None, help="write the ranking to this JSON file")
 
-    pl = sub.add_parser("plot", help="draw distance against samples and peg-tip traces")
+    pl = command("plot", help="draw distance against samples and peg-tip traces")
     pl.add_argument("runs", type=Path, nargs="+", metavar="RUN")
     pl.add_argument("--out", type=Path, default=None,
                     help="figure file for the distance plot (default: RUN/plots/distance.png of the first run)")
 
-    v = sub.add_parser("video", help="render the final controller (MUJOCO_GL=egl by default)")
+    v = command("video", help="render the final controller (MUJOCO_GL=egl by default)")
     v.add_argument("run", type=Path, metavar="RUN")
     v.add_argument("--out", type=Path, default=None, help="output .gif or .mp4 (default: RUN/plots/final.gif)")
     v.add_argument("--condition", type=int, default=0, help="condition to render")
@@ -292,10 +294,10 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                    help="write N frames spread over the rollout (first and last included) side by side "
                         "as one PNG instead of an animation (default --out: RUN/plots/filmstrip.png)")
 
-    c = sub.add_parser("compare", help="compare algorithms over seeds on a sample budget (the paper's figure)",
-                       description="Run each method for --seeds seeds on --budget real samples; writes "
-                                   "OUT/comparison.csv, summary.md, comparison.png and one run directory per "
-                                   "(method, seed) under OUT/runs/.")
+    c = command("compare", help="compare algorithms over seeds on a sample budget (the paper's figure)",
+                description="Run each method for --seeds seeds on --budget real samples; writes "
+                            "OUT/comparison.csv, summary.md, comparison.png and one run directory per "
+                            "(method, seed) under OUT/runs/.")
     _add_compare_arguments(c)
     add_run_options(c, COMPARE_FIELDS)
     return p
@@ -425,16 +427,6 @@ def _ray_for(address: str | None, cfg) -> contextlib.AbstractContextManager:
         require_ray("--sampler ray")
         return contextlib.nullcontext()
     return ray_session(address)
-
-
-class _CommonSubparsers:
-    """``add_parser`` that gives each command the common options."""
-
-    def __init__(self, sub, common: argparse.ArgumentParser):
-        self._sub, self._common = sub, common
-
-    def add_parser(self, name, **kw):
-        return self._sub.add_parser(name, parents=[self._common], **kw)
 
 
 def _set_threads(args) -> None:
