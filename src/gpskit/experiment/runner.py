@@ -383,14 +383,9 @@ def with_success(row: dict, batches: list[SampleBatch]) -> dict:
 
 def _remove_run_files(path: Path) -> None:
     """Delete what a run wrote into ``path`` (RUN_FILES, RUN_GLOBS); other files stay."""
-    for name in RUN_FILES:
-        f = path / name
+    for f in [path / name for name in RUN_FILES] + [f for pattern in RUN_GLOBS for f in path.glob(pattern)]:
         if f.is_file() or f.is_symlink():
             f.unlink()
-    for pattern in RUN_GLOBS:
-        for f in path.glob(pattern):
-            if f.is_file() or f.is_symlink():
-                f.unlink()
     remove_orphan_temporaries(path)
 
 
