@@ -35,7 +35,7 @@ from typing import Literal
 
 import numpy as np
 
-from gpskit._checks import check_literal
+from gpskit._checks import check_ints, check_literal
 from gpskit._arrays import stored_as
 from gpskit.algorithms.base import ControllerAlgorithm
 from gpskit.dynamics import GMMPrior
@@ -261,9 +261,8 @@ def check_number(cfg, name: str, lo: float | None = None, hi: float | None = Non
 
 
 def check_int(cfg, name: str, lo: int = 0) -> None:
-    v = getattr(cfg, name)
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-        raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
+    """Refuse a field that is not an integer >= ``lo``."""
+    check_ints(cfg, ((name, lo),))
 
 
 # ---------------------------------------------------------------------------------- algorithm
