@@ -23,9 +23,13 @@ class _Arrays:
         """Build from the fields' values in order, without validation; for arrays the math
         layer produced itself."""
         obj = object.__new__(cls)
-        for f, v in zip(fields(cls), values):
-            object.__setattr__(obj, f.name, v)
+        obj._store(*values)
         return obj
+
+    def _store(self, *values) -> None:
+        """Set the fields, in order, to ``values`` (which a frozen dataclass refuses to assign)."""
+        for f, v in zip(fields(self), values):
+            object.__setattr__(self, f.name, v)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -50,9 +54,7 @@ class LinearGaussianController(_Arrays):
         covar = as_array("covar", self.covar, 3)
         check_shape("covar", covar, (T, dU, dU))
         check_pd("covar", covar)
-        object.__setattr__(self, "K", K)
-        object.__setattr__(self, "k", k)
-        object.__setattr__(self, "covar", 0.5 * (covar + np.swapaxes(covar, 1, 2)))
+        self._store(K, k, 0.5 * (covar + np.swapaxes(covar, 1, 2)))
 
     @property
     def T(self) -> int:
@@ -149,11 +151,7 @@ class LinearGaussianDynamics(_Arrays):
         x0_covar = as_array("x0_covar", self.x0_covar, 2)
         check_shape("x0_covar", x0_covar, (dX, dX))
         check_pd("x0_covar", x0_covar, semi=True)
-        object.__setattr__(self, "Fm", Fm)
-        object.__setattr__(self, "fv", fv)
-        object.__setattr__(self, "covar", 0.5 * (covar + np.swapaxes(covar, 1, 2)))
-        object.__setattr__(self, "x0_mean", x0_mean)
-        object.__setattr__(self, "x0_covar", 0.5 * (x0_covar + x0_covar.T))
+        self._store(Fm, fv, 0.5 * (covar + np.swapaxes(covar, 1, 2)), x0_mean, 0.5 * (x0_covar + x0_covar.T))
 
     @property
     def T(self) -> int:
@@ -190,9 +188,7 @@ class QuadraticCost(_Arrays):
         check_shape("cv", cv, (T, dZ))
         cc = np.zeros(T) if self.cc is None else as_array("cc", self.cc, 1)
         check_shape("cc", cc, (T,))
-        object.__setattr__(self, "Cm", 0.5 * (Cm + np.swapaxes(Cm, 1, 2)))
-        object.__setattr__(self, "cv", cv)
-        object.__setattr__(self, "cc", cc)
+        self._store(0.5 * (Cm + np.swapaxes(Cm, 1, 2)), cv, cc)
 
     @property
     def T(self) -> int:
