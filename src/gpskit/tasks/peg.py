@@ -73,7 +73,6 @@ class PegTask(MujocoTask):
         super().__init__(self._model(), T=T, substeps=substeps, sites=(self.tip_site, self.point_site),
                          axes=axes, qpos0=q0, name=name)
         self._hole_bid = self.model.body(self.hole_body).id
-        self._hole_pos_xml = self.model.body_pos[self._hole_bid].copy()
         # Targets per condition: the points' positions when fully inserted.
         bottoms = np.array([self.hole_bottom(c) for c in range(self.n_conditions)])
         up = np.zeros(len(self.axes))
