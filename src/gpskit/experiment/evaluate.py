@@ -7,13 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from gpskit.experiment.policy_eval import HeldOutRollouts, evaluate_policy
+from gpskit.experiment.policy_eval import INSERTED, HeldOutRollouts, evaluate_policy
 from gpskit.experiment.runner import Run, sample_seeds
 from gpskit.experiment.storage import check_writable, write_json
 from gpskit.sampling import Sampler
 from gpskit.tasks.base import Task
-
-INSERTED = 0.1
 
 
 def _evaluate(sampler, actors, samples, seed):
@@ -97,7 +95,7 @@ def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None
     previous = run.algo.previous_actors(run.state)
     if previous is not None:
         result["last_sampled"] = _evaluate(sampler, previous, samples, seed)
-    from gpskit.algorithms.gps import PolicyAlgorithm
+    from gpskit.algorithms.policy_algorithm import PolicyAlgorithm
 
     held_out = None
     if policy is not None or holes is not None or isinstance(run.algo, PolicyAlgorithm):

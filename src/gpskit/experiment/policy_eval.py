@@ -14,6 +14,7 @@ import numpy as np
 
 from gpskit.sampling import Sampler
 
+#: The final distance below which a peg counts as inserted (tasks without their own success test).
 INSERTED = 0.1
 POLICY_FILE = "policy.safetensors"
 
@@ -21,7 +22,7 @@ POLICY_FILE = "policy.safetensors"
 def run_policy(run, policy_path: Path | None = None):
     """The policy to evaluate: from ``policy_path`` (checked against the run's task), or the
     run's own (the algorithm must have one)."""
-    from gpskit.algorithms.gps import PolicyAlgorithm
+    from gpskit.algorithms.policy_algorithm import PolicyAlgorithm
     from gpskit.policies import GaussianPolicy, check_layout
 
     if policy_path is not None:
