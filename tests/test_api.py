@@ -74,3 +74,22 @@ def test_experiment_imports_nothing_of_the_face():
                 [a.name for a in node.names] if isinstance(node, ast.Import) else []
             for name in names:
                 assert name not in face, f"experiment/{path.name} imports {name}"
+
+
+def test_every_algorithm_takes_its_batches_the_same_way():
+    """The runner calls ``iteration(state, batches, extra=...)`` on every algorithm; one that
+    asked for no extra rollouts refuses them by name instead of dropping them."""
+    import inspect
+
+    import pytest
+
+    from gpskit.algorithms import ALGORITHMS
+
+    for name, cls in ALGORITHMS.items():
+        params = inspect.signature(cls.iteration).parameters
+        assert list(params)[:4] == ["self", "state", "batches", "extra"], name
+        assert params["extra"].default is None, name
+        if cls.extra_actors is gpskit.algorithms.Algorithm.extra_actors:
+            algo = cls.__new__(cls)
+            with pytest.raises(ValueError, match=f"extra: {name} asks for no extra rollouts"):
+                algo.iteration(None, [], extra=[object()])

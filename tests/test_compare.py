@@ -92,10 +92,10 @@ class FailingREPS(REPS):
 
     name = "failing-reps"
 
-    def iteration(self, state, batches):
+    def iteration(self, state, batches, extra=None):
         if state.iteration == 2:
             raise ArithmeticError("eta search failed (test)")
-        return super().iteration(state, batches)
+        return super().iteration(state, batches, extra)
 
 
 def test_compare_keeps_a_run_that_breaks_down_and_says_so(tmp_path, monkeypatch, capsys):

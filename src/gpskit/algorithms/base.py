@@ -75,7 +75,15 @@ class Algorithm(ABC):
         return None
 
     @abstractmethod
-    def iteration(self, state, batches: list[SampleBatch]) -> tuple[Any, dict]: ...
+    def iteration(self, state, batches: list[SampleBatch],
+                  extra: list[SampleBatch] | None = None) -> tuple[Any, dict]:
+        """The next state and a metrics row from one batch per condition and, when
+        ``extra_actors`` asked for them, the extra rollouts (None otherwise)."""
+
+    def check_no_extra(self, extra) -> None:
+        """Refuse extra rollouts an algorithm did not ask for."""
+        if extra is not None:
+            raise ValueError(f"extra: {self.name} asks for no extra rollouts, got {len(extra)} batches")
 
     def state_arrays(self, state) -> dict:
         """The state as a nested dict of arrays (:func:`gpskit._arrays.to_tree`)."""
@@ -103,7 +111,7 @@ class ControllerAlgorithm(Algorithm):
             return None
         return list(state.prev_controllers)
 
-    @staticmethod
-    def check_batches(state, batches: list[SampleBatch]) -> None:
+    def check_batches(self, state, batches: list[SampleBatch], extra=None) -> None:
+        self.check_no_extra(extra)
         if len(batches) != len(state.controllers):
             raise ValueError(f"batches: expected one per condition ({len(state.controllers)}), got {len(batches)}")

@@ -312,8 +312,8 @@ class EpisodicAlgorithm(ControllerAlgorithm):
         return controller
 
     # --------------------------------------------------------------------------------------
-    def iteration(self, state: EpisodicState, batches: list[SampleBatch]):
-        self.check_batches(state, batches)
+    def iteration(self, state: EpisodicState, batches: list[SampleBatch], extra=None):
+        self.check_batches(state, batches, extra)
         cfg = self.config
         new, infos, totals = [], [], []
         for c, (ctrl, batch) in enumerate(zip(state.controllers, batches)):

@@ -183,8 +183,8 @@ class ILQG(ControllerAlgorithm):
         ctrls = [self._nominal(c) for c in initial_controllers]
         return ILQGState(0, 0, 0, ctrls, [float(self.config.mu_init)] * len(ctrls), [None] * len(ctrls))
 
-    def iteration(self, state: ILQGState, batches: list[SampleBatch]):
-        self.check_batches(state, batches)
+    def iteration(self, state: ILQGState, batches: list[SampleBatch], extra=None):
+        self.check_batches(state, batches, extra)
         new, mus, infos = [], [], []
         for c, (ctrl, mu) in enumerate(zip(state.controllers, state.mu)):
             cost = self.task.cost_for(c)

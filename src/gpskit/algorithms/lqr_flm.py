@@ -204,6 +204,7 @@ class LQRFLM(Algorithm):
             return None
         return [cs.prev_controller for cs in state.conditions]
 
-    def iteration(self, state, batches):
+    def iteration(self, state, batches, extra=None):
+        self.check_no_extra(extra)
         costs = [self.task.cost_for(b.condition) for b in batches]
         return iteration(self.config, state, batches, costs, (self.task.action_low, self.task.action_high))

@@ -316,10 +316,7 @@ class Run:
                         extra = [sampler.sample(actor, c, sample_seeds(self.cfg.seed, it, c, m, stream=1))
                                  for c, actor in enumerate(actors)]
                     t1 = time.perf_counter()
-                    if extra is None:
-                        self.state, row = self.algo.iteration(self.state, batches)
-                    else:
-                        self.state, row = self.algo.iteration(self.state, batches, extra=extra)
+                    self.state, row = self.algo.iteration(self.state, batches, extra=extra)
                     t2 = time.perf_counter()
                     row = with_success(row, batches)
                     returns = [b.returns for b in batches if b.returns is not None]

@@ -145,8 +145,8 @@ class PILCO(ControllerAlgorithm):
             return c
         return LinearGaussianController(c.K, c.k, np.tile(self.config.action_var * np.eye(c.dU), (c.T, 1, 1)))
 
-    def iteration(self, state: PILCOState, batches: list[SampleBatch]):
-        self.check_batches(state, batches)
+    def iteration(self, state: PILCOState, batches: list[SampleBatch], extra=None):
+        self.check_batches(state, batches, extra)
         from gpskit.algorithms.pilco.gp import fit_model, optimise_policy, saturating_cost_for
 
         cfg = self.config
