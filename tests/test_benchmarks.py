@@ -210,6 +210,18 @@ def test_bench_iteration_times_every_part_on_a_small_synthetic_problem(capsys):
     assert "N=3 this tree: lqr_backward" in capsys.readouterr().out
 
 
+def test_bench_pilco_times_each_part_on_the_point_mass(capsys):
+    pytest.importorskip("torch")
+    bench = _load("bench_pilco")
+    assert bench.main(["--task", "pointmass", "--rollouts", "3", "--repeats", "1", "--hyp-iterations", "2",
+                       "--policy-iterations", "1", "--reference", "--policy"]) == 0
+    out = capsys.readouterr().out
+    for part in ("| gp fit |", "| cost + gradient |", "| cost + gradient, plain |", "| policy optimisation ("):
+        assert part in out
+    diff = float(out.split("its gradient ")[1].split()[0])
+    assert diff < 1e-8
+
+
 def test_compare_success_reads_each_run_s_success_column(tmp_path, capsys):
     bench = _load("compare_success")
     rows = []

@@ -7,8 +7,10 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from gpskit.algorithms.pilco import PILCO, PILCOConfig  # noqa: E402
-from gpskit.algorithms.pilco.gp import (Standardizer, _noise_std, fit_hyperparameters, moment_match,  # noqa: E402
-                                        posterior, propagate, saturating_cost_for)
+from gpskit.algorithms.pilco.algorithm import GPHyper  # noqa: E402
+from gpskit.algorithms.pilco.gp import (Standardizer, _log_evidence_reference, _moment_match_std,  # noqa: E402
+                                        _moment_match_std_reference, _noise_std, fit_hyperparameters,
+                                        log_evidence, moment_match, posterior, propagate, saturating_cost_for)
 from gpskit.experiment.runner import sample_seeds  # noqa: E402
 from gpskit.experiment.storage import load_npz, save_npz  # noqa: E402
 from gpskit.sampling import Sampler, rollout  # noqa: E402
@@ -79,6 +81,133 @@ def test_moment_matching_agrees_with_monte_carlo(fitted, inducing):
     assert np.abs(Sd - np.cov(d.T)).max() < 0.05 * np.abs(Sd).max()
 
 
+def synthetic_gp(D=33, E=26, n=300, M=50, seed=0):
+    """A GP on a random smooth function with noise 0.05 and length-scales spread as the fitted
+    ones are; by default a sparse GP of the 3D peg's sizes (26 outputs, 33 inputs, 50 inducing
+    inputs), the full GP when M >= n."""
+    rng = np.random.default_rng(seed)
+    Z = rng.standard_normal((n, D))
+    Y = np.tanh(Z @ rng.standard_normal((D, E)) / np.sqrt(D)) + 0.05 * rng.standard_normal((n, E))
+    std = Standardizer.fit(Z, Y)
+    hyp = GPHyper(rng.normal(np.log(4.0), 0.5, (E, D)), rng.normal(0.0, 0.3, E), rng.normal(np.log(0.05), 0.3, E))
+    return posterior((Z - std.in_mean) / std.in_std, (Y - std.out_mean) / std.out_std, hyp, std, M, rng)
+
+
+def _moments_and_gradients(f, gp, m, S, w):
+    """f's moments at N(m, S) and the gradient in (m, S) of a random linear function of them
+    (the S gradient symmetrised: S is symmetric wherever it is used)."""
+    m = m.clone().requires_grad_()
+    S = S.clone().requires_grad_()
+    out = f(gp, m, S)
+    sum(((wi * o).sum() for wi, o in zip(w, out)), torch.zeros((), dtype=torch.float64)).backward()
+    return [o.detach().numpy() for o in out] + [m.grad.numpy(), 0.5 * (S.grad + S.grad.T).numpy()]
+
+
+def covariance_long_double(gp, m, S):
+    """The predicted covariance of moment matching (standardised units), term by term as
+    in :func:`_moment_match_std_reference` but in numpy's long double (80-bit on x86-64)."""
+    ld = np.longdouble
+    Z, beta, iK = (t.numpy().astype(ld) for t in (gp.Z, gp.beta, gp.iK))
+    ell2, sf2 = np.exp(2 * gp.log_ell.numpy().astype(ld)), np.exp(2 * gp.log_sf.numpy().astype(ld))
+    sn2 = (np.exp(gp.log_sn.numpy().astype(ld)) + ld(1e-3)) ** 2
+    S, nu = S.astype(ld), Z - m.astype(ld)
+    E, D = ell2.shape
+
+    def solve_det(A, B):                        # A⁻¹B and |A| by Gauss-Jordan with partial pivoting
+        A, B, det = A.copy(), B.copy(), ld(1)
+        for i in range(len(A)):
+            p = i + int(np.argmax(np.abs(A[i:, i])))
+            if p != i:
+                A[[i, p]], B[[i, p]], det = A[[p, i]], B[[p, i]], -det
+            det *= A[i, i]
+            B[i] /= A[i, i]
+            A[i] /= A[i, i]
+            for j in range(len(A)):
+                if j != i:
+                    B[j] -= A[j, i] * B[i]
+                    A[j] -= A[j, i] * A[i]
+        return B, det
+
+    Mn = np.zeros(E, dtype=ld)
+    for a in range(E):
+        Bi, det = solve_det(S + np.diag(ell2[a]), np.eye(D, dtype=ld))
+        q = sf2[a] / np.sqrt(det / np.prod(ell2[a])) * np.exp(-0.5 * np.einsum("id,de,ie->i", nu, Bi, nu))
+        Mn[a] = (beta[a] * q).sum()
+    C = np.zeros((E, E), dtype=ld)
+    for a in range(E):
+        for b in range(E):
+            la, lb = 1 / ell2[a], 1 / ell2[b]
+            R = S * (la + lb)[None, :] + np.eye(D, dtype=ld)
+            T, detR = solve_det(R, S)
+            z = (nu * la)[:, None, :] + (nu * lb)[None, :, :]
+            Q = np.exp(np.log(sf2[a] * sf2[b]) - 0.5 * (nu ** 2 @ la)[:, None] - 0.5 * (nu ** 2 @ lb)[None, :]
+                       + 0.5 * np.einsum("ijd,de,ije->ij", z, T, z) - 0.5 * np.log(detR))
+            C[a, b] = (np.outer(beta[a], beta[b]) * Q).sum() - Mn[a] * Mn[b]
+            if a == b:
+                C[a, a] += sf2[a] - (iK[a] * Q.T).sum() + sn2[a]
+    return C.astype(float)
+
+
+@pytest.mark.parametrize("case", ["full", "peg3d-sized", "toy-full", "toy-sparse"])
+def test_fast_moment_matching_equals_the_plain_version(fitted, case):
+    """The moment matching with the pair sums and their closed-form gradient against the direct
+    formulation under autograd: moments and their gradients in (m, S) agree to round-off, 1e-9
+    of each quantity's largest entry, for a full GP (80 points) and a sparse GP at the 3D peg's
+    sizes (351 output pairs), at a broad and at a nearly singular input covariance.
+
+    The predicted covariance is a difference of sums (Σ β_a β_b Q − M_a M_b, σ_f² − Σ iK Q) that
+    can be thousands of times larger than itself (on the toy GPs fitted above, noise 0.01, and
+    the small full GP): where the two versions differ by more than 1e-9, each is compared with
+    the same formulas evaluated in 80-bit long double, and the fast one must be no farther from
+    it than twice the plain one's error (measured: both 1e-9 to 5e-8 away, neither always the
+    closer)."""
+    if case == "full":
+        gp = synthetic_gp(D=5, E=3, n=80, M=100)
+    elif case == "peg3d-sized":
+        gp = synthetic_gp()
+    else:
+        Zn, Yn, std, hyp, _ = fitted
+        gp = posterior(Zn, Yn, hyp, std, 1000 if case == "toy-full" else 50, np.random.default_rng(2))
+    E, D = gp.beta.shape[0], gp.Z.shape[1]
+    rng = np.random.default_rng(4)
+    A = rng.standard_normal((D, D))
+    w = [torch.tensor(rng.standard_normal(s)) for s in ((E,), (E, E), (D, E))]
+    for S in (0.1 * A @ A.T / D + 0.01 * np.eye(D), 1e-8 * np.eye(D) + 1e-3 * np.outer(A[0], A[0])):
+        m = torch.tensor(gp.Z.numpy().mean(0) + 0.3 * rng.standard_normal(D))
+        fast = _moments_and_gradients(_moment_match_std, gp, m, torch.tensor(S), w)
+        plain = _moments_and_gradients(_moment_match_std_reference, gp, m, torch.tensor(S), w)
+        exact = None
+        for name, a, b in zip(["mean", "cov", "in-out cov", "d/dm", "d/dS"], fast, plain):
+            tol = 1e-9 * np.abs(b).max()
+            if name == "cov" and np.abs(a - b).max() > tol:
+                exact = covariance_long_double(gp, m.numpy(), S) if exact is None else exact
+                assert np.abs(a - exact).max() <= 2 * np.abs(b - exact).max() + tol, (case, name)
+            elif name in ("d/dm", "d/dS") and case.startswith("toy"):
+                # the gradient of that covariance: the same cancellation, bounded loosely
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * np.abs(b).max(), err_msg=name)
+            else:
+                np.testing.assert_allclose(a, b, rtol=0, atol=tol, err_msg=name)
+
+
+def test_closed_form_evidence_gradient_equals_autograd():
+    """The GP evidence's closed-form gradient against autograd through the Cholesky factor, at
+    the hyperparameter fit's size on the 3D peg (300 points, 33 inputs, 26 outputs): equal to
+    round-off, and the value is the same."""
+    rng = np.random.default_rng(5)
+    n, D, E = 300, 33, 26
+    Z = torch.tensor(rng.standard_normal((n, D)))
+    Y = torch.tensor(np.tanh(Z.numpy() @ rng.standard_normal((D, E)) / 4) + 0.1 * rng.standard_normal((n, E)))
+    init = [rng.normal(np.log(3.0), 0.5, (E, D)), rng.normal(0, 0.3, E), rng.normal(np.log(0.1), 0.3, E)]
+    res = []
+    for f in (log_evidence, _log_evidence_reference):
+        ps = [torch.tensor(a, requires_grad=True) for a in init]
+        v = f(Z, Y, *ps)
+        v.backward()
+        res.append([v.detach().numpy()] + [p.grad.numpy() for p in ps])
+    for a, b in zip(*res):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.abs(b).max())
+
+
 def test_expected_saturating_cost_matches_sampling():
     task = LinearToy()
     sat = saturating_cost_for(task.cost, width=0.5, T=task.T)
@@ -113,6 +242,16 @@ def test_propagation_matches_rollouts_on_a_learned_linear_model():
     np.testing.assert_allclose(mu.numpy()[-1, :2], ref.X[:, -1, :2].mean(axis=0), atol=0.05)
     np.testing.assert_allclose(np.sqrt(np.diagonal(cov.numpy()[-1])[:2]), ref.X[:, -1, :2].std(axis=0),
                                rtol=0.35)
+    # The expected cost and its gradient in the policy, fast against plain moment matching.
+    grads = []
+    for reference in (False, True):
+        K, k = (torch.tensor(a, requires_grad=True) for a in (ctrl.K, ctrl.k))
+        total = propagate(gp, K, k, torch.tensor(ctrl.covar), torch.tensor(task.start),
+                          1e-8 * torch.eye(4, dtype=torch.float64), sat, reference=reference)
+        total.backward()
+        grads.append([total.detach().numpy(), K.grad.numpy(), k.grad.numpy()])
+    for a, b in zip(*grads):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * np.abs(b).max())
 
 
 SMALL = PILCOConfig(hyp_points=100, hyp_iterations=15, policy_iterations=6, cost_width=0.5)

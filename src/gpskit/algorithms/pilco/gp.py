@@ -52,7 +52,57 @@ def _noise_std(log_sn: torch.Tensor) -> torch.Tensor:
 
 
 def log_evidence(Zn: torch.Tensor, Yn: torch.Tensor, log_ell, log_sf, log_sn) -> torch.Tensor:
-    """Σ_a log p(y_a | Z) of E exact GPs on standardised data Zn [n, D], Yn [n, E]."""
+    """Σ_a log p(y_a | Z) of E exact GPs on standardised data Zn [n, D], Yn [n, E]; differentiable
+    in the hyperparameters through :class:`_LogEvidence` (the closed-form gradient)."""
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (log_ell, log_sf, log_sn)):
+        return _LogEvidence.apply(log_ell, log_sf, log_sn, Zn, Yn)
+    return _log_evidence(Zn, Yn, log_ell, log_sf, log_sn, gradient=False)[0]
+
+
+def _log_evidence(Zn, Yn, log_ell, log_sf, log_sn, gradient: bool):
+    """The log evidence and, with ``gradient``, its gradient in (log_ell, log_sf, log_sn):
+    with α = K⁻¹y and W = ½(ααᵀ − K⁻¹) = d log p / dK, dK/d log sf = 2 K_f,
+    dK/d log sn = 2 sn (sn − floor) I and dK_ij/d log ell_d = K_f,ij (z_id − z_jd)² / ell_d², so with
+    V = W ∘ K_f the length-scale gradient is (2 Σ_i z_id² (V1)_i − 2 z_dᵀ V z_d) / ell_d²."""
+    n = Zn.shape[0]
+    Kf = se_kernel(Zn, Zn, log_ell, log_sf)
+    sn = _noise_std(log_sn)
+    K = Kf + (sn ** 2)[:, None, None] * torch.eye(n, dtype=DT)
+    L = torch.linalg.cholesky(K)
+    y = Yn.T[:, :, None]
+    alpha = torch.cholesky_solve(y, L)
+    fit = -0.5 * (y * alpha).sum((1, 2))
+    logdet = torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum(-1)
+    value = (fit - logdet - 0.5 * n * np.log(2 * np.pi)).sum()
+    if not gradient:
+        return value, None
+    W = 0.5 * (alpha @ alpha.transpose(1, 2) - torch.cholesky_inverse(L))
+    V = W * Kf
+    g_sf = 2 * V.sum((1, 2))
+    g_sn = 2 * sn * (sn - NOISE_FLOOR) * torch.diagonal(W, dim1=1, dim2=2).sum(-1)
+    g_ell = 2 * (Zn ** 2 * V.sum(2)[:, :, None]).sum(1) - 2 * (Zn * (V @ Zn)).sum(1)
+    g_ell = g_ell * torch.exp(-2 * log_ell)
+    return value, (g_ell, g_sf, g_sn)
+
+
+class _LogEvidence(torch.autograd.Function):
+    """:func:`log_evidence` with its closed-form gradient, formed in the forward pass: autograd
+    through the Cholesky factor of E [n, n] kernels costs several times the forward pass."""
+
+    @staticmethod
+    def forward(ctx, log_ell, log_sf, log_sn, Zn, Yn):
+        value, grads = _log_evidence(Zn, Yn, log_ell, log_sf, log_sn, gradient=True)
+        ctx.save_for_backward(*grads)
+        return value
+
+    @staticmethod
+    def backward(ctx, g):
+        g_ell, g_sf, g_sn = ctx.saved_tensors
+        return g * g_ell, g * g_sf, g * g_sn, None, None
+
+
+def _log_evidence_reference(Zn: torch.Tensor, Yn: torch.Tensor, log_ell, log_sf, log_sn) -> torch.Tensor:
+    """:func:`log_evidence` written directly, differentiated by autograd: the tests' baseline."""
     n = Zn.shape[0]
     K = se_kernel(Zn, Zn, log_ell, log_sf)
     K = K + (_noise_std(log_sn) ** 2)[:, None, None] * torch.eye(n, dtype=DT)
@@ -162,15 +212,16 @@ def posterior(Zn: np.ndarray, Yn: np.ndarray, hyp: GPHyper, std: Standardizer, i
 
 
 # ============================================================================ moment matching
-def moment_match(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor):
+def moment_match(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, reference: bool = False):
     """Mean [E], covariance [E, E] and input-output covariance cov(z, Δ) [D, E] of the GP's
-    prediction Δ at a Gaussian input z ~ N(m, S) (original units)."""
+    prediction Δ at a Gaussian input z ~ N(m, S) (original units); ``reference`` computes it with
+    :func:`_moment_match_std_reference` (the tests' and the benchmark's baseline)."""
     s = gp.std
     in_std = torch.as_tensor(s.in_std, dtype=DT)
     out_std = torch.as_tensor(s.out_std, dtype=DT)
     mn = (m - torch.as_tensor(s.in_mean, dtype=DT)) / in_std
     Sn = S / (in_std[:, None] * in_std[None, :])
-    Mn, Cn, Vn = _moment_match_std(gp, mn, Sn)
+    Mn, Cn, Vn = (_moment_match_std_reference if reference else _moment_match_std)(gp, mn, Sn)
     Mo = torch.as_tensor(s.out_mean, dtype=DT) + out_std * Mn
     So = Cn * (out_std[:, None] * out_std[None, :])
     Co = Vn * (in_std[:, None] * out_std[None, :])
@@ -188,6 +239,171 @@ def _pairs(E: int):
 
 
 def _moment_match_std(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor):
+    """Mean [E], covariance [E, E] and cov(z, Δ) [D, E] at z ~ N(m, S), standardised units.
+
+    The same formulas as :func:`_moment_match_std_reference`; the covariance's sums over pairs of
+    inducing inputs, which dominate at the peg3d sizes (351 output pairs x 50 x 50 terms), are
+    one :class:`_PairSums` whose gradient is formed in the forward pass from the same
+    intermediates, so that autograd keeps no [pairs, M, M] tensors."""
+    E, M = gp.beta.shape
+    c = _pair_constants(gp)
+    ell2, sf2 = c["ell2"], c["sf2"]
+    D = m.shape[0]
+    nu = gp.Z - m                                                       # [M, D]
+    B = S[None] + torch.diag_embed(ell2)                                # [E, D, D]
+    LB = torch.linalg.cholesky(B)
+    t = torch.cholesky_solve(nu.T.expand(E, D, M), LB)                  # (S+Λ)⁻¹ ν  [E, D, M]
+    logdetB = 2 * torch.log(torch.diagonal(LB, dim1=1, dim2=2)).sum(-1)
+    logc = torch.log(sf2) - 0.5 * (logdetB - c["logdet_ell2"])          # [E]
+    q = torch.exp(logc[:, None] - 0.5 * (nu.T[None] * t).sum(1))       # [E, M]
+    bq = gp.beta * q
+    Mn = bq.sum(-1)
+    V = S @ (t @ bq[:, :, None])[..., 0].T                              # cov(z, Δ) [D, E]
+    ia, ib = c["ia"], c["ib"]
+    F = _PairSums.apply(m, S, gp)                                       # [P]
+    C = torch.zeros(E, E, dtype=DT)
+    C = C.index_put((ia, ib), F).index_put((ib, ia), F)
+    C = C - Mn[:, None] * Mn[None, :]
+    C = C + torch.diag(sf2 + _noise_std(gp.log_sn) ** 2)
+    C = 0.5 * (C + C.T)
+    return Mn, C, V
+
+
+def _pair_constants(gp: GPPosterior) -> dict:
+    """What the pair sums need of the GP alone, computed once per posterior (kept on it: a
+    posterior's tensors never change after :func:`posterior` builds it): the pairs a ≤ b,
+    products of their inverse squared length-scales, and the weights G_ab = β_a β_bᵀ (− iK_aᵀ
+    when a = b), each laid out as :func:`pair_sums` uses it."""
+    cache = gp.__dict__.get("_pairs_cache")
+    if cache is not None:
+        return cache
+    with torch.no_grad():
+        E, M = gp.beta.shape
+        D = gp.Z.shape[1]
+        ia, ib = _pairs(E)
+        ell2 = torch.exp(2 * gp.log_ell)
+        iL = 1.0 / ell2
+        G = gp.beta[ia][:, :, None] * gp.beta[ib][:, None, :]          # [P, M(i), M(j)]
+        diag = torch.nonzero(ia == ib)[:, 0]
+        G[diag] -= gp.iK[ia[diag]].transpose(1, 2)
+        la, lb = iL[ia], iL[ib]
+        lam = la + lb
+        dl = torch.sqrt(lam)
+        iu, ju = (torch.as_tensor(x) for x in np.triu_indices(D))
+        sym_w = torch.where(iu == ju, 1.0, 2.0).to(DT)                   # weights of an upper triangle's entries
+
+        def outer(x, y):                                                # [P, D, D]
+            return x[:, :, None] * y[:, None, :]
+
+        def dpd(x):                                                     # [P, D, D] -> [D, D, P]
+            return x.permute(1, 2, 0).contiguous()
+
+        cache = {"ia": ia, "ib": ib, "ell2": ell2, "sf2": torch.exp(2 * gp.log_sf),
+                 "logdet_ell2": torch.log(ell2).sum(-1), "logsf2": 2 * gp.log_sf, "iL": iL,
+                 "la": la, "lb": lb, "lam": lam, "G": G.permute(2, 1, 0).contiguous(),   # [M(j), M(i), P]
+                 "DD": outer(dl, dl), "iDD": outer(1 / dl, 1 / dl),
+                 "iDD_eye": torch.diag_embed(1 / lam), "LaLb_edp": outer(la, lb).permute(2, 1, 0).contiguous(),
+                 "iu": iu, "ju": ju, "LaLa_u": outer(la, la)[:, iu, ju] * sym_w,
+                 "LbLb_u": outer(lb, lb)[:, iu, ju] * sym_w,
+                 "LaLa_t": dpd(outer(la, la)), "LbLb_t": dpd(outer(lb, lb)), "LaLb2_dp": dpd(2 * outer(la, lb))}
+    gp.__dict__["_pairs_cache"] = cache
+    return cache
+
+
+def pair_sums(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, jacobian: bool = False):
+    """F_ab = Σ_ij G_ab,ij Q_ab,ij for every output pair a ≤ b at z ~ N(m, S) (standardised), with
+    Q_ab,ij = k_a(z_i, m) k_b(z_j, m) |R|^(-1/2) exp(½ ζᵀ R⁻¹S ζ), ζ = Λa⁻¹ν_i + Λb⁻¹ν_j,
+    R = S (Λa⁻¹ + Λb⁻¹) + I; with ``jacobian`` also dF/dm [P, D] and A, Y [P, D, D] whose
+    products A_p Y_p have the symmetric part of 2 dF_p/dS. Not differentiable itself (it works
+    in place): :class:`_PairSums` is its autograd node.
+
+    Numerics: with Λ = Λa⁻¹ + Λb⁻¹ and B = Λ^½ S Λ^½ + I (symmetric positive definite),
+    R = Λ^-½ B Λ^½, so one Cholesky factor of B gives log|R| = log|B| and
+    T = R⁻¹S = Λ^-½ (I − B⁻¹) Λ^-½. The exponent ½ζᵀTζ splits into
+    ½ν_iᵀ W_aa ν_i + ½ν_jᵀ W_bb ν_j + ν_iᵀ W_ab ν_j with W_xy = Λx⁻¹ T Λy⁻¹: the quadratic terms
+    are one matrix product of the ν_i ν_iᵀ (upper triangles) with all pairs' W, the cross terms
+    two (ν W_ab for all pairs, then with ν), the terms in i riding in the second as an extra
+    column. Every large product is laid out with a short left and a long right factor, which
+    MKL runs several times faster than the transposed shape at these sizes.
+
+    Gradient: with H = G ∘ Q (so F = ΣH), r = H1, c = Hᵀ1, A = I − Λ T (= R⁻ᵀ) and
+    s = Λa⁻¹νᵀr + Λb⁻¹νᵀc (= Σ_ij H_ij ζ_ij):
+    dF/dm = A s and dF/dS = ½ A N Aᵀ − ½ F (Λ − Λ T Λ) with N = Σ_ij H_ij ζ_ij ζ_ijᵀ
+    (from d log k_a(z_i, m) = Λa⁻¹ν_i·dm, dζ = −Λ dm, dT = R⁻¹ dS R⁻ᵀ, d log|R| = tr(R⁻¹ dS Λ))."""
+    c = _pair_constants(gp)
+    ia, ib, la, lb, lam = c["ia"], c["ib"], c["la"], c["lb"], c["lam"]
+    P, D = la.shape
+    M = gp.Z.shape[0]
+    eye = torch.eye(D, dtype=DT)
+    nu = gp.Z - m                                                       # [M, D]
+    L, info = torch.linalg.cholesky_ex(torch.addcmul(eye, S[None], c["DD"]))
+    if bool(info.any()):
+        raise torch.linalg.LinAlgError("pilco: S Λ + I is not positive definite (S is not a covariance)")
+    T = torch.addcmul(c["iDD_eye"], torch.cholesky_inverse(L), c["iDD"], value=-1.0)   # R⁻¹ S  [P, D, D]
+    logdetR = 2 * torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum(-1)
+    logk = c["logsf2"][:, None] - 0.5 * ((nu * nu) @ c["iL"].T).T       # [E, M]
+    iu, ju = c["iu"], c["ju"]
+    Phi = nu[:, iu] * nu[:, ju]                                         # upper triangles of ν_i ν_iᵀ  [M, U]
+    Tu = T[:, iu, ju]
+    Wq = torch.empty(2 * P, Tu.shape[1], dtype=DT)
+    torch.mul(Tu, c["LaLa_u"], out=Wq[:P])
+    torch.mul(Tu, c["LbLb_u"], out=Wq[P:])
+    q = Phi @ Wq.T                                                      # ν_iᵀ W_aa ν_i | ν_jᵀ W_bb ν_j  [M, 2P]
+    Wab = torch.mul(T.permute(2, 1, 0), c["LaLb_edp"])                   # W_ab[p, d, e] at [e, d, p]
+    left = torch.empty(D + 1, M, P, dtype=DT)
+    torch.bmm(nu.expand(D, M, D), Wab, out=left[:D])                   # ν_iᵀ W_ab at [e, i, p]
+    left[D] = logk[ia].T + 0.5 * q[:, :P] - 0.5 * logdetR
+    right = torch.cat([nu, torch.ones(M, 1, dtype=DT)], 1)              # [M, D + 1]
+    H = (right @ left.reshape(D + 1, M * P)).reshape(M, M, P)           # log Q less its terms in j  [M(j), M(i), P]
+    H += (logk[ib].T + 0.5 * q[:, P:])[:, None, :]
+    H = torch.exp_(H).mul_(c["G"])
+    if not jacobian:
+        return H.sum((0, 1))
+    Hr = (right.T @ H.reshape(M, M * P)).reshape(D + 1, M, P)          # [νᵀH | r]  [D + 1, M(i), P]
+    # Xa[e, d, p] = Σ_ij right_id H_ij right_je: νᵀHν, νᵀr, νᵀc and F in one product
+    Xa = torch.bmm(right.T.expand(D + 1, D + 1, M), Hr)                # Xa[e, d, p]
+    F = Xa[D, D].clone()
+    s = la * Xa[D, :D].T + lb * Xa[:D, D].T                              # Λa⁻¹νᵀr + Λb⁻¹νᵀc  [P, D]
+    A = torch.addcmul(eye, lam[:, :, None], T, value=-1.0)
+    Jm = (A @ s[:, :, None])[..., 0]
+    # N = Λa⁻¹ (νᵀ diag(r) ν) Λa⁻¹ + Λb⁻¹ (νᵀ diag(c) ν) Λb⁻¹ + X + Xᵀ with
+    # X = Λa⁻¹ νᵀ H ν Λb⁻¹; 2X in place of X + Xᵀ (dF/dS is only ever used symmetrised), at [d, e, p].
+    Phi2 = (nu[:, :, None] * nu[:, None, :]).reshape(M, D * D).T        # [D², M]
+    Rr = (Phi2 @ torch.cat([Hr[D], H.sum(1)], 1)).reshape(D, D, 2 * P)  # νᵀ diag(r) ν | νᵀ diag(c) ν
+    N = Rr[:, :, :P] * c["LaLa_t"]
+    N.addcmul_(Rr[:, :, P:], c["LbLb_t"]).addcmul_(Xa[:D, :D].transpose(0, 1), c["LaLb2_dp"])
+    # 2 dF/dS = A N Aᵀ − F (Λ − Λ T Λ) = A Y with Y = N Aᵀ − F Λ (A Λ = Λ − Λ T Λ): Y here, the
+    # product with A summed over the pairs in the backward pass, as one matrix product.
+    Y = torch.bmm(N.permute(2, 0, 1), A.transpose(1, 2))
+    Y.diagonal(dim1=1, dim2=2).sub_(F[:, None] * lam)
+    return F, Jm, A, Y
+
+
+class _PairSums(torch.autograd.Function):
+    """:func:`pair_sums` as an autograd node: the Jacobians are formed in the forward pass (when
+    a gradient will be wanted) and the backward pass only contracts them with dL/dF."""
+
+    @staticmethod
+    def forward(ctx, m, S, gp):
+        if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
+            F, Jm, A, Y = pair_sums(gp, m, S, jacobian=True)
+            ctx.save_for_backward(Jm, A, Y)
+        else:
+            F = pair_sums(gp, m, S)
+        return F
+
+    @staticmethod
+    def backward(ctx, gF):
+        Jm, A, Y = ctx.saved_tensors
+        P, D, _ = A.shape
+        gS = (A.permute(1, 0, 2) * gF[None, :, None]).reshape(D, P * D) @ Y.reshape(P * D, D)   # Σ_p g_p A_p Y_p
+        return gF @ Jm, 0.25 * (gS + gS.T), None
+
+
+def _moment_match_std_reference(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor):
+    """:func:`_moment_match_std` written directly, every term through autograd: the reference
+    the fast version is tested and benchmarked against (much slower and far more memory under
+    autograd at the peg3d sizes)."""
     E, M = gp.beta.shape
     D = m.shape[0]
     eye = torch.eye(D, dtype=DT)
@@ -309,10 +525,10 @@ def saturating_cost_for(cost, width: float, action_weight: float = 0.0, T: int |
 
 
 def propagate(gp: GPPosterior, K: torch.Tensor, k: torch.Tensor, Su: torch.Tensor, m0: torch.Tensor,
-              S0: torch.Tensor, cost: SaturatingCost, return_path: bool = False):
+              S0: torch.Tensor, cost: SaturatingCost, return_path: bool = False, reference: bool = False):
     """Expected cost Σ_t E[c_t] of the linear policy (K [T, dU, dX], k [T, dU], noise Su [T, dU, dU])
     under the GP model from x_0 ~ N(m0, S0); with ``return_path`` also the state means and
-    covariances [T, dX], [T, dX, dX]."""
+    covariances [T, dX], [T, dX, dX]; ``reference``: through :func:`_moment_match_std_reference`."""
     T, dU, dX = K.shape
     m, S = m0, S0
     total = torch.zeros((), dtype=DT)
@@ -331,7 +547,7 @@ def propagate(gp: GPPosterior, K: torch.Tensor, k: torch.Tensor, Su: torch.Tenso
             break
         mz = torch.cat([m, mu_u])
         Sz = torch.cat([torch.cat([S, SKt], 1), torch.cat([SKt.T, Suu], 1)], 0)
-        Md, Sd, Cd = moment_match(gp, mz, Sz)
+        Md, Sd, Cd = moment_match(gp, mz, Sz, reference)
         Cx = Cd[:dX]
         m = m + Md
         S = S + Sd + Cx + Cx.T
