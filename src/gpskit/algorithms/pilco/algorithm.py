@@ -39,8 +39,10 @@ made to keep the method tractable on two CPU cores and comparable to the other b
   the peg, at their inserted positions), weighted in time by that cost's ramp (×10 at the last
   step), plus an optional ``action_weight · ½|u|²``; its expectation under a Gaussian is closed form.
 * **gradients**: PyTorch autodiff through the whole propagation (the original derives them by
-  hand); L-BFGS with a fixed budget of ``policy_iterations`` instead of ``minimize``'s 150 line
-  searches.
+  hand), except the two costly parts, the covariance's sums over output and inducing-input
+  pairs and the GP evidence, whose gradients are written in closed form (equal to autodiff to
+  round-off, tested); L-BFGS with a fixed budget of ``policy_iterations`` instead of
+  ``minimize``'s 150 line searches.
 * **data**: one model and data set per condition (the hole moves with the condition, and it is
   not in the state).
 """

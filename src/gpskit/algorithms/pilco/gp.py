@@ -338,7 +338,7 @@ def pair_sums(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, jacobian: bool 
     nu = gp.Z - m                                                       # [M, D]
     L, info = torch.linalg.cholesky_ex(torch.addcmul(eye, S[None], c["DD"]))
     if bool(info.any()):
-        raise torch.linalg.LinAlgError("pilco: S Λ + I is not positive definite (S is not a covariance)")
+        raise torch.linalg.LinAlgError("pilco: Λ^½ S Λ^½ + I is not positive definite (S is not a covariance)")
     T = torch.addcmul(c["iDD_eye"], torch.cholesky_inverse(L), c["iDD"], value=-1.0)   # R⁻¹ S  [P, D, D]
     logdetR = 2 * torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum(-1)
     logk = c["logsf2"][:, None] - 0.5 * ((nu * nu) @ c["iL"].T).T       # [E, M]
