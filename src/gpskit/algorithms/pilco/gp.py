@@ -4,6 +4,7 @@ the expected saturating cost and the policy optimisation. See :mod:`gpskit.algor
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -169,6 +170,12 @@ class GPPosterior:
     log_sn: torch.Tensor
     std: Standardizer
 
+    @cached_property
+    def pair_constants(self) -> dict:
+        """What the moment matching's pair sums need of the GP alone (:func:`_pair_constants`),
+        computed once: a posterior's tensors never change after :func:`posterior` builds it."""
+        return _pair_constants(self)
+
     def predict(self, Zin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predictive mean and variance (of f, without noise) at inputs [n, D] in original units;
         returns [n, E] each."""
@@ -246,7 +253,7 @@ def _moment_match_std(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor):
     one :class:`_PairSums` whose gradient is formed in the forward pass from the same
     intermediates, so that autograd keeps no [pairs, M, M] tensors."""
     E, M = gp.beta.shape
-    c = _pair_constants(gp)
+    c = gp.pair_constants
     ell2, sf2 = c["ell2"], c["sf2"]
     D = m.shape[0]
     nu = gp.Z - m                                                       # [M, D]
@@ -270,13 +277,9 @@ def _moment_match_std(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor):
 
 
 def _pair_constants(gp: GPPosterior) -> dict:
-    """What the pair sums need of the GP alone, computed once per posterior (kept on it: a
-    posterior's tensors never change after :func:`posterior` builds it): the pairs a ≤ b,
-    products of their inverse squared length-scales, and the weights G_ab = β_a β_bᵀ (− iK_aᵀ
-    when a = b), each laid out as :func:`pair_sums` uses it."""
-    cache = gp.__dict__.get("_pairs_cache")
-    if cache is not None:
-        return cache
+    """What the pair sums need of the GP alone (read through ``gp.pair_constants``, which keeps
+    it): the pairs a ≤ b, products of their inverse squared length-scales, and the weights
+    G_ab = β_a β_bᵀ (− iK_aᵀ when a = b), each laid out as :func:`pair_sums` uses it."""
     with torch.no_grad():
         E, M = gp.beta.shape
         D = gp.Z.shape[1]
@@ -298,16 +301,14 @@ def _pair_constants(gp: GPPosterior) -> dict:
         def dpd(x):                                                     # [P, D, D] -> [D, D, P]
             return x.permute(1, 2, 0).contiguous()
 
-        cache = {"ia": ia, "ib": ib, "ell2": ell2, "sf2": torch.exp(2 * gp.log_sf),
-                 "logdet_ell2": torch.log(ell2).sum(-1), "logsf2": 2 * gp.log_sf, "iL": iL,
-                 "la": la, "lb": lb, "lam": lam, "G": G.permute(2, 1, 0).contiguous(),   # [M(j), M(i), P]
-                 "DD": outer(dl, dl), "iDD": outer(1 / dl, 1 / dl),
-                 "iDD_eye": torch.diag_embed(1 / lam), "LaLb_edp": outer(la, lb).permute(2, 1, 0).contiguous(),
-                 "iu": iu, "ju": ju, "LaLa_u": outer(la, la)[:, iu, ju] * sym_w,
-                 "LbLb_u": outer(lb, lb)[:, iu, ju] * sym_w,
-                 "LaLa_t": dpd(outer(la, la)), "LbLb_t": dpd(outer(lb, lb)), "LaLb2_dp": dpd(2 * outer(la, lb))}
-    gp.__dict__["_pairs_cache"] = cache
-    return cache
+        return {"ia": ia, "ib": ib, "ell2": ell2, "sf2": torch.exp(2 * gp.log_sf),
+                "logdet_ell2": torch.log(ell2).sum(-1), "logsf2": 2 * gp.log_sf, "iL": iL,
+                "la": la, "lb": lb, "lam": lam, "G": G.permute(2, 1, 0).contiguous(),   # [M(j), M(i), P]
+                "DD": outer(dl, dl), "iDD": outer(1 / dl, 1 / dl),
+                "iDD_eye": torch.diag_embed(1 / lam), "LaLb_edp": outer(la, lb).permute(2, 1, 0).contiguous(),
+                "iu": iu, "ju": ju, "LaLa_u": outer(la, la)[:, iu, ju] * sym_w,
+                "LbLb_u": outer(lb, lb)[:, iu, ju] * sym_w,
+                "LaLa_t": dpd(outer(la, la)), "LbLb_t": dpd(outer(lb, lb)), "LaLb2_dp": dpd(2 * outer(la, lb))}
 
 
 def pair_sums(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, jacobian: bool = False):
@@ -330,7 +331,7 @@ def pair_sums(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, jacobian: bool 
     s = Λa⁻¹νᵀr + Λb⁻¹νᵀc (= Σ_ij H_ij ζ_ij):
     dF/dm = A s and dF/dS = ½ A N Aᵀ − ½ F (Λ − Λ T Λ) with N = Σ_ij H_ij ζ_ij ζ_ijᵀ
     (from d log k_a(z_i, m) = Λa⁻¹ν_i·dm, dζ = −Λ dm, dT = R⁻¹ dS R⁻ᵀ, d log|R| = tr(R⁻¹ dS Λ))."""
-    c = _pair_constants(gp)
+    c = gp.pair_constants
     ia, ib, la, lb, lam = c["ia"], c["ib"], c["la"], c["lb"], c["lam"]
     P, D = la.shape
     M = gp.Z.shape[0]
