@@ -7,6 +7,20 @@ import numpy as np
 from scipy.linalg import lapack
 
 
+def homogeneous_cost(Cm, cv, cc, dX):
+    """C̄ with ½ z̄ᵀ C̄ z̄ = ½ zᵀ Cm z + cvᵀ z + cc for z̄ = [u; x; 1], z = [x; u], built as
+    Pᵀ [[Cm, cv], [cvᵀ, 2 cc]] P with P the permutation matrix taking z̄ to [z; 1]."""
+    dZ = Cm.shape[-1]
+    full = np.zeros(Cm.shape[:-2] + (dZ + 1, dZ + 1))
+    full[..., :dZ, :dZ] = Cm
+    full[..., :dZ, dZ] = cv
+    full[..., dZ, :dZ] = cv
+    full[..., dZ, dZ] = 2.0 * cc
+    order = np.r_[dX:dZ, 0:dX, dZ]
+    P = np.eye(dZ + 1)[:, order]
+    return P.T @ full @ P
+
+
 def backward_sweep(F, C, dU):
     """Max-entropy LQR sweep without limits: (K, k, covar, V̄_0, fail), as
     gpskit.trajopt.lqr.backward_sweep."""

@@ -38,6 +38,13 @@ def test_backward_sweep_matches_plain(T, dX, dU):
     np.testing.assert_array_equal(fast[2], np.swapaxes(fast[2], 1, 2))   # covariances exactly symmetric
 
 
+@pytest.mark.parametrize("shape, dX", [((100, 33, 33), 26), ((4, 4), 3), ((2, 3, 6, 6), 2)])
+def test_homogeneous_cost_matches_plain(shape, dX):
+    rng = np.random.default_rng(len(shape))
+    Cm, cv, cc = rng.normal(size=shape), rng.normal(size=shape[:-1]), rng.normal(size=shape[:-2])
+    np.testing.assert_array_equal(homogeneous_cost(Cm, cv, cc, dX), plain.homogeneous_cost(Cm, cv, cc, dX))
+
+
 def test_backward_sweep_fails_where_plain_fails():
     rng = np.random.default_rng(5)
     T, dX, dU = 30, 3, 2

@@ -51,11 +51,17 @@ def homogeneous_dynamics(Fm: np.ndarray, fv: np.ndarray) -> np.ndarray:
 def homogeneous_cost(Cm: np.ndarray, cv: np.ndarray, cc: np.ndarray, dX: int) -> np.ndarray:
     """C̄ [..., T, dU+dX+1, dU+dX+1] with ½ z̄ᵀ C̄ z̄ = l(z), z̄ = [u; x; 1]."""
     dZ = Cm.shape[-1]
-    perm = np.r_[dX:dZ, 0:dX]
+    dU = dZ - dX
+    # Four block copies move [x, u] to [u, x]: a gather through a permutation index array costs
+    # ten times as much at the peg sizes.
     C = np.empty(Cm.shape[:-2] + (dZ + 1, dZ + 1))
-    C[..., :dZ, :dZ] = Cm[..., perm[:, None], perm[None, :]]
-    C[..., :dZ, dZ] = cv[..., perm]
-    C[..., dZ, :dZ] = cv[..., perm]
+    C[..., :dU, :dU] = Cm[..., dX:, dX:]
+    C[..., :dU, dU:dZ] = Cm[..., dX:, :dX]
+    C[..., dU:dZ, :dU] = Cm[..., :dX, dX:]
+    C[..., dU:dZ, dU:dZ] = Cm[..., :dX, :dX]
+    C[..., :dU, dZ] = cv[..., dX:]
+    C[..., dU:dZ, dZ] = cv[..., :dX]
+    C[..., dZ, :dZ] = C[..., :dZ, dZ]
     C[..., dZ, dZ] = 2.0 * cc
     return C
 
