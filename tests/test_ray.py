@@ -338,8 +338,11 @@ def test_a_runs_task_that_dies_past_its_retries_stops_the_comparison_in_one_line
     thread.join(timeout=300)
     msg = str(box.get("error"))
     assert f"{victim}: its Ray task was started 1 times and its worker died each time (--ray-retries 0" in msg
-    assert f"its checkpoint holds {done} iterations" in msg and "\n" not in msg
+    # The checkpoint is written before metrics.csv, so a kill between the two leaves it one
+    # iteration ahead of the rows the kill was timed by; the message reports the checkpoint.
+    held = Run.load(victim).iteration
+    assert held in (done, done + 1)
+    assert f"its checkpoint holds {held} iterations" in msg and "\n" not in msg
     # The other run finished and is in the comparison written so far; the killed one resumes.
     rows = read_csv(tmp_path / "ray" / "comparison.csv")
     assert {r["seed"] for r in rows} == {0}
-    assert Run.load(victim).iteration == done
