@@ -136,38 +136,41 @@ def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int, limits=None):
     Qbuf = np.empty((dZh, dZh))
     W = np.empty((dXh, dXh))
     Vs = np.empty((dXh, dXh))
+    Wt = W.T
+    # The views of the loop, made once (each view costs as much as a small product's call).
+    Quu, Quz, Qzu, Qzz = Qbuf[:dU, :dU], Qbuf[:dU, dU:], Qbuf[dU:, :dU], Qbuf[dU:, dU:]
+    solT = np.swapaxes(sol, 1, 2)
+    np.copyto(Qbuf, C[T - 1])
     for t in range(T - 1, -1, -1):
-        if t == T - 1:
-            Q = C[t]
-        else:
+        if t < T - 1:
             np.matmul(halfFT[t], Vs, out=FTV)
             np.matmul(FTV, F[t], out=Qbuf)
-            Q = np.add(C[t], Qbuf, out=Qbuf)
-        X = sol[t].T
-        X[:, dU:] = Q[:dU, dU:]
-        _, _, info = _posv(Q[:dU, :dU], X, lower=1, overwrite_b=1)
+            np.add(C[t], Qbuf, out=Qbuf)
+        X = solT[t]
+        Xz = X[:, dU:]
+        np.copyto(Xz, Quz)
+        _, _, info = _posv(Quu, X, lower=1, overwrite_b=1)
         if info != 0:
             return None, None, None, None, t
-        Xz = X[:, dU:]
         if limits is not None:
             G = -Xz
             u_nom = G @ z_nom[t]
             if np.any(u_nom < lo) or np.any(u_nom > hi):
                 # The value of u = G z for a G that is not the unconstrained minimiser.
                 try:
-                    G = _clamped_gains(Q, dU, z_nom[t], lo, hi)
+                    G = _clamped_gains(Qbuf, dU, z_nom[t], lo, hi)
                 except np.linalg.LinAlgError:
                     # A Q_uu the Cholesky test passes but the box QP cannot solve with (its
                     # eigenvalues span 1e17 and more): not positive definite in practice.
                     return None, None, None, None, t
                 Xz[...] = -G
-                QzuG = Q[dU:, :dU] @ G
-                Wc = Q[dU:, dU:] + QzuG + QzuG.T + G.T @ Q[:dU, :dU] @ G
+                QzuG = Qzu @ G
+                Wc = Qzz + QzuG + QzuG.T + G.T @ Quu @ G
                 np.add(Wc, Wc.T, out=Vs)
                 continue
-        np.matmul(Q[dU:, :dU], Xz, out=W)
-        np.subtract(Q[dU:, dU:], W, out=W)
-        np.add(W, W.T, out=Vs)
+        np.matmul(Qzu, Xz, out=W)
+        np.subtract(Qzz, W, out=W)
+        np.add(W, Wt, out=Vs)
     covar = sol[:, :dU]                     # Q_uu⁻¹ transposed; symmetrised below
     covar = covar + np.swapaxes(covar, 1, 2)
     covar *= 0.5
