@@ -159,3 +159,38 @@ def test_bounded_e_step_on_fewer_points_than_a_tile(n):
     assert ok[n - n % gmm_module._ROW_TILE:].all()
     assert np.all(np.exp(dense - dense.max(axis=1, keepdims=True))[~ok] == 0.0)
     assert_roundoff(fast[ok], dense[ok], 1e-13)
+
+
+def _eigen_test_passes(mats, semi):
+    """check_pd's decision by the eigenvalues alone (its documented bound)."""
+    eig = np.linalg.eigvalsh(mats)
+    lo, scale = eig[:, 0], np.maximum(np.abs(eig).max(axis=1), 1e-300)
+    return bool(np.all(lo >= -(1e-10 * scale + 1e-14) if semi else lo > 1e-14 * scale))
+
+
+@pytest.mark.parametrize("semi", [True, False])
+def test_check_pd_cholesky_shortcut_never_accepts_what_the_eigenvalues_refuse(semi):
+    """Matrices with their smallest eigenvalue on both sides of check_pd's bound: the shortcut
+    accepts only where the eigenvalue test does, and check_pd's verdict is the eigenvalues'."""
+    from gpskit._checks import _passes_by_cholesky, check_pd
+
+    rng = np.random.default_rng(11)
+    accepted = refused = 0
+    for rel in [-1e-6, -1e-9, -3e-10, -1e-10, -5e-11, -1e-13, 0.0, 5e-15, 1e-14, 3e-14, 1e-12, 1e-3, 1.0]:
+        for n in (1, 3, 26):
+            q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+            eig = rng.uniform(0.5, 2.0, size=n) * 10.0 ** rng.uniform(-3, 3)
+            eig[0] = rel * eig.max()
+            m = (q * eig) @ q.T
+            m = 0.5 * (m + m.T)[None]
+            fast, exact = _passes_by_cholesky(m, semi), _eigen_test_passes(m, semi)
+            assert not fast or exact, (rel, n)
+            try:
+                check_pd("m", m, semi=semi)
+                verdict = True
+            except ValueError:
+                verdict = False
+            assert verdict == exact, (rel, n)
+            accepted += fast
+            refused += not exact
+    assert accepted >= 10 and refused >= 3          # both sides of the bound were exercised

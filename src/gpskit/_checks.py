@@ -46,7 +46,10 @@ def check_pd(name: str, arr: np.ndarray, semi: bool = False) -> None:
     """Refuse matrices (or stacks) that are not positive (semi-)definite."""
     check_symmetric(name, arr)
     mats = arr.reshape((-1,) + arr.shape[-2:])
-    eig = np.linalg.eigvalsh(0.5 * (mats + np.swapaxes(mats, -1, -2)))
+    sym = 0.5 * (mats + np.swapaxes(mats, -1, -2))
+    if _passes_by_cholesky(sym, semi):
+        return
+    eig = np.linalg.eigvalsh(sym)
     lo = eig[:, 0]
     scale = np.maximum(np.abs(eig).max(axis=1), 1e-300)
     # Semi-definite: round-off below zero is accepted, relative to the matrix's scale and, for a
@@ -61,6 +64,27 @@ def check_pd(name: str, arr: np.ndarray, semi: bool = False) -> None:
 
 
 # Checks of config dataclass fields: each names the field.
+
+def _passes_by_cholesky(mats: np.ndarray, semi: bool) -> bool:
+    """A sufficient test for :func:`check_pd`'s eigenvalue test, five to ten times cheaper: the
+    Cholesky factorisation of every matrix shifted by its bound. The largest diagonal entry is
+    at most the largest absolute eigenvalue and the trace at least that, so a shift of
+    ``−(1e-10 · max diag + 1e-14)`` (semi-definite) or ``+2e-14 · |trace|`` (definite) is no
+    looser than the eigenvalue test's bound. False sends the stack to the eigenvalue test,
+    which decides and names the matrix."""
+    if mats.shape[-1] == 0 or not np.all(np.isfinite(mats)):
+        return False
+    diag = np.diagonal(mats, axis1=-2, axis2=-1)
+    if semi:
+        shift = 1e-10 * np.abs(diag).max(axis=-1) + 1e-14
+    else:
+        shift = -2e-14 * np.abs(diag.sum(axis=-1))
+    try:
+        np.linalg.cholesky(mats + shift[:, None, None] * np.eye(mats.shape[-1]))
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
 
 def check_positive(obj, names) -> None:
     """Refuse fields that are not finite positive numbers (booleans included)."""
