@@ -176,12 +176,6 @@ class GPPosterior:
         computed once: a posterior's tensors never change after :func:`posterior` builds it."""
         return _pair_constants(self)
 
-    @cached_property
-    def workspace(self) -> "Workspace":
-        """Buffers :func:`pair_sums` reuses from one call to the next (:class:`Workspace`): not
-        for two threads moment-matching through the same posterior at once."""
-        return Workspace()
-
     def predict(self, Zin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predictive mean and variance (of f, without noise) at inputs [n, D] in original units;
         returns [n, E] each."""
@@ -192,24 +186,6 @@ class GPPosterior:
             mean = (k @ self.beta[:, :, None])[..., 0].T
             var = torch.exp(2 * self.log_sf)[None] - torch.einsum("enm,emk,enk->ne", k, self.iK, k)
         return (mean.numpy() * s.out_std + s.out_mean, var.clamp_min(0).numpy() * s.out_std ** 2)
-
-
-class Workspace:
-    """Named tensors reused by every call of a computation, each kept at the shape last asked.
-
-    :func:`pair_sums` makes some 50 MB of intermediates per call; freshly allocated, glibc
-    returns them to the kernel when they are freed (the free space at the top of the heap exceeds
-    its trim threshold) and the next call faults every page in again, zeroed: that was a third of
-    the call's time at the peg3d sizes. Reusing the buffers keeps the pages."""
-
-    def __init__(self):
-        self._buffers: dict[str, torch.Tensor] = {}
-
-    def __call__(self, name: str, *shape: int) -> torch.Tensor:
-        b = self._buffers.get(name)
-        if b is None or b.shape != shape:
-            b = self._buffers[name] = torch.empty(shape, dtype=DT)
-        return b
 
 
 def posterior(Zn: np.ndarray, Yn: np.ndarray, hyp: GPHyper, std: Standardizer, inducing: int,
@@ -330,7 +306,7 @@ def _pair_constants(gp: GPPosterior) -> dict:
                 "la": la, "lb": lb, "lam": lam, "G": G.permute(2, 1, 0).contiguous(),   # [M(j), M(i), P]
                 "DD": outer(dl, dl), "iDD": outer(1 / dl, 1 / dl),
                 "iDD_eye": torch.diag_embed(1 / lam), "LaLb_edp": outer(la, lb).permute(2, 1, 0).contiguous(),
-                "iu": iu, "ju": ju, "u_flat": iu * D + ju, "LaLa_u": outer(la, la)[:, iu, ju] * sym_w,
+                "iu": iu, "ju": ju, "LaLa_u": outer(la, la)[:, iu, ju] * sym_w,
                 "LbLb_u": outer(lb, lb)[:, iu, ju] * sym_w,
                 "LaLa_t": dpd(outer(la, la)), "LbLb_t": dpd(outer(lb, lb)), "LaLb2_dp": dpd(2 * outer(la, lb))}
 
@@ -356,53 +332,46 @@ def pair_sums(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, jacobian: bool 
     dF/dm = A s and dF/dS = ½ A N Aᵀ − ½ F (Λ − Λ T Λ) with N = Σ_ij H_ij ζ_ij ζ_ijᵀ
     (from d log k_a(z_i, m) = Λa⁻¹ν_i·dm, dζ = −Λ dm, dT = R⁻¹ dS R⁻ᵀ, d log|R| = tr(R⁻¹ dS Λ))."""
     c = gp.pair_constants
-    w = gp.workspace                                                    # the intermediates' buffers
     ia, ib, la, lb, lam = c["ia"], c["ib"], c["la"], c["lb"], c["lam"]
     P, D = la.shape
     M = gp.Z.shape[0]
-    U = c["iu"].shape[0]
     eye = torch.eye(D, dtype=DT)
     nu = gp.Z - m                                                       # [M, D]
-    L, info = torch.linalg.cholesky_ex(torch.addcmul(eye, S[None], c["DD"], out=w("B", P, D, D)))
+    L, info = torch.linalg.cholesky_ex(torch.addcmul(eye, S[None], c["DD"]))
     if bool(info.any()):
         raise torch.linalg.LinAlgError("pilco: Λ^½ S Λ^½ + I is not positive definite (S is not a covariance)")
-    T = torch.addcmul(c["iDD_eye"], torch.cholesky_inverse(L, out=w("iB", P, D, D)), c["iDD"], value=-1.0,
-                      out=w("T", P, D, D))                              # R⁻¹ S  [P, D, D]
+    T = torch.addcmul(c["iDD_eye"], torch.cholesky_inverse(L), c["iDD"], value=-1.0)   # R⁻¹ S  [P, D, D]
     logdetR = 2 * torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum(-1)
     logk = c["logsf2"][:, None] - 0.5 * ((nu * nu) @ c["iL"].T).T       # [E, M]
-    Phi = nu[:, c["iu"]] * nu[:, c["ju"]]                               # upper triangles of ν_i ν_iᵀ  [M, U]
-    Tu = torch.index_select(T.view(P, D * D), 1, c["u_flat"], out=w("Tu", P, U))
-    Wq = w("Wq", 2 * P, U)
+    iu, ju = c["iu"], c["ju"]
+    Phi = nu[:, iu] * nu[:, ju]                                         # upper triangles of ν_i ν_iᵀ  [M, U]
+    Tu = T[:, iu, ju]
+    Wq = torch.empty(2 * P, Tu.shape[1], dtype=DT)
     torch.mul(Tu, c["LaLa_u"], out=Wq[:P])
     torch.mul(Tu, c["LbLb_u"], out=Wq[P:])
-    q = torch.mm(Phi, Wq.T, out=w("q", M, 2 * P))                      # ν_iᵀ W_aa ν_i | ν_jᵀ W_bb ν_j
-    Wab = torch.mul(T.permute(2, 1, 0), c["LaLb_edp"], out=w("Wab", D, D, P))   # W_ab[p, d, e] at [e, d, p]
-    left = w("left", D + 1, M, P)
+    q = Phi @ Wq.T                                                      # ν_iᵀ W_aa ν_i | ν_jᵀ W_bb ν_j  [M, 2P]
+    Wab = torch.mul(T.permute(2, 1, 0), c["LaLb_edp"])                   # W_ab[p, d, e] at [e, d, p]
+    left = torch.empty(D + 1, M, P, dtype=DT)
     torch.bmm(nu.expand(D, M, D), Wab, out=left[:D])                   # ν_iᵀ W_ab at [e, i, p]
     left[D] = logk[ia].T + 0.5 * q[:, :P] - 0.5 * logdetR
     right = torch.cat([nu, torch.ones(M, 1, dtype=DT)], 1)              # [M, D + 1]
-    H = w("H", M, M, P)                                                 # log Q less its terms in j  [M(j), M(i), P]
-    torch.mm(right, left.view(D + 1, M * P), out=H.view(M, M * P))
+    H = (right @ left.reshape(D + 1, M * P)).reshape(M, M, P)           # log Q less its terms in j  [M(j), M(i), P]
     H += (logk[ib].T + 0.5 * q[:, P:])[:, None, :]
     H = torch.exp_(H).mul_(c["G"])
     if not jacobian:
         return H.sum((0, 1))
-    Hr = w("Hr", D + 1, M, P)                                           # [νᵀH | r]  [D + 1, M(i), P]
-    torch.mm(right.T, H.view(M, M * P), out=Hr.view(D + 1, M * P))
+    Hr = (right.T @ H.reshape(M, M * P)).reshape(D + 1, M, P)          # [νᵀH | r]  [D + 1, M(i), P]
     # Xa[e, d, p] = Σ_ij right_id H_ij right_je: νᵀHν, νᵀr, νᵀc and F in one product
-    Xa = torch.bmm(right.T.expand(D + 1, D + 1, M), Hr, out=w("Xa", D + 1, D + 1, P))
+    Xa = torch.bmm(right.T.expand(D + 1, D + 1, M), Hr)                # Xa[e, d, p]
     F = Xa[D, D].clone()
     s = la * Xa[D, :D].T + lb * Xa[:D, D].T                              # Λa⁻¹νᵀr + Λb⁻¹νᵀc  [P, D]
     A = torch.addcmul(eye, lam[:, :, None], T, value=-1.0)
     Jm = (A @ s[:, :, None])[..., 0]
     # N = Λa⁻¹ (νᵀ diag(r) ν) Λa⁻¹ + Λb⁻¹ (νᵀ diag(c) ν) Λb⁻¹ + X + Xᵀ with
     # X = Λa⁻¹ νᵀ H ν Λb⁻¹; 2X in place of X + Xᵀ (dF/dS is only ever used symmetrised), at [d, e, p].
-    Phi2 = torch.mul(nu[:, :, None], nu[:, None, :], out=w("Phi2", M, D, D)).view(M, D * D).T   # [D², M]
-    rc = w("rc", M, 2, P)                                               # r | c
-    rc[:, 0] = Hr[D]
-    torch.sum(H, 1, out=rc[:, 1])
-    Rr = torch.mm(Phi2, rc.view(M, 2 * P), out=w("Rr", D * D, 2 * P)).view(D, D, 2 * P)   # νᵀ diag(r) ν | νᵀ diag(c) ν
-    N = torch.mul(Rr[:, :, :P], c["LaLa_t"], out=w("N", D, D, P))
+    Phi2 = (nu[:, :, None] * nu[:, None, :]).reshape(M, D * D).T        # [D², M]
+    Rr = (Phi2 @ torch.cat([Hr[D], H.sum(1)], 1)).reshape(D, D, 2 * P)  # νᵀ diag(r) ν | νᵀ diag(c) ν
+    N = Rr[:, :, :P] * c["LaLa_t"]
     N.addcmul_(Rr[:, :, P:], c["LbLb_t"]).addcmul_(Xa[:D, :D].transpose(0, 1), c["LaLb2_dp"])
     # 2 dF/dS = A N Aᵀ − F (Λ − Λ T Λ) = A Y with Y = N Aᵀ − F Λ (A Λ = Λ − Λ T Λ): Y here, the
     # product with A summed over the pairs in the backward pass, as one matrix product.
