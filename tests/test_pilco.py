@@ -254,6 +254,34 @@ def test_propagation_matches_rollouts_on_a_learned_linear_model():
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9 * np.abs(b).max())
 
 
+def test_policy_optimisation_takes_the_cost_before_from_its_first_evaluation(monkeypatch):
+    """The predicted cost before the optimisation is L-BFGS's first evaluation, at the starting
+    controller: equal to a propagation of that controller without the gradient (1e-12), and no
+    propagation runs without the gradient."""
+    import gpskit.algorithms.pilco.gp as G
+
+    task = LinearToy()
+    ctrl = task.initial_controller(var=0.2)
+    batch = Sampler(LinearToy).sample(ctrl, 0, range(5))
+    gp, _, _ = G.fit_model(batch.X, batch.U, 5, PILCOConfig(hyp_points=95, hyp_iterations=10),
+                           np.random.default_rng(0), None)
+    sat = saturating_cost_for(task.cost, 0.5, T=task.T)
+    plain, grad_enabled = G.propagate, []
+
+    def recording(*args, **kwargs):
+        grad_enabled.append(torch.is_grad_enabled())
+        return plain(*args, **kwargs)
+
+    monkeypatch.setattr(G, "propagate", recording)
+    _, _, before, after = G.optimise_policy(gp, ctrl, task.start, 1e-8 * np.eye(4), sat, 3)
+    assert len(grad_enabled) > 1 and all(grad_enabled)
+    with torch.no_grad():
+        alone = float(plain(gp, torch.tensor(ctrl.K), torch.tensor(ctrl.k), torch.tensor(ctrl.covar),
+                            torch.tensor(task.start), 1e-8 * torch.eye(4, dtype=torch.float64), sat))
+    assert before == pytest.approx(alone, rel=1e-12)
+    assert after < before
+
+
 SMALL = PILCOConfig(hyp_points=100, hyp_iterations=15, policy_iterations=6, cost_width=0.5)
 
 

@@ -560,25 +560,30 @@ def propagate(gp: GPPosterior, K: torch.Tensor, k: torch.Tensor, Su: torch.Tenso
 
 def optimise_policy(gp: GPPosterior, controller: LinearGaussianController, x0_mean: np.ndarray,
                     x0_covar: np.ndarray, cost: SaturatingCost, iterations: int):
-    """L-BFGS on (K, k) of the expected cost; returns (K, k, cost before, cost after)."""
+    """L-BFGS on (K, k) of the expected cost; returns (K, k, cost before, cost after).
+
+    The cost before is L-BFGS's first evaluation (at the starting (K, k)), not a propagation of
+    its own; only where that evaluation fails is it propagated again without the gradient."""
     K = torch.tensor(controller.K, dtype=DT, requires_grad=True)
     k = torch.tensor(controller.k, dtype=DT, requires_grad=True)
     Su = torch.tensor(controller.covar, dtype=DT)
     m0 = torch.tensor(x0_mean, dtype=DT)
     S0 = torch.tensor(x0_covar, dtype=DT)
-    with torch.no_grad():
-        before = float(propagate(gp, K, k, Su, m0, S0, cost))
-    best = [before, controller.K.copy(), controller.k.copy()]
+    first: list[float] = []                                             # the cost before
+    best = [np.inf, controller.K.copy(), controller.k.copy()]
     opt = torch.optim.LBFGS([K, k], lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe",
                             tolerance_grad=1e-7, tolerance_change=1e-10, history_size=20)
 
     def closure():
         opt.zero_grad()
         loss = propagate(gp, K, k, Su, m0, S0, cost)
+        v = float(loss.detach())
+        if not first:
+            first.append(v)
+            best[0] = v
         if not torch.isfinite(loss):
             raise FloatingPointError("non-finite expected cost")
         loss.backward()
-        v = float(loss.detach())
         if v < best[0]:
             best[:] = [v, K.detach().numpy().copy(), k.detach().numpy().copy()]
         return loss
@@ -587,7 +592,11 @@ def optimise_policy(gp: GPPosterior, controller: LinearGaussianController, x0_me
         opt.step(closure)
     except (FloatingPointError, torch.linalg.LinAlgError, RuntimeError):
         pass  # keep the best parameters evaluated so far
-    return best[1], best[2], before, best[0]
+    if not first:                                                       # the first propagation raised
+        with torch.no_grad():
+            first.append(float(propagate(gp, K, k, Su, m0, S0, cost)))
+        best[0] = first[0]
+    return best[1], best[2], first[0], best[0]
 
 
 def fit_model(X: np.ndarray, U: np.ndarray, newest: int, config: PILCOConfig, rng: np.random.Generator,
