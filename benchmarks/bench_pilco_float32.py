@@ -8,14 +8,14 @@ with F, r, c and dF/dm kept in float64. For each GP it prints:
 
 * the cancellation of the sums, Σ_ij |H_ab,ij| / max_ab |F_ab|;
 * the largest difference of dF/dS (symmetrised) between the two, relative to its largest entry,
-  over the moment-matching inputs of one propagation (peg3d: the task's initial controller from
-  its rollouts' start, as ``bench_pilco.py``; toy: the inputs of ``test_pilco.py``);
+  over the moment-matching inputs of one propagation (the task, default peg3d: its initial
+  controller from its rollouts' start, as ``bench_pilco.py``; toy: the inputs of ``test_pilco.py``);
 * the whole propagation's expected cost and its gradient in (K, k) with the float32 Jacobian, as
-  the relative difference from the float64 one (peg3d and the linear toy of the tests);
-* the time per call (peg3d sizes, one thread) of the Jacobian formed from H as here, in float64
+  the relative difference from the float64 one (the task and the linear toy of the tests);
+* the time per call (the task's sizes, one thread) of the Jacobian formed from H as here, in float64
   and in float32, and of :func:`pair_sums` itself without and with its Jacobian.
 
-    python benchmarks/bench_pilco_float32.py [--rollouts 5]
+    python benchmarks/bench_pilco_float32.py [--task peg3d] [--rollouts 5]
 """
 
 from __future__ import annotations
@@ -132,7 +132,8 @@ def propagation(G, gp, K0, k0, Su, m0, S0, sat, label):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rollouts", type=int, default=5, help="peg3d rollouts of the initial controller (5)")
+    p.add_argument("--task", default="peg3d")
+    p.add_argument("--rollouts", type=int, default=5, help="rollouts of the initial controller (5)")
     args = p.parse_args(argv)
 
     from gpskit.threads import set_threads
@@ -147,9 +148,9 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
     from bench_pilco import setup
 
-    # peg3d: the GP of the first iteration, the inputs of one propagation
+    # the task's GP of the first iteration, the inputs of one propagation
     cfg = PILCOConfig(cost_width=0.5, inducing=50)
-    task, ctrl, batch = setup("peg3d", args.rollouts)
+    task, ctrl, batch = setup(args.task, args.rollouts)
     X, U = batch.X, batch.U
     gp, _, _ = G.fit_model(X, U, batch.N, cfg, np.random.default_rng(0), None)
     sat = G.saturating_cost_for(task.cost_for(0), cfg.cost_width, cfg.action_weight, T=X.shape[1])
@@ -172,11 +173,11 @@ def main(argv=None) -> int:
     finally:
         G.moment_match = plain_mm
     inputs = [(m.detach(), S.detach()) for m, S in inputs]
-    per_call(G, gp, inputs[::10], "peg3d GP")
-    propagation(G, gp, ctrl.K, ctrl.k, Su, m0, S0, sat, "peg3d")
+    per_call(G, gp, inputs[::10], f"{args.task} GP")
+    propagation(G, gp, ctrl.K, ctrl.k, Su, m0, S0, sat, args.task)
 
-    # timing of the Jacobian's products at the peg3d sizes
-    m, S = inputs[50]
+    # timing of the Jacobian's products at the task's sizes
+    m, S = inputs[len(inputs) // 2]
     H, T, nu = forward_parts(G, gp, m, S)
     for dtype in (torch.float64, torch.float32):
         ts = []

@@ -222,6 +222,22 @@ def test_bench_pilco_times_each_part_on_the_point_mass(capsys):
     assert diff < 1e-8
 
 
+def test_bench_pilco_float32_measures_the_float32_jacobian_on_the_point_mass_and_the_toy(capsys):
+    """The float64 Jacobian rebuilt from H agrees with pair_sums' (the script asserts it); the float32
+    one leaves the expected cost at float64 round-off, and on the toy GPs fitted to noise 0.01 (sums
+    cancelling by more than 1e8) it is far off: more than 1e-3 of dF/dS's largest entry."""
+    pytest.importorskip("torch")
+    bench = _load("bench_pilco_float32")
+    assert bench.main(["--task", "pointmass", "--rollouts", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "pointmass GP: cancellation" in out and "products in torch.float32:" in out
+    for line in (x for x in out.splitlines() if "whole propagation" in x):
+        assert float(line.split("cost off by ")[1].split(",")[0]) < 1e-9, line
+    for line in (x for x in out.splitlines() if x.startswith("toy GP")):
+        assert float(line.split("Σ|H|/max|F| up to ")[1].split(";")[0]) > 1e8, line
+        assert float(line.split("off by up to ")[1].split()[0]) > 1e-3, line
+
+
 def test_compare_success_reads_each_run_s_success_column(tmp_path, capsys):
     bench = _load("compare_success")
     rows = []
