@@ -65,16 +65,16 @@ def jacobian_from_h(gp, H, T, nu, dtype):
     M = nu.shape[0]
     F, r, cc = H.sum((0, 1)), H.sum(0), H.sum(1)
     s = la * (nu.T @ r).T + lb * (nu.T @ cc).T
-    A = torch.addcmul(torch.eye(D, dtype=H.dtype), lam[:, :, None], T, value=-1.0)
+    A = torch.addcmul(torch.eye(D, dtype=H.dtype), T, lam[:, None, :], value=-1.0).transpose(1, 2)
     Jm = (A @ s[:, :, None])[..., 0]
     Hl, nul = H.to(dtype), nu.to(dtype)
     Hr = (nul.T @ Hl.reshape(M, M * P)).reshape(D, M, P)
     X = torch.bmm(nul.T.expand(D, D, M), Hr)                            # X[e, d, p] = (νᵀ H ν)[d, e]
-    Phi2 = (nul[:, :, None] * nul[:, None, :]).reshape(M, D * D).T
-    Rr = (Phi2 @ torch.cat([r, cc], 1).to(dtype)).reshape(D, D, 2 * P)
-    N = Rr[:, :, :P] * c["LaLa_t"].to(dtype)
-    N.addcmul_(Rr[:, :, P:], c["LbLb_t"].to(dtype)).addcmul_(X.transpose(0, 1), c["LaLb2_dp"].to(dtype))
-    Y = torch.bmm(N.permute(2, 0, 1), A.transpose(1, 2).to(dtype)).to(H.dtype)
+    Phi2 = (nul[:, :, None] * nul[:, None, :]).reshape(M, D * D)
+    Rr = (torch.cat([r, cc], 1).to(dtype).T @ Phi2).reshape(2 * P, D, D)
+    N = Rr[:P] * c["LaLa"].to(dtype)
+    N.addcmul_(Rr[P:], c["LbLb"].to(dtype)).addcmul_(X.permute(2, 1, 0), c["LaLb2"].to(dtype))
+    Y = torch.bmm(N, A.transpose(1, 2).to(dtype)).to(H.dtype)
     Y.diagonal(dim1=1, dim2=2).sub_(F[:, None] * lam)
     return F, Jm, A, Y
 

@@ -298,9 +298,6 @@ def _pair_constants(gp: GPPosterior) -> dict:
         def outer(x, y):                                                # [P, D, D]
             return x[:, :, None] * y[:, None, :]
 
-        def dpd(x):                                                     # [P, D, D] -> [D, D, P]
-            return x.permute(1, 2, 0).contiguous()
-
         return {"ia": ia, "ib": ib, "ell2": ell2, "sf2": torch.exp(2 * gp.log_sf),
                 "logdet_ell2": torch.log(ell2).sum(-1), "logsf2": 2 * gp.log_sf, "iL": iL,
                 "la": la, "lb": lb, "lam": lam, "G": G.permute(2, 1, 0).contiguous(),   # [M(j), M(i), P]
@@ -308,7 +305,7 @@ def _pair_constants(gp: GPPosterior) -> dict:
                 "iDD_eye": torch.diag_embed(1 / lam), "LaLb_edp": outer(la, lb).permute(2, 1, 0).contiguous(),
                 "iu": iu, "ju": ju, "LaLa_u": outer(la, la)[:, iu, ju] * sym_w,
                 "LbLb_u": outer(lb, lb)[:, iu, ju] * sym_w,
-                "LaLa_t": dpd(outer(la, la)), "LbLb_t": dpd(outer(lb, lb)), "LaLb2_dp": dpd(2 * outer(la, lb))}
+                "LaLa": outer(la, la), "LbLb": outer(lb, lb), "LaLb2": 2 * outer(la, lb)}
 
 
 def pair_sums(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, jacobian: bool = False):
@@ -365,17 +362,20 @@ def pair_sums(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, jacobian: bool 
     Xa = torch.bmm(right.T.expand(D + 1, D + 1, M), Hr)                # Xa[e, d, p]
     F = Xa[D, D].clone()
     s = la * Xa[D, :D].T + lb * Xa[:D, D].T                              # Λa⁻¹νᵀr + Λb⁻¹νᵀc  [P, D]
-    A = torch.addcmul(eye, lam[:, :, None], T, value=-1.0)
+    # A = I − Λ T, formed transposed (I − T Λ, T symmetric): the product with N below and the
+    # backward pass's read it contiguous; A itself is the transposed view.
+    A = torch.addcmul(eye, T, lam[:, None, :], value=-1.0).transpose(1, 2)
     Jm = (A @ s[:, :, None])[..., 0]
     # N = Λa⁻¹ (νᵀ diag(r) ν) Λa⁻¹ + Λb⁻¹ (νᵀ diag(c) ν) Λb⁻¹ + X + Xᵀ with
-    # X = Λa⁻¹ νᵀ H ν Λb⁻¹; 2X in place of X + Xᵀ (dF/dS is only ever used symmetrised), at [d, e, p].
-    Phi2 = (nu[:, :, None] * nu[:, None, :]).reshape(M, D * D).T        # [D², M]
-    Rr = (Phi2 @ torch.cat([Hr[D], H.sum(1)], 1)).reshape(D, D, 2 * P)  # νᵀ diag(r) ν | νᵀ diag(c) ν
-    N = Rr[:, :, :P] * c["LaLa_t"]
-    N.addcmul_(Rr[:, :, P:], c["LbLb_t"]).addcmul_(Xa[:D, :D].transpose(0, 1), c["LaLb2_dp"])
+    # X = Λa⁻¹ νᵀ H ν Λb⁻¹; 2X in place of X + Xᵀ (dF/dS is only ever used symmetrised), laid out
+    # [p, d, e] for the batched product below (from another layout it would copy N first).
+    Phi2 = (nu[:, :, None] * nu[:, None, :]).reshape(M, D * D)          # [M, D²]
+    Rr = (torch.cat([Hr[D], H.sum(1)], 1).T @ Phi2).reshape(2 * P, D, D)   # νᵀ diag(r) ν | νᵀ diag(c) ν
+    N = Rr[:P] * c["LaLa"]
+    N.addcmul_(Rr[P:], c["LbLb"]).addcmul_(Xa[:D, :D].permute(2, 1, 0), c["LaLb2"])
     # 2 dF/dS = A N Aᵀ − F (Λ − Λ T Λ) = A Y with Y = N Aᵀ − F Λ (A Λ = Λ − Λ T Λ): Y here, the
     # product with A summed over the pairs in the backward pass, as one matrix product.
-    Y = torch.bmm(N.permute(2, 0, 1), A.transpose(1, 2))
+    Y = torch.bmm(N, A.transpose(1, 2))
     Y.diagonal(dim1=1, dim2=2).sub_(F[:, None] * lam)
     return F, Jm, A, Y
 
@@ -397,7 +397,8 @@ class _PairSums(torch.autograd.Function):
     def backward(ctx, gF):
         Jm, A, Y = ctx.saved_tensors
         P, D, _ = A.shape
-        gS = (A.permute(1, 0, 2) * gF[None, :, None]).reshape(D, P * D) @ Y.reshape(P * D, D)   # Σ_p g_p A_p Y_p
+        # (Σ_p g_p A_p Y_p)ᵀ = Σ_p g_p Y_pᵀ A_pᵀ: one product over (p, row), Aᵀ read as stored
+        gS = Y.reshape(P * D, D).T @ (A.transpose(1, 2) * gF[:, None, None]).reshape(P * D, D)
         return gF @ Jm, 0.25 * (gS + gS.T), None
 
 
