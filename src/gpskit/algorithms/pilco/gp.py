@@ -365,7 +365,7 @@ def pair_sums(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, jacobian: bool 
     # A = I − Λ T, formed transposed (I − T Λ, T symmetric): the product with N below and the
     # backward pass's read it contiguous; A itself is the transposed view.
     A = torch.addcmul(eye, T, lam[:, None, :], value=-1.0).transpose(1, 2)
-    Jm = (A @ s[:, :, None])[..., 0]
+    Jm = (s[:, None, :] @ A.transpose(1, 2))[:, 0]                     # A s as sᵀAᵀ: 4x faster here than one column
     # N = Λa⁻¹ (νᵀ diag(r) ν) Λa⁻¹ + Λb⁻¹ (νᵀ diag(c) ν) Λb⁻¹ + X + Xᵀ with
     # X = Λa⁻¹ νᵀ H ν Λb⁻¹; 2X in place of X + Xᵀ (dF/dS is only ever used symmetrised), laid out
     # [p, d, e] for the batched product below (from another layout it would copy N first).
