@@ -347,7 +347,10 @@ def pair_sums(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, jacobian: bool 
     torch.mul(Tu, c["LaLa_u"], out=Wq[:P])
     torch.mul(Tu, c["LbLb_u"], out=Wq[P:])
     q = Phi @ Wq.T                                                      # ν_iᵀ W_aa ν_i | ν_jᵀ W_bb ν_j  [M, 2P]
-    Wab = torch.mul(T.permute(2, 1, 0), c["LaLb_edp"])                   # W_ab[p, d, e] at [e, d, p]
+    # W_ab[p, d, e] at [e, d, p]: T moved to [e, d, p] by one transposing copy (T is symmetric, so
+    # T[p, e, d] there is T[p, d, e]), contiguous for the batched product below; a product read
+    # from the permuted T takes T's strides, and the batched product then copies each matrix.
+    Wab = T.view(P, D * D).T.contiguous().view(D, D, P).mul_(c["LaLb_edp"])
     left = torch.empty(D + 1, M, P, dtype=DT)
     torch.bmm(nu.expand(D, M, D), Wab, out=left[:D])                   # ν_iᵀ W_ab at [e, i, p]
     left[D] = logk[ia].T + 0.5 * q[:, :P] - 0.5 * logdetR
