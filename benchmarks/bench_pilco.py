@@ -10,19 +10,29 @@ The data are ``--rollouts`` rollouts of the task's initial PD controller (the ru
   L-BFGS function evaluation; with ``--reference`` also the same through the plain moment
   matching (``reference=True``), its value and gradient compared with the fast one's;
 * with ``--policy``, the whole policy optimisation (``optimise_policy``): its propagations and
-  its wall and CPU time.
+  its wall and CPU time;
+* with ``--against TREE``, the cost + gradient of TREE's ``gp.py`` (another checkout's
+  src/gpskit/algorithms/pilco/gp.py) and of this one, evaluated in turn in this one process,
+  ``--repeats`` times each: their CPU times, the ratio per pair, and how far the results differ.
+  Running the two in turn cancels most of the drift of a shared virtual machine's speed, which
+  moves the time of one evaluation by 30 % within minutes.
 
 One thread (gpskit.threads), as the gpskit command runs. Times are the minimum (and median) of
 ``--repeats`` calls; on a machine shared with other work the CPU time is the steadier number.
 
     python benchmarks/bench_pilco.py [--task peg3d] [--rollouts 5] [--repeats 3] [--reference] [--policy]
+                                     [--against TREE]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib.util
+import sys
 import time
 from functools import partial
+from pathlib import Path
 
 import numpy as np
 
@@ -42,6 +52,16 @@ def setup(task_name: str, rollouts: int):
     finally:
         sampler.close()
     return task, ctrl, batch
+
+
+def load_gp_module(path: Path):
+    """Another checkout's gp.py as a module of its own (beside this tree's, which stays imported)."""
+    name = f"_gp_against_{abs(hash(str(path)))}"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod                     # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def timed(f, repeats: int):
@@ -66,6 +86,7 @@ def main(argv=None) -> int:
     p.add_argument("--policy-iterations", type=int, default=None, help="PILCOConfig's default unless given")
     p.add_argument("--reference", action="store_true", help="also time the plain moment matching (slow)")
     p.add_argument("--policy", action="store_true", help="also time the whole policy optimisation")
+    p.add_argument("--against", metavar="TREE", help="also time another checkout's gp.py, in turn with this one")
     args = p.parse_args(argv)
 
     from gpskit.threads import set_threads, threads_from_env
@@ -108,6 +129,37 @@ def main(argv=None) -> int:
         diff = max(abs(fast[0] - plain[0]) / abs(plain[0]),
                    *(float(np.abs(a - b).max() / np.abs(b).max()) for a, b in zip(fast[1:], plain[1:])))
         print(f"fast against plain: largest relative difference of the cost and its gradient {diff:.1e}")
+    if args.against:
+        other = load_gp_module(Path(args.against) / "src" / "gpskit" / "algorithms" / "pilco" / "gp.py")
+        fields = {f.name: getattr(gp, f.name) for f in dataclasses.fields(gp)}
+        gps = {"other": other.GPPosterior(**fields), "this": G.GPPosterior(**fields)}
+        mods = {"other": other, "this": G}
+
+        def evaluate(which):
+            K, k = (torch.tensor(a, requires_grad=True) for a in (ctrl.K, ctrl.k))
+            total = mods[which].propagate(gps[which], K, k, Su, m0, S0, sat)
+            total.backward()
+            return float(total.detach()), np.concatenate([K.grad.numpy().ravel(), k.grad.numpy().ravel()])
+
+        cpu = {"other": [], "this": []}
+        for which in ("other", "this"):
+            evaluate(which)
+        for _ in range(args.repeats):
+            for which in ("other", "this"):
+                c = time.process_time()
+                out = evaluate(which)
+                cpu[which].append(time.process_time() - c)
+                if which == "other":
+                    res_other = out
+                else:
+                    res_this = out
+        ratio = np.array(cpu["this"]) / np.array(cpu["other"])
+        print(f"cost + gradient in turn, CPU s: {args.against} {np.round(cpu['other'], 2).tolist()}, "
+              f"this tree {np.round(cpu['this'], 2).tolist()}")
+        print(f"this tree / {args.against}: median {np.median(ratio):.3f} (range {ratio.min():.3f}-{ratio.max():.3f}), "
+              f"lower in {int((ratio < 1).sum())} of {len(ratio)}; results differ by "
+              f"{abs(res_this[0] - res_other[0]) / abs(res_other[0]):.1e} (cost), "
+              f"{np.abs(res_this[1] - res_other[1]).max() / np.abs(res_other[1]).max():.1e} (gradient)")
     if args.policy:
         calls = [0]
         inner = G.propagate

@@ -222,6 +222,18 @@ def test_bench_pilco_times_each_part_on_the_point_mass(capsys):
     assert diff < 1e-8
 
 
+def test_bench_pilco_against_another_tree_times_both_in_turn(capsys):
+    """--against with this checkout itself: the two modules are the same code, so the results
+    agree exactly and each repeat gives one ratio."""
+    pytest.importorskip("torch")
+    bench = _load("bench_pilco")
+    assert bench.main(["--task", "pointmass", "--rollouts", "3", "--repeats", "2", "--hyp-iterations", "2",
+                       "--against", str(REPO)]) == 0
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if x.startswith("this tree / "))
+    assert "of 2;" in line and "differ by 0.0e+00 (cost), 0.0e+00 (gradient)" in line, line
+
+
 def test_bench_pilco_float32_measures_the_float32_jacobian_on_the_point_mass_and_the_toy(capsys):
     """The float64 Jacobian rebuilt from H agrees with pair_sums' (the script asserts it); the float32
     one leaves the expected cost at float64 round-off, and on the toy GPs fitted to noise 0.01 (sums
