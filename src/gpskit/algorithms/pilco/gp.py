@@ -298,9 +298,6 @@ def _pair_constants(gp: GPPosterior) -> dict:
         def outer(x, y):                                                # [P, D, D]
             return x[:, :, None] * y[:, None, :]
 
-        def dpd(x):                                                     # [P, D, D] -> [D, D, P]
-            return x.permute(1, 2, 0).contiguous()
-
         return {"ia": ia, "ib": ib, "ell2": ell2, "sf2": torch.exp(2 * gp.log_sf),
                 "logdet_ell2": torch.log(ell2).sum(-1), "logsf2": 2 * gp.log_sf, "iL": iL,
                 "la": la, "lb": lb, "lam": lam, "G": G.permute(2, 1, 0).contiguous(),   # [M(j), M(i), P]
@@ -308,7 +305,7 @@ def _pair_constants(gp: GPPosterior) -> dict:
                 "iDD_eye": torch.diag_embed(1 / lam), "LaLb_edp": outer(la, lb).permute(2, 1, 0).contiguous(),
                 "iu": iu, "ju": ju, "LaLa_u": outer(la, la)[:, iu, ju] * sym_w,
                 "LbLb_u": outer(lb, lb)[:, iu, ju] * sym_w,
-                "LaLa_t": dpd(outer(la, la)), "LbLb_t": dpd(outer(lb, lb)), "LaLb2_dp": dpd(2 * outer(la, lb))}
+                "LaLa": outer(la, la), "LbLb": outer(lb, lb), "LaLb2": 2 * outer(la, lb)}
 
 
 def pair_sums(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, jacobian: bool = False):
@@ -350,7 +347,10 @@ def pair_sums(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, jacobian: bool 
     torch.mul(Tu, c["LaLa_u"], out=Wq[:P])
     torch.mul(Tu, c["LbLb_u"], out=Wq[P:])
     q = Phi @ Wq.T                                                      # ν_iᵀ W_aa ν_i | ν_jᵀ W_bb ν_j  [M, 2P]
-    Wab = torch.mul(T.permute(2, 1, 0), c["LaLb_edp"])                   # W_ab[p, d, e] at [e, d, p]
+    # W_ab[p, d, e] at [e, d, p]: T moved to [e, d, p] by one transposing copy (T is symmetric, so
+    # T[p, e, d] there is T[p, d, e]), contiguous for the batched product below; a product read
+    # from the permuted T takes T's strides, and the batched product then copies each matrix.
+    Wab = T.view(P, D * D).T.contiguous().view(D, D, P).mul_(c["LaLb_edp"])
     left = torch.empty(D + 1, M, P, dtype=DT)
     torch.bmm(nu.expand(D, M, D), Wab, out=left[:D])                   # ν_iᵀ W_ab at [e, i, p]
     left[D] = logk[ia].T + 0.5 * q[:, :P] - 0.5 * logdetR
@@ -365,17 +365,20 @@ def pair_sums(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, jacobian: bool 
     Xa = torch.bmm(right.T.expand(D + 1, D + 1, M), Hr)                # Xa[e, d, p]
     F = Xa[D, D].clone()
     s = la * Xa[D, :D].T + lb * Xa[:D, D].T                              # Λa⁻¹νᵀr + Λb⁻¹νᵀc  [P, D]
-    A = torch.addcmul(eye, lam[:, :, None], T, value=-1.0)
-    Jm = (A @ s[:, :, None])[..., 0]
+    # A = I − Λ T, formed transposed (I − T Λ, T symmetric): the product with N below and the
+    # backward pass's read it contiguous; A itself is the transposed view.
+    A = torch.addcmul(eye, T, lam[:, None, :], value=-1.0).transpose(1, 2)
+    Jm = (s[:, None, :] @ A.transpose(1, 2))[:, 0]                     # A s as sᵀAᵀ: 4x faster here than one column
     # N = Λa⁻¹ (νᵀ diag(r) ν) Λa⁻¹ + Λb⁻¹ (νᵀ diag(c) ν) Λb⁻¹ + X + Xᵀ with
-    # X = Λa⁻¹ νᵀ H ν Λb⁻¹; 2X in place of X + Xᵀ (dF/dS is only ever used symmetrised), at [d, e, p].
-    Phi2 = (nu[:, :, None] * nu[:, None, :]).reshape(M, D * D).T        # [D², M]
-    Rr = (Phi2 @ torch.cat([Hr[D], H.sum(1)], 1)).reshape(D, D, 2 * P)  # νᵀ diag(r) ν | νᵀ diag(c) ν
-    N = Rr[:, :, :P] * c["LaLa_t"]
-    N.addcmul_(Rr[:, :, P:], c["LbLb_t"]).addcmul_(Xa[:D, :D].transpose(0, 1), c["LaLb2_dp"])
+    # X = Λa⁻¹ νᵀ H ν Λb⁻¹; 2X in place of X + Xᵀ (dF/dS is only ever used symmetrised), laid out
+    # [p, d, e] for the batched product below (from another layout it would copy N first).
+    Phi2 = (nu[:, :, None] * nu[:, None, :]).reshape(M, D * D)          # [M, D²]
+    Rr = (torch.cat([Hr[D], H.sum(1)], 1).T @ Phi2).reshape(2 * P, D, D)   # νᵀ diag(r) ν | νᵀ diag(c) ν
+    N = Rr[:P] * c["LaLa"]
+    N.addcmul_(Rr[P:], c["LbLb"]).addcmul_(Xa[:D, :D].permute(2, 1, 0), c["LaLb2"])
     # 2 dF/dS = A N Aᵀ − F (Λ − Λ T Λ) = A Y with Y = N Aᵀ − F Λ (A Λ = Λ − Λ T Λ): Y here, the
     # product with A summed over the pairs in the backward pass, as one matrix product.
-    Y = torch.bmm(N.permute(2, 0, 1), A.transpose(1, 2))
+    Y = torch.bmm(N, A.transpose(1, 2))
     Y.diagonal(dim1=1, dim2=2).sub_(F[:, None] * lam)
     return F, Jm, A, Y
 
@@ -397,7 +400,8 @@ class _PairSums(torch.autograd.Function):
     def backward(ctx, gF):
         Jm, A, Y = ctx.saved_tensors
         P, D, _ = A.shape
-        gS = (A.permute(1, 0, 2) * gF[None, :, None]).reshape(D, P * D) @ Y.reshape(P * D, D)   # Σ_p g_p A_p Y_p
+        # (Σ_p g_p A_p Y_p)ᵀ = Σ_p g_p Y_pᵀ A_pᵀ: one product over (p, row), Aᵀ read as stored
+        gS = Y.reshape(P * D, D).T @ (A.transpose(1, 2) * gF[:, None, None]).reshape(P * D, D)
         return gF @ Jm, 0.25 * (gS + gS.T), None
 
 
@@ -560,25 +564,30 @@ def propagate(gp: GPPosterior, K: torch.Tensor, k: torch.Tensor, Su: torch.Tenso
 
 def optimise_policy(gp: GPPosterior, controller: LinearGaussianController, x0_mean: np.ndarray,
                     x0_covar: np.ndarray, cost: SaturatingCost, iterations: int):
-    """L-BFGS on (K, k) of the expected cost; returns (K, k, cost before, cost after)."""
+    """L-BFGS on (K, k) of the expected cost; returns (K, k, cost before, cost after).
+
+    The cost before is L-BFGS's first evaluation (at the starting (K, k)), not a propagation of
+    its own; only where that evaluation fails is it propagated again without the gradient."""
     K = torch.tensor(controller.K, dtype=DT, requires_grad=True)
     k = torch.tensor(controller.k, dtype=DT, requires_grad=True)
     Su = torch.tensor(controller.covar, dtype=DT)
     m0 = torch.tensor(x0_mean, dtype=DT)
     S0 = torch.tensor(x0_covar, dtype=DT)
-    with torch.no_grad():
-        before = float(propagate(gp, K, k, Su, m0, S0, cost))
-    best = [before, controller.K.copy(), controller.k.copy()]
+    first: list[float] = []                                             # the cost before
+    best = [np.inf, controller.K.copy(), controller.k.copy()]
     opt = torch.optim.LBFGS([K, k], lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe",
                             tolerance_grad=1e-7, tolerance_change=1e-10, history_size=20)
 
     def closure():
         opt.zero_grad()
         loss = propagate(gp, K, k, Su, m0, S0, cost)
+        v = float(loss.detach())
+        if not first:
+            first.append(v)
+            best[0] = v
         if not torch.isfinite(loss):
             raise FloatingPointError("non-finite expected cost")
         loss.backward()
-        v = float(loss.detach())
         if v < best[0]:
             best[:] = [v, K.detach().numpy().copy(), k.detach().numpy().copy()]
         return loss
@@ -587,7 +596,11 @@ def optimise_policy(gp: GPPosterior, controller: LinearGaussianController, x0_me
         opt.step(closure)
     except (FloatingPointError, torch.linalg.LinAlgError, RuntimeError):
         pass  # keep the best parameters evaluated so far
-    return best[1], best[2], before, best[0]
+    if not first:                                                       # the first propagation raised
+        with torch.no_grad():
+            first.append(float(propagate(gp, K, k, Su, m0, S0, cost)))
+        best[0] = first[0]
+    return best[1], best[2], first[0], best[0]
 
 
 def fit_model(X: np.ndarray, U: np.ndarray, newest: int, config: PILCOConfig, rng: np.random.Generator,
