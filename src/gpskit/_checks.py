@@ -63,20 +63,21 @@ def check_pd(name: str, arr: np.ndarray, semi: bool = False) -> None:
         raise ValueError(f"{name}: not {kind}{where}; smallest eigenvalue {lo[i]:.3g}")
 
 
-# Checks of config dataclass fields: each names the field.
-
 def _passes_by_cholesky(mats: np.ndarray, semi: bool) -> bool:
-    """A sufficient test for :func:`check_pd`'s eigenvalue test, five to ten times cheaper: the
-    Cholesky factorisation of every matrix shifted by its bound. The largest diagonal entry is
-    at most the largest absolute eigenvalue and the trace at least that, so a shift of
-    ``−(1e-10 · max diag + 1e-14)`` (semi-definite) or ``+2e-14 · |trace|`` (definite) is no
-    looser than the eigenvalue test's bound. False sends the stack to the eigenvalue test,
+    """A sufficient test for :func:`check_pd`'s eigenvalue test, five to ten times cheaper: a
+    Cholesky factorisation of every matrix M, shifted. Semi-definite: the eigenvalue test
+    accepts a smallest eigenvalue down to −(1e-10 · scale + 1e-14), scale the largest absolute
+    eigenvalue; M + δI with δ = 0.5 (1e-10 · max|diag| + 1e-14) factorising puts it above −δ
+    (less the factorisation's round-off, some 1e-15 · scale), and max|diag| <= scale. Definite:
+    the test wants it above 1e-14 · scale; M − 2e-14 · |trace| · I factorising puts it above
+    twice that (less the same round-off), as |trace| >= scale for a definite M. The halving and
+    the doubling leave room for that round-off. False sends the stack to the eigenvalue test,
     which decides and names the matrix."""
     if mats.shape[-1] == 0 or not np.all(np.isfinite(mats)):
         return False
     diag = np.diagonal(mats, axis1=-2, axis2=-1)
     if semi:
-        shift = 1e-10 * np.abs(diag).max(axis=-1) + 1e-14
+        shift = 0.5 * (1e-10 * np.abs(diag).max(axis=-1) + 1e-14)
     else:
         shift = -2e-14 * np.abs(diag.sum(axis=-1))
     try:
@@ -85,6 +86,8 @@ def _passes_by_cholesky(mats: np.ndarray, semi: bool) -> bool:
         return False
     return True
 
+
+# Checks of config dataclass fields: each names the field.
 
 def check_positive(obj, names) -> None:
     """Refuse fields that are not finite positive numbers (booleans included)."""
