@@ -23,8 +23,8 @@ wrapping the functions MDGPS calls; iteration 0 (which also fits the first polic
 
 The machine may be shared: a round (or a breakdown setting) during which the other processes
 used more than ``--quiet-limit`` cores (from /proc) is measured again, up to ``--quiet-tries``
-times. Prints markdown tables (the ones in BENCHMARKS.md, "Sampling on Ray"); ``--json FILE``
-also writes the numbers.
+times. Prints markdown tables (those of BENCHMARKS.md, "Sampling on Ray", and of its details
+note); ``--json FILE`` also writes the numbers.
 """
 
 from __future__ import annotations
