@@ -132,6 +132,49 @@ def test_a_clearly_worse_batch_falls_back_to_the_best_controller():
     assert row["fallbacks"] == 0 and row["kl"] > 0
 
 
+def test_without_the_adaptation_a_narrowing_lasts_one_step(monkeypatch):
+    """adaptive_step = false keeps the multiplier at 1: the half step after a fallback and the
+    tenth after a failed eta search apply to the next step only."""
+    import gpskit.algorithms.lqr_flm as lqr_flm
+    from gpskit.trajopt import EtaSearchError
+
+    cfg = LQRFLMConfig(step=TrajectoryStepConfig(adaptive_step=False))
+    task, state, rows = run_toy("gmm", 5, iterations=6)
+    cs = state.conditions[0]
+    state = replace(state, conditions=[replace(cs, step_mult=1.0, best=replace(cs.best, step_mult=1.0))])
+    bad = LinearGaussianController(cs.controller.K, cs.controller.k + 8.0, cs.controller.covar)
+    state = replace(state, conditions=[replace(state.conditions[0], controller=bad)])
+    after, row = iteration(cfg, state, [Sampler(PointMass).sample(bad, 0, [11, 12, 13, 14, 15])], [task.cost])
+    assert row["fallbacks"] == 1 and after.conditions[0].step_mult == 0.5
+    # The step from the resampled best is taken at half the bound ...
+    again = after.conditions[0].controller
+    later, row = iteration(cfg, after, [Sampler(PointMass).sample(again, 0, [21, 22, 23, 24, 25])], [task.cost])
+    assert row["fallbacks"] == 0 and row["step_mult"] == 0.5
+    assert row["kl_bound"] == pytest.approx(cfg.step.bound(task.T, 0.5))
+    # ... and the one after it at the whole bound again.
+    assert later.conditions[0].step_mult == 1.0
+    nxt = later.conditions[0].controller
+    batch = Sampler(PointMass).sample(nxt, 0, [31, 32, 33, 34, 35])
+    _, row = iteration(cfg, later, [batch], [task.cost])
+    assert row["fallbacks"] == 0 and row["step_mult"] == 1.0
+    assert row["kl_bound"] == pytest.approx(cfg.step.bound(task.T, 1.0))
+
+    # A failed eta search narrows the next step to a tenth, and only that one.
+    def fail(*args, **kwargs):
+        raise EtaSearchError("eta search failed: no eta (test)")
+
+    real = lqr_flm.trajectory_step
+    monkeypatch.setattr(lqr_flm, "trajectory_step", fail)
+    failed, row = iteration(cfg, later, [batch], [task.cost])
+    assert row["fallbacks"] == 0 and row["update_failed"] == 1
+    assert failed.conditions[0].step_mult == pytest.approx(0.1)
+    monkeypatch.setattr(lqr_flm, "trajectory_step", real)
+    same = failed.conditions[0].controller
+    ok, row = iteration(cfg, failed, [Sampler(PointMass).sample(same, 0, [41, 42, 43, 44, 45])], [task.cost])
+    assert row["fallbacks"] == 0 and row["step_mult"] == pytest.approx(0.1)
+    assert ok.conditions[0].step_mult == 1.0
+
+
 def test_the_best_controller_survives_a_checkpoint(tmp_path):
     from gpskit.algorithms.lqr_flm import LQRFLM
     from gpskit.experiment.storage import load_npz, save_npz

@@ -117,7 +117,10 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
                     batch.condition, err)
         result, failed = KLUpdate(cs.controller, cs.eta, 0.0, err.kl_bound, False, 0, 0, str(err)), True
         step_mult = max(step.min_step_mult, 0.1 * step_mult)
-    new = ConditionState(controller=result.controller, step_mult=step_mult, eta=result.eta,
+    # Without the adaptation the multiplier is 1: a narrowing (a failed search here, a fallback)
+    # applies to the one step that follows it, not to every later one.
+    stored = step_mult if step.adaptive_step or failed else 1.0
+    new = ConditionState(controller=result.controller, step_mult=stored, eta=result.eta,
                          prev_controller=cs.controller, prev_dynamics=dyn, prev_cost=qc, best=best)
     info = {"kl": result.kl, "kl_bound": result.kl_bound, "eta": result.eta, "step_mult": step_mult,
             "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed, "fallback": False}

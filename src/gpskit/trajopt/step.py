@@ -32,7 +32,8 @@ class TrajectoryStepConfig:
     kl_step: float = 0.2
     """Base KL bound per time step; the bound is kl_step · T · step_mult."""
     adaptive_step: bool = True
-    """Adapt step_mult from predicted against actual improvement (else keep it at 1)."""
+    """Adapt step_mult from predicted against actual improvement (else keep it at 1; LQR-FLM's
+    narrowing after a fallback or a failed eta search then lasts one step)."""
     min_step_mult: float = 0.01
     """Lower clip of the step multiplier."""
     max_step_mult: float = 10.0
