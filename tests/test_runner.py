@@ -152,6 +152,81 @@ def test_cli_user_errors_are_one_line(capsys):
     assert "kl_step: expected a positive number" in capsys.readouterr().err
 
 
+def test_usage_errors_are_one_line_without_the_usage(capsys, tmp_path):
+    """A bad choice or a malformed option gives one line and where to look, not the usage block;
+    options placed after the command work as before it; an empty gym id is a usage error."""
+    for argv, message in ((["train", "nosuchtask"], "invalid choice: 'nosuchtask'"),
+                          (["train", "peg2d", "--algo", "nosuch"], "argument --algo: invalid choice"),
+                          (["train", "peg2d", "--iterations", "abc"], "invalid int value: 'abc'"),
+                          (["train", "gym:"], "invalid choice: 'gym:'"),
+                          (["train", "gym:", "--help"], "invalid choice: 'gym:'")):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and message in err, (argv, err)
+        assert len(err.strip().splitlines()) == 1 and "usage:" not in err and "Traceback" not in err
+        assert "(see `gpskit train --help`)" in err
+    from gpskit.cli import _parser
+
+    for argv in (["--quiet", "train", "pointmass"], ["train", "pointmass", "--quiet"], ["eval", "r", "--quiet"]):
+        assert _parser(argv).parse_args(argv).quiet is True
+    assert _parser(["train", "pointmass"]).parse_args(["train", "pointmass"]).quiet is False
+    d = tmp_path / "r"
+    assert main(["train", "pointmass", "--iterations", "1", "--out", str(d), "--quiet"]) == 0
+
+
+def test_options_that_would_be_ignored_or_misnamed_are_refused(tmp_path, capsys):
+    d = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--gym.seeds", "1,2", "--out", str(d)]) == 2
+    assert "--gym.seeds: an option of gym:ENV_ID tasks, and the task is pointmass" in capsys.readouterr().err
+    assert not d.exists()
+    assert main(["--quiet", "compare", "pointmass", "--algos", "cem", "--gym.seeds", "1", "--out", str(d)]) == 2
+    assert "--gym.seeds: an option of gym:ENV_ID tasks" in capsys.readouterr().err
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
+    for argv, message in ((["eval", str(d), "--seed", "-1"], "--seed: expected an integer >= 0"),
+                          (["plot", str(d), "--out", str(tmp_path / "x.xyz")], "x.xyz: not a figure format"),
+                          (["video", str(d), "--filmstrip", "0"], "--filmstrip: expected an integer >= 1"),
+                          (["select", str(d)], "learns no policy (train with --algo gps or mdgps;"),
+                          (["compare", "pointmass", "--algos", "cem", "--out", str(d / "config.json")],
+                           "--out: " + str(d / "config.json") + " exists and is not a directory")):
+        assert main(["--quiet", *argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, (argv, err)
+    assert not (d / "plots" / "filmstrip.png").exists() and not (d / "plots" / "final.gif").exists()
+    for command in ("eval", "resume", "plot"):
+        assert main(["--quiet", command, str(d / "config.json")]) == 2
+        assert "config.json: is a file, not a run directory" in capsys.readouterr().err
+
+
+def test_resume_on_another_thread_count_warns(tmp_path, caplog):
+    """The checkpoint records the thread count (results round by it); continuing on another one
+    says so and how to continue exactly."""
+    from gpskit.threads import set_threads
+
+    d = tmp_path / "r"
+    try:
+        assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d), "--threads", "1"]) == 0
+        assert Run.load(d).threads_then == 1
+        with caplog.at_level("WARNING", logger="gpskit.experiment.runner"):
+            assert main(["--quiet", "resume", str(d), "--iterations", "2", "--threads", "1"]) == 0
+            assert "round differently" not in caplog.text
+            assert main(["--quiet", "resume", str(d), "--iterations", "3", "--threads", "2"]) == 0
+        assert "continuing on 2 threads a run written on 1" in caplog.text and "--threads 1" in caplog.text
+    finally:
+        set_threads(1)
+
+
+def test_eval_names_success_by_the_task(tmp_path, capsys):
+    """The peg tasks count a final distance below 0.1 as inserted; other tasks without a success
+    test of their own say what was counted."""
+    d = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
+    assert main(["--quiet", "eval", str(d), "--samples", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "final distance < 0.1 " in out and "inserted" not in out
+    assert json.loads((d / "eval.json").read_text())["success_label"] == "final distance < 0.1"
+
+
 def test_cli_help_documents_options(capsys):
     with pytest.raises(SystemExit):
         main(["train", "--help"])
@@ -273,6 +348,31 @@ def test_a_metrics_file_behind_its_checkpoint_is_completed_on_resume(tmp_path):
     assert main(["--quiet", "resume", str(d), "--iterations", "3"]) == 0
     rows = read_csv(d / "metrics.csv")
     assert [r["iteration"] for r in rows] == [0, 1, 2]
+
+
+def test_a_metrics_file_that_differs_from_its_checkpoint_is_rewritten_on_resume(tmp_path, capsys):
+    """The checkpoint holds every row: a garbled row or an appended garbage line is named by eval
+    and plot, and resume writes the file again from the checkpoint (also on a finished run)."""
+    d = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "3", "--out", str(d)]) == 0
+    full = (d / "metrics.csv").read_text()
+    (d / "metrics.csv").write_text(full + "garbage,line,here\n")
+    assert main(["--quiet", "eval", str(d), "--samples", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "metrics.csv: row 4 is not a metrics row; `gpskit resume" in err and "not this run's last" not in err
+    assert main(["--quiet", "resume", str(d)]) == 0
+    assert (d / "metrics.csv").read_text() == full
+    lines = full.splitlines(keepends=True)
+    (d / "metrics.csv").write_text(lines[0] + "xx,yy\n" + "".join(lines[2:]))
+    assert main(["--quiet", "plot", str(d)]) == 2
+    assert "row 1: samples is not a finite number" in capsys.readouterr().err
+    assert main(["--quiet", "resume", str(d)]) == 0
+    assert (d / "metrics.csv").read_text() == full
+    assert main(["--quiet", "plot", str(d)]) == 0
+    # Rows the checkpoint does not have, written as gpskit writes them: not this checkpoint's run.
+    (d / "metrics.csv").write_text(full + lines[-1])
+    assert main(["--quiet", "resume", str(d)]) == 2
+    assert "has 4 rows but checkpoint.npz has 3" in capsys.readouterr().err
 
 
 def test_files_of_a_run_are_tied_to_its_checkpoint(tmp_path, capsys):

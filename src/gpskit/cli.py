@@ -64,7 +64,7 @@ def _flag(name: str) -> str:
 
 def _help(doc: str, default) -> str:
     # argparse %-formats help strings: escape the docstrings' own percent signs.
-    return f"{doc} (default: {default})".replace("%", "%%")
+    return f"{doc} (default: {'none' if default == '' else default})".replace("%", "%%")
 
 
 def _add_option(parser, flag: str, dest: str, hint, helptext: str, **kw) -> None:
@@ -95,7 +95,7 @@ def add_run_options(parser, names, defaults: RunConfig | None = None, recommende
             continue
         hint, default = hints[f.name], getattr(defaults, f.name)
         if dataclasses.is_dataclass(hint):
-            group = parser.add_argument_group(docs.get(f.name, f.name))
+            group = parser.add_argument_group(docs.get(f.name, f.name).rstrip("."))
             for dest, h, d, doc in _leaves(hint, default, f"{f.name}."):
                 _add_option(group, _flag(dest), dest, h, _help(doc, d))
             continue
@@ -167,14 +167,14 @@ def add_train_options(parser, task: str | None, algo: str, algo_given: bool) -> 
 def train_choice(argv: list[str]) -> tuple[str | None, str | None]:
     """(TASK, the --algo value) of a ``gpskit ... train TASK ...`` command line, for building the
     options of the chosen algorithm before the line is parsed; (None, None) for other commands."""
-    from gpskit.experiment.config import is_gym_task
+    from gpskit.experiment.config import GYM_PREFIX, is_gym_task
     from gpskit.tasks.registry import TASKS
 
     words = [w for w in argv if not w.startswith("-")]
     if not words or words[0] != "train":
         return None, None
     rest = argv[argv.index("train") + 1:]
-    task = next((w for i, w in enumerate(rest) if (w in TASKS or is_gym_task(w))
+    task = next((w for i, w in enumerate(rest) if (w in TASKS or (is_gym_task(w) and w[len(GYM_PREFIX):].strip()))
                  and (i == 0 or rest[i - 1] not in ("--algo", "--out"))), None)
     algo = None
     for i, w in enumerate(rest):        # the last one counts, as for argparse
@@ -185,9 +185,19 @@ def train_choice(argv: list[str]) -> tuple[str | None, str | None]:
     return task, algo
 
 
+def _refuse_gym_options(args: argparse.Namespace) -> None:
+    """--gym.* options on a task that is not gym:ENV_ID would be recorded and ignored: refuse them."""
+    from gpskit.experiment.config import is_gym_task
+
+    given = sorted(k for k in vars(args) if k.startswith("gym."))
+    if given and not is_gym_task(args.task):
+        raise UserError(f"{_flag(given[0])}: an option of gym:ENV_ID tasks, and the task is {args.task}")
+
+
 def _build_config(args: argparse.Namespace) -> RunConfig:
     """The RunConfig of the options given (dotted dests, as config.json nests them), the task's
     recommended settings where no option sets them."""
+    _refuse_gym_options(args)
     data: dict = {}
     for dest, value in vars(args).items():
         if "." in dest or dest in flat_hints(RunConfig):
@@ -200,6 +210,8 @@ def _common_options() -> argparse.ArgumentParser:
     from gpskit.threads import DEFAULT, ENV
 
     c = argparse.ArgumentParser(add_help=False)
+    c.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS,
+                   help="no progress output (the same as gpskit --quiet COMMAND)")
     c.add_argument("--threads", type=int, default=None, metavar="N",
                    help=f"threads of the math libraries (BLAS, OpenMP, torch) in this process and in each "
                         f"sampling worker (default: ${ENV}, else {DEFAULT}; the matrices are small, so more "
@@ -221,13 +233,20 @@ def task_name(text: str) -> str:
                                      "or gym:ENV_ID, e.g. gym:Reacher-v5)")
 
 
+class _Parser(argparse.ArgumentParser):
+    """A parser whose usage errors are one line (the error and where to look), not the usage."""
+
+    def error(self, message):
+        self.exit(EXIT_USER_ERROR, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
 def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The command's parser; for ``train``, with the options of the algorithm that ``argv``
     chooses (``--algo``, else the task's recommendation)."""
     from gpskit.algorithms import ALGORITHMS
     from gpskit.tasks.registry import TASKS
 
-    p = argparse.ArgumentParser(prog="gpskit", description="Guided policy search under unknown dynamics.")
+    p = _Parser(prog="gpskit", description="Guided policy search under unknown dynamics.")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     # Every command takes the common options.
     command = functools.partial(p.add_subparsers(dest="command", required=True, metavar="COMMAND").add_parser,
@@ -290,7 +309,7 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                         "plays in real time and its file is smaller (default: 1, every frame)")
     v.add_argument("--trace", action="store_true",
                    help="draw the end effector's path so far into each frame as small orange spheres")
-    v.add_argument("--filmstrip", type=int, default=0, metavar="N",
+    v.add_argument("--filmstrip", type=int, default=None, metavar="N",
                    help="write N frames spread over the rollout (first and last included) side by side "
                         "as one PNG instead of an animation (default --out: RUN/plots/filmstrip.png)")
 
@@ -370,6 +389,8 @@ def _compare(args) -> int:
     _check_at_least(args, 0, "ray_retries")
     if args.ray is not None and args.ray_address is not None and args.ray and args.ray != args.ray_address:
         raise UserError(f"--ray-address: {args.ray_address!r} differs from --ray {args.ray!r}; give one of them")
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise UserError(f"--out: {args.out} exists and is not a directory; choose another --out")
     on_ray = args.ray is not None or args.ray_address is not None
     counts = {name: parse_counts("--" + name.replace("_", "-"), getattr(args, name))
               for name in ("seeds", "budget", "sweep_seeds", "sweep_budget")}
@@ -377,6 +398,7 @@ def _compare(args) -> int:
     counts["budget"].setdefault("", 400)
     counts["sweep_seeds"].setdefault("", 2)
     methods = parse_methods(args.algos)
+    _refuse_gym_options(args)
     base = _compare_base_config(args)
     spec = CompareSpec(task=args.task, methods=methods, seeds=counts["seeds"], budget=counts["budget"],
                        base=base, out=args.out or Path("compare") / args.task.replace(":", "-"), sweeps=parse_sweeps(args.sweep, methods),
@@ -487,7 +509,7 @@ def _dispatch(args) -> int:
         _report(run, rows)
         return 0
     if args.command == "resume":
-        run = runner.Run.load(args.run)
+        run = runner.Run.load(args.run, repair=True)
         _check_at_least(args, 1, "iterations")
         total = args.iterations or run.cfg.iterations
         if run.iteration >= total:
@@ -508,13 +530,12 @@ def _dispatch(args) -> int:
         from gpskit.plots import draw_evaluation
 
         _check_at_least(args, 1, "samples", "holes")
+        _check_at_least(args, 0, "seed")
         ev = evaluate(args.run, samples=args.samples, seed=args.seed, holes=args.holes, policy=args.policy)
-        draw_evaluation(ev, args.run)
+        figures = draw_evaluation(ev, args.run)
         write_json(args.run / "eval.json", ev.result)
         result = ev.result
-        # Tasks with their own success test (the basket tasks) say "success"; the peg tasks
-        # count a final distance below 0.1 as inserted.
-        word = "success" if result.get("success_test") == "task" else "inserted"
+        word = result["success_label"]
         print(f"{args.run}: final controller: mean distance {result['mean_distance']:.4f} (noiseless "
               f"{result['mean_distance_noiseless']:.4f}), {word} {result['success_rate']:.0%}")
         if "mean_return" in result:
@@ -530,7 +551,8 @@ def _dispatch(args) -> int:
                 print(f"{args.run}: {what}: inserted {p['success_rate']:.0%} (mean distance "
                       f"{p['mean_distance']:.4f}); with its noise {p['success_rate_noisy']:.0%} "
                       f"({p['mean_distance_noisy']:.4f})")
-        print(f"wrote {args.run / 'eval.json'}")
+        for path in [*figures, args.run / "eval.json"]:
+            print(f"wrote {path}")
         return 0
     if args.command == "select":
         from gpskit.experiment.policy_eval import select_run
@@ -557,8 +579,10 @@ def _dispatch(args) -> int:
     if args.command == "video":
         from gpskit.video import render_run
 
+        if args.filmstrip is not None:
+            _check_at_least(args, 1, "filmstrip")
         path = render_run(args.run, args.out, condition=args.condition, noisy=args.noisy, width=args.width,
-                          height=args.height, stride=args.stride, filmstrip_frames=args.filmstrip,
+                          height=args.height, stride=args.stride, filmstrip_frames=args.filmstrip or 0,
                           trace=args.trace)
         print(f"wrote {path}")
         return 0

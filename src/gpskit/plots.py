@@ -185,13 +185,29 @@ def draw_evaluation(ev, run_path: Path) -> list[Path]:
     return [figure]
 
 
+def check_figure_path(path: Path) -> None:
+    """Refuse, before any drawing, a figure file whose suffix matplotlib cannot write."""
+    plt = _pyplot()
+    fig = plt.figure()
+    formats = fig.canvas.get_supported_filetypes()
+    plt.close(fig)
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix not in formats:
+        raise ValueError(f"{path}: not a figure format matplotlib writes ({'.' + suffix if suffix else 'no suffix'}; "
+                         f"use one of {', '.join('.' + f for f in sorted(formats))})")
+
+
 def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
     """`gpskit plot`: one distance figure over all runs, and each run's trace figure."""
     from gpskit.experiment.runner import Run
     from gpskit.experiment.storage import RunDirError, inside, load_npz, read_csv
 
+    if out is not None:
+        check_figure_path(out)
     loaded = []
     for r in runs:
+        if not Path(r).is_dir():
+            raise RunDirError(f"{r}: " + ("is a file, not a run directory" if Path(r).exists() else "run directory not found"))
         rows = read_csv(Path(r) / "metrics.csv")
         if not rows:
             raise RunDirError(f"{r}: metrics.csv has no rows yet")

@@ -90,8 +90,12 @@ def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None
     result.update(_evaluate(sampler, run.algo.actors(run.state), samples, seed))
     if all("successes" in c for c in result["conditions"]):
         result["success_test"] = "task"             # the task's own test (Task.success)
+        result["success_label"] = "success"
     else:
         result["inserted_threshold"] = INSERTED     # success is a final distance below it
+        # The task's name for that level ("inserted" for the pegs), else the test itself.
+        result["success_label"] = next((name for level, name in run.task.distance_levels if level == INSERTED),
+                                       f"final distance < {INSERTED}")
     previous = run.algo.previous_actors(run.state)
     if previous is not None:
         result["last_sampled"] = _evaluate(sampler, previous, samples, seed)

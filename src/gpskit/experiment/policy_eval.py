@@ -27,13 +27,16 @@ def run_policy(run, policy_path: Path | None = None):
 
     if policy_path is not None:
         policy = GaussianPolicy.load(policy_path)
-        check_layout(policy.spec, run.task.observation_names, run.task.name)
+        try:
+            check_layout(policy.spec, run.task.observation_names, run.task.name)
+        except ValueError as err:
+            raise ValueError(f"{policy_path}: {err}") from None
         if policy.dU != run.task.dU:
             raise ValueError(f"{policy_path}: the policy has {policy.dU} actions, task {run.task.name!r} {run.task.dU}")
         return policy
     if not isinstance(run.algo, PolicyAlgorithm):
-        raise ValueError(f"{run.path}: algorithm {run.cfg.algo!r} learns no policy (use --algo gps or mdgps, "
-                         "or give --policy FILE)")
+        raise ValueError(f"{run.path}: algorithm {run.cfg.algo!r} learns no policy (train with --algo gps or "
+                         "mdgps; `gpskit eval RUN --policy FILE` evaluates a policy file on the run's task)")
     return run.algo.policy(run.state)
 
 

@@ -31,9 +31,10 @@ import numpy as np
 
 from gpskit.algorithms.base import Algorithm
 from gpskit.experiment.config import RunConfig, config_digest, config_file_dict, from_dict, to_dict, with_earlier_settings
-from gpskit.experiment.storage import (RunDirError, inside, load_npz, read_csv, read_json,
+from gpskit.experiment.storage import (RunDirError, csv_text, inside, load_npz, read_csv, read_json,
                                        remove_orphan_temporaries, save_npz, write_csv, write_json)
 from gpskit.sampling import SampleBatch, Sampler, WorkersLostError
+from gpskit.threads import chosen_threads
 from gpskit.tasks.base import Task
 from gpskit.trajopt import init_lqr, init_pd
 
@@ -192,6 +193,8 @@ class Run:
         self.rows: list[dict] = []
         self.state = None
         self.lock = RunLock(self.path)
+        #: The thread count the checkpoint was written with (None: not recorded, or a new run).
+        self.threads_then: int | None = None
 
     # -- creation and loading ------------------------------------------------------------
     @classmethod
@@ -213,10 +216,13 @@ class Run:
         return run
 
     @classmethod
-    def load(cls, path: Path) -> "Run":
+    def load(cls, path: Path, repair: bool = False) -> "Run":
+        """The run in ``path``, refused with a one-line error when its files are missing, corrupt or
+        disagree with each other. ``repair``: accept a metrics.csv whose extra rows are not
+        metrics rows (``gpskit resume`` then rewrites it from the checkpoint)."""
         path = Path(path)
         if not path.is_dir():
-            raise RunDirError(f"{path}: run directory not found")
+            raise RunDirError(f"{path}: " + ("is a file, not a run directory" if path.exists() else "run directory not found"))
         try:
             data = read_json(path / CONFIG)
             cfg = from_dict(RunConfig, with_earlier_settings(data))
@@ -236,7 +242,8 @@ class Run:
                 raise RunDirError(f"{path / CHECKPOINT}: checkpoint does not match the run's config "
                                   f"({type(err).__name__}: {err})") from None
             run.rows = meta.get("rows", [])
-            run._check_ties(meta)
+            run.threads_then = meta.get("threads")
+            run._check_ties(meta, repair)
         else:
             # A kill inside the first iteration leaves at most its samples (iter_0000, which a new
             # start draws again identically); anything more means the checkpoint was lost.
@@ -249,21 +256,28 @@ class Run:
             run.state = run.algo.init_state(initial_controllers(cfg, run.task), cfg.seed)
         return run
 
-    def _check_ties(self, meta: dict) -> None:
+    def _check_ties(self, meta: dict, repair: bool = False) -> None:
         """Refuse files of the run that disagree with its checkpoint: a config.json edited since
-        the checkpoint was written, or a metrics.csv with rows the checkpoint does not have."""
+        the checkpoint was written, or a metrics.csv with rows the checkpoint does not have (rows
+        that are not metrics rows at all only without ``repair``)."""
         want = meta.get("config_sha256")
         if want is not None and self.config_sha256 != want:
             raise RunDirError(f"{self.path / CONFIG}: settings that decide the run changed since its checkpoint "
                               "was written; put the original back, or train a new run with the new settings")
         if (self.path / METRICS).exists():
             try:
-                n = len(read_csv(self.path / METRICS))
+                rows = read_csv(self.path / METRICS)
             except (OSError, UnicodeDecodeError, ValueError) as err:
                 raise RunDirError(f"{self.path / METRICS}: unreadable ({err})") from None
+            n = len(rows)
             if n > len(self.rows):
-                raise RunDirError(f"{self.path / METRICS}: has {n} rows but {CHECKPOINT} has {len(self.rows)}; "
-                                  "the checkpoint is not this run's last")
+                bad = next((i for i, r in enumerate(rows, 1) if not _is_metrics_row(r)), None)
+                if bad is None:
+                    raise RunDirError(f"{self.path / METRICS}: has {n} rows but {CHECKPOINT} has {len(self.rows)}; "
+                                      "the checkpoint is not this run's last")
+                if not repair:
+                    raise RunDirError(f"{self.path / METRICS}: row {bad} is not a metrics row; `gpskit resume "
+                                      f"{self.path}` rewrites the file from {CHECKPOINT}")
 
     def _check_task(self) -> None:
         """Refuse a run whose task (task.json, written at creation) differs from the one this
@@ -297,6 +311,11 @@ class Run:
             for tmp in remove_orphan_temporaries(self.path):
                 log.info("removed %s, left by an interrupted write", tmp)
             self.complete_metrics()
+            now = chosen_threads()
+            if self.rows and self.threads_then is not None and now is not None and now != self.threads_then:
+                log.warning("%s: continuing on %d threads a run written on %d; its later iterations round "
+                            "differently from an uninterrupted run's (give --threads %d to continue it exactly)",
+                            self.path, now, self.threads_then, self.threads_then)
             sampler = make_sampler(self.cfg)
         except BaseException:
             self.lock.release()
@@ -337,10 +356,16 @@ class Run:
         return self.rows
 
     def complete_metrics(self) -> None:
-        """Write metrics.csv from the checkpoint's rows where it has fewer (a kill between writing
-        the checkpoint and metrics.csv); the caller holds the run's lock."""
+        """Write metrics.csv from the checkpoint's rows where it differs from them (a kill between
+        writing the checkpoint and metrics.csv, or an edited file); the caller holds the run's lock."""
         path = self.path / METRICS
-        if self.rows and (not path.exists() or len(read_csv(path)) < len(self.rows)):
+        if not self.rows:
+            return
+        try:
+            same = path.read_text(encoding="utf-8") == csv_text(self.rows)
+        except (OSError, UnicodeDecodeError):
+            same = False
+        if not same:
             write_csv(path, self.rows)
 
     def _save_iteration(self, it: int, batches: list[SampleBatch], row: dict,
@@ -359,8 +384,13 @@ class Run:
         self.rows.append(row)
         save_npz(self.path / CHECKPOINT, {"state": self.algo.state_arrays(self.state)},
                  meta={"rows": self.rows, "iteration": len(self.rows),
-                       "config_sha256": self.config_sha256})
+                       "config_sha256": self.config_sha256, "threads": chosen_threads()})
         write_csv(self.path / METRICS, self.rows)
+
+
+def _is_metrics_row(row: dict) -> bool:
+    """A row of metrics.csv as gpskit writes it: integer iteration and samples counts."""
+    return all(isinstance(row.get(k), int) for k in ("iteration", "samples"))
 
 
 def with_success(row: dict, batches: list[SampleBatch]) -> dict:
@@ -406,8 +436,10 @@ class _Progress:
 
     def update(self, row: dict) -> None:
         ret = f"return {row['return']:.4g}  " if "return" in row else ""
-        info = (f"samples {row['samples']}  distance {row['distance']:.3f}  cost {row['cost']:.4g}  {ret}"
-                f"KL step {row.get('kl_bound', float('nan')):.3g}  eta {row.get('eta', float('nan')):.3g}")
+        # The KL step and eta of the algorithms that have them (not CEM, REPS, PILCO, ...).
+        kl = "".join(f"  {name} {row[key]:.3g}" for key, name in (("kl_bound", "KL step"), ("eta", "eta"))
+                     if isinstance(row.get(key), (int, float)) and np.isfinite(row[key]))
+        info = f"samples {row['samples']}  distance {row['distance']:.3f}  cost {row['cost']:.4g}  {ret}".rstrip() + kl
         if self._progress is not None:
             self._progress.update(self._task, advance=1, info=info)
         else:

@@ -102,6 +102,11 @@ def load_npz(path: Path, max_bytes: int = MAX_NPZ_BYTES) -> tuple[dict, dict]:
 
 
 def write_csv(path: Path, rows: Iterable[dict]) -> None:
+    atomic_write_text(path, csv_text(rows))
+
+
+def csv_text(rows: Iterable[dict]) -> str:
+    """The text :func:`write_csv` writes: a header of every row's keys, in order of appearance."""
     rows = list(rows)
     buf = io.StringIO()
     if rows:
@@ -111,7 +116,7 @@ def write_csv(path: Path, rows: Iterable[dict]) -> None:
         writer = csv.DictWriter(buf, fieldnames=fields)
         writer.writeheader()
         writer.writerows(rows)
-    atomic_write_text(path, buf.getvalue())
+    return buf.getvalue()
 
 
 def read_csv(path: Path) -> list[dict]:

@@ -169,7 +169,14 @@ def make_gym_task(env_id: str, seeds: Sequence[int] = (0,), env_kwargs: Mapping[
             if limit is None:
                 raise ValueError(f"gym.steps: {env_id} has no max_episode_steps; give the steps per episode")
             T = int(limit) + 1
-        cost, metric, _ = reward_cost(env, T, smooth)
+        try:
+            cost, metric, _ = reward_cost(env, T, smooth)
+        except (TypeError, ValueError) as err:
+            if not env_kwargs or str(err).startswith("task:"):
+                raise
+            # A weight that gymnasium.make took but that is no number, or not a finite one.
+            raise ValueError(f"gym.kwargs: {dict(env_kwargs)} gives {env_id} reward weights gpskit cannot "
+                             f"price: {err}") from None
         task = GymTask(env, cost, seeds=seeds, T=T, metric=metric, name=f"gym:{env_id}", terminate=terminate)
     except BaseException:
         env.close()
