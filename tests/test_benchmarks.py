@@ -187,6 +187,24 @@ def test_diagnose_mdgps_distills_the_controllers_into_a_policy(mdgps_run, capsys
     assert [line.split(":")[0].strip() for line in out.splitlines()[1:]] == [f"condition {c}" for c in range(4)]
 
 
+def test_bench_numba_sweep_times_gpskits_sweep_and_says_when_numba_is_missing(capsys, monkeypatch):
+    bench = _load("bench_numba_sweep")
+
+    def no_numba():
+        raise ImportError("No module named 'numba'")
+
+    monkeypatch.setattr(bench, "numba_sweep", no_numba)
+    assert bench.main(["--repeats", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "T = 100, dX = 26, dU = 7; numba is not installed" in out
+    assert "numpy (gpskit)   median" in out and "numba  " not in out
+    # The test problem is one gpskit's sweep solves (Q_uu positive definite at every step).
+    from gpskit.trajopt.lqr import backward_sweep
+
+    F, C, dU = bench.peg3d_problem()
+    assert backward_sweep(F, C, dU)[-1] == -1
+
+
 def test_bench_iteration_times_every_part_on_a_small_synthetic_problem(capsys):
     import argparse
 
