@@ -1,8 +1,8 @@
 """Would a compiled loop earn its place? The max-entropy LQR backward sweep in numba against
 gpskit's numpy sweep (:func:`gpskit.trajopt.lqr.backward_sweep`), at the 3D peg sizes.
 
-numba is not a gpskit dependency; this script measures what it would buy (issue 18 asks to
-measure before adding one). Install it beside the project's environment, e.g.::
+numba is not a gpskit dependency; this script measures what it would buy, so that the choice
+is made on a measurement. Install it beside the project's environment, e.g.::
 
     python -m pip install --target /tmp/nbpkgs numba && rm -rf /tmp/nbpkgs/numpy*
     PYTHONPATH=/tmp/nbpkgs python benchmarks/bench_numba_sweep.py [--repeats 300]

@@ -196,8 +196,9 @@ def test_bench_numba_sweep_times_gpskits_sweep_and_says_when_numba_is_missing(ca
     monkeypatch.setattr(bench, "numba_sweep", no_numba)
     assert bench.main(["--repeats", "2"]) == 0
     out = capsys.readouterr().out
-    assert "T = 100, dX = 26, dU = 7; numba is not installed" in out
-    assert "numpy (gpskit)   median" in out and "numba  " not in out
+    lines = out.splitlines()
+    assert lines[0].startswith("T = 100, dX = 26, dU = 7; numba is not installed")
+    assert len(lines) == 2 and lines[1].startswith("numpy (gpskit)   median ")
     # The test problem is one gpskit's sweep solves (Q_uu positive definite at every step).
     from gpskit.trajopt.lqr import backward_sweep
 

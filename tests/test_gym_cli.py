@@ -239,9 +239,9 @@ def test_train_resume_and_eval_a_gym_task(tmp_path, capsys):
     (["gym:Reacher-v5"], "init: pd needs the actuated joints' positions"),
     (["gym:Walker2d-v5", "--init", "zero"], "task: no cost is known for the reward of 'Walker2d-v5'"),
     (["gym:Reacher-v5", "--init", "zero", "--gym.kwargs", '{"reward_control_weight": "abc"}'],
-     "gym.kwargs: {'reward_control_weight': 'abc'} gives Reacher-v5 reward weights gpskit cannot price"),
+     "gym.kwargs: reward_control_weight of Reacher-v5 must be a finite number, got 'abc'"),
     (["gym:Reacher-v5", "--init", "zero", "--gym.kwargs", '{"reward_dist_weight": -1e400}'],
-     "gym.kwargs: {'reward_dist_weight': -inf} gives Reacher-v5 reward weights"),
+     "gym.kwargs: reward_dist_weight of Reacher-v5 must be a finite number, got -inf"),
 ])
 def test_bad_gym_input_is_one_line_naming_the_option(tmp_path, capsys, argv, message):
     assert main(["--quiet", "train", *argv, "--iterations", "1", "--out", str(tmp_path / "r")]) == 2

@@ -141,7 +141,8 @@ def test_without_the_adaptation_a_narrowing_lasts_one_step(monkeypatch):
     cfg = LQRFLMConfig(step=TrajectoryStepConfig(adaptive_step=False))
     task, state, rows = run_toy("gmm", 5, iterations=6)
     cs = state.conditions[0]
-    state = replace(state, conditions=[replace(cs, step_mult=1.0, best=replace(cs.best, step_mult=1.0))])
+    # The best drawn at a narrowed step (after a failed search): the fallback still halves 1.
+    state = replace(state, conditions=[replace(cs, step_mult=1.0, best=replace(cs.best, step_mult=0.1))])
     bad = LinearGaussianController(cs.controller.K, cs.controller.k + 8.0, cs.controller.covar)
     state = replace(state, conditions=[replace(state.conditions[0], controller=bad)])
     after, row = iteration(cfg, state, [Sampler(PointMass).sample(bad, 0, [11, 12, 13, 14, 15])], [task.cost])

@@ -158,6 +158,7 @@ def test_usage_errors_are_one_line_without_the_usage(capsys, tmp_path):
     for argv, message in ((["train", "nosuchtask"], "invalid choice: 'nosuchtask'"),
                           (["train", "peg2d", "--algo", "nosuch"], "argument --algo: invalid choice"),
                           (["train", "peg2d", "--iterations", "abc"], "invalid int value: 'abc'"),
+                          (["train", "pointmass", "--bogus"], "gpskit train: error: unrecognized arguments: --bogus"),
                           (["train", "gym:"], "invalid choice: 'gym:'"),
                           (["train", "gym:", "--help"], "invalid choice: 'gym:'")):
         with pytest.raises(SystemExit) as e:
@@ -211,7 +212,8 @@ def test_resume_on_another_thread_count_warns(tmp_path, caplog):
             assert main(["--quiet", "resume", str(d), "--iterations", "2", "--threads", "1"]) == 0
             assert "round differently" not in caplog.text
             assert main(["--quiet", "resume", str(d), "--iterations", "3", "--threads", "2"]) == 0
-        assert "continuing on 2 threads a run written on 1" in caplog.text and "--threads 1" in caplog.text
+        assert "continuing with threads = 2 a run written with threads = 1" in caplog.text
+        assert "give --threads 1 to continue it exactly" in caplog.text
     finally:
         set_threads(1)
 
@@ -219,6 +221,12 @@ def test_resume_on_another_thread_count_warns(tmp_path, caplog):
 def test_eval_names_success_by_the_task(tmp_path, capsys):
     """The peg tasks count a final distance below 0.1 as inserted; other tasks without a success
     test of their own say what was counted."""
+    from gpskit.experiment.evaluate import success_label
+    from gpskit.tasks.registry import task_class
+
+    assert success_label(task_class("peg2d").distance_levels) == "inserted"
+    assert success_label(task_class("hole3d").distance_levels) == "inserted"
+    assert success_label(task_class("pointmass").distance_levels) == "final distance < 0.1"
     d = tmp_path / "r"
     assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
     assert main(["--quiet", "eval", str(d), "--samples", "2"]) == 0
@@ -369,10 +377,21 @@ def test_a_metrics_file_that_differs_from_its_checkpoint_is_rewritten_on_resume(
     assert main(["--quiet", "resume", str(d)]) == 0
     assert (d / "metrics.csv").read_text() == full
     assert main(["--quiet", "plot", str(d)]) == 0
-    # Rows the checkpoint does not have, written as gpskit writes them: not this checkpoint's run.
-    (d / "metrics.csv").write_text(full + lines[-1])
+    # An intact file is left as it is.
+    before = (d / "metrics.csv").stat()
+    assert main(["--quiet", "resume", str(d)]) == 0
+    after = (d / "metrics.csv").stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
+    # Rows the checkpoint does not have, written as gpskit writes them: not this checkpoint's run,
+    # with or without a garbage line after them (resume must not cut them away).
+    for extra in (lines[-1], lines[-1] + "garbage,line,here\n"):
+        (d / "metrics.csv").write_text(full + extra)
+        assert main(["--quiet", "resume", str(d)]) == 2
+        assert "has 4 rows but checkpoint.npz has 3" in capsys.readouterr().err
+    # The rows of another run, as many as the checkpoint's.
+    (d / "metrics.csv").write_text(full.replace("\n1,10,", "\n1,11,", 1) + "garbage\n")
     assert main(["--quiet", "resume", str(d)]) == 2
-    assert "has 4 rows but checkpoint.npz has 3" in capsys.readouterr().err
+    assert "its rows are not those of checkpoint.npz" in capsys.readouterr().err
 
 
 def test_files_of_a_run_are_tied_to_its_checkpoint(tmp_path, capsys):

@@ -239,6 +239,16 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):
         self.exit(EXIT_USER_ERROR, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
 
+    def parse_args(self, args=None, namespace=None):
+        # Options no parser knows are found by the top-level one: point at the command's help.
+        ns, extras = self.parse_known_args(args, namespace)
+        if extras:
+            command = getattr(ns, "command", None)
+            where = f"{self.prog} {command}" if command else self.prog
+            self.exit(EXIT_USER_ERROR, f"{where}: error: unrecognized arguments: {' '.join(extras)} "
+                                       f"(see `{where} --help`)\n")
+        return ns
+
 
 def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The command's parser; for ``train``, with the options of the algorithm that ``argv``
@@ -277,7 +287,7 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     e = command("eval", help="evaluate a run's final controllers; writes RUN/eval.json")
     e.add_argument("run", type=Path, metavar="RUN")
     e.add_argument("--samples", type=int, default=10, help="noisy rollouts per condition (default: 10)")
-    e.add_argument("--seed", type=int, default=12345, help="seed of the evaluation noise")
+    e.add_argument("--seed", type=int, default=12345, help="seed of the evaluation noise (default: 12345)")
     e.add_argument("--holes", type=int, default=None, metavar="K",
                    help="also run the policy on K hole positions drawn uniformly from the task's region "
                         "(hole2d, hole3d); draws RUN/plots/policy_holes.png")
@@ -548,7 +558,7 @@ def _dispatch(args) -> int:
         for key, what in (("policy", "policy on the run's conditions"), ("holes", "policy on held-out holes")):
             if key in result:
                 p = result[key]
-                print(f"{args.run}: {what}: inserted {p['success_rate']:.0%} (mean distance "
+                print(f"{args.run}: {what}: {word} {p['success_rate']:.0%} (mean distance "
                       f"{p['mean_distance']:.4f}); with its noise {p['success_rate_noisy']:.0%} "
                       f"({p['mean_distance_noisy']:.4f})")
         for path in [*figures, args.run / "eval.json"]:
@@ -579,8 +589,7 @@ def _dispatch(args) -> int:
     if args.command == "video":
         from gpskit.video import render_run
 
-        if args.filmstrip is not None:
-            _check_at_least(args, 1, "filmstrip")
+        _check_at_least(args, 1, "filmstrip")
         path = render_run(args.run, args.out, condition=args.condition, noisy=args.noisy, width=args.width,
                           height=args.height, stride=args.stride, filmstrip_frames=args.filmstrip or 0,
                           trace=args.trace)

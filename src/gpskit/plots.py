@@ -215,7 +215,8 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
             for key in ("samples", "distance"):
                 v = row.get(key)
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-                    raise RunDirError(f"{Path(r) / 'metrics.csv'}: row {i + 1}: {key} is not a finite number ({v!r})")
+                    raise RunDirError(f"{Path(r) / 'metrics.csv'}: row {i + 1}: {key} is not a finite number ({v!r}); "
+                                      f"`gpskit resume {r}` rewrites the file from the checkpoint")
         loaded.append((Path(r), rows))
     first = loaded[0][0]
     curves = [(display_name(p), np.array([row["samples"] for row in rows]),
@@ -224,7 +225,7 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
     if all(isinstance(row.get("success"), (int, float)) for _, rows in loaded for row in rows):
         # Tasks that define success: the share of each iteration's rollouts that succeed.
         where = (inside(first, first / "plots" / "success.png") if out is None
-                 else Path(out).with_name(Path(out).stem + "_success" + (Path(out).suffix or ".png")))
+                 else Path(out).with_name(Path(out).stem + "_success" + Path(out).suffix))
         written.append(plot_success([(display_name(p), np.array([row["samples"] for row in rows]),
                                       np.array([row["success"] for row in rows])) for p, rows in loaded], where))
     for p, rows in loaded:

@@ -137,7 +137,9 @@ def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,
              "drawing the best controller again", condition, best.cost)
     again = scaled_covariance(best.controller, config.fallback_shrink)
     best = replace(best, controller=again)
-    step_mult = max(config.step.min_step_mult, 0.5 * min(cs.step_mult, best.step_mult))
+    # Without the adaptation the multiplier is 1, so the narrowed step is half of it.
+    base = min(cs.step_mult, best.step_mult) if config.step.adaptive_step else 1.0
+    step_mult = max(config.step.min_step_mult, 0.5 * base)
     new = ConditionState(controller=again, step_mult=step_mult, eta=best.eta, prev_controller=cs.controller,
                          best=best, resampled=True)
     info = {"kl": 0.0, "kl_bound": 0.0, "eta": best.eta, "step_mult": step_mult, "not_pd": 0,

@@ -62,6 +62,12 @@ class Evaluation:
     held_out: HeldOutRollouts | None = None
 
 
+def success_label(distance_levels) -> str:
+    """What eval calls a final distance below INSERTED: the task's name for that level
+    ("inserted" for the pegs), else the test itself."""
+    return next((name for level, name in distance_levels if level == INSERTED), f"final distance < {INSERTED}")
+
+
 def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None = None,
              policy: Path | None = None) -> Evaluation:
     """Roll out each condition's final controller once without noise and ``samples`` times with
@@ -93,9 +99,7 @@ def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None
         result["success_label"] = "success"
     else:
         result["inserted_threshold"] = INSERTED     # success is a final distance below it
-        # The task's name for that level ("inserted" for the pegs), else the test itself.
-        result["success_label"] = next((name for level, name in run.task.distance_levels if level == INSERTED),
-                                       f"final distance < {INSERTED}")
+        result["success_label"] = success_label(run.task.distance_levels)
     previous = run.algo.previous_actors(run.state)
     if previous is not None:
         result["last_sampled"] = _evaluate(sampler, previous, samples, seed)

@@ -36,7 +36,7 @@ def run_policy(run, policy_path: Path | None = None):
         return policy
     if not isinstance(run.algo, PolicyAlgorithm):
         raise ValueError(f"{run.path}: algorithm {run.cfg.algo!r} learns no policy (train with --algo gps or "
-                         "mdgps; `gpskit eval RUN --policy FILE` evaluates a policy file on the run's task)")
+                         f"mdgps; `gpskit eval {run.path} --policy FILE` evaluates a policy file on the run's task)")
     return run.algo.policy(run.state)
 
 

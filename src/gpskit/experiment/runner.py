@@ -269,15 +269,20 @@ class Run:
                 rows = read_csv(self.path / METRICS)
             except (OSError, UnicodeDecodeError, ValueError) as err:
                 raise RunDirError(f"{self.path / METRICS}: unreadable ({err})") from None
-            n = len(rows)
-            if n > len(self.rows):
-                bad = next((i for i, r in enumerate(rows, 1) if not _is_metrics_row(r)), None)
-                if bad is None:
-                    raise RunDirError(f"{self.path / METRICS}: has {n} rows but {CHECKPOINT} has {len(self.rows)}; "
-                                      "the checkpoint is not this run's last")
-                if not repair:
-                    raise RunDirError(f"{self.path / METRICS}: row {bad} is not a metrics row; `gpskit resume "
-                                      f"{self.path}` rewrites the file from {CHECKPOINT}")
+            # Metrics rows the checkpoint does not have, or other iterations than its own at the
+            # same places: this checkpoint is not the run's last (a repair would lose those rows).
+            good = [i for i, r in enumerate(rows) if _is_metrics_row(r)]
+            if good and good[-1] >= len(self.rows):
+                raise RunDirError(f"{self.path / METRICS}: has {len(good)} rows but {CHECKPOINT} has "
+                                  f"{len(self.rows)}; the checkpoint is not this run's last")
+            if any((rows[i]["iteration"], rows[i]["samples"]) != (self.rows[i]["iteration"], self.rows[i]["samples"])
+                   for i in good):
+                raise RunDirError(f"{self.path / METRICS}: its rows are not those of {CHECKPOINT} (iterations "
+                                  "and samples differ); the checkpoint is not this run's")
+            bad = next((i for i, r in enumerate(rows, 1) if not _is_metrics_row(r)), None)
+            if bad is not None and len(rows) > len(self.rows) and not repair:
+                raise RunDirError(f"{self.path / METRICS}: row {bad} is not a metrics row; `gpskit resume "
+                                  f"{self.path}` rewrites the file from {CHECKPOINT}")
 
     def _check_task(self) -> None:
         """Refuse a run whose task (task.json, written at creation) differs from the one this
@@ -311,11 +316,12 @@ class Run:
             for tmp in remove_orphan_temporaries(self.path):
                 log.info("removed %s, left by an interrupted write", tmp)
             self.complete_metrics()
-            now = chosen_threads()
-            if self.rows and self.threads_then is not None and now is not None and now != self.threads_then:
-                log.warning("%s: continuing on %d threads a run written on %d; its later iterations round "
-                            "differently from an uninterrupted run's (give --threads %d to continue it exactly)",
-                            self.path, now, self.threads_then, self.threads_then)
+            now = _thread_record()
+            if self.rows and self.threads_then is not None and now != self.threads_then:
+                log.warning("%s: continuing with threads = %s a run written with threads = %s; its later "
+                            "iterations may round differently from an uninterrupted run's%s", self.path, now,
+                            self.threads_then, f" (give --threads {self.threads_then} to continue it exactly)"
+                            if isinstance(self.threads_then, int) else "")
             sampler = make_sampler(self.cfg)
         except BaseException:
             self.lock.release()
@@ -362,8 +368,8 @@ class Run:
         if not self.rows:
             return
         try:
-            same = path.read_text(encoding="utf-8") == csv_text(self.rows)
-        except (OSError, UnicodeDecodeError):
+            same = path.read_bytes() == csv_text(self.rows).encode()
+        except OSError:
             same = False
         if not same:
             write_csv(path, self.rows)
@@ -384,8 +390,15 @@ class Run:
         self.rows.append(row)
         save_npz(self.path / CHECKPOINT, {"state": self.algo.state_arrays(self.state)},
                  meta={"rows": self.rows, "iteration": len(self.rows),
-                       "config_sha256": self.config_sha256, "threads": chosen_threads()})
+                       "config_sha256": self.config_sha256, "threads": _thread_record()})
         write_csv(self.path / METRICS, self.rows)
+
+
+def _thread_record() -> int | str:
+    """The thread count this process set (:func:`gpskit.threads.set_threads`), or ``"default"``
+    where it set none and the libraries choose theirs."""
+    n = chosen_threads()
+    return "default" if n is None else n
 
 
 def _is_metrics_row(row: dict) -> bool:

@@ -143,6 +143,16 @@ def parse_kwargs(text: str, what: str = "gym.kwargs") -> dict[str, Any]:
     return kw
 
 
+def _check_reward_weights(env, env_id: str) -> None:
+    """Refuse reward weights (``env.unwrapped._reward_*_weight``, set by ``gymnasium.make``'s
+    keyword arguments) that are not finite numbers, naming the keyword."""
+    for name in sorted(vars(env.unwrapped)):
+        if name.startswith("_reward_") and name.endswith("_weight"):
+            v = getattr(env.unwrapped, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not np.isfinite(v):
+                raise ValueError(f"gym.kwargs: {name[1:]} of {env_id} must be a finite number, got {v!r}")
+
+
 def make_gym_task(env_id: str, seeds: Sequence[int] = (0,), env_kwargs: Mapping[str, Any] | None = None,
                   steps: int = 0, smooth: float = 0.0, terminate: str = "restart"):
     """The task of ``gpskit train gym:ENV_ID``: :class:`~gpskit.tasks.gym_task.GymTask` on
@@ -169,14 +179,8 @@ def make_gym_task(env_id: str, seeds: Sequence[int] = (0,), env_kwargs: Mapping[
             if limit is None:
                 raise ValueError(f"gym.steps: {env_id} has no max_episode_steps; give the steps per episode")
             T = int(limit) + 1
-        try:
-            cost, metric, _ = reward_cost(env, T, smooth)
-        except (TypeError, ValueError) as err:
-            if not env_kwargs or str(err).startswith("task:"):
-                raise
-            # A weight that gymnasium.make took but that is no number, or not a finite one.
-            raise ValueError(f"gym.kwargs: {dict(env_kwargs)} gives {env_id} reward weights gpskit cannot "
-                             f"price: {err}") from None
+        _check_reward_weights(env, env_id)
+        cost, metric, _ = reward_cost(env, T, smooth)
         task = GymTask(env, cost, seeds=seeds, T=T, metric=metric, name=f"gym:{env_id}", terminate=terminate)
     except BaseException:
         env.close()
