@@ -1,5 +1,6 @@
 """LQR-FLM on the numpy point mass: it learns within a stated budget, and is deterministic."""
 
+import copy
 from dataclasses import replace
 
 import numpy as np
@@ -174,6 +175,39 @@ def test_without_the_adaptation_a_narrowing_lasts_one_step(monkeypatch):
     ok, row = iteration(cfg, failed, [Sampler(PointMass).sample(same, 0, [41, 42, 43, 44, 45])], [task.cost])
     assert row["fallbacks"] == 0 and row["step_mult"] == pytest.approx(0.1)
     assert ok.conditions[0].step_mult == 1.0
+
+
+def test_a_solved_batch_shrinks_the_steps_exploration():
+    """solved_shrink: the step from a batch whose every rollout solved the task (the task's
+    success test, else a final distance below solved_distance) has its covariance times the
+    factor; from any other batch, and by default, the step is the plain one."""
+    from gpskit.algorithms.lqr_flm import batch_solved
+
+    task, state, _ = run_toy("gmm", 5, iterations=6)
+    cs = state.conditions[0]
+    batch = Sampler(PointMass).sample(cs.controller, 0, [51, 52, 53, 54, 55])
+    d = np.asarray(batch.distance)
+    # iteration() updates the priors in place: each call gets its own copy of the state.
+    plain, row = iteration(LQRFLMConfig(), copy.deepcopy(state), [batch], [task.cost])
+    assert row["fallbacks"] == 0
+    for distance, factor in ((d.max() * 1.01, 0.3), (d.max() * 0.99, 1.0), (d.min() * 0.99, 1.0)):
+        cfg = LQRFLMConfig(solved_shrink=0.3, solved_distance=float(distance))
+        assert batch_solved(batch, distance) == (factor == 0.3)
+        new, _ = iteration(cfg, copy.deepcopy(state), [batch], [task.cost])
+        a, b = new.conditions[0].controller, plain.conditions[0].controller
+        np.testing.assert_array_equal(a.K, b.K)
+        np.testing.assert_array_equal(a.covar, b.covar * factor)
+    # A task's own success test decides where it has one.
+    ok = replace(batch, success=np.ones(batch.N, dtype=bool))
+    assert batch_solved(ok, 1e-12) and not batch_solved(replace(ok, success=np.array([True] * 4 + [False])), 1e9)
+
+
+@pytest.mark.parametrize("kw, field", [({"solved_shrink": 0.0}, "solved_shrink"), ({"solved_shrink": 1.5}, "solved_shrink"),
+                                       ({"solved_distance": 0.0}, "solved_distance"),
+                                       ({"solved_distance": float("nan")}, "solved_distance")])
+def test_the_solved_settings_name_the_bad_field(kw, field):
+    with pytest.raises(ValueError, match=field):
+        LQRFLMConfig(**kw)
 
 
 def test_the_best_controller_survives_a_checkpoint(tmp_path):

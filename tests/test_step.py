@@ -152,7 +152,8 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
     assert d["mdgps"]["prior"] == "none" and d["mdgps"]["max_step_mult"] == 2.0
     assert d["mdgps"]["exploration_decay"] == to_dict(GPSConfig())["exploration_decay"] == 1.0
     assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig()), **to_dict(DynamicsConfig()), "fallback": True,
-                            "fallback_tolerance": 0.1, "fallback_shrink": 0.2, "fallback_noise": 2.0}
+                            "fallback_tolerance": 0.1, "fallback_shrink": 0.2, "fallback_noise": 2.0,
+                            "solved_shrink": 1.0, "solved_distance": 0.1}
     assert from_dict(RunConfig, d) == cfg
     # A partial section keeps the section's own defaults (MDGPS's max_step_mult is 2).
     md = from_dict(MDGPSConfig, {"kl_step": 0.5})

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gpskit._checks import check_bools, check_fraction, check_nonnegative
+from gpskit._checks import check_bools, check_fraction, check_nonnegative, check_positive
 from gpskit._arrays import stored_as
 from gpskit.algorithms.base import Algorithm, StepCondition, inline
 from gpskit.costs import Cost, quadratic_expansion
@@ -50,11 +50,19 @@ class LQRFLMConfig:
     """A batch is dropped only if it also costs more than the best's mean by this many standard
     errors of the difference (from the best's own batch spread), so that sampling noise alone
     does not drop steps while little has been gained; 0: the tolerance alone."""
+    solved_shrink: float = 1.0
+    """Factor on the covariance of a step taken from a batch whose every rollout solved the task
+    (explore less once the task is solved; 1: off)."""
+    solved_distance: float = 0.1
+    """A rollout solves the task when the task's own success test says so, or, for tasks
+    without one, when its final distance is below this."""
 
     def __post_init__(self):
         check_bools(self, ("fallback",))
         check_nonnegative(self, ("fallback_tolerance", "fallback_noise"))
         check_fraction(self, "fallback_shrink")
+        check_fraction(self, "solved_shrink")
+        check_positive(self, ("solved_distance",))
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,14 +125,26 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
                     batch.condition, err)
         result, failed = KLUpdate(cs.controller, cs.eta, 0.0, err.kl_bound, False, 0, 0, str(err)), True
         step_mult = max(step.min_step_mult, 0.1 * step_mult)
+    solved = config.solved_shrink != 1.0 and not failed and batch_solved(batch, config.solved_distance)
+    if solved:
+        result = replace(result, controller=scaled_covariance(result.controller, config.solved_shrink))
     # Without the adaptation the multiplier is 1: a narrowing (a failed search here, a fallback)
     # applies to the one step that follows it, not to every later one.
     stored = step_mult if step.adaptive_step or failed else 1.0
     new = ConditionState(controller=result.controller, step_mult=stored, eta=result.eta,
                          prev_controller=cs.controller, prev_dynamics=dyn, prev_cost=qc, best=best)
     info = {"kl": result.kl, "kl_bound": result.kl_bound, "eta": result.eta, "step_mult": step_mult,
-            "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed, "fallback": False}
+            "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed, "fallback": False,
+            "solved": solved}
     return new, info
+
+
+def batch_solved(batch: SampleBatch, distance: float) -> bool:
+    """Every rollout of ``batch`` solved its task: by the task's success test where it has one,
+    else by a final distance below ``distance``."""
+    if batch.success is not None:
+        return bool(np.all(batch.success))
+    return bool(np.all(np.asarray(batch.distance) < distance))
 
 
 def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,
@@ -143,7 +163,7 @@ def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,
     new = ConditionState(controller=again, step_mult=step_mult, eta=best.eta, prev_controller=cs.controller,
                          best=best, resampled=True)
     info = {"kl": 0.0, "kl_bound": 0.0, "eta": best.eta, "step_mult": step_mult, "not_pd": 0,
-            "kl_converged": True, "update_failed": False, "fallback": True}
+            "kl_converged": True, "update_failed": False, "fallback": True, "solved": False}
     return new, info
 
 
