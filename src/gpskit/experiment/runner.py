@@ -193,8 +193,9 @@ class Run:
         self.rows: list[dict] = []
         self.state = None
         self.lock = RunLock(self.path)
-        #: The thread count the checkpoint was written with (None: not recorded, or a new run).
-        self.threads_then: int | None = None
+        #: The threads the checkpoint was written with (:func:`_thread_record`; None: not
+        #: recorded, or a new run).
+        self.threads_then: int | str | None = None
 
     # -- creation and loading ------------------------------------------------------------
     @classmethod
