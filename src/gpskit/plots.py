@@ -200,14 +200,13 @@ def check_figure_path(path: Path) -> None:
 def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
     """`gpskit plot`: one distance figure over all runs, and each run's trace figure."""
     from gpskit.experiment.runner import Run
-    from gpskit.experiment.storage import RunDirError, inside, load_npz, read_csv
+    from gpskit.experiment.storage import RunDirError, inside, load_npz, read_csv, require_run_dir
 
     if out is not None:
         check_figure_path(out)
     loaded = []
     for r in runs:
-        if not Path(r).is_dir():
-            raise RunDirError(f"{r}: " + ("is a file, not a run directory" if Path(r).exists() else "run directory not found"))
+        require_run_dir(r)
         rows = read_csv(Path(r) / "metrics.csv")
         if not rows:
             raise RunDirError(f"{r}: metrics.csv has no rows yet")

@@ -32,7 +32,8 @@ import numpy as np
 from gpskit.algorithms.base import Algorithm
 from gpskit.experiment.config import RunConfig, config_digest, config_file_dict, from_dict, to_dict, with_earlier_settings
 from gpskit.experiment.storage import (RunDirError, csv_text, inside, load_npz, read_csv, read_json,
-                                       remove_orphan_temporaries, save_npz, write_csv, write_json)
+                                       remove_orphan_temporaries, require_run_dir, save_npz, write_csv,
+                                       write_json)
 from gpskit.sampling import SampleBatch, Sampler, WorkersLostError
 from gpskit.threads import chosen_threads
 from gpskit.tasks.base import Task
@@ -222,8 +223,7 @@ class Run:
         disagree with each other. ``repair``: accept a metrics.csv whose extra rows are not
         metrics rows (``gpskit resume`` then rewrites it from the checkpoint)."""
         path = Path(path)
-        if not path.is_dir():
-            raise RunDirError(f"{path}: " + ("is a file, not a run directory" if path.exists() else "run directory not found"))
+        require_run_dir(path)
         try:
             data = read_json(path / CONFIG)
             cfg = from_dict(RunConfig, with_earlier_settings(data))

@@ -34,6 +34,13 @@ def write_json(path: Path, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def require_run_dir(path: Path) -> None:
+    """Refuse a RUN argument that is not a directory, saying whether it is missing or a file."""
+    path = Path(path)
+    if not path.is_dir():
+        raise RunDirError(f"{path}: " + ("is a file, not a run directory" if path.exists() else "run directory not found"))
+
+
 def read_json(path: Path) -> Any:
     path = Path(path)
     if not path.is_file():
