@@ -390,12 +390,17 @@ def test_instability_raises_and_large_actions_are_clipped(task):
 
 
 def test_tasks_without_success_keep_none():
+    """A task without a success test (the toy) gives None, and so do its rollouts; the pegs have
+    one (inserted), and no object to trace."""
     from gpskit.tasks.peg import Peg2D
+    from gpskit.tasks.toy import PointMass
 
-    t = Peg2D()
+    t = PointMass()
     assert t.success(np.zeros((2, t.T, t.dX))) is None and t.object_trace_index() is None
-    tr = rollout(t, zero_controller(t), 0, seed=0)
-    assert tr.success is None
+    assert rollout(t, zero_controller(t), 0, seed=0).success is None
+    peg = Peg2D()
+    assert peg.object_trace_index() is None
+    assert rollout(peg, zero_controller(peg), 0, seed=0).success is False
 
 
 # ---------------------------------------------------------------------------- registry, rendering

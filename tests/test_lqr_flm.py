@@ -178,33 +178,66 @@ def test_without_the_adaptation_a_narrowing_lasts_one_step(monkeypatch):
 
 
 def test_a_solved_batch_shrinks_the_steps_exploration():
-    """solved_shrink: the step from a batch whose every rollout solved the task (the task's
-    success test, else a final distance below solved_distance) has its covariance times the
-    factor; from any other batch, and by default, the step is the plain one."""
+    """solved_shrink: the step from a batch whose every rollout passes the task's success test has
+    its covariance times the factor; from a batch with one failure, from a task without a success
+    test, or with the factor 1, the step is the plain one."""
     from gpskit.algorithms.lqr_flm import batch_solved
 
     task, state, _ = run_toy("gmm", 5, iterations=6)
     cs = state.conditions[0]
     batch = Sampler(PointMass).sample(cs.controller, 0, [51, 52, 53, 54, 55])
-    d = np.asarray(batch.distance)
+    assert batch.success is None and not batch_solved(batch)       # the toy has no success test
+    all_ok = replace(batch, success=np.ones(batch.N, dtype=bool))
+    one_miss = replace(batch, success=np.array([True] * 4 + [False]))
+    assert batch_solved(all_ok) and not batch_solved(one_miss)
     # iteration() updates the priors in place: each call gets its own copy of the state.
-    plain, row = iteration(LQRFLMConfig(), copy.deepcopy(state), [batch], [task.cost])
+    # (The step multiplier's cap, solved_max_step_mult, is the next test's.)
+    free = {"solved_max_step_mult": 100.0}
+    plain, row = iteration(LQRFLMConfig(solved_shrink=1.0, **free), copy.deepcopy(state), [all_ok], [task.cost])
     assert row["fallbacks"] == 0
-    for distance, factor in ((d.max() * 1.01, 0.3), (d.max() * 0.99, 1.0), (d.min() * 0.99, 1.0)):
-        cfg = LQRFLMConfig(solved_shrink=0.3, solved_distance=float(distance))
-        assert batch_solved(batch, distance) == (factor == 0.3)
-        new, _ = iteration(cfg, copy.deepcopy(state), [batch], [task.cost])
-        a, b = new.conditions[0].controller, plain.conditions[0].controller
-        np.testing.assert_array_equal(a.K, b.K)
-        np.testing.assert_array_equal(a.covar, b.covar * factor)
-    # A task's own success test decides where it has one.
-    ok = replace(batch, success=np.ones(batch.N, dtype=bool))
-    assert batch_solved(ok, 1e-12) and not batch_solved(replace(ok, success=np.array([True] * 4 + [False])), 1e9)
+    for b, cfg, factor in ((all_ok, LQRFLMConfig(**free), 0.3), (one_miss, LQRFLMConfig(**free), 1.0),
+                           (batch, LQRFLMConfig(**free), 1.0), (all_ok, LQRFLMConfig(solved_shrink=0.5, **free), 0.5)):
+        new, _ = iteration(cfg, copy.deepcopy(state), [b], [task.cost])
+        a, p = new.conditions[0].controller, plain.conditions[0].controller
+        np.testing.assert_array_equal(a.K, p.K)
+        np.testing.assert_array_equal(a.covar, p.covar * factor)
+
+
+def test_solved_steps_shrink_at_most_max_times_and_never_widen_the_step():
+    """After ``solved_max_shrinks`` shrinks a solved batch leaves the covariance to the step, and
+    a solved batch's step multiplier is at most ``solved_max_step_mult`` (a batch with a failure
+    keeps the adapted one)."""
+    task, state, _ = run_toy("gmm", 5, iterations=6)
+    batch = Sampler(PointMass).sample(state.conditions[0].controller, 0, [51, 52, 53, 54, 55])
+    all_ok = replace(batch, success=np.ones(batch.N, dtype=bool))
+    one_miss = replace(batch, success=np.array([False] + [True] * 4))
+
+    def run(b, shrinks=0, mult=8.0, **kw):
+        st = copy.deepcopy(state)
+        st.conditions[0] = replace(st.conditions[0], solved_shrinks=shrinks, step_mult=mult)
+        new, row = iteration(LQRFLMConfig(**kw), st, [b], [task.cost])
+        return new.conditions[0], row
+
+    wide, wide_row = run(one_miss)
+    assert wide_row["step_mult"] > 2.0 and wide.solved_shrinks == 0
+    capped, row = run(all_ok)
+    assert row["step_mult"] == 1.0 and capped.solved_shrinks == 1
+    free, row = run(all_ok, solved_max_step_mult=100.0)
+    assert row["step_mult"] == wide_row["step_mult"]
+    np.testing.assert_array_equal(free.controller.covar, wide.controller.covar * 0.3)
+    last, _ = run(all_ok, shrinks=3, solved_max_step_mult=100.0)
+    np.testing.assert_array_equal(last.controller.covar, wide.controller.covar * 0.3)
+    assert last.solved_shrinks == 4
+    done, _ = run(all_ok, shrinks=4, solved_max_step_mult=100.0)
+    np.testing.assert_array_equal(done.controller.covar, wide.controller.covar)
+    assert done.solved_shrinks == 4
 
 
 @pytest.mark.parametrize("kw, field", [({"solved_shrink": 0.0}, "solved_shrink"), ({"solved_shrink": 1.5}, "solved_shrink"),
-                                       ({"solved_distance": 0.0}, "solved_distance"),
-                                       ({"solved_distance": float("nan")}, "solved_distance")])
+                                       ({"solved_shrink": float("nan")}, "solved_shrink"),
+                                       ({"solved_max_shrinks": -1}, "solved_max_shrinks"),
+                                       ({"solved_max_shrinks": 2.5}, "solved_max_shrinks"),
+                                       ({"solved_max_step_mult": 0.0}, "solved_max_step_mult")])
 def test_the_solved_settings_name_the_bad_field(kw, field):
     with pytest.raises(ValueError, match=field):
         LQRFLMConfig(**kw)

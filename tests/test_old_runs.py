@@ -13,6 +13,8 @@ from gpskit.experiment.runner import CHECKPOINT, Run
 from gpskit.experiment.storage import flatten, load_npz
 
 OLD = Path(__file__).parent / "data" / "runs-f45c94f"
+#: State fields added after f45c94f, each with the default 0.
+ADDED = {"solved_shrinks"}
 
 
 @pytest.mark.parametrize("algo", sorted(p.name for p in OLD.iterdir()))
@@ -23,7 +25,10 @@ def test_an_old_run_directory_loads_saves_the_same_arrays_and_trains_on(algo, tm
     run = Run.load(run_dir)
     assert run.cfg.algo == algo and run.iteration == 2 and len(run.rows) == 2
     again = flatten(run.algo.state_arrays(run.state))
-    assert sorted(again) == sorted(stored)
+    # State fields added since (at their defaults) are the only new keys.
+    added = {k: v for k, v in again.items() if k not in stored}
+    assert {k.rsplit("/", 1)[-1] for k in added} <= ADDED and all(np.all(v == 0) for v in added.values())
+    assert set(stored) <= set(again)
     for k in stored:
         assert again[k].dtype == stored[k].dtype and np.array_equal(again[k], stored[k]), k
     rows = run.train(iterations=3, progress=False)

@@ -234,6 +234,22 @@ def test_distance_is_zero_at_the_inserted_pose(task):
         task.distance(np.zeros((3, task.dX + 1)))
 
 
+def test_success_is_the_tip_within_the_inserted_distance_of_the_bottom(task):
+    """The pegs' success test: the final tip within ``inserted_distance`` (0.1) of the hole's
+    bottom, on either side of the level, whatever happened before the last step."""
+    x_in = task.forward_kinematics(task.inserted_pose(0))
+    x0, _ = task.reset(0)
+    X = np.tile(x_in, (4, task.T, 1))
+    up = np.zeros(len(task.tip_index))
+    up[-1] = 1.0
+    for i, lift in enumerate((0.0, 0.099, 0.101)):
+        X[i, -1, task.tip_index] = task.targets[0, 0] + lift * up
+    X[3, :-1] = x0                          # out of the hole until the last step
+    np.testing.assert_array_equal(task.success(X), [True, True, False, True])
+    assert not task.success(np.tile(x0, (task.T, 1)))
+    assert task.success_label == "inserted" and (task.inserted_distance, "inserted") in task.distance_levels
+
+
 def test_inserted_pose_is_free_of_collisions_and_stays(task):
     """Starting fully inserted, the peg stays at the bottom: the hole fits the peg."""
     q_in = task.inserted_pose(0)

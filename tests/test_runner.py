@@ -219,14 +219,11 @@ def test_resume_on_another_thread_count_warns(tmp_path, caplog):
 
 
 def test_eval_names_success_by_the_task(tmp_path, capsys):
-    """The peg tasks count a final distance below 0.1 as inserted; other tasks without a success
-    test of their own say what was counted."""
-    from gpskit.experiment.evaluate import success_label
+    """The peg tasks call their success inserted; a task without a success test of its own says
+    what was counted."""
     from gpskit.tasks.registry import task_class
 
-    assert success_label(task_class("peg2d").distance_levels) == "inserted"
-    assert success_label(task_class("hole3d").distance_levels) == "inserted"
-    assert success_label(task_class("pointmass").distance_levels) == "final distance < 0.1"
+    assert task_class("peg2d").success_label == task_class("hole3d").success_label == "inserted"
     d = tmp_path / "r"
     assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
     assert main(["--quiet", "eval", str(d), "--samples", "2"]) == 0

@@ -153,7 +153,8 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
     assert d["mdgps"]["exploration_decay"] == to_dict(GPSConfig())["exploration_decay"] == 1.0
     assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig()), **to_dict(DynamicsConfig()), "fallback": True,
                             "fallback_tolerance": 0.1, "fallback_shrink": 0.2, "fallback_noise": 2.0,
-                            "solved_shrink": 1.0, "solved_distance": 0.1}
+                            "solved_shrink": 0.3, "solved_max_shrinks": 4,
+                            "solved_max_step_mult": 1.0}
     assert from_dict(RunConfig, d) == cfg
     # A partial section keeps the section's own defaults (MDGPS's max_step_mult is 2).
     md = from_dict(MDGPSConfig, {"kl_step": 0.5})
@@ -191,6 +192,22 @@ def test_a_run_directory_from_before_the_stable_step_keeps_its_settings():
     data["lqr_flm"].update(exploration_decay=0.5, fallback=True)
     kept = from_dict(RunConfig, with_earlier_settings(data))
     assert kept.lqr_flm.step.exploration_decay == 0.5 and kept.lqr_flm.fallback is True
+
+
+def test_a_run_directory_from_before_the_solved_rule_keeps_its_settings():
+    """Without solved_shrink the rule was off; with it but without the bounds it was unbounded;
+    the removed solved_distance loads at the one value the pegs' success test reproduces."""
+    from gpskit.experiment.config import with_earlier_settings
+
+    data = json.loads((DATA / "old_config.json").read_text())
+    old = from_dict(RunConfig, with_earlier_settings(data)).lqr_flm
+    assert old.solved_shrink == 1.0 and LQRFLMConfig().solved_shrink == 0.3
+    data["lqr_flm"].update(solved_shrink=0.3, solved_distance=0.1)
+    morning = from_dict(RunConfig, with_earlier_settings(data)).lqr_flm
+    assert morning.solved_shrink == 0.3 and morning.solved_max_shrinks >= 80 and morning.solved_max_step_mult >= 10
+    data["lqr_flm"]["solved_distance"] = 0.2
+    with pytest.raises(ValueError, match="solved_distance: removed"):
+        with_earlier_settings(data)
 
 
 @pytest.mark.parametrize("argv, check", [

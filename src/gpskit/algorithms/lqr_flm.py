@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gpskit._checks import check_bools, check_fraction, check_nonnegative, check_positive
+from gpskit._checks import check_bools, check_fraction, check_ints, check_nonnegative, check_positive
 from gpskit._arrays import stored_as
 from gpskit.algorithms.base import Algorithm, StepCondition, inline
 from gpskit.costs import Cost, quadratic_expansion
@@ -50,19 +50,28 @@ class LQRFLMConfig:
     """A batch is dropped only if it also costs more than the best's mean by this many standard
     errors of the difference (from the best's own batch spread), so that sampling noise alone
     does not drop steps while little has been gained; 0: the tolerance alone."""
-    solved_shrink: float = 1.0
-    """Factor on the covariance of a step taken from a batch whose every rollout solved the task
-    (explore less once the task is solved; 1: off)."""
-    solved_distance: float = 0.1
-    """A rollout solves the task when the task's own success test says so, or, for tasks
-    without one, when its final distance is below this."""
+    solved_shrink: float = 0.3
+    """Factor on the covariance of a step taken from a batch whose every rollout succeeded by the
+    task's success test (explore less once the task is solved; 1: off; tasks without a success
+    test are never solved)."""
+    solved_max_shrinks: int = 4
+    """At most this many solved steps per condition shrink the covariance (to
+    ``solved_shrink ** solved_max_shrinks`` = 0.008 of what the steps leave it by default): enough
+    to stop the misses that exploration causes, without taking the noise to round-off, where the
+    KL of every step is noise and the eta search fails."""
+    solved_max_step_mult: float = 1.0
+    """The step multiplier after a solved batch is at most this (the nominal KL step at 1): once
+    every rollout succeeds there is little left to gain from a wider step, and near convergence
+    the adaptation's predicted and actual improvements are both near zero, so their ratio can
+    take the multiplier to its maximum and the next step out of the hole."""
 
     def __post_init__(self):
         check_bools(self, ("fallback",))
         check_nonnegative(self, ("fallback_tolerance", "fallback_noise"))
         check_fraction(self, "fallback_shrink")
         check_fraction(self, "solved_shrink")
-        check_positive(self, ("solved_distance",))
+        check_ints(self, (("solved_max_shrinks", 0),))
+        check_positive(self, ("solved_max_step_mult",))
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,6 +81,8 @@ class ConditionState(StepCondition):
     best: BestController | None = None
     resampled: bool = False
     """``controller`` is ``best.controller`` drawn again after a fallback."""
+    solved_shrinks: int = 0
+    """How many solved steps have shrunk this condition's covariance (``solved_shrink``)."""
 
 
 @dataclass(eq=False)
@@ -116,6 +127,9 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
     qc = quadratic_expansion(cost, batch.X, batch.U)
     step_mult = adapt_step_mult(step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost), (dyn, qc),
                                 cs.prev_controller, cs.controller)
+    solved_batch = batch_solved(batch)
+    if solved_batch:
+        step_mult = min(step_mult, config.solved_max_step_mult)
     failed = False
     try:
         result = trajectory_step(step, dyn, qc, cs.controller, step_mult, cs.eta, limits=limits)
@@ -125,26 +139,26 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
                     batch.condition, err)
         result, failed = KLUpdate(cs.controller, cs.eta, 0.0, err.kl_bound, False, 0, 0, str(err)), True
         step_mult = max(step.min_step_mult, 0.1 * step_mult)
-    solved = config.solved_shrink != 1.0 and not failed and batch_solved(batch, config.solved_distance)
+    solved = (solved_batch and config.solved_shrink != 1.0 and not failed
+              and cs.solved_shrinks < config.solved_max_shrinks)
     if solved:
         result = replace(result, controller=scaled_covariance(result.controller, config.solved_shrink))
     # Without the adaptation the multiplier is 1: a narrowing (a failed search here, a fallback)
     # applies to the one step that follows it, not to every later one.
     stored = step_mult if step.adaptive_step or failed else 1.0
     new = ConditionState(controller=result.controller, step_mult=stored, eta=result.eta,
-                         prev_controller=cs.controller, prev_dynamics=dyn, prev_cost=qc, best=best)
+                         prev_controller=cs.controller, prev_dynamics=dyn, prev_cost=qc, best=best,
+                         solved_shrinks=int(cs.solved_shrinks) + solved)
     info = {"kl": result.kl, "kl_bound": result.kl_bound, "eta": result.eta, "step_mult": step_mult,
             "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed, "fallback": False,
             "solved": solved}
     return new, info
 
 
-def batch_solved(batch: SampleBatch, distance: float) -> bool:
-    """Every rollout of ``batch`` solved its task: by the task's success test where it has one,
-    else by a final distance below ``distance``."""
-    if batch.success is not None:
-        return bool(np.all(batch.success))
-    return bool(np.all(np.asarray(batch.distance) < distance))
+def batch_solved(batch: SampleBatch) -> bool:
+    """Every rollout of ``batch`` succeeded by its task's success test (never, for a task without
+    one: its metric alone does not say what solved means)."""
+    return batch.success is not None and bool(np.all(batch.success))
 
 
 def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,
@@ -161,7 +175,7 @@ def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,
     base = min(cs.step_mult, best.step_mult) if config.step.adaptive_step else 1.0
     step_mult = max(config.step.min_step_mult, 0.5 * base)
     new = ConditionState(controller=again, step_mult=step_mult, eta=best.eta, prev_controller=cs.controller,
-                         best=best, resampled=True)
+                         best=best, resampled=True, solved_shrinks=cs.solved_shrinks)
     info = {"kl": 0.0, "kl_bound": 0.0, "eta": best.eta, "step_mult": step_mult, "not_pd": 0,
             "kl_converged": True, "update_failed": False, "fallback": True, "solved": False}
     return new, info

@@ -223,15 +223,30 @@ def config_file_dict(cfg) -> dict:
 #: Settings added with a default that changes results, and the value that reproduces a run
 #: written before them: a config.json without the key gets that value, so an older run
 #: directory resumes (and evaluates) as it was trained.
-EARLIER = {"lqr_flm": {"exploration_decay": 1.0, "fallback": False, "fallback_noise": 0.0}}
+#: (The solved rule's bounds came after the rule: unbounded is how it ran before them.)
+EARLIER = {"lqr_flm": {"exploration_decay": 1.0, "fallback": False, "fallback_noise": 0.0,
+                       "solved_shrink": 1.0, "solved_max_shrinks": 10**6, "solved_max_step_mult": 1e6}}
+
+#: Settings removed, and the one value of each that the current code reproduces (a config.json
+#: holding another value cannot be continued as it was trained).
+REMOVED = {"lqr_flm": {"solved_distance": 0.1}}     # now the task's success test (pegs: 0.1)
 
 
 def with_earlier_settings(data: dict) -> dict:
-    """``data`` (a RunConfig as config.json holds it) with the keys of :data:`EARLIER` it lacks."""
+    """``data`` (a RunConfig as config.json holds it) with the keys of :data:`EARLIER` it lacks
+    and without those of :data:`REMOVED` (refused by name if they hold another value)."""
     out = dict(data)
     for section, values in EARLIER.items():
         if isinstance(out.get(section), dict):
             out[section] = {**values, **out[section]}
+    for section, values in REMOVED.items():
+        if isinstance(out.get(section), dict):
+            own = dict(out[section])
+            for key, value in values.items():
+                if key in own and own.pop(key) != value:
+                    raise ValueError(f"{section}.{key}: removed (only {value} is reproduced, by the task's "
+                                     f"success test); a run written with another value cannot be continued")
+            out[section] = own
     return out
 
 

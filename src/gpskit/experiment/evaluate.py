@@ -16,7 +16,7 @@ from gpskit.tasks.base import Task
 
 def _evaluate(sampler, actors, samples, seed):
     """Rollouts of each actor; success is the task's own test (:meth:`Task.success`) where it
-    defines one, else a final distance below ``INSERTED`` (the peg tasks)."""
+    defines one, else a final distance below ``INSERTED``."""
     per_condition = []
     for c, actor in enumerate(actors):
         mean = sampler.sample(actor, c, [0], noisy=False)
@@ -62,12 +62,6 @@ class Evaluation:
     held_out: HeldOutRollouts | None = None
 
 
-def success_label(distance_levels) -> str:
-    """What eval calls a final distance below INSERTED: the task's name for that level
-    ("inserted" for the pegs), else the test itself."""
-    return next((name for level, name in distance_levels if level == INSERTED), f"final distance < {INSERTED}")
-
-
 def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None = None,
              policy: Path | None = None) -> Evaluation:
     """Roll out each condition's final controller once without noise and ``samples`` times with
@@ -96,10 +90,10 @@ def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None
     result.update(_evaluate(sampler, run.algo.actors(run.state), samples, seed))
     if all("successes" in c for c in result["conditions"]):
         result["success_test"] = "task"             # the task's own test (Task.success)
-        result["success_label"] = "success"
+        result["success_label"] = run.task.success_label
     else:
         result["inserted_threshold"] = INSERTED     # success is a final distance below it
-        result["success_label"] = success_label(run.task.distance_levels)
+        result["success_label"] = f"final distance < {INSERTED}"
     previous = run.algo.previous_actors(run.state)
     if previous is not None:
         result["last_sampled"] = _evaluate(sampler, previous, samples, seed)

@@ -78,6 +78,8 @@ class Task(ABC):
     #: for figures that compare runs of the task.
     distance_label: str = "final distance"
     distance_levels: tuple[tuple[float, str], ...] = ()
+    #: What a rollout that passes :meth:`success` is called in eval's report.
+    success_label: str = "success"
     #: A camera of the model that frames the scene, used by videos (``None``: the free camera).
     render_camera: str | None = None
     #: What ``gpskit train TASK`` runs when no option says otherwise: the settings docs/results.md

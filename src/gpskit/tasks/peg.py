@@ -55,7 +55,10 @@ class PegTask(MujocoTask):
     xml: str
     tip_site = "tip"
     distance_label = "distance to hole bottom"
-    distance_levels = ((0.5, "peg in hole"), (0.1, "inserted"))
+    #: Final distance below which the peg counts as inserted: the task's success test.
+    inserted_distance = 0.1
+    distance_levels = ((0.5, "peg in hole"), (inserted_distance, "inserted"))
+    success_label = "inserted"
     point_site = "peg_point"
     hole_body = "hole"
     #: Size of the 45-degree bevel on the edges of the hole's mouth (the plain peg tasks: sharp
@@ -162,6 +165,11 @@ class PegTask(MujocoTask):
             raise ValueError(f"X: expected shape [..., T, {self.dX}], got {list(X.shape)}")
         c = (self._condition or 0) if condition is None else self.check_condition(condition)
         return np.linalg.norm(X[..., -1, self.tip_index] - self.targets[c, 0], axis=-1)
+
+    def success(self, X: np.ndarray, condition: int | None = None) -> np.ndarray:
+        """Whether the peg is inserted at the last step of X [..., T, dX]: its final distance
+        below ``inserted_distance``."""
+        return self.distance(X, condition) < self.inserted_distance
 
     def inserted_pose(self, condition: int = 0) -> np.ndarray:
         """Joint positions with the peg fully inserted (tip at the hole's bottom, peg vertical),
