@@ -22,7 +22,9 @@ def main(argv=None) -> int:
     print("|---|---|---|---|")
     for row in csv.DictReader(open(args.out / "runs.csv")):
         metrics = list(csv.DictReader(open(Path(row["run"]) / "metrics.csv")))
-        if not metrics or "success" not in metrics[0]:
+        # Rows written before the task had a success test (a resumed older run) leave it empty.
+        metrics = [m for m in metrics if m.get("success") not in (None, "")]
+        if not metrics:
             raise SystemExit(f"{row['run']}: metrics.csv has no success column")
         first = next((int(m["samples"]) // args.conditions for m in metrics if float(m["success"]) >= args.share), None)
         print(f"| {row['algo']} | {row['seed']} | {float(metrics[-1]['success']):.0%} | "

@@ -221,9 +221,10 @@ def test_solved_steps_shrink_at_most_max_times_and_never_widen_the_step():
     wide, wide_row = run(one_miss)
     assert wide_row["step_mult"] > 2.0 and wide.solved_shrinks == 0
     capped, row = run(all_ok)
-    assert row["step_mult"] == 1.0 and capped.solved_shrinks == 1
+    assert row["step_mult"] == capped.step_mult == 1.0 and capped.solved_shrinks == 1
     free, row = run(all_ok, solved_max_step_mult=100.0)
     assert row["step_mult"] == wide_row["step_mult"]
+    assert not np.allclose(capped.controller.K, free.controller.K)     # the cap made a smaller step
     np.testing.assert_array_equal(free.controller.covar, wide.controller.covar * 0.3)
     last, _ = run(all_ok, shrinks=3, solved_max_step_mult=100.0)
     np.testing.assert_array_equal(last.controller.covar, wide.controller.covar * 0.3)
@@ -231,6 +232,19 @@ def test_solved_steps_shrink_at_most_max_times_and_never_widen_the_step():
     done, _ = run(all_ok, shrinks=4, solved_max_step_mult=100.0)
     np.testing.assert_array_equal(done.controller.covar, wide.controller.covar)
     assert done.solved_shrinks == 4
+    # A fallback keeps the count (else every drop would allow four more shrinks), and so does a
+    # checkpoint.
+    from gpskit.algorithms.lqr_flm import LQRFLM, fall_back
+    from gpskit.trajopt import BestController
+
+    cs = replace(state.conditions[0], solved_shrinks=3)
+    best = BestController(cs.controller, -1.0, 1, 10.0, 1.0, 1.0)
+    dropped, info = fall_back(LQRFLMConfig(), cs, best, 0)
+    assert info["fallback"] and dropped.solved_shrinks == 3
+    st = copy.deepcopy(state)
+    st.conditions[0] = dropped
+    algo = LQRFLM(LQRFLMConfig(), task)
+    assert algo.load_state(algo.state_arrays(st)).conditions[0].solved_shrinks == 3
 
 
 @pytest.mark.parametrize("kw, field", [({"solved_shrink": 0.0}, "solved_shrink"), ({"solved_shrink": 1.5}, "solved_shrink"),

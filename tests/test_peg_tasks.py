@@ -248,6 +248,8 @@ def test_success_is_the_tip_within_the_inserted_distance_of_the_bottom(task):
     np.testing.assert_array_equal(task.success(X), [True, True, False, True])
     assert not task.success(np.tile(x0, (task.T, 1)))
     assert task.success_label == "inserted" and (task.inserted_distance, "inserted") in task.distance_levels
+    from gpskit.experiment.policy_eval import INSERTED
+    assert INSERTED == task.inserted_distance      # the policies' held-out holes count the same way
 
 
 def test_inserted_pose_is_free_of_collisions_and_stays(task):

@@ -230,6 +230,30 @@ def test_eval_names_success_by_the_task(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "final distance < 0.1 " in out and "inserted" not in out
     assert json.loads((d / "eval.json").read_text())["success_label"] == "final distance < 0.1"
+    # A peg run: its own test, called inserted, and a success column in metrics.csv.
+    p = tmp_path / "peg"
+    assert main(["--quiet", "train", "peg2d", "--iterations", "1", "--out", str(p)]) == 0
+    assert main(["--quiet", "eval", str(p), "--samples", "2"]) == 0
+    assert "inserted" in capsys.readouterr().out
+    result = json.loads((p / "eval.json").read_text())
+    assert result["success_test"] == "task" and result["success_label"] == "inserted"
+    assert "inserted_threshold" not in result
+    assert "success" in (p / "metrics.csv").read_text().splitlines()[0].split(",")
+
+
+def test_a_run_that_depended_on_a_removed_setting_is_refused_by_name(tmp_path, capsys):
+    """A pointmass LQR-FLM run written with the one-day solved_distance and the rule on cannot
+    be reproduced (the toy is now never solved): every command says so in one line."""
+    d = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
+    cfg = json.loads((d / "config.json").read_text())
+    cfg["lqr_flm"].update(solved_distance=0.1, solved_shrink=0.3)
+    (d / "config.json").write_text(json.dumps(cfg))
+    for argv in (["resume", str(d)], ["eval", str(d)]):
+        assert main(["--quiet", *argv]) != 0
+        err = capsys.readouterr().err
+        assert "lqr_flm.solved_distance = 0.1: a setting this version no longer has" in err
+        assert "not a gpskit run config" not in err and "Traceback" not in err
 
 
 def test_cli_help_documents_options(capsys):

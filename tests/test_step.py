@@ -202,12 +202,22 @@ def test_a_run_directory_from_before_the_solved_rule_keeps_its_settings():
     data = json.loads((DATA / "old_config.json").read_text())
     old = from_dict(RunConfig, with_earlier_settings(data)).lqr_flm
     assert old.solved_shrink == 1.0 and LQRFLMConfig().solved_shrink == 0.3
+    data.update(algo="lqr-flm", task="peg2d")
     data["lqr_flm"].update(solved_shrink=0.3, solved_distance=0.1)
     morning = from_dict(RunConfig, with_earlier_settings(data)).lqr_flm
     assert morning.solved_shrink == 0.3 and morning.solved_max_shrinks >= 80 and morning.solved_max_step_mult >= 10
     data["lqr_flm"]["solved_distance"] = 0.2
-    with pytest.raises(ValueError, match="solved_distance: removed"):
+    with pytest.raises(ValueError, match=r"solved_distance = 0.2: a setting this version no longer has"):
         with_earlier_settings(data)
+    # It decided nothing with the rule off, or on a basket task; on a task now never solved it did.
+    for task, shrink, ok in (("peg2d", 1.0, True), ("basket-in", 0.3, True), ("pointmass", 0.3, False)):
+        data.update(task=task)
+        data["lqr_flm"].update(solved_shrink=shrink, solved_distance=0.1)
+        if ok:
+            assert "solved_distance" not in with_earlier_settings(data)["lqr_flm"]
+        else:
+            with pytest.raises(ValueError, match="solved_distance"):
+                with_earlier_settings(data)
 
 
 @pytest.mark.parametrize("argv, check", [

@@ -52,15 +52,17 @@ class LQRFLMConfig:
     does not drop steps while little has been gained; 0: the tolerance alone."""
     solved_shrink: float = 0.3
     """Factor on the covariance of a step taken from a batch whose every rollout succeeded by the
-    task's success test (explore less once the task is solved; 1: off; tasks without a success
-    test are never solved)."""
+    task's success test (explore less once the task is solved; 1: no shrink; tasks without a
+    success test are never solved). The rule off, as LQR-FLM ran before it: ``solved_shrink`` 1
+    and ``solved_max_step_mult`` at least ``max_step_mult``."""
     solved_max_shrinks: int = 4
     """At most this many solved steps per condition shrink the covariance (to
     ``solved_shrink ** solved_max_shrinks`` = 0.008 of what the steps leave it by default): enough
     to stop the misses that exploration causes, without taking the noise to round-off, where the
     KL of every step is noise and the eta search fails."""
     solved_max_step_mult: float = 1.0
-    """The step multiplier after a solved batch is at most this (the nominal KL step at 1): once
+    """The step multiplier after a solved batch is at most this (the nominal KL step at 1; at
+    least ``min_step_mult``, and at ``max_step_mult`` or above it never binds): once
     every rollout succeeds there is little left to gain from a wider step, and near convergence
     the adaptation's predicted and actual improvements are both near zero, so their ratio can
     take the multiplier to its maximum and the next step out of the hole."""
@@ -72,6 +74,9 @@ class LQRFLMConfig:
         check_fraction(self, "solved_shrink")
         check_ints(self, (("solved_max_shrinks", 0),))
         check_positive(self, ("solved_max_step_mult",))
+        if self.solved_max_step_mult < self.step.min_step_mult:
+            raise ValueError(f"solved_max_step_mult: must be at least min_step_mult ({self.step.min_step_mult}), "
+                             f"got {self.solved_max_step_mult}")
 
 
 @dataclass(frozen=True, eq=False)

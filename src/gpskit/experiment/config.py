@@ -227,9 +227,11 @@ def config_file_dict(cfg) -> dict:
 EARLIER = {"lqr_flm": {"exploration_decay": 1.0, "fallback": False, "fallback_noise": 0.0,
                        "solved_shrink": 1.0, "solved_max_shrinks": 10**6, "solved_max_step_mult": 1e6}}
 
-#: Settings removed, and the one value of each that the current code reproduces (a config.json
-#: holding another value cannot be continued as it was trained).
-REMOVED = {"lqr_flm": {"solved_distance": 0.1}}     # now the task's success test (pegs: 0.1)
+#: Settings removed, and the one value of each that the current code reproduces where it acted.
+#: ``solved_distance`` (an option of one day, 2026-12-20) acted where ``solved_shrink`` was not 1,
+#: on tasks without a success test of their own: the pegs, whose test is now a final distance
+#: below 0.1, and the gymnasium tasks and the toy, which are now never solved.
+REMOVED = {"lqr_flm": {"solved_distance": 0.1}}
 
 
 def with_earlier_settings(data: dict) -> dict:
@@ -243,11 +245,24 @@ def with_earlier_settings(data: dict) -> dict:
         if isinstance(out.get(section), dict):
             own = dict(out[section])
             for key, value in values.items():
-                if key in own and own.pop(key) != value:
-                    raise ValueError(f"{section}.{key}: removed (only {value} is reproduced, by the task's "
-                                     f"success test); a run written with another value cannot be continued")
+                if key in own and not _reproduced(out, own, own.pop(key), value):
+                    raise ValueError(f"{section}.{key} = {data[section][key]}: a setting this version no longer has, "
+                                     f"and the run depended on it; train the run again")
             out[section] = own
     return out
+
+
+def _reproduced(data: dict, lqr_flm: dict, value, kept) -> bool:
+    """Whether the current code reproduces a run written with ``solved_distance = value``: it
+    decided nothing with the solved rule off, or on a basket task (their own success test); on
+    the peg and hole tasks it is reproduced at ``kept``, their success test's level; on the
+    others (gymnasium, the toy) it is not, as they are now never solved."""
+    if data.get("algo", "lqr-flm") != "lqr-flm" or lqr_flm.get("solved_shrink", 1.0) == 1.0:
+        return True
+    task = str(data.get("task", ""))
+    if task.startswith("basket"):
+        return True
+    return value == kept and task.split("-")[0] in ("peg2d", "peg3d", "hole2d", "hole3d")
 
 
 def from_dict(cls, data: dict, base=None):

@@ -14,7 +14,8 @@ import numpy as np
 
 from gpskit.sampling import Sampler
 
-#: The final distance below which a peg counts as inserted (tasks without their own success test).
+#: The final distance below which a policy's rollout counts as inserted (the peg and hole tasks'
+#: success test, ``PegTask.inserted_distance``), and eval's success level for tasks without a test.
 INSERTED = 0.1
 POLICY_FILE = "policy.safetensors"
 

@@ -226,7 +226,11 @@ class Run:
         require_run_dir(path)
         try:
             data = read_json(path / CONFIG)
-            cfg = from_dict(RunConfig, with_earlier_settings(data))
+            try:
+                earlier = with_earlier_settings(data)
+            except ValueError as err:
+                raise RunDirError(f"{path / CONFIG}: {err}") from None
+            cfg = from_dict(RunConfig, earlier)
         except (TypeError, ValueError) as err:
             if isinstance(err, RunDirError):
                 raise

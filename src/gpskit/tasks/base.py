@@ -108,7 +108,7 @@ class Task(ABC):
 
     def success(self, X: np.ndarray) -> np.ndarray | None:
         """Whether each state trajectory X [..., T, dX] ends in success (a bool array [...]), for
-        tasks that define success beyond the metric (e.g. the ball lies in the basket); ``None``
+        tasks that define success (the ball lies in the basket; the peg is inserted, its final distance below 0.1); ``None``
         (the default) for tasks that do not. The runner writes the share of an iteration's
         rollouts that succeed as the ``success`` column of metrics.csv, and evaluation reports it
         as ``success_rate``, only for tasks that define it."""
