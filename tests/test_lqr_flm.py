@@ -226,14 +226,17 @@ def test_solved_steps_shrink_at_most_max_times_and_never_widen_the_step():
     assert row["step_mult"] == wide_row["step_mult"]
     assert not np.allclose(capped.controller.K, free.controller.K)     # the cap made a smaller step
     np.testing.assert_array_equal(free.controller.covar, wide.controller.covar * 0.3)
-    last, _ = run(all_ok, shrinks=3, solved_max_step_mult=100.0)
+    m = LQRFLMConfig().solved_max_shrinks
+    last, _ = run(all_ok, shrinks=m - 1, solved_max_step_mult=100.0)
     np.testing.assert_array_equal(last.controller.covar, wide.controller.covar * 0.3)
-    assert last.solved_shrinks == 4
-    done, _ = run(all_ok, shrinks=4, solved_max_step_mult=100.0)
+    assert last.solved_shrinks == m
+    done, _ = run(all_ok, shrinks=m, solved_max_step_mult=100.0)
     np.testing.assert_array_equal(done.controller.covar, wide.controller.covar)
-    assert done.solved_shrinks == 4
-    # A fallback keeps the count (else every drop would allow four more shrinks), and so does a
-    # checkpoint.
+    assert done.solved_shrinks == m
+    two, _ = run(all_ok, shrinks=2, solved_max_shrinks=2, solved_max_step_mult=100.0)
+    np.testing.assert_array_equal(two.controller.covar, wide.controller.covar)
+    # A fallback keeps the count (else every drop would allow the full count again), and so does
+    # a checkpoint.
     from gpskit.algorithms.lqr_flm import LQRFLM, fall_back
     from gpskit.trajopt import BestController
 

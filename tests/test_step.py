@@ -153,7 +153,7 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
     assert d["mdgps"]["exploration_decay"] == to_dict(GPSConfig())["exploration_decay"] == 1.0
     assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig()), **to_dict(DynamicsConfig()), "fallback": True,
                             "fallback_tolerance": 0.1, "fallback_shrink": 0.2, "fallback_noise": 2.0,
-                            "solved_shrink": 0.3, "solved_max_shrinks": 4,
+                            "solved_shrink": 0.3, "solved_max_shrinks": 10,
                             "solved_max_step_mult": 1.0}
     assert from_dict(RunConfig, d) == cfg
     # A partial section keeps the section's own defaults (MDGPS's max_step_mult is 2).

@@ -55,11 +55,12 @@ class LQRFLMConfig:
     task's success test (explore less once the task is solved; 1: no shrink; tasks without a
     success test are never solved). The rule off, as LQR-FLM ran before it: ``solved_shrink`` 1
     and ``solved_max_step_mult`` at least ``max_step_mult``."""
-    solved_max_shrinks: int = 4
+    solved_max_shrinks: int = 10
     """At most this many solved steps per condition shrink the covariance (to
-    ``solved_shrink ** solved_max_shrinks`` = 0.008 of what the steps leave it by default): enough
-    to stop the misses that exploration causes, without taking the noise to round-off, where the
-    KL of every step is noise and the eta search fails."""
+    ``solved_shrink ** solved_max_shrinks`` = 6e-6 of what the steps leave it by default, the
+    noise's spread to 0.0024): enough to stop the misses that exploration causes, short of
+    round-off, where the KL of every step is noise and the eta search fails (unbounded, that
+    happened after some 35 shrinks)."""
     solved_max_step_mult: float = 1.0
     """The step multiplier after a solved batch is at most this (the nominal KL step at 1; at
     least ``min_step_mult``, and at ``max_step_mult`` or above it never binds): once
