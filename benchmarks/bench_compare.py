@@ -42,17 +42,23 @@ SWEEPS = ["reps.epsilon=0.5,1,2", "reps-synthetic.epsilon=0.5,1,2", "reps-synthe
 BASE_ALGOS = "lqr-flm,lqr-flm:prior=none,reps,reps-synthetic,rwr,cem,ilqg"
 
 
-def pilco_spec(task: str, out: Path) -> str:
-    """PILCO on peg3d uses what the peg2d sweep chose (there is no time for a sweep on peg3d)."""
-    chosen = out / "peg2d" / "chosen.json"
-    if task != "peg3d" or not chosen.exists():
+def pilco_spec(task: str, out: Path, settings: str | None = None) -> str:
+    """PILCO on peg3d uses what the peg2d sweep chose (there is no time for a sweep on peg3d):
+    ``settings`` (``cost_width=0.5:inducing=50``) where given, else the peg2d comparison's
+    chosen.json, which a peg2d comparison run without PILCO rewrites without PILCO's entry."""
+    if task != "peg3d":
         return "pilco"
-    settings = json.loads(chosen.read_text()).get("pilco@5", {})
-    return "pilco" + "".join(f":{k}={v}" for k, v in sorted(settings.items()))
+    if settings:
+        return "pilco:" + settings
+    chosen = out / "peg2d" / "chosen.json"
+    if not chosen.exists():
+        return "pilco"
+    found = json.loads(chosen.read_text()).get("pilco@5", {})
+    return "pilco" + "".join(f":{k}={v}" for k, v in sorted(found.items()))
 
 
 def command(task: str, out: Path, pilco: bool, args) -> list[str]:
-    algos = args.algos + ("," + pilco_spec(task, out) if pilco else "")
+    algos = args.algos + ("," + pilco_spec(task, out, args.pilco_peg3d_settings) if pilco else "")
     argv = ["--quiet", "compare", task, "--algos", algos, "--seeds", str(args.seeds), "--budget", str(args.budget),
             "--out", str(out / task), "--sweep-seeds", str(args.sweep_seeds)]
     # The sweeps of the methods in --algos (gpskit compare refuses a sweep no method uses).
@@ -85,6 +91,9 @@ def main(argv=None) -> int:
     p.add_argument("--pilco-peg2d-budget", type=int, default=400, help="PILCO's real samples on peg2d (3 seeds)")
     p.add_argument("--pilco-peg3d-budget", type=int, default=25, help="PILCO's real samples on peg3d")
     p.add_argument("--pilco-peg3d-seeds", type=int, default=1, help="PILCO's seeds on peg3d")
+    p.add_argument("--pilco-peg3d-settings", metavar="K=V[:K=V]",
+                   help="PILCO's settings on peg3d (default: the peg2d sweep's, from OUT/peg2d/chosen.json); "
+                        "the 2026-12-20 runs use cost_width=0.5:inducing=50")
     p.add_argument("--figures", type=Path, default=ROOT / "docs" / "figures")
     p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                    help="run each (method, seed) as a Ray task (gpskit compare --ray): on the cluster at "

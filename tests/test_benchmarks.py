@@ -103,6 +103,18 @@ def test_bench_compare_runs_the_methods_given_with_their_sweeps_only(tmp_path, c
     assert (figures / "compare_peg2d.png").stat().st_size > 0
 
 
+def test_bench_compare_names_pilco_on_peg3d_by_the_settings_given_or_chosen(tmp_path):
+    """PILCO's peg3d settings: the option's, else the peg2d sweep's chosen.json entry (which a
+    peg2d comparison without PILCO leaves out), else PILCO's defaults."""
+    bench = _load("bench_compare")
+    assert bench.pilco_spec("peg3d", tmp_path) == bench.pilco_spec("peg2d", tmp_path) == "pilco"
+    (tmp_path / "peg2d").mkdir()
+    (tmp_path / "peg2d" / "chosen.json").write_text(json.dumps({"pilco@5": {"inducing": 50, "cost_width": 0.5}}))
+    assert bench.pilco_spec("peg3d", tmp_path) == "pilco:cost_width=0.5:inducing=50"
+    (tmp_path / "peg2d" / "chosen.json").write_text(json.dumps({"rwr@20": {"temperature": 0.1}}))
+    assert bench.pilco_spec("peg3d", tmp_path, "cost_width=0.5:inducing=50") == "pilco:cost_width=0.5:inducing=50"
+
+
 def test_bench_dynamics_measures_every_fit_on_small_sizes(capsys):
     results = _load("bench_dynamics").main(["--repeats", "1", "--T", "20", "--dX", "6", "--dU", "2"])
     for N in (5, 10, 20):
