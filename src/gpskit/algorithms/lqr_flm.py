@@ -154,7 +154,7 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
     stored = step_mult if step.adaptive_step or failed else 1.0
     new = ConditionState(controller=result.controller, step_mult=stored, eta=result.eta,
                          prev_controller=cs.controller, prev_dynamics=dyn, prev_cost=qc, best=best,
-                         solved_shrinks=int(cs.solved_shrinks) + solved)
+                         solved_shrinks=cs.solved_shrinks + int(solved))
     info = {"kl": result.kl, "kl_bound": result.kl_bound, "eta": result.eta, "step_mult": step_mult,
             "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed, "fallback": False,
             "solved": solved}
