@@ -505,3 +505,48 @@ def test_cli_select_ranks_runs_by_their_policy_on_the_training_conditions(tmp_pa
     capsys.readouterr()
     assert main(["--quiet", "select", str(runs[0]), str(hole)]) == 2
     assert "select compares runs of one task" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("algo", ["gps", "mdgps"])
+def test_gps_and_mdgps_take_the_solved_step_of_lqr_flm(algo):
+    """The trajectory step's solved rule acts in GPS's trajectory step and MDGPS's C-step as in
+    LQR-FLM: from a batch whose every rollout succeeded the stepped controller's covariance is
+    solved_shrink times the plain one (same gains), the step multiplier is at most
+    solved_max_step_mult, the count grows, and a batch with one failure steps as before."""
+    import copy
+    from dataclasses import replace
+
+    from gpskit.algorithms.mdgps import MDGPS
+
+    task, gps, state, _ = toy_gps(2)
+    if algo == "mdgps":
+        gps = MDGPS(MDGPSConfig(policy=PolicyFitConfig(epochs=20, hidden_units=20)), task)
+        state = gps.init_state([c.controller for c in state.conditions], 0)
+        sampler = Sampler(lambda: task)
+        for it in range(2):
+            batches = [sampler.sample(a, c, sample_seeds(0, it, c, 5)) for c, a in enumerate(gps.actors(state))]
+            state, _ = gps.iteration(state, batches)
+    state.conditions = [replace(cs, step_mult=1.8) for cs in state.conditions]
+    sampler = Sampler(lambda: task)
+    batches = [sampler.sample(a, c, sample_seeds(0, 9, c, 5)) for c, a in enumerate(gps.actors(state))]
+    ok = [replace(b, success=np.ones(b.N, dtype=bool)) for b in batches]
+    miss = [replace(b, success=np.array([True] * (b.N - 1) + [False])) for b in batches]
+
+    def step(bs, **kw):
+        cfg = gps.config
+        algo_ = type(gps)(replace(cfg, step=replace(cfg.step, **kw)), task)
+        new, row = algo_.iteration(copy.deepcopy(state), bs)
+        return new.conditions, row
+
+    rule = {"solved_shrink": 0.3, "solved_max_step_mult": 1.0}
+    plain, plain_row = step(ok, solved_shrink=1.0, solved_max_step_mult=100.0)
+    shrunk, _ = step(ok, solved_shrink=0.3, solved_max_step_mult=100.0)
+    capped, capped_row = step(ok, **rule)
+    missed, missed_row = step(miss, **rule)
+    assert plain_row["step_mult"] > 1.0 and capped_row["step_mult"] <= 1.0
+    assert missed_row["step_mult"] == plain_row["step_mult"]
+    for p, s, c, m in zip(plain, shrunk, capped, missed):
+        np.testing.assert_array_equal(s.controller.K, p.controller.K)
+        np.testing.assert_array_equal(s.controller.covar, p.controller.covar * 0.3)
+        np.testing.assert_array_equal(m.controller.covar, p.controller.covar)
+        assert (p.solved_shrinks, s.solved_shrinks, c.solved_shrinks, m.solved_shrinks) == (0, 1, 1, 0)

@@ -177,26 +177,29 @@ def test_without_the_adaptation_a_narrowing_lasts_one_step(monkeypatch):
     assert ok.conditions[0].step_mult == 1.0
 
 
+def solved_config(**step) -> LQRFLMConfig:
+    """LQR-FLM's defaults with these trajectory-step settings."""
+    return LQRFLMConfig(step=TrajectoryStepConfig(**step))
+
+
 def test_a_solved_batch_shrinks_the_steps_exploration():
     """solved_shrink: the step from a batch whose every rollout passes the task's success test has
     its covariance times the factor; from a batch with one failure, from a task without a success
     test, or with the factor 1, the step is the plain one."""
-    from gpskit.algorithms.lqr_flm import batch_solved
-
     task, state, _ = run_toy("gmm", 5, iterations=6)
     cs = state.conditions[0]
     batch = Sampler(PointMass).sample(cs.controller, 0, [51, 52, 53, 54, 55])
-    assert batch.success is None and not batch_solved(batch)       # the toy has no success test
+    assert batch.success is None and not batch.solved       # the toy has no success test
     all_ok = replace(batch, success=np.ones(batch.N, dtype=bool))
     one_miss = replace(batch, success=np.array([True] * 4 + [False]))
-    assert batch_solved(all_ok) and not batch_solved(one_miss)
+    assert all_ok.solved and not one_miss.solved
     # iteration() updates the priors in place: each call gets its own copy of the state.
     # (The step multiplier's cap, solved_max_step_mult, is the next test's.)
     free = {"solved_max_step_mult": 100.0}
-    plain, row = iteration(LQRFLMConfig(solved_shrink=1.0, **free), copy.deepcopy(state), [all_ok], [task.cost])
+    plain, row = iteration(solved_config(solved_shrink=1.0, **free), copy.deepcopy(state), [all_ok], [task.cost])
     assert row["fallbacks"] == 0
-    for b, cfg, factor in ((all_ok, LQRFLMConfig(**free), 0.3), (one_miss, LQRFLMConfig(**free), 1.0),
-                           (batch, LQRFLMConfig(**free), 1.0), (all_ok, LQRFLMConfig(solved_shrink=0.5, **free), 0.5)):
+    for b, cfg, factor in ((all_ok, solved_config(**free), 0.3), (one_miss, solved_config(**free), 1.0),
+                           (batch, solved_config(**free), 1.0), (all_ok, solved_config(solved_shrink=0.5, **free), 0.5)):
         new, _ = iteration(cfg, copy.deepcopy(state), [b], [task.cost])
         a, p = new.conditions[0].controller, plain.conditions[0].controller
         np.testing.assert_array_equal(a.K, p.K)
@@ -215,7 +218,7 @@ def test_solved_steps_shrink_at_most_max_times_and_never_widen_the_step():
     def run(b, shrinks=0, mult=8.0, **kw):
         st = copy.deepcopy(state)
         st.conditions[0] = replace(st.conditions[0], solved_shrinks=shrinks, step_mult=mult)
-        new, row = iteration(LQRFLMConfig(**kw), st, [b], [task.cost])
+        new, row = iteration(solved_config(**kw), st, [b], [task.cost])
         return new.conditions[0], row
 
     wide, wide_row = run(one_miss)
@@ -226,7 +229,7 @@ def test_solved_steps_shrink_at_most_max_times_and_never_widen_the_step():
     assert row["step_mult"] == wide_row["step_mult"]
     assert not np.allclose(capped.controller.K, free.controller.K)     # the cap made a smaller step
     np.testing.assert_array_equal(free.controller.covar, wide.controller.covar * 0.3)
-    m = LQRFLMConfig().solved_max_shrinks
+    m = LQRFLMConfig().step.solved_max_shrinks
     last, _ = run(all_ok, shrinks=m - 1, solved_max_step_mult=100.0)
     np.testing.assert_array_equal(last.controller.covar, wide.controller.covar * 0.3)
     assert last.solved_shrinks == m
@@ -257,7 +260,7 @@ def test_solved_steps_shrink_at_most_max_times_and_never_widen_the_step():
                                        ({"solved_max_step_mult": 0.0}, "solved_max_step_mult")])
 def test_the_solved_settings_name_the_bad_field(kw, field):
     with pytest.raises(ValueError, match=field):
-        LQRFLMConfig(**kw)
+        solved_config(**kw)
 
 
 def test_the_best_controller_survives_a_checkpoint(tmp_path):

@@ -2,6 +2,7 @@
 step adaptation, and how its settings appear in config.json and on the command line."""
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -152,13 +153,12 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
     assert d["mdgps"]["prior"] == "none" and d["mdgps"]["max_step_mult"] == 2.0
     assert d["mdgps"]["exploration_decay"] == to_dict(GPSConfig())["exploration_decay"] == 1.0
     assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig()), **to_dict(DynamicsConfig()), "fallback": True,
-                            "fallback_tolerance": 0.1, "fallback_shrink": 0.2, "fallback_noise": 2.0,
-                            "solved_shrink": 0.3, "solved_max_shrinks": 10,
-                            "solved_max_step_mult": 1.0}
+                            "fallback_tolerance": 0.1, "fallback_shrink": 0.2, "fallback_noise": 2.0}
+    assert d["lqr_flm"]["solved_shrink"] == 0.3 and d["lqr_flm"]["solved_max_shrinks"] == 10
     assert from_dict(RunConfig, d) == cfg
     # A partial section keeps the section's own defaults (MDGPS's max_step_mult is 2).
     md = from_dict(MDGPSConfig, {"kl_step": 0.5})
-    assert md.step == TrajectoryStepConfig(kl_step=0.5, max_step_mult=2.0, exploration_decay=1.0)
+    assert md.step == replace(MDGPSConfig().step, kl_step=0.5) and md.step.max_step_mult == 2.0
     with pytest.raises(ValueError, match="unknown field.*step"):
         from_dict(GPSConfig, {"step": {"kl_step": 0.5}})
 
@@ -169,8 +169,8 @@ def test_a_config_json_without_the_newer_fields_loads():
     data = json.loads((DATA / "old_config.json").read_text())
     assert "action_limits" not in data["gps"]
     cfg = from_dict(RunConfig, data)
-    assert cfg.algo == "gps" and cfg.gps.step == TrajectoryStepConfig(exploration_decay=1.0)
-    assert cfg.mdgps.step == TrajectoryStepConfig(max_step_mult=2.0, exploration_decay=1.0)
+    assert cfg.algo == "gps" and cfg.gps.step == GPSConfig().step and cfg.gps.step.exploration_decay == 1.0
+    assert cfg.mdgps.step == MDGPSConfig().step and cfg.mdgps.step.max_step_mult == 2.0
     assert cfg.lqr_flm == LQRFLMConfig() and cfg.gps.dynamics == DynamicsConfig()
     for section in ("lqr_flm", "gps", "mdgps"):
         assert {k: v for k, v in to_dict(cfg)[section].items() if k in data[section]} == data[section]
@@ -201,11 +201,18 @@ def test_a_run_directory_from_before_the_solved_rule_keeps_its_settings():
 
     data = json.loads((DATA / "old_config.json").read_text())
     old = from_dict(RunConfig, with_earlier_settings(data)).lqr_flm
-    assert old.solved_shrink == 1.0 and LQRFLMConfig().solved_shrink == 0.3
+    assert old.step.solved_shrink == 1.0 and LQRFLMConfig().step.solved_shrink == 0.3
+    # MDGPS (whose default has the step bound but no shrink) and GPS (neither) had no rule.
+    old_md = from_dict(RunConfig, with_earlier_settings(data)).mdgps.step
+    assert old_md.solved_max_step_mult >= old_md.max_step_mult and MDGPSConfig().step.solved_max_step_mult == 1.0
+    for step in (old_md, GPSConfig().step, MDGPSConfig().step):
+        assert step.solved_shrink == 1.0
+    assert GPSConfig().step.solved_max_step_mult >= GPSConfig().step.max_step_mult
     data.update(algo="lqr-flm", task="peg2d")
     data["lqr_flm"].update(solved_shrink=0.3, solved_distance=0.1)
     morning = from_dict(RunConfig, with_earlier_settings(data)).lqr_flm
-    assert morning.solved_shrink == 0.3 and morning.solved_max_shrinks >= 80 and morning.solved_max_step_mult >= 10
+    assert morning.step.solved_shrink == 0.3 and morning.step.solved_max_shrinks >= 80 \
+        and morning.step.solved_max_step_mult >= 10
     data["lqr_flm"]["solved_distance"] = 0.2
     with pytest.raises(ValueError, match=r"solved_distance = 0.2: a setting this version no longer has"):
         with_earlier_settings(data)
@@ -227,8 +234,7 @@ def test_a_run_directory_from_before_the_solved_rule_keeps_its_settings():
     (["--algo", "gps", "--gps.kl-step", "0.1", "--gps.prior-strength", "2", "--gps.epochs", "3"],
      lambda c: c.gps.step.kl_step == 0.1 and c.gps.dynamics.prior_strength == 2.0 and c.gps.policy.epochs == 3),
     (["--algo", "mdgps", "--mdgps.kl-step", "0.4", "--no-mdgps.adaptive-step", "--mdgps.regularization", "1e-4"],
-     lambda c: c.mdgps.step == TrajectoryStepConfig(kl_step=0.4, adaptive_step=False, max_step_mult=2.0,
-                                                    exploration_decay=1.0)
+     lambda c: c.mdgps.step == replace(MDGPSConfig().step, kl_step=0.4, adaptive_step=False)
      and c.mdgps.dynamics.regularization == 1e-4),
     # The chosen algorithm's options also go without the prefix; one named like a run option
     # (GPS's init_var, the policy's, against the run's --init-var) keeps it.

@@ -63,6 +63,12 @@ class SampleBatch:
     def N(self) -> int:
         return self.X.shape[0]
 
+    @property
+    def solved(self) -> bool:
+        """Every rollout succeeded by the task's success test (never, for a task without one:
+        its metric alone does not say what solved means)."""
+        return self.success is not None and bool(np.all(self.success))
+
     @classmethod
     def stack(cls, trajs: Sequence[Trajectory], failed_seeds: Sequence[int] = ()) -> "SampleBatch":
         if not trajs:

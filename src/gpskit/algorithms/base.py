@@ -22,8 +22,9 @@ def inline(factory):
 @dataclass(frozen=True, eq=False)
 class StepCondition:
     """What the trajectory step keeps per condition (LQR-FLM, GPS, MDGPS): the controller to
-    sample next, its step multiplier and eta, and the controller, dynamics and cost the last
-    step used."""
+    sample next, its step multiplier and eta, the controller, dynamics and cost the last
+    step used, and how many solved steps have shrunk its covariance
+    (:meth:`gpskit.trajopt.TrajectoryStepConfig.shrinks`)."""
 
     controller: LinearGaussianController
     step_mult: float = 1.0
@@ -31,6 +32,7 @@ class StepCondition:
     prev_controller: LinearGaussianController | None = None
     prev_dynamics: LinearGaussianDynamics | None = None
     prev_cost: QuadraticCost | None = None
+    solved_shrinks: int = 0
 
 
 class Algorithm(ABC):

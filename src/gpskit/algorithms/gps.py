@@ -61,9 +61,10 @@ log = logging.getLogger(__name__)
 class GPSConfig(PolicyAlgorithmConfig):
     """Settings of guided policy search (trajectory step as LQR-FLM, plus the policy and the dual)."""
 
-    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(exploration_decay=1.0))
-    """The trajectory step (its KL bound to the previous controller; no exploration decay: on
-    hole3d it cost the policy its held-out holes, see docs/algorithms.md)."""
+    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(exploration_decay=1.0, solved_shrink=1.0,
+                                                                     solved_max_step_mult=10.0))
+    """The trajectory step (its KL bound to the previous controller; no exploration decay and no
+    solved rule: on the hole tasks they cost the policy its held-out holes, see docs/algorithms.md)."""
     init_lambda: float = 1.0
     """Initial Lagrange multiplier lambda_t of every condition and step (chosen on hole2d)."""
     lambda_step: float = 2.0
@@ -89,14 +90,15 @@ class GPSConfig(PolicyAlgorithmConfig):
 
 
 def guided_step(step: TrajectoryStepConfig, dynamics, cost, prev_controller, policy_lin, lam, step_mult: float,
-                eta: float, limits=None) -> KLUpdate:
+                eta: float, limits=None, shrink: bool = False) -> KLUpdate:
     """GPS's trajectory step (:func:`gpskit.trajopt.trajectory_step` with the policy term).
 
     Where no eta meets the bound (fitted dynamics so stiff that even eta = 1e16 moves too far),
-    the previous controller (the limit eta -> inf, KL 0) is kept with a warning, and ``eta`` is
-    handed on so that the next search starts where this one did."""
+    ``prev_controller`` itself (the limit eta -> inf, KL 0) is kept with a warning, unshrunk,
+    and ``eta`` is handed on so that the next search starts where this one did."""
     try:
-        return trajectory_step(step, dynamics, cost, prev_controller, step_mult, eta, (policy_lin, lam), limits)
+        return trajectory_step(step, dynamics, cost, prev_controller, step_mult, eta, (policy_lin, lam), limits,
+                               shrink=shrink)
     except EtaSearchError as err:
         message = f"GPS trajectory step: {err}; keeping the previous controller"
         log.warning(message)
@@ -143,9 +145,10 @@ class GPS(PolicyAlgorithm):
 
         cfg, policy = self.config, state.policy
         costs, dyns, qcs = self.fit_models(state, batches, extra)
-        mults = [adapt_step_mult(cfg.step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost), (dyn, qc),
-                                 cs.prev_controller, cs.controller)
-                 for cs, dyn, qc in zip(state.conditions, dyns, qcs)]
+        mults = [cfg.step.solved_step_mult(adapt_step_mult(cfg.step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost),
+                                                           (dyn, qc), cs.prev_controller, cs.controller), b.solved)
+                 for cs, b, dyn, qc in zip(state.conditions, batches, dyns, qcs)]
+        shrinks = [cfg.step.shrinks(b.solved, cs.solved_shrinks) for cs, b in zip(state.conditions, batches)]
         self.catch_up(state, batches)
         lams = [cs.lam.copy() for cs in state.conditions]
         etas = [cs.eta for cs in state.conditions]
@@ -157,7 +160,7 @@ class GPS(PolicyAlgorithm):
             for i, (cs, b) in enumerate(zip(state.conditions, batches)):
                 lin = linearize_policy(policy, b.X, b.O, self.obs_index)
                 updates.append(guided_step(cfg.step, dyns[i], qcs[i], cs.controller, lin, lams[i], mults[i],
-                                           etas[i], (self.task.action_low, self.task.action_high)))
+                                           etas[i], (self.task.action_low, self.task.action_high), shrinks[i]))
                 etas[i] = updates[-1].eta
             new = [u.controller for u in updates]
             # 2. policy step, weighted by lambda
@@ -167,7 +170,9 @@ class GPS(PolicyAlgorithm):
             kls = self.policy_kls(state, new, batches)
             lams = [dual_update(l, d, cfg.lambda_step, cfg.kl_target, cfg.lambda_min, cfg.lambda_max)
                     for l, d in zip(lams, kls)]
-        conds = [GPSCondition(u.controller, mults[i], u.eta, cs.controller, dyns[i], qcs[i], lam=lams[i])
+        # A step that kept the previous controller (no eta met the bound) did not shrink it.
+        conds = [GPSCondition(u.controller, mults[i], u.eta, cs.controller, dyns[i], qcs[i],
+                              cs.solved_shrinks + int(shrinks[i] and u.controller is not cs.controller), lam=lams[i])
                  for i, (cs, u) in enumerate(zip(state.conditions, updates))]
         return self.next_state(state, conds, batches, costs, extra, updates, before, kls, fit,
                                **{"lambda": float(np.mean([l.mean() for l in lams]))})

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from gpskit._checks import check_bools, check_fraction, check_ints, check_nonnegative, check_positive
+from gpskit._checks import check_bools, check_fraction, check_nonnegative
 from gpskit._arrays import stored_as
 from gpskit.algorithms.base import Algorithm, StepCondition, inline
 from gpskit.costs import Cost, quadratic_expansion
@@ -50,34 +50,10 @@ class LQRFLMConfig:
     """A batch is dropped only if it also costs more than the best's mean by this many standard
     errors of the difference (from the best's own batch spread), so that sampling noise alone
     does not drop steps while little has been gained; 0: the tolerance alone."""
-    solved_shrink: float = 0.3
-    """Factor on the covariance of a step taken from a batch whose every rollout succeeded by the
-    task's success test (explore less once the task is solved; 1: no shrink; tasks without a
-    success test are never solved). The rule off, as LQR-FLM ran before it: ``solved_shrink`` 1
-    and ``solved_max_step_mult`` at least ``max_step_mult``."""
-    solved_max_shrinks: int = 10
-    """At most this many solved steps per condition shrink the covariance (to
-    ``solved_shrink ** solved_max_shrinks`` = 6e-6 of what the steps leave it by default, the
-    noise's spread to 0.0024): enough to stop the misses that exploration causes, short of
-    round-off, where the KL of every step is noise and the eta search fails (unbounded, that
-    happened after some 35 shrinks)."""
-    solved_max_step_mult: float = 1.0
-    """The step multiplier after a solved batch is at most this (the nominal KL step at 1; at
-    least ``min_step_mult``, and at ``max_step_mult`` or above it never binds): once
-    every rollout succeeds there is little left to gain from a wider step, and near convergence
-    the adaptation's predicted and actual improvements are both near zero, so their ratio can
-    take the multiplier to its maximum and the next step out of the hole."""
-
     def __post_init__(self):
         check_bools(self, ("fallback",))
         check_nonnegative(self, ("fallback_tolerance", "fallback_noise"))
         check_fraction(self, "fallback_shrink")
-        check_fraction(self, "solved_shrink")
-        check_ints(self, (("solved_max_shrinks", 0),))
-        check_positive(self, ("solved_max_step_mult",))
-        if self.solved_max_step_mult < self.step.min_step_mult:
-            raise ValueError(f"solved_max_step_mult: must be at least min_step_mult ({self.step.min_step_mult}), "
-                             f"got {self.solved_max_step_mult}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,8 +63,6 @@ class ConditionState(StepCondition):
     best: BestController | None = None
     resampled: bool = False
     """``controller`` is ``best.controller`` drawn again after a fallback."""
-    solved_shrinks: int = 0
-    """How many solved steps have shrunk this condition's covariance (``solved_shrink``)."""
 
 
 @dataclass(eq=False)
@@ -133,22 +107,18 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
     qc = quadratic_expansion(cost, batch.X, batch.U)
     step_mult = adapt_step_mult(step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost), (dyn, qc),
                                 cs.prev_controller, cs.controller)
-    solved_batch = batch_solved(batch)
-    if solved_batch:
-        step_mult = min(step_mult, config.solved_max_step_mult)
+    step_mult = step.solved_step_mult(step_mult, batch.solved)
+    solved = step.shrinks(batch.solved, cs.solved_shrinks)
     failed = False
     try:
-        result = trajectory_step(step, dyn, qc, cs.controller, step_mult, cs.eta, limits=limits)
+        result = trajectory_step(step, dyn, qc, cs.controller, step_mult, cs.eta, limits=limits, shrink=solved)
     except EtaSearchError as err:
         # Keep the controller (a zero step) and shrink the next step; the next batch refits.
         log.warning("condition %d: %s; keeping the current controller and narrowing the step",
                     batch.condition, err)
         result, failed = KLUpdate(cs.controller, cs.eta, 0.0, err.kl_bound, False, 0, 0, str(err)), True
         step_mult = max(step.min_step_mult, 0.1 * step_mult)
-    solved = (solved_batch and config.solved_shrink != 1.0 and not failed
-              and cs.solved_shrinks < config.solved_max_shrinks)
-    if solved:
-        result = replace(result, controller=scaled_covariance(result.controller, config.solved_shrink))
+        solved = False
     # Without the adaptation the multiplier is 1: a narrowing (a failed search here, a fallback)
     # applies to the one step that follows it, not to every later one.
     stored = step_mult if step.adaptive_step or failed else 1.0
@@ -159,12 +129,6 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
             "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed, "fallback": False,
             "solved": solved}
     return new, info
-
-
-def batch_solved(batch: SampleBatch) -> bool:
-    """Every rollout of ``batch`` succeeded by its task's success test (never, for a task without
-    one: its metric alone does not say what solved means)."""
-    return batch.success is not None and bool(np.all(batch.success))
 
 
 def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,

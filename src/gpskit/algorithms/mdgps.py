@@ -50,10 +50,12 @@ log = logging.getLogger(__name__)
 class MDGPSConfig(PolicyAlgorithmConfig):
     """Settings of mirror-descent GPS (C-step as LQR-FLM but against the linearised policy)."""
 
-    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(max_step_mult=2.0, exploration_decay=1.0))
+    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(max_step_mult=2.0, exploration_decay=1.0,
+                                                                     solved_shrink=1.0))
     """The C-step (its KL bound to the linearised policy; max_step_mult 2: larger C-steps let
-    the controllers go where the policy has no data; no exploration decay: on hole2d it cost the
-    policy its held-out holes, see docs/algorithms.md)."""
+    the controllers go where the policy has no data; no exploration decay and no solved shrink:
+    on hole2d they cost the policy its held-out holes, while the solved step bound helps it; see
+    docs/algorithms.md)."""
     linearization: Literal["gmm", "jacobian"] = "gmm"
     """Policy linearisation: regression on the samples with a GMM prior, or the policy's Jacobians."""
     policy_prior_max_clusters: int = 20
@@ -159,18 +161,21 @@ class MDGPS(PolicyAlgorithm):
         # C-step: each controller as good as it can be within the KL bound of the linearised policy
         updates, conds = [], []
         for cs, b, dyn, qc, lin in zip(state.conditions, batches, dyns, qcs, lins):
-            mult = adapt_step_mult(cfg.step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost), (dyn, qc),
-                                   cs.prev_policy_lin, cs.controller, measured=lin)
+            mult = cfg.step.solved_step_mult(adapt_step_mult(cfg.step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost),
+                                                             (dyn, qc), cs.prev_policy_lin, cs.controller, measured=lin),
+                                             b.solved)
+            shrink = cfg.step.shrinks(b.solved, cs.solved_shrinks)
             try:
                 upd = trajectory_step(cfg.step, dyn, qc, lin, mult, cs.eta,
-                                      limits=(self.task.action_low, self.task.action_high))
+                                      limits=(self.task.action_low, self.task.action_high), shrink=shrink)
             except EtaSearchError as err:
                 # Even the largest eta moves too far (stiff fitted contact dynamics): take the limit
                 # eta -> inf, the linearised policy itself.
                 log.warning("condition %d: %s; using the linearised policy as the controller", b.condition, err)
-                upd = KLUpdate(lin, cs.eta, 0.0, err.kl_bound, False, 0, 0, str(err))
+                upd, shrink = KLUpdate(lin, cs.eta, 0.0, err.kl_bound, False, 0, 0, str(err)), False
             updates.append(upd)
-            conds.append(MDGPSCondition(upd.controller, mult, upd.eta, cs.controller, dyn, qc, lin))
+            conds.append(MDGPSCondition(upd.controller, mult, upd.eta, cs.controller, dyn, qc,
+                                        cs.solved_shrinks + int(shrink), prev_policy_lin=lin))
         new = [u.controller for u in updates]
         before = self.policy_kls(state, new, batches)
         # S-step: the policy fitted to the new controllers on the samples' observations

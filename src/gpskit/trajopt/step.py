@@ -9,7 +9,7 @@ from typing import Literal
 
 import numpy as np
 
-from gpskit._checks import check_bools, check_fraction, check_literal, check_positive
+from gpskit._checks import check_bools, check_fraction, check_ints, check_literal, check_positive
 from gpskit.trajopt.dual import KLUpdate, kl_constrained_update, policy_constrained_update
 from gpskit.trajopt.lqr import forward_pass
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
@@ -53,15 +53,37 @@ class TrajectoryStepConfig:
     (the paper's), the previous controller under the previous model against the new one under
     the new model; ``new-model``, both controllers under the model fitted to the new batch, so
     that the two fits' disagreement about the level of every cost cancels."""
+    solved_shrink: float = 0.3
+    """Factor on the covariance of a step taken from a batch whose every rollout succeeded by the
+    task's success test (explore less once the task is solved; 1: no shrink; tasks without a
+    success test are never solved). The rule off: ``solved_shrink`` 1 and
+    ``solved_max_step_mult`` at least ``max_step_mult``."""
+    solved_max_shrinks: int = 10
+    """At most this many solved steps per condition shrink the covariance (to
+    ``solved_shrink ** solved_max_shrinks`` = 6e-6 of what the steps leave it by default, the
+    noise's spread to 0.0024): enough to stop the misses that exploration causes, short of
+    round-off, where the KL of every step is noise and the eta search fails (unbounded, that
+    happened after some 35 shrinks)."""
+    solved_max_step_mult: float = 1.0
+    """The step multiplier after a solved batch is at most this (the nominal KL step at 1; at
+    least ``min_step_mult``, and at ``max_step_mult`` or above it never binds): once
+    every rollout succeeds there is little left to gain from a wider step, and near convergence
+    the adaptation's predicted and actual improvements are both near zero, so their ratio can
+    take the multiplier to its maximum and the next step out of the hole."""
 
     def __post_init__(self):
-        check_positive(self, ("kl_step", "min_step_mult", "max_step_mult", "init_eta"))
+        check_positive(self, ("kl_step", "min_step_mult", "max_step_mult", "init_eta", "solved_max_step_mult"))
         check_fraction(self, "exploration_decay")
+        check_fraction(self, "solved_shrink")
+        check_ints(self, (("solved_max_shrinks", 0),))
         check_bools(self, ("adaptive_step", "action_limits"))
         check_literal(self, "actual_improvement")
         if self.min_step_mult > self.max_step_mult:
             raise ValueError(f"min_step_mult: must not exceed max_step_mult ({self.max_step_mult}), "
                              f"got {self.min_step_mult}")
+        if self.solved_max_step_mult < self.min_step_mult:
+            raise ValueError(f"solved_max_step_mult: must be at least min_step_mult ({self.min_step_mult}), "
+                             f"got {self.solved_max_step_mult}")
         if isinstance(self.kl_tolerance, bool) or not 0 < self.kl_tolerance < 1:
             raise ValueError(f"kl_tolerance: expected a number in (0, 1), got {self.kl_tolerance!r}")
 
@@ -69,16 +91,26 @@ class TrajectoryStepConfig:
         """The KL bound of a step over T time steps."""
         return self.kl_step * T * step_mult
 
+    def solved_step_mult(self, step_mult: float, solved: bool) -> float:
+        """The step multiplier of a step from a batch that is ``solved`` (or not)."""
+        return min(step_mult, self.solved_max_step_mult) if solved else step_mult
+
+    def shrinks(self, solved: bool, shrinks: int) -> bool:
+        """Whether a step from a batch that is ``solved`` shrinks the covariance, after
+        ``shrinks`` such steps on its condition."""
+        return solved and self.solved_shrink != 1.0 and shrinks < self.solved_max_shrinks
+
 
 def trajectory_step(config: TrajectoryStepConfig, dynamics: LinearGaussianDynamics, cost: QuadraticCost,
                     prev_controller: LinearGaussianController, step_mult: float, eta: float,
                     policy_term: tuple[LinearGaussianController, np.ndarray] | None = None,
-                    limits=None) -> KLUpdate:
+                    limits=None, shrink: bool = False) -> KLUpdate:
     """The KL-constrained step from ``prev_controller`` with the bound ``config.bound(T, step_mult)``.
 
     ``eta``: where the eta search starts. ``policy_term = (policy_lin, lam)`` adds
     lam_t E[KL(p ‖ policy_lin)] to the cost (GPS). ``limits = (low, high)``: the task's action
-    limits, required and used when ``config.action_limits``. Raises
+    limits, required and used when ``config.action_limits``. ``shrink``: the covariance also
+    takes ``config.solved_shrink`` (:meth:`TrajectoryStepConfig.shrinks`). Raises
     :class:`gpskit.trajopt.EtaSearchError` when no eta meets the bound; the caller picks the
     fallback.
     """
@@ -90,8 +122,9 @@ def trajectory_step(config: TrajectoryStepConfig, dynamics: LinearGaussianDynami
         result = kl_constrained_update(dynamics, cost, prev_controller, bound, **kw)
     else:
         result = policy_constrained_update(dynamics, cost, prev_controller, *policy_term, bound, **kw)
-    if config.exploration_decay != 1.0:
-        result = replace(result, controller=scaled_covariance(result.controller, config.exploration_decay))
+    for factor in (config.exploration_decay, config.solved_shrink if shrink else 1.0):
+        if factor != 1.0:
+            result = replace(result, controller=scaled_covariance(result.controller, factor))
     return result
 
 
