@@ -1,55 +1,14 @@
 """Any gymnasium MuJoCo environment as a gpskit :class:`~gpskit.tasks.base.Task` (the other
-direction: :mod:`gpskit.tasks.task_env`).
+direction: :mod:`gpskit.tasks.task_env`); docs/gym.md describes it in full.
 
-``GymTask("Reacher-v5", cost, seeds=(0, 1))`` wraps ``gymnasium.make("Reacher-v5")``:
-
-- **State = observation.** ``dX = dO`` = the size of the (1-d ``Box``) observation; gpskit's
-  dynamics are fitted on it, so it should be (close to) Markov, as the MuJoCo envs' observations
-  are. ``dU`` and ``action_low``/``action_high`` come from the (1-d ``Box``) action space.
-- **Cost: yours.** The env's reward is not optimised (only summed into the episode's return, a
-  metric); :mod:`gpskit.tasks.gym_rewards` builds costs from the rewards of some envs. ``cost`` is
-  a :class:`gpskit.costs.Cost` on (x = observation, u) with exact derivatives, e.g.
-  :class:`gpskit.costs.QuadraticObsCost` (a quadratic form),
-  a sum of gpskit costs, or a differentiable PyTorch function ``fn(x, u)`` / ``fn(x, u, t)``
-  (wrapped in :class:`gpskit.costs.FunctionCost`). It is checked against the observation and
-  action sizes at construction.
-- **Conditions = reset seeds.** At construction each seed ``s`` is reset once
-  (``env.reset(seed=s)``) and the full MuJoCo integration state of ``env.unwrapped``
-  (``mj_getState(..., mjSTATE_INTEGRATION)``: time, qpos, qvel, act, actuator history, warm
-  start, ctrl, applied forces, mocap poses, equality flags, userdata, plugin state) is saved with
-  the observation. :meth:`GymTask.reset` calls ``env.reset(seed=s)`` again (which also puts the
-  env's Python-side attributes, e.g. a goal drawn by ``reset_model``, back where the seed puts
-  them), checks that the observation is bit-for-bit the saved one, then writes the saved physics
-  state back and calls ``mj_forward``. So a condition's start is exact, whatever ran before.
-- **One gymnasium episode per rollout.** gpskit trajectories hold ``T`` states and ``T``
-  actions, of which the first ``T - 1`` are applied (the last is scored but not applied). ``T``
-  defaults to the env's ``max_episode_steps + 1``, so a rollout applies exactly the
-  ``max_episode_steps`` actions of a gymnasium episode and its last state is the episode's last
-  observation.
-- **The env's return.** The rewards ``env.step`` hands back are summed up to the first step at
-  which the env says ``terminated`` (included), as gymnasium counts an episode's return;
-  :meth:`GymTask.episode_return` reports it after a rollout. ``truncated`` is ignored: the
-  horizon is ``T``.
-- **Termination** (``terminate``): ``"restart"`` (default) returns the terminal observation,
-  then, on the next step (whose action is not applied), puts the env back at the condition's
-  start and goes on from there, as often as the env terminates. Every step after a fall is then
-  again a transition of the system in the regime the task is about (the pendulum up), so the
-  dynamics LQR-FLM fits at each step are those of the system its controller must control there.
-  One transition per termination (terminal state to start) is not physical, and a fall costs
-  only its own states, not the steps it loses (the return, not the cost, counts those).
-  :attr:`GymTask.restarts` counts the restarts. ``"hold"`` stops stepping the env at the first
-  ``terminated``; every later step returns that terminal observation again (the action has no
-  effect), so the cost prices the terminal state once per remaining step, but the dynamics
-  fitted after a fall are a state no action moves. ``"continue"`` steps the env on (MuJoCo keeps
-  simulating: the fitted dynamics after a fall are those of the fallen pendulum lying at its
-  joint limit). Whatever the rule, :attr:`GymTask.terminated_at` is the step at which the env
-  first said ``terminated`` and the return stops there.
-- **Unstable simulation.** A non-finite action, observation or MuJoCo state, or any new MuJoCo
-  warning during a step, raises :class:`~gpskit.tasks.base.SimulationError` (the samplers then
-  replace the rollout).
-
-Not covered: envs that change the *model* (masses, geometry) in ``reset`` in a way that the seed
-does not reproduce, non-MuJoCo envs, and ``Dict``/image observations.
+``GymTask("Reacher-v5", cost, seeds=(0, 1))`` wraps ``gymnasium.make("Reacher-v5")``. The state
+is the (1-d ``Box``) observation; the cost is the caller's (the env's reward is only summed into
+:meth:`GymTask.episode_return`); each condition is a reset seed whose observation and full MuJoCo
+integration state are saved at construction and restored exactly by :meth:`GymTask.reset`; a
+rollout is one gymnasium episode (``T = max_episode_steps + 1`` states); after ``terminated`` the
+condition restarts, the terminal observation is held or the env is stepped on (``terminate``).
+A non-finite value or a MuJoCo warning during a step raises
+:class:`~gpskit.tasks.base.SimulationError`.
 """
 
 from __future__ import annotations
@@ -103,37 +62,17 @@ def _box_size(space, what: str, env_name: str) -> int:
 class GymTask(Task):
     """A gymnasium MuJoCo environment as a gpskit task (see the module docstring).
 
-    Parameters
-    ----------
-    env_or_id:
-        A gymnasium id (made with ``gymnasium.make(env_or_id, **env_kwargs)``) or an env already
-        made (wrappers allowed; ``env.unwrapped`` must be a MuJoCo env with ``model``/``data``).
-    cost:
-        A :class:`gpskit.costs.Cost` on (observation, action), or a PyTorch function
-        ``fn(x, u) -> l`` / ``fn(x, u, t) -> l`` on batches (wrapped in
-        :class:`gpskit.costs.FunctionCost`).
-    seeds:
-        One reset seed (an integer >= 0) per condition.
-    T:
-        States per episode (``T - 1`` env steps); default: the env's ``max_episode_steps + 1``,
-        one gymnasium episode.
-    env_kwargs:
-        Keyword arguments of ``gymnasium.make`` (with an id only).
-    metric:
-        ``metric(o) -> float`` of the final observation o [dO], reported as the run's
-        ``distance``; default: the cost of the final step with a zero action.
-    q_index, qdot_index:
-        State (observation) indices of the dU actuated joint positions and velocities, for
-        :func:`gpskit.trajopt.init_pd` / ``init_lqr``; only set when given (the observation of
-        many envs holds no joint positions, e.g. Reacher's cos/sin).
-    trace_index:
-        Two observation indices to draw in trace plots (default: the first two).
-    name:
-        The task's name (default: the env id).
-    terminate:
-        ``"restart"`` (default): the step after the terminal observation starts the condition
-        again; ``"hold"``: the terminal observation is held for the rest of the horizon;
-        ``"continue"``: the env is stepped on (see the module docstring).
+    ``env_or_id``: a gymnasium id (made with ``gymnasium.make(env_or_id, **env_kwargs)``) or an
+    env already made, wrappers allowed, whose ``env.unwrapped`` has a MuJoCo ``model``/``data``;
+    ``cost``: a :class:`gpskit.costs.Cost` on (observation, action), or a PyTorch function
+    ``fn(x, u)`` / ``fn(x, u, t)`` on batches (wrapped in :class:`gpskit.costs.FunctionCost`);
+    ``seeds``: one reset seed (an integer >= 0) per condition; ``T``: states per episode
+    (``T - 1`` env steps; default the env's ``max_episode_steps + 1``); ``metric``:
+    ``metric(o) -> float`` of the final observation, the run's ``distance`` (default: the cost
+    of the final step with a zero action); ``q_index``, ``qdot_index``: observation indices of
+    the dU actuated joints' positions and velocities, for ``init_pd``/``init_lqr`` (set only when
+    given); ``trace_index``: two observation indices for trace plots (default the first two);
+    ``name``: default the env id; ``terminate``: ``"restart"``, ``"hold"`` or ``"continue"``.
     """
 
     def __init__(self, env_or_id, cost: Cost | Callable, seeds: Sequence[int] = (0,), T: int | None = None,
@@ -408,10 +347,6 @@ class GymTask(Task):
     def start_observation(self, condition: int) -> np.ndarray:
         """The saved start observation of ``condition`` (no reset)."""
         return self._obs0[self.check_condition(condition)].copy()
-
-    def start_physics_state(self, condition: int) -> np.ndarray:
-        """The saved ``mjSTATE_INTEGRATION`` vector of ``condition``'s start (a copy)."""
-        return self._phys0[self.check_condition(condition)].copy()
 
     def get_physics_state(self) -> np.ndarray:
         """The current full integration state of the env's MuJoCo data (``mjSTATE_INTEGRATION``)."""
