@@ -1,46 +1,14 @@
 """A ball into a basket and out of it, in MuJoCo: :class:`BasketIn` ("basket-in") and
-:class:`BasketOut` ("basket-out").
+:class:`BasketOut` ("basket-out"), and their variants with a via-point over the rim
+(:class:`BasketInVia`, :class:`BasketOutVia`); docs/tasks.md describes the model, the starts,
+the cost and the success tests.
 
-Planar (the x-z plane), so that LQR-FLM can learn them from a few hundred rollouts: a three-link
-arm whose hand is a two-finger gripper, a ball (radius 0.04, mass 0.1) with contact and friction,
-and an open basket (a floor and two walls 0.17 high, 0.20 apart inside) on a table. Gravity is
-on; the arm is gravity-compensated, the ball is not. The fingers are closed by springs (about
-12 N on a held ball) and opened by the gripper action; the model is ``assets/basket2d.xml``.
-T = 50 steps of dt = 0.05 (timestep 0.005 x 10 substeps): 2.5 s, time for a quick motion.
-
-State (dX = 24): joint positions q (8: the arm's 3 hinges, the two fingers' openings, the ball's
-x, z and roll), their velocities (8), then the world (x, z) of the grip point (between the
-fingers' pads) and of the wrist (0.125 up the hand from it), then those points' velocities.
-The ball's position is ``ball_index`` (q 5-6), its velocity ``ball_vel_index`` (13-14), the
-fingers' openings ``finger_index`` (q 3-4: 0 closed, 0.08 fully open). Action (dU = 4): the
-arm's three joint torques and the gripper action (positive opens the fingers), all clipped to
-+-10 by the simulator.
-
-Starts (both tasks start with the ball in the closed gripper, the hand pointing down):
-
-* basket-in: the ball held at (0.6, 0.4), above the table and left of the basket; it must lie
-  inside the basket at the last step. With ``start="table"`` the ball rests on the table at
-  (0.6, 0.04) with the gripper's fingers open 0.1 above it; the springs close them unless the
-  gripper action holds them open (the variant where the grasp itself must be learned).
-* basket-out: the ball rests on the basket's floor with the gripper closed on it; it must lie
-  at a spot on the table ``TARGET_OFFSET`` = 0.45 left of the basket's centre at the last step.
-
-Variants (:class:`BasketInVia` "basket-in-via", :class:`BasketOutVia` "basket-out-via"): the
-same tasks whose cost adds the ball to a via-point above the basket's opening in the middle of
-the episode (:class:`ViaPointMixin`).
-
-Conditions: one per basket position (``basket_x``; default ``BASKETS`` = 0.9, 1.05, 1.2); the
-target, the cost and (basket-out) the ball's and arm's start move with it.
-
-Cost (per condition): ``1e-3 |u|^2 / 2``; the grip point to the ball, ``10 d^2 / 2`` weighted
-``1 - t/T`` (early); the ball to its target, ``10 d^2 / 2 + log(d^2 + 1e-5) / 2`` weighted
-``(t/T)^2`` and 10x at the last step (late). The target is the ball resting at the basket's
-floor centre (in) or on the table at the spot (out).
-
-Metric: ``distance`` = the ball's distance to the target at the last step. Success
-(:meth:`success`): in, the ball's centre between the basket's inner wall faces and below the
-walls' top (a ball on the rim is out); out, the ball within ``SUCCESS_RADIUS`` = 0.05 of the
-target.
+Planar (the x-z plane): a three-link arm with a two-finger gripper, a ball and an open basket on
+a table (``assets/basket2d.xml``); T = 50 steps of dt = 0.05. State (dX = 24): joint positions q
+(8: the arm's 3 hinges, the two fingers' openings, the ball's x, z and roll), their velocities
+(8), then the world (x, z) of the grip point and of the wrist, then those points' velocities.
+Action (dU = 4): the arm's three joint torques and the gripper action (positive opens).
+Conditions: one per basket position (``basket_x``; default ``BASKETS``).
 """
 
 from __future__ import annotations
@@ -295,25 +263,18 @@ class ViaPointMixin:
     The cost adds the ball to :meth:`via_point` = (x_basket, ``RIM + VIA_CLEARANCE``),
     ``VIA_WEIGHT d^2 / 2`` weighted by :meth:`via_ramp`: a sin^2 bump that is zero before
     ``VIA_WINDOW[0]`` and after ``VIA_WINDOW[1]`` (fractions of T) and 1 at its middle. The
-    start, target, metric and success test are those of the task it is mixed into.
-
-    Why: the plain cost pulls the ball along the straight line to its target, and for both tasks
-    and every basket that line passes through the basket's near wall (basket-out: from the floor
-    to the spot on the table; basket-in: from the start at (0.6, 0.4) to the floor), where the
-    ball stops, a local optimum that LQR-FLM's local models do not leave. Straight from the start
-    to the via-point and straight from it to the target the ball clears the walls.
+    start, target, metric and success test are those of the task it is mixed into. Why: the
+    straight line from the ball to its target passes through the basket's near wall, where the
+    plain cost leaves the ball; through the via-point the ball clears the walls (docs/tasks.md).
     """
 
-    #: Height of the via-point above the walls' top: from there the straight line to
-    #: basket-out's target passes the near wall's top corner with the ball's surface 0.05 from
-    #: it, room for the fingers beside the ball and for a path that cuts the corner (with 0.15,
-    #: 0.024 of room, the ball catches on that corner: docs/notes/2026-12-19-basket.md).
+    #: Height of the via-point above the walls' top: the line on to basket-out's target passes
+    #: the near wall's top corner with the ball's surface 0.05 from it.
     VIA_CLEARANCE = 0.2
-    #: The via-point's time window, fractions of T: its peak at 0.4 T (1 s), while the place
-    #: term, weighted (t/T)^2, is still small.
+    #: The via-point's time window, fractions of T: its peak at 0.4 T, while the place term,
+    #: weighted (t/T)^2, is still small.
     VIA_WINDOW = (0.15, 0.65)
-    #: 3x the place term's L2 weight, so that the via-point dominates the pull towards the
-    #: target inside the window (with 10 the learned lifts fall short of it: the same note).
+    #: 3x the place term's L2 weight, so that the via-point wins inside its window.
     VIA_WEIGHT = 30.0
 
     def via_point(self, condition: int) -> np.ndarray:

@@ -1,30 +1,14 @@
-"""Costs from the rewards of gymnasium's MuJoCo environments, and the task ``gpskit train gym:ID`` builds.
+"""Costs from the rewards of gymnasium's MuJoCo environments, and the task ``gpskit train gym:ID`` builds
+(docs/gym.md, "Cost: the env's reward").
 
-gymnasium's MuJoCo envs compute the reward of step t *after* the step, from the new state and
-the action: r_t = r(x_{t+1}, u_t). gpskit's cost is per step on (x_t, u_t), so a reward-derived
-cost puts the reward's state terms on x_1 … x_{T-1} (zero weight at t = 0) and its action term on
-u_0 … u_{T-2} (zero weight on the last, unapplied action). Its sum over a trajectory is minus
-the episode's return::
-
-    Σ_t l_t(x_t, u_t) = −Σ_{t<T-1} r(x_{t+1}, u_t)
-
-The weights are read from the env (``env.unwrapped._reward_*_weight``), so ``gymnasium.make``
-keyword arguments that change them change the cost too.
-
-- **Reacher-v5**: r = −w_dist |fingertip − target| − w_ctrl |u|². obs[8:10] is the fingertip-target
-  vector in the plane (the two bodies are at the same height, so it is the whole vector).
-- **Pusher-v5**: r = −w_near |object − arm tip| − w_dist |object − goal| − w_ctrl |u|², with the
-  three points at obs[14:17] (arm tip), obs[17:20] (object), obs[20:23] (goal).
-- **InvertedPendulum-v5**: r = 1 while the pole's angle obs[1] is within ±0.2 (the env terminates
-  otherwise): a step function with no useful derivative. Its cost is a *surrogate*, not minus
-  the reward: (cart/rail)² + (angle/0.2)² + 0.01 (velocities)² + 0.01 u², with rail the slider's
-  range (1): the reward ignores the cart, but a cart that reaches the end of its rail (the
-  slider's joint limit) knocks the pole over. The angle term is below 1 while the pole is up
-  and above 1 once it has fallen (with ``terminate="hold"`` the fallen state is held, so each
-  step lost costs more than 1, as each step lost loses a reward of 1).
-
-The distance terms are exact (:class:`gpskit.costs.DistanceCost`, smooth=0) unless ``smooth``
-rounds them off near zero.
+gymnasium's MuJoCo envs compute the reward of step t *after* the step: r_t = r(x_{t+1}, u_t).
+gpskit's cost is per step on (x_t, u_t), so a reward-derived cost puts the reward's state terms
+on x_1 … x_{T-1} and its action term on u_0 … u_{T-2}; its sum over a trajectory is minus the
+episode's return, ``Σ_t l_t(x_t, u_t) = −Σ_{t<T-1} r(x_{t+1}, u_t)``. The weights are read from
+the env (``env.unwrapped._reward_*_weight``), so ``gymnasium.make`` keyword arguments that change
+them change the cost too. InvertedPendulum-v5's reward is a step function (1 while the pole is
+up), so its cost is a surrogate (:func:`_inverted_pendulum`). The distance terms are exact
+(:class:`gpskit.costs.DistanceCost`, smooth=0) unless ``smooth`` rounds them off near zero.
 """
 
 from __future__ import annotations
@@ -85,8 +69,9 @@ def pusher_distance(o: np.ndarray) -> float:
 
 
 def _inverted_pendulum(env, T: int, smooth: float):
-    # ½ xᵀQx = (cart/rail)² + (angle/0.2)² + 0.01 (velocities)². The cart term keeps the cart
-    # off the ends of its rail (the slider's range): running into one knocks the pole over.
+    # ½ xᵀQx = (cart/rail)² + (angle/0.2)² + 0.01 (velocities)². The reward ignores the cart, but
+    # a cart at the end of its rail (the slider's range) knocks the pole over. The angle term is
+    # below 1 while the pole is up (|angle| <= 0.2) and above 1 once it has fallen.
     m = env.unwrapped.model
     rail = float(np.max(np.abs(m.jnt_range[m.joint("slider").id])))
     Q = np.diag([2.0 / rail ** 2, 2.0 / 0.2 ** 2, 0.02, 0.02])

@@ -1,28 +1,14 @@
-"""Peg insertion with the hole at an unknown position: :class:`Hole2D` and :class:`Hole3D`.
+"""Peg insertion with the hole at an unknown position: :class:`Hole2D` and :class:`Hole3D`
+(docs/tasks.md: the region, the holes, and why the friction and the bevel make the blind
+search learnable).
 
 The peg tasks of :mod:`gpskit.tasks.peg`, with one condition per hole position and the policy
-kept blind to where the hole is (Levine & Abbeel 2014, Section 6, Figure 2 bottom). Hole2D: the
-hole's centre lies within ``RADIUS`` = 0.2 of the nominal x = 1.0 along the floor; Hole3D: in a
-disc of radius 0.1 around the nominal (x, y) = (1.2, 0) on the table.
-
-- **State and observation.** The state is the peg task's state with the hole's position in the
-  plane of the floor appended (``hole_x``; ``hole_x, hole_y`` in 3D) at ``hole_index``: constant
-  within a condition, so that the trajectory optimiser's state and every saved sample say which
-  hole they belong to. The policy's observation is the state without those entries
-  (``observation_index``, ``observation_names``).
-- **What makes the blind search learnable** (why, with the measurements: docs/tasks.md): the
-  peg and the surface slide with friction ``FRICTION`` = 0.05 (the peg tasks: 0.5), so that
-  pressing down while sliding costs little; the edges of the hole's mouth are bevelled at 45
-  degrees by ``CHAMFER`` = 0.03 (:func:`bevelled_model`), so that a peg sliding over the hole or
-  coming down beside it is led in; hole2d starts with the peg upright left of the region, so
-  that the search is one sweep to the right.
-- **Holes.** ``TRAIN_HOLES`` (4 conditions, as in the paper) cover the region evenly: in 2D the
-  centres of four equal bins of [nominal - 0.2, nominal + 0.2]; in 3D the optimal 4-point
-  covering of the disc, (±0.05, ±0.05) around the nominal. :meth:`sample_holes` draws held-out
-  positions uniformly from the region, :meth:`with_holes` builds the same task with other holes.
-
-:meth:`describe` records the friction, the bevel and the initial states, so that a run directory
-is not resumed or evaluated on a task with other settings.
+kept blind to where the hole is (Levine & Abbeel 2014, Section 6, Figure 2 bottom). The state is
+the peg task's state with the hole's position in the plane of the floor appended at
+``hole_index`` (constant within a condition, so that every saved sample says which hole it
+belongs to); the policy's observation is the state without it (``observation_index``).
+``TRAIN_HOLES`` cover the region evenly; :meth:`~_HoleMixin.sample_holes` draws held-out
+positions uniformly from it. :meth:`describe` records the friction and the bevel too.
 """
 
 from __future__ import annotations
@@ -67,11 +53,6 @@ class _HoleMixin:
     def observation_index(self) -> np.ndarray:
         """State indices the observation consists of (``o = x[observation_index]``)."""
         return np.arange(self._base_dX)
-
-    @property
-    def state_names(self) -> list[str]:
-        """Names of the state's entries: the observation's, then the hole's coordinates."""
-        return self.observation_names + [f"hole_{a}" for a in "xy"[:self.n_hole]]
 
     @property
     def holes(self) -> np.ndarray:

@@ -30,21 +30,12 @@ from gpskit.tasks.physics import Physics, check_sane, load_asset, mujoco
 class MujocoTask(Task):
     """Base class for MuJoCo tasks with torque actuators.
 
-    Parameters
-    ----------
-    model:
-        An ``MjModel`` or the file name of an XML in ``gpskit/tasks/assets``.
-    T:
-        Steps per episode.
-    substeps:
-        Simulator steps per control step (``dt = substeps * model.opt.timestep``).
-    sites:
-        Names of the sites whose world positions and velocities are part of the state.
-    axes:
-        World coordinates kept for each site (0 = x, 1 = y, 2 = z).
-    qpos0, qvel0:
-        Initial joint positions / velocities, one per condition ([n_conditions, nq] and
-        [n_conditions, nv]; ``qvel0`` defaults to rest).
+    ``model``: an ``MjModel`` or the file name of an XML in ``gpskit/tasks/assets``; ``T``: steps
+    per episode; ``substeps``: simulator steps per control step (``dt = substeps *
+    model.opt.timestep``); ``sites``: names of the sites whose world positions and velocities are
+    part of the state; ``axes``: world coordinates kept for each site (0 = x, 1 = y, 2 = z);
+    ``qpos0``, ``qvel0``: initial joint positions / velocities, one per condition
+    ([n_conditions, nq] and [n_conditions, nv]; ``qvel0`` defaults to rest).
 
     Subclasses may override :meth:`_configure` (called by :meth:`reset` to change the model for a
     condition, e.g. move a hole) and :meth:`_observe` (observation from state).

@@ -3,21 +3,10 @@
 :class:`Physics` is what the MuJoCo tasks (:class:`~gpskit.tasks.mujoco_task.MujocoTask`) and
 the gymnasium adapter (:class:`~gpskit.tasks.gym_task.GymTask`) share, in the way dm_control
 separates a ``Physics`` from the ``Task`` that gives it a meaning: a task owns the state layout,
-the conditions, the cost and the metric; the physics owns the simulator.
-
-- **Checks.** MuJoCo resets a simulation by itself when its state goes bad and only counts a
-  warning (bad qpos/qvel/qacc, bad control, full contact or constraint buffers); the warning
-  counters are how that is detected. :meth:`Physics.check` raises
-  :class:`~gpskit.tasks.base.SimulationError` on a warning since :meth:`Physics.mark` or on a
-  NaN/inf in qpos, qvel or qacc. :func:`check_sane` refuses a state that did not come out of a
-  step before MuJoCo sees it: ``mj_forward`` on a NaN or huge state can crash the process (a
-  segmentation fault on some models and versions).
-- **State.** :meth:`Physics.get_state` / :meth:`Physics.set_state` read and write the full
-  integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel, act, actuator history, warm
-  start, controls, applied forces, mocap poses, equality flags, userdata, plugin state). The
-  model itself (e.g. where a hole is) is not part of it.
-- **Pictures.** Offscreen ``mujoco.Renderer`` objects, one per size, kept until :meth:`close`.
-  Importing this module sets ``MUJOCO_GL=egl`` (headless) unless the user chose a backend.
+the conditions, the cost and the metric; the physics owns the simulator. MuJoCo resets a
+simulation by itself when its state goes bad and only counts a warning, so the warning counters
+are how :meth:`Physics.check` detects it. Importing this module sets ``MUJOCO_GL=egl``
+(headless) unless the user chose a backend.
 """
 
 from __future__ import annotations
@@ -101,7 +90,8 @@ def load_spec(name: str) -> mujoco.MjSpec:
 
 
 def check_sane(values: np.ndarray, what: str, bound: float = MAX_STATE) -> None:
-    """Raise :class:`SimulationError` unless every entry is finite and at most ``bound`` in size."""
+    """Raise :class:`SimulationError` unless every entry is finite and at most ``bound`` in size
+    (before MuJoCo sees a state: ``mj_forward`` on a NaN or huge state can crash the process)."""
     values = np.asarray(values, dtype=float)
     if not np.abs(values).max(initial=0.0) <= bound:  # also false for NaN
         bad = np.flatnonzero(~(np.abs(values) <= bound))
@@ -167,7 +157,9 @@ class Physics:
 
     # ------------------------------------------------------------------ state
     def get_state(self) -> np.ndarray:
-        """The full integration state (``mjSTATE_INTEGRATION``), a copy."""
+        """The full integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel, act, actuator
+        history, warm start, controls, applied forces, mocap poses, equality flags, userdata,
+        plugin state), a copy; the model itself (e.g. where a hole is) is not part of it."""
         s = np.empty(self.state_size)
         mujoco.mj_getState(self.model, self.data, s, STATE_SPEC)
         return s
