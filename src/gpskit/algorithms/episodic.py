@@ -1,31 +1,24 @@
 """Shared machinery of the episodic baselines (REPS, RWR, CEM): sample weights and the weighted
-maximum-likelihood refit of a time-varying linear-Gaussian controller.
+maximum-likelihood refit of a time-varying linear-Gaussian controller (docs/comparison.md,
+"Documented choices of the episodic baselines").
 
-All three baselines work on the controller class of LQR-FLM, ``u_t ~ N(K_t x_t + k_t, S_t)``,
-explore with its action noise (the runner samples it like any controller) and differ only in how
-they turn the sampled costs into weights on the samples:
-
-* **episodic** weights: one weight per rollout from its total cost ``Σ_t l_t``; every time step's
-  refit uses the same weights (the trajectory-level formulation of REPS/RWR/CEM);
-* **per-step** weights: at step ``t`` the weight of rollout ``i`` comes from its cost-to-go
-  ``Σ_{s >= t} l_s`` (as in PI² and per-step REPS), so each step's refit sees which samples did
-  well from there on. Each step has its own temperature (REPS) or elite set (CEM).
+All three work on LQR-FLM's controller class, ``u_t ~ N(K_t x_t + k_t, S_t)``, explore with its
+action noise and differ only in how they turn the sampled costs into weights: **episodic**, one
+weight per rollout from its total cost ``Σ_t l_t``, used at every step; or **per-step**, at step
+``t`` from the rollouts' costs-to-go ``Σ_{s >= t} l_s`` (as in PI² and per-step REPS), each step
+with its own temperature (REPS) or elite set (CEM).
 
 The refit (:func:`weighted_refit`) is, at each step, a weighted linear regression of ``u_t`` on
 ``[x_t; 1]`` with a conjugate prior centred at the previous controller:
 
     Θ = (Σ_i W_i u_i x̄_iᵀ + Θ_old P)(Σ_i W_i x̄_i x̄_iᵀ + P)⁻¹,   x̄_i = [x_i − m_t; 1]
 
-with ``W_i = n_eff w_i`` (the weights normalised to sum to one and scaled to the effective sample
-size ``n_eff = 1 / Σ w_i²``), ``m_t`` the unweighted mean state, ``Θ_old`` the previous
-``[K_t, K_t m_t + k_t]`` and ``P = ν · blockdiag(Σ_x + δ I, 1)``: ``ν`` pseudo-samples of the
-previous controller (``prior_strength``) at states spread like the sampled ones (``Σ_x`` their
-unweighted covariance) plus ``δ`` (``state_ridge``) in every direction. This is what keeps the fit
-well posed when the samples are fewer than the ``dX + 1`` parameters per action (20 samples
-against 27 on peg3d, and all samples share x_0 at t = 0): the gains in directions the samples do
-not span stay at their previous values instead of being set to zero or to noise. The covariance is
-the weighted residual covariance shrunk towards the previous one with the same strength,
-``S = (Σ_i W_i r_i r_iᵀ + ν S_old) / (n_eff + ν)``, with eigenvalues floored at ``min_var``.
+with ``W_i = n_eff w_i`` (``n_eff = 1 / Σ w_i²`` for normalised weights), ``m_t`` the unweighted
+mean state, ``Θ_old`` the previous ``[K_t, K_t m_t + k_t]`` and ``P = ν · blockdiag(Σ_x + δ I,
+1)``: ``ν`` (``prior_strength``) pseudo-samples of the previous controller at states spread like
+the sampled ones (``Σ_x``) plus ``δ`` (``state_ridge``) in every direction, so that gains in
+directions the samples do not span stay where they were. The covariance is
+``S = (Σ_i W_i r_i r_iᵀ + ν S_old) / (n_eff + ν)``, eigenvalues floored at ``min_var``.
 """
 
 from __future__ import annotations
@@ -266,6 +259,18 @@ def check_int(cfg, name: str, lo: int = 0) -> None:
 
 
 # ---------------------------------------------------------------------------------- algorithm
+def batch_metrics(state, batches: list[SampleBatch], totals: list[np.ndarray], infos: list[dict]) -> dict:
+    """A metrics row: the iteration, the samples after these batches, their mean final distance
+    and total cost (``totals``: per condition [N]), then the mean of each of ``infos``' entries
+    (one dict per condition)."""
+    row = {"iteration": state.iteration, "samples": state.samples + sum(b.N for b in batches),
+           "distance": float(np.mean(np.concatenate([b.distance for b in batches]))),
+           "cost": float(np.concatenate(totals).mean())}
+    for key in infos[0]:
+        row[key] = float(np.mean([i[key] for i in infos]))
+    return row
+
+
 @dataclass(eq=False)
 class EpisodicState:
     """State of an episodic baseline: the controller to sample next per condition, the ones that
@@ -328,15 +333,7 @@ class EpisodicAlgorithm(ControllerAlgorithm):
             refit = weighted_refit(ctrl, X, U, w_fit, cfg.prior_strength, cfg.state_ridge, cfg.min_var)
             new.append(self.post_refit(refit, state))
             infos.append(info)
-        n = sum(b.N for b in batches)
-        metrics = {
-            "iteration": state.iteration,
-            "samples": state.samples + n,
-            "distance": float(np.mean(np.concatenate([b.distance for b in batches]))),
-            "cost": float(np.concatenate(totals).mean()),
-        }
-        for key in infos[0]:
-            metrics[key] = float(np.mean([i[key] for i in infos]))
-        new_state = replace(state, iteration=state.iteration + 1, samples=state.samples + n,
+        metrics = batch_metrics(state, batches, totals, infos)
+        new_state = replace(state, iteration=state.iteration + 1, samples=metrics["samples"],
                             controllers=new, prev_controllers=list(state.controllers))
         return new_state, metrics
