@@ -11,12 +11,10 @@ and a Levenberg-Marquardt term ``½ μ |u − û_t|²`` added to the cost (raise
 positive definite, which the log term of the peg cost makes common near the hole, or when no
 step improves the cost; lowered after an accepted step), as in Tassa, Erez & Todorov 2012.
 
-Choices: the dynamics are the deterministic mean (no process noise enters the backward pass, so
-this is iLQR on the exact Hessian of the cost rather than iLQG with multiplicative noise); the
-controller handed to the runner keeps the LQR gains and a tiny covariance ``action_var`` so its
-samples are the nominal trajectory; the line search counts its rollouts (``rollouts`` in the
-metrics) but, being the reference with a known model, iLQG's samples are not comparable to the
-learning methods' and the comparison draws it as a horizontal line at its final distance.
+The dynamics are the deterministic mean (so this is iLQR on the exact Hessian of the cost); the
+controller handed to the runner keeps the LQR gains and a tiny covariance ``action_var``, so its
+samples are the nominal trajectory. Its samples are not comparable to the learning methods'
+(docs/comparison.md): the comparison draws it as a horizontal line at its final distance.
 """
 
 from __future__ import annotations
@@ -50,8 +48,8 @@ class ILQGConfig:
     line_search: int = 10
     """Step sizes tried: 1, 1/2, ..., 2^-(line_search-1)."""
     fd_eps: float = 1e-2
-    """Finite-difference step of the simulator linearisation (mjd_transitionFD). A wide step
-    smooths the contact Jacobians: on peg2d 1e-6 stalls at 0.25, 1e-2 reaches 0.10 (measured)."""
+    """Finite-difference step of the simulator linearisation (mjd_transitionFD); a wide step
+    smooths the contact Jacobians (docs/comparison.md)."""
     action_var: float = 1e-6
     """Action variance of the controller the runner samples (tiny: the nominal trajectory)."""
 

@@ -2,27 +2,16 @@
 linear-Gaussian controllers, and the variant with synthetic samples from fitted time-varying
 linear dynamics (Lioutikov, Paraschos, Peters & Neumann 2014).
 
-One iteration per condition: the sampled costs (totals or costs-to-go, see
-:mod:`gpskit.algorithms.episodic`) give weights ``w_i ∝ exp(−c_i/η)`` whose temperature solves the
-REPS dual, i.e. ``KL(w ‖ uniform) = epsilon`` (:func:`~gpskit.algorithms.episodic.reps_weights`);
-the controller is then refitted to the weighted samples by maximum likelihood with a prior at the
-previous controller (:func:`~gpskit.algorithms.episodic.weighted_refit`).
-
-Choices against the original formulations, each a documented simplification:
-
-* the policy class is the time-varying linear-Gaussian controller of LQR-FLM, with exploration in
-  action space (the sampler draws the controller's own noise); the weighted ML step is a
-  regression of u_t on [x_t; 1] per step, so "parameters" are K_t, k_t and the covariance;
-* there is no context or baseline (state-dependent value) term in the dual: every condition is
-  its own problem with one start state, so the episodic dual reduces to the temperature alone;
-* per-step weighting solves one dual per time step on the costs-to-go.
+The sampled costs (see :mod:`gpskit.algorithms.episodic`) give weights ``w_i ∝ exp(−c_i/η)``
+whose temperature solves the REPS dual, ``KL(w ‖ uniform) = epsilon``
+(:func:`~gpskit.algorithms.episodic.reps_weights`), with no context or baseline term (every
+condition has one start state); the controller is refitted to the weighted samples
+(:func:`~gpskit.algorithms.episodic.weighted_refit`).
 
 ``reps-synthetic`` adds, before weighting, ``synthetic`` rollouts of the current controller on
-time-varying linear-Gaussian dynamics fitted to the real samples of the iteration
-(:func:`gpskit.dynamics.fit_dynamics`, optionally with the GMM prior of LQR-FLM); the real and the
-synthetic rollouts are weighted together and all enter the refit, but only the real ones count as
-samples. The synthetic rollouts start from the fitted x0 distribution and draw their noise from a
-generator seeded by (run seed, iteration, condition).
+time-varying linear-Gaussian dynamics fitted to the iteration's real samples
+(:func:`gpskit.dynamics.fit_dynamics`, optionally with the GMM prior); real and synthetic
+rollouts are weighted and refitted together, but only the real ones count as samples.
 """
 
 from __future__ import annotations

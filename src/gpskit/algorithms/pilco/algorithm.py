@@ -11,40 +11,13 @@ One iteration per condition:
    (:func:`moment_match`, :func:`propagate`) and minimise the expected saturating cost over the
    policy's parameters with L-BFGS on autodiff gradients (:func:`optimise_policy`).
 
-What is ours and what differs from the original (the MATLAB ``pilcoV0.9``), each a simplification
-made to keep the method tractable on two CPU cores and comparable to the other baselines:
-
-* **policy**: the time-varying linear controller class of the other methods,
-  ``u_t = K_t x_t + k_t + ε``, ``ε ~ N(0, S)`` with ``S`` fixed (the initial controller's covariance,
-  or ``action_var``), started from the same PD controller. PILCO's own policies are
-  time-invariant (linear or RBF) and deterministic and pass through a sin squashing to respect the
-  torque limits; here there is no squashing (the simulator clips at ±10, which the model does not
-  know), and the exploration noise stays because five deterministic rollouts from one start state
-  would be identical. The noise enters the moment matching exactly (u is Gaussian given x).
-* **sparse GP**: the posterior is the deterministic training conditional (DTC, "projected
-  process") on ``inducing`` inducing inputs drawn at random from the data (the original optimises
-  FITC pseudo-inputs), conditioned on at most ``max_data`` transitions drawn at random (newest
-  iteration always included); with fewer transitions than inducing inputs it is the full GP.
-* **hyperparameters**: the exact log evidence of a random subset of ``hyp_points`` transitions
-  per iteration (the original uses all data or FITC's evidence), with the original's penalty that
-  keeps log length-scales and the signal-to-noise ratio in a sane range (``(log(x/bound))^30``)
-  and a noise floor of 1e-3 standard deviations.
-* **moment matching**: the exact mean, covariance and input-output covariance of the GP's
-  prediction at a Gaussian input (the formulas of Deisenroth's thesis, §2.3, with the DTC
-  ``β`` and ``Kzz⁻¹ − Σ`` in place of the full GP's), including the GP noise in the predicted
-  covariance. Written in log space and batched over output pairs (a ≤ b); inputs and outputs are
-  standardised.
-* **cost**: the saturating cost ``1 − exp(−|p − p*|² / (2 w²))`` summed over the target points of
-  the task's cost (every :class:`~gpskit.costs.StateTargetCost`, e.g. the peg tip and the point up
-  the peg, at their inserted positions), weighted in time by that cost's ramp (×10 at the last
-  step), plus an optional ``action_weight · ½|u|²``; its expectation under a Gaussian is closed form.
-* **gradients**: PyTorch autodiff through the whole propagation (the original derives them by
-  hand), except the two costly parts, the covariance's sums over output and inducing-input
-  pairs and the GP evidence, whose gradients are written in closed form (equal to autodiff to
-  round-off, tested); L-BFGS with a fixed budget of ``policy_iterations`` instead of
-  ``minimize``'s 150 line searches.
-* **data**: one model and data set per condition (the hole moves with the condition, and it is
-  not in the state).
+What differs from the original (the MATLAB ``pilcoV0.9``), each a simplification that keeps the
+method tractable on two CPU cores and comparable to the other baselines, is listed in
+docs/comparison.md ("PILCO, simplifications against the original"): the time-varying linear
+controller class of the other methods with fixed exploration noise and no squashing, a DTC
+sparse GP on random inducing inputs, the evidence of a random subset of transitions, the
+saturating cost on the targets of the task's cost, autodiff gradients (closed form for the
+covariance's pair sums and the evidence), and one model per condition.
 """
 
 from __future__ import annotations
@@ -56,7 +29,7 @@ import numpy as np
 
 from gpskit._arrays import stored_as
 from gpskit.algorithms.base import ControllerAlgorithm
-from gpskit.algorithms.episodic import check_int, check_number
+from gpskit.algorithms.episodic import batch_metrics, check_int, check_number
 from gpskit.sampling import SampleBatch
 from gpskit.types import LinearGaussianController
 
@@ -86,9 +59,8 @@ class PILCOConfig:
     policy_iterations: int = 20
     """L-BFGS iterations of the policy optimisation per PILCO iteration."""
     cost_width: float = 1.0
-    """Width w of the saturating cost 1 − exp(−d²/(2w²)) on the target points. (0.25 saturates on
-    the peg tasks: the start is 1.7 from the target and the rollouts' saturating cost stayed at
-    99.5 % of its maximum over 20 iterations, leaving no signal.)"""
+    """Width w of the saturating cost 1 − exp(−d²/(2w²)) on the target points (0.25 saturates on
+    the peg tasks, whose start is 1.7 from the target: docs/comparison.md)."""
     action_weight: float = 0.0
     """Weight of ½|u|² added to the saturating cost."""
     action_var: float = 0.0
@@ -174,14 +146,7 @@ class PILCO(ControllerAlgorithm):
             infos.append({"gp_nle": nle, "predicted_before": before, "predicted_after": after,
                           "time_gp": t1 - t0, "time_policy": t2 - t1,
                           "actual_saturating": float(sat.value(batch.X, batch.U).sum(axis=1).mean())})
-        n = sum(b.N for b in batches)
-        metrics = {
-            "iteration": state.iteration, "samples": state.samples + n,
-            "distance": float(np.mean(np.concatenate([b.distance for b in batches]))),
-            "cost": float(np.concatenate(totals).mean()),
-        }
-        for key in infos[0]:
-            metrics[key] = float(np.mean([i[key] for i in infos]))
-        return replace(state, iteration=state.iteration + 1, samples=state.samples + n, controllers=new,
+        metrics = batch_metrics(state, batches, totals, infos)
+        return replace(state, iteration=state.iteration + 1, samples=metrics["samples"], controllers=new,
                        prev_controllers=list(state.controllers), data_X=dX_list, data_U=dU_list,
                        hyper=hypers), metrics
