@@ -1,16 +1,11 @@
 """Weighted EM for a full-covariance Gaussian mixture, vectorised over points and components.
 
-Per EM iteration: the E-step multiplies the shifted, augmented points ``[x - shift, 1]``
-[n, D+1] by the K whitening maps ``[[L_k^{-T}], [-(mu_k - shift) L_k^{-T}]]`` [D+1, D], then takes
-a row-wise sum of squares and a log-sum-exp over K. With several components it first bounds
-every pair from the leading third of the coordinates and computes only the pairs whose
-responsibility is not exactly 0 (see ``_log_joint_bounded``); otherwise it is one product with
-all maps stacked side by side [D+1, K*D]. The
-M-step accumulates ``G_k = Σ_i w_i r_ik [x_i; 1][x_i; 1]ᵀ`` (mass, first and second moments at
-once), either as one product over all components (when many responsibilities are non-negligible)
-or per component over only the points whose responsibility exceeds 1e-15 (their contributions
-below that are under rounding). Then one batched Cholesky of the K covariances and K triangular
-inversions prepare the next E-step.
+Per EM iteration the E-step multiplies the shifted, augmented points ``[x - shift, 1]``
+[n, D+1] by the K whitening maps ``[[L_k^{-T}], [-(mu_k - shift) L_k^{-T}]]`` [D+1, D] and takes
+a row-wise sum of squares and a log-sum-exp over K (with several components only for the pairs
+whose responsibility is not exactly 0: ``_log_joint_bounded``); the M-step accumulates
+``G_k = Σ_i w_i r_ik [x_i; 1][x_i; 1]ᵀ`` (mass, first and second moments at once); then one
+batched Cholesky of the K covariances and K triangular inversions prepare the next E-step.
 
 Numerics: second moments are accumulated uncentred around the weighted mean of the points and
 centred per component (``G_k / n_k - mu_k mu_kᵀ``); the rounding this leaves, about 1e-16 times
@@ -46,8 +41,6 @@ def _augment(X: np.ndarray, shift: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- parameter checks
-
-
 def check_int(name: str, value, lo: int, hi: int | None = None) -> int:
     """Return ``value`` as an int in [lo, hi], else raise ``ValueError`` naming ``name``."""
     ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
@@ -73,29 +66,19 @@ def check_float(name: str, value, lo: float, *, strict: bool) -> float:
 
 
 # --------------------------------------------------------------------------- the mixture
-
-
 class GaussianMixture:
     """Full-covariance Gaussian mixture fitted by weighted EM.
 
-    Parameters
-    ----------
-    reg_covar
-        Added to the diagonal of every component covariance after each M-step (> 0).
-    seed
-        Seed of the k-means++ initialisation; every cold start uses ``default_rng(seed)`` afresh,
-        so a fit depends only on its inputs and the previous fit (for a warm start).
-    kmeans_iterations
-        Weighted Lloyd iterations after the k-means++ seeding (they stop early once the
-        assignment no longer changes).
+    ``reg_covar`` (> 0) is added to the diagonal of every component covariance after each
+    M-step. ``seed`` seeds the k-means++ initialisation; every cold start uses
+    ``default_rng(seed)`` afresh, so a fit depends only on its inputs and the previous fit (for a
+    warm start). ``kmeans_iterations``: weighted Lloyd iterations after the seeding (they stop
+    early once the assignment no longer changes).
 
-    Attributes
-    ----------
-    weights_, means_, covars_
-        Mixing weights [K], means [K, D], covariances [K, D, D]; ``None`` before a fit.
-    n_iter_, converged_, lower_bound_
-        EM iterations of the last fit, whether it met ``tol``, and the weighted mean
-        log-likelihood per point at the start of its last iteration (as in scikit-learn).
+    After a fit (``None`` before): ``weights_`` [K], ``means_`` [K, D], ``covars_`` [K, D, D];
+    ``n_iter_``, ``converged_`` and ``lower_bound_`` are the EM iterations of the last fit,
+    whether it met ``tol``, and the weighted mean log-likelihood per point at the start of its
+    last iteration (as in scikit-learn).
     """
 
     def __init__(self, reg_covar: float = 1e-6, seed: int = 0, kmeans_iterations: int = 20):
@@ -111,7 +94,6 @@ class GaussianMixture:
         self._shift: np.ndarray | None = None
 
     # ----------------------------------------------------------------- construction / state
-
     @classmethod
     def from_params(cls, weights, means, covars, *, shift=None, reg_covar: float = 1e-6,
                     seed: int = 0) -> "GaussianMixture":
@@ -178,26 +160,15 @@ class GaussianMixture:
         return 0 if self.means_ is None else self.means_.shape[1]
 
     # ----------------------------------------------------------------- fitting
-
     def fit(self, points, weights=None, n_components: int = 1, max_iter: int = 100,
             tol: float = 1e-3, warm_start: bool = True) -> "GaussianMixture":
-        """Fit by weighted EM.
-
-        Parameters
-        ----------
-        points
-            [n, D] data.
-        weights
-            [n] non-negative per-point weights (default all 1). A weight of 2 is the same as the
-            point appearing twice (also in the initialisation), a weight of 0 as it being absent.
-        n_components
-            K; at least K points must have positive weight.
-        max_iter, tol
-            EM stops after ``max_iter`` iterations (E-step + M-step) or once the weighted mean
-            log-likelihood per point changes by less than ``tol``.
-        warm_start
-            Start from the current parameters when already fitted with the same K and D;
-            otherwise (or when False) initialise by weighted k-means++ and Lloyd iterations.
+        """Fit K = ``n_components`` components by weighted EM to ``points`` [n, D], of which at
+        least K must have positive weight. ``weights`` [n] (default all 1) are non-negative: a
+        weight of 2 is the same as the point appearing twice (also in the initialisation), a
+        weight of 0 as it being absent. EM stops after ``max_iter`` iterations (E-step + M-step)
+        or once the weighted mean log-likelihood per point changes by less than ``tol``.
+        ``warm_start``: start from the current parameters when already fitted with the same K and
+        D; otherwise (or when False) initialise by weighted k-means++ and Lloyd iterations.
         """
         X = as_array("points", points, 2)
         n, D = X.shape
@@ -242,7 +213,6 @@ class GaussianMixture:
         return self
 
     # ----------------------------------------------------------------- evaluation
-
     def log_likelihood(self, points) -> np.ndarray:
         """log p(x) under the mixture for points [n, D]; returns [n]."""
         return self._e_step(self._augmented(points), None)[1]
@@ -279,7 +249,6 @@ class GaussianMixture:
         return (mu[0], sigma[0]) if single else (mu, sigma)
 
     # ----------------------------------------------------------------- internals
-
     def _require_fitted(self) -> None:
         if not self.fitted:
             raise RuntimeError("GaussianMixture: not fitted yet; call fit() or from_params() first")

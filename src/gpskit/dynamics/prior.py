@@ -114,26 +114,15 @@ class MixturePrior:
 class GMMPrior(MixturePrior):
     """Gaussian-mixture dynamics prior, refitted on each batch with ``update(X, U)``.
 
-    Parameters
-    ----------
-    max_clusters
-        Upper bound on the number of mixture components K (>= 1).
-    min_points_per_cluster
-        K = clip(n_points // min_points_per_cluster, 1, max_clusters) (>= 1).
-    max_trajectories
-        The buffer keeps the newest this many trajectories (>= 1).
-    strength
-        Pseudo-count of the prior: ``m = n0 = strength`` per step and ``Phi = n0 * sigma0``
-        (> 0). With N samples the fitted covariance is ``(strength sigma0 + N empcov + ...) /
-        (N + strength)``, so the prior fills the directions the few samples do not span while
-        the data dominates where they do; it does not grow with N.
-    em_iterations, em_tol
-        EM stops after this many iterations or when the mean log-likelihood per point changes by
-        less than ``em_tol``.
-    reg_covar
-        Added to each component covariance's diagonal (> 0).
-    seed
-        Seed of the k-means++ initialisation used whenever K changes.
+    The mixture has K = clip(n_points // ``min_points_per_cluster``, 1, ``max_clusters``)
+    components (both >= 1) on a buffer of the newest ``max_trajectories`` trajectories, refitted
+    by at most ``em_iterations`` EM iterations (or until the mean log-likelihood per point changes
+    by less than ``em_tol``), ``reg_covar`` (> 0) added to each component covariance's diagonal,
+    ``seed`` seeding the k-means++ initialisation used whenever K changes. ``strength`` (> 0) is
+    the prior's pseudo-count: ``m = n0 = strength`` per step and ``Phi = n0 * sigma0``. With N
+    samples the fitted covariance is ``(strength sigma0 + N empcov + ...) / (N + strength)``, so
+    the prior fills the directions the few samples do not span while the data dominates where
+    they do; it does not grow with N.
     """
 
     def __init__(self, max_clusters: int = 8, min_points_per_cluster: int = 40,
@@ -147,7 +136,6 @@ class GMMPrior(MixturePrior):
         self._gmm: GaussianMixture | None = None
 
     # ----------------------------------------------------------------- properties
-
     @property
     def gmm(self) -> GaussianMixture | None:
         """The fitted mixture (``None`` before the first update)."""
@@ -158,7 +146,6 @@ class GMMPrior(MixturePrior):
         return self._buffer.shape[0] * self._buffer.shape[1]
 
     # ----------------------------------------------------------------- update / niw
-
     def update(self, X, U) -> "GMMPrior":
         """Add trajectories X [N, T, dX], U [N, T, dU] to the buffer and refit the mixture.
 
@@ -189,7 +176,6 @@ class GMMPrior(MixturePrior):
         return self._niw(Z)
 
     # ----------------------------------------------------------------- checkpoints
-
     def state_dict(self) -> dict:
         """Configuration, buffer and mixture as plain arrays and scalars (``np.savez``-able)."""
         return self._mixture_state(dX=self._dims[0], dU=self._dims[1])
