@@ -12,8 +12,7 @@ acts on an observation o = x[obs_index]. Two ways to approximate ``pi(u|o(x))`` 
   the states of step t, i.e. a joint Gaussian over ``[x_t; mu(o_t)]`` conditioned on x_t, with an
   optional normal-inverse-Wishart prior from :class:`PolicyPrior` (a Gaussian mixture over the
   (x, mu) pairs of recent samples of all conditions) so that N samples fewer than dX still give a
-  well-posed fit; ``S_t`` = the policy's covariance (see the function for why not plus the
-  regression's residual covariance, as the original MDGPS implementation has it).
+  well-posed fit; ``S_t`` = the policy's covariance.
 """
 
 from __future__ import annotations
@@ -28,7 +27,6 @@ from gpskit.dynamics.gmm import GaussianMixture
 from gpskit.dynamics.prior import MixturePrior
 from gpskit.policies.gaussian import GaussianPolicy, PolicyError
 from gpskit.types import LinearGaussianController
-
 
 
 def _check_XO(policy: GaussianPolicy, X, O, obs_index):
@@ -116,11 +114,8 @@ def fit_policy_linearization(X, U, policy_covar, prior: PolicyPrior | None = Non
     [x; u] (empirical, blended with the prior's NIW parameters when given) is conditioned on x
     (``regularization`` added to the x block). ``covar_t`` = ``policy_covar`` [dU, dU]: the
     policy's own noise. The conditional covariance of the fit is the error of a linear mean, not
-    noise of the policy, and is left out, a departure from the original MDGPS implementation,
-    which adds it. Added in (as gpskit first did), MDGPS's C-step, whose controllers inherit the
-    linearisation's covariance when the step is small, made the controllers noisier every
-    iteration, and the policy's covariance, fitted to the controllers' precisions, grew with them
-    (action variance 1.0 to 1.3-1.9 per joint for both in 20 iterations on peg2d).
+    noise of the policy, and is left out (the original MDGPS implementation adds it; why not:
+    docs/notes/2026-12-20-moved-from-the-code.md).
     """
     X = as_array("X", X, 3)
     U = as_array("U", U, 3)
