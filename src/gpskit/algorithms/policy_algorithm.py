@@ -84,7 +84,6 @@ class PolicyAlgorithmConfig:
 
 
 # ----------------------------------------------------------------------------- the policy
-
 def policy_spec(cfg: PolicyFitConfig, task) -> "PolicySpec":
     from gpskit.policies import PolicySpec
 
@@ -171,7 +170,6 @@ class ObservationActor:
 
 
 # ----------------------------------------------------------------------------- extra rollouts
-
 @dataclass(frozen=True, eq=False)
 class _States:
     """States and observations of some rollouts: what the policy step's training set needs of a batch."""
@@ -199,7 +197,6 @@ def update_prior(prior, batch, extra=None) -> None:
 
 
 # ----------------------------------------------------------------------------- the base
-
 class PolicyAlgorithm(Algorithm):
     """An algorithm that trains a policy on observations besides its local controllers.
 
@@ -212,7 +209,6 @@ class PolicyAlgorithm(Algorithm):
         self.obs_index = np.asarray(task.observation_index, dtype=int)
 
     # -- state
-
     def new_condition(self, controller: LinearGaussianController):
         """A condition's state before the first iteration."""
         raise NotImplementedError
@@ -244,7 +240,6 @@ class PolicyAlgorithm(Algorithm):
         return policy
 
     # -- what the runner samples
-
     def actors(self, state):
         """The local controllers, or (with ``sample_policy``, after the first iteration) the
         policy itself, acting on each state's observation."""
@@ -279,7 +274,6 @@ class PolicyAlgorithm(Algorithm):
                                  f"policy takes {state.policy.dO}")
 
     # -- the steps both algorithms take
-
     def limits(self):
         """Action limits for the policy's targets (None unless ``clip_targets``)."""
         if self.config.clip_targets:

@@ -1,16 +1,11 @@
 """The runner: wires a task, a sampler and an algorithm into a run directory.
 
-Layout of a run directory::
-
-    config.json          the RunConfig (with the run's own algorithm section only)
-    task.json            what defines the task (Task.describe()): checked when the run is loaded
-    metrics.csv          one row per finished iteration (with a ``success`` column, the share
-                         of the iteration's rollouts that succeed, for a task that defines it)
-    checkpoint.npz       algorithm state after the last finished iteration (+ the metric rows)
-    samples/iter_0000.npz  the rollouts of each iteration (X, U, distance and, where the task
-                         defines them, success and the env's return, per condition; an algorithm's
-                         extra rollouts, e.g. GPS's and MDGPS's policy_samples, as extra<c>)
-    plots/               figures drawn by ``gpskit plot``
+A run directory (docs/architecture.md, "Run directories") holds ``config.json`` (the RunConfig
+with the run's own algorithm section only), ``task.json`` (``Task.describe()``, checked when the
+run is loaded), ``metrics.csv`` (one row per finished iteration), ``checkpoint.npz`` (the
+algorithm state after the last finished iteration and the metric rows), ``samples/iter_NNNN.npz``
+(each iteration's rollouts per condition, ``cond<c>``, and an algorithm's extra rollouts,
+``extra<c>``) and ``plots/``.
 
 The checkpoint is the source of truth: it is written (atomically) after the iteration's samples,
 and metrics.csv is rewritten from it. Sampling seeds depend only on (seed, iteration,
