@@ -103,16 +103,9 @@ class _LogEvidence(torch.autograd.Function):
 
 
 def _log_evidence_reference(Zn: torch.Tensor, Yn: torch.Tensor, log_ell, log_sf, log_sn) -> torch.Tensor:
-    """:func:`log_evidence` written directly, differentiated by autograd: the tests' baseline."""
-    n = Zn.shape[0]
-    K = se_kernel(Zn, Zn, log_ell, log_sf)
-    K = K + (_noise_std(log_sn) ** 2)[:, None, None] * torch.eye(n, dtype=DT)
-    L = torch.linalg.cholesky(K)
-    y = Yn.T[:, :, None]
-    alpha = torch.cholesky_solve(y, L)
-    fit = -0.5 * (y * alpha).sum((1, 2))
-    logdet = torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum(-1)
-    return (fit - logdet - 0.5 * n * np.log(2 * np.pi)).sum()
+    """:func:`log_evidence` differentiated by autograd (through the Cholesky factor) instead of
+    :class:`_LogEvidence`'s closed form: the tests' baseline."""
+    return _log_evidence(Zn, Yn, log_ell, log_sf, log_sn, gradient=False)[0]
 
 
 def hyper_penalty(log_ell, log_sf, log_sn, ell_bound: float = 100.0, snr_bound: float = 500.0, p: int = 30):
