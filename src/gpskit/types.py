@@ -166,7 +166,6 @@ class LinearGaussianDynamics(_Arrays):
         return self.Fm.shape[2] - self.Fm.shape[1]
 
 
-
 @dataclass(frozen=True, eq=False)
 class QuadraticCost(_Arrays):
     """Quadratic cost ``l_t(z) = ½ zᵀ Cm_t z + zᵀ cv_t + cc_t`` with ``z = [x; u]`` (absolute).
@@ -203,9 +202,3 @@ class QuadraticCost(_Arrays):
         return (0.5 * np.einsum("tij,tji->t", self.Cm, sigma)
                 + 0.5 * np.einsum("ti,tij,tj->t", mu, self.Cm, mu)
                 + np.einsum("ti,ti->t", mu, self.cv) + self.cc)
-
-    def __add__(self, other: "QuadraticCost") -> "QuadraticCost":
-        return QuadraticCost._unchecked(self.Cm + other.Cm, self.cv + other.cv, self.cc + other.cc)
-
-    def scale(self, factor: float) -> "QuadraticCost":
-        return QuadraticCost._unchecked(self.Cm * factor, self.cv * factor, self.cc * factor)
