@@ -27,10 +27,9 @@ class DynamicsPrior(Protocol):
     ``niw(XUX)`` gets the points of every step, XUX [T-1, N, D] with D = dX + dU + dX and rows
     ``[x_t, u_t, x_{t+1}]``, and returns the normal-inverse-Wishart parameters per step:
     mu0 [T-1, D], Phi [T-1, D, D] (symmetric PSD), m [T-1] and n0 [T-1] (both >= 0; scalars are
-    broadcast). ``fit_dynamics`` then uses ``mu = (m mu0 + N mu_emp)/(m + N)`` and
-    ``Sigma = (Phi + N empcov + N m/(N + m) (mu_emp - mu0)(mu_emp - mu0)ᵀ)/(N + n0)``; so
-    ``Phi = n0 * sigma0`` makes ``Sigma`` a blend of the prior covariance sigma0 (weight n0) and
-    the empirical one (weight N).
+    broadcast), which ``fit_dynamics`` blends with the samples' moments (its docstring has the
+    formulas): ``Phi = n0 * sigma0`` makes the fitted covariance a blend of the prior covariance
+    sigma0 (weight n0) and the empirical one (weight N).
     """
 
     def niw(self, XUX: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]: ...
@@ -140,10 +139,6 @@ class GMMPrior(MixturePrior):
     def gmm(self) -> GaussianMixture | None:
         """The fitted mixture (``None`` before the first update)."""
         return self._gmm
-
-    @property
-    def n_points(self) -> int:
-        return self._buffer.shape[0] * self._buffer.shape[1]
 
     # ----------------------------------------------------------------- update / niw
     def update(self, X, U) -> "GMMPrior":
