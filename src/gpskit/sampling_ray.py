@@ -1,21 +1,17 @@
-"""Sampling on Ray (the optional ``gpskit[ray]`` extra), for when one machine is not enough.
+"""Sampling on Ray (the optional ``gpskit[ray]`` extra), for when one machine is not enough
+(docs/ray.md).
 
-:class:`RaySampler` has the interface and the results of :class:`gpskit.sampling.Sampler`. It
-keeps ``workers`` Ray actors, each of which builds the task (its simulator) once from the
-picklable factory and then runs chunks of rollouts for every iteration and condition until the
-sampler is closed. The seeds of a batch are split into chunks as the process pool splits them, and
-each rollout depends only on its seed, so the three samplers give the same batches bit for bit.
-
-An actor that dies (its process killed, its node lost) is replaced by a new one, which redraws the
-dead actor's chunk with the same seeds: the batch is the one it would have been. After
-``max_worker_failures`` such deaths in one sampler's life a :class:`WorkersLostError` stops the run
-(the runner keeps its last checkpoint, from which ``gpskit resume`` continues).
+:class:`RaySampler` has the interface and the results of :class:`gpskit.sampling.Sampler`: it
+keeps ``workers`` Ray actors, each of which builds the task once from the picklable factory and
+then runs chunks of rollouts, split from a batch's seeds as the process pool splits them, so the
+three samplers give the same batches bit for bit. An actor that dies is replaced by a new one,
+which redraws the dead actor's chunk with the same seeds; after ``max_worker_failures`` such
+deaths in one sampler's life a :class:`WorkersLostError` stops the run.
 
 Ray is started by whoever needs it first: the caller (``ray.init(...)``, or :func:`ray_session`,
 which the command uses for ``--ray-address``), else the first sample, which starts a local Ray of
 ``workers`` CPUs and shuts it down on :meth:`RaySampler.close`. Each actor runs its math on the
-thread count :func:`gpskit.threads.set_threads` chose in the calling process (Ray's worker defaults
-if it was never called).
+thread count :func:`gpskit.threads.set_threads` chose in the calling process.
 """
 
 from __future__ import annotations

@@ -1,20 +1,15 @@
-"""`gpskit compare`: the paper's comparison of LQR-FLM with the episodic and model-based baselines.
+"""`gpskit compare`: the paper's comparison of LQR-FLM with the episodic and model-based baselines
+(docs/comparison.md).
 
 Each (method, seed) (methods: :mod:`gpskit.experiment.methods`) is an ordinary run directory under
-``OUT/runs/`` (so ``gpskit resume`` and ``gpskit plot`` work on it) trained for
-``budget // samples`` iterations (iLQG, the reference with the true model, for
-``ilqg_iterations``). Writes in ``OUT``: ``comparison.csv`` (algo, seed, samples, distance: one
-row per iteration of every run), ``summary.csv`` and ``summary.md`` (final distance, samples to
-0.5 and 0.1, the settings used: :mod:`gpskit.experiment.summary`), ``runs.csv`` (wall time of each
-run) and, with sweeps, ``sweep.csv`` and ``chosen.json``; the face draws ``comparison.png`` from
-the rows returned.
-
-Sweeps run every value of a baseline's setting on separate seeds (``sweep_seeds``, numbered from
-1000 so they never coincide with the reported seeds), pick the value with the lowest distance
-over the last quarter of the iterations (mean over those iterations and the sweep seeds; ties:
-the lower mean distance over the whole curve), record the choice and use it for the reported
-runs. Finished runs are skipped unless ``rerun``; a run with fewer iterations than needed is
-continued.
+``OUT/runs/`` trained for ``budget // samples`` iterations (iLQG, the reference with the true
+model, for ``ilqg_iterations``). Writes in ``OUT``: ``comparison.csv`` (one row per iteration of
+every run), ``summary.csv`` and ``summary.md`` (:mod:`gpskit.experiment.summary`), ``runs.csv``
+(wall time of each run) and, with sweeps, ``sweep.csv`` and ``chosen.json``. Sweeps run every
+value of a baseline's setting on seeds numbered from ``SWEEP_SEED0`` and use the value with the
+lowest :func:`late_distance` averaged over those seeds (ties: the lower mean distance over the
+whole curve). Finished runs are skipped unless ``rerun``; a run with fewer iterations than
+needed is continued.
 """
 
 from __future__ import annotations

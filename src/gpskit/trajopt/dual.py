@@ -1,13 +1,10 @@
 """The dual search on eta: the KL-constrained trajectory updates of LQR-FLM and GPS.
 
 Minimise E[l] subject to Σ_t E[KL(p(u|x_t) ‖ p_prev(u|x_t))] ≤ ε. For a multiplier eta the
-Lagrangian's minimiser is the max-entropy LQR solution of ``l/eta − log p_prev``; its KL
-falls as eta grows. The search works on log eta: from the previous eta it steps by decades until
-the bound is bracketed, then narrows the bracket by regula falsi on (log eta, log KL) with the
-Illinois modification, falling back to bisection. Each evaluation is one backward pass, one
-forward pass and one KL. An eta whose Q_uu is not positive definite is counted and treated as
-"eta too small" (the KL term is what makes Q_uu definite), so the search moves up.
-GPS's step adds a KL term to the linearised policy to the cost; its search is the same.
+Lagrangian's minimiser is the max-entropy LQR solution of ``l/eta − log p_prev``, whose KL falls
+as eta grows; :func:`search_log_eta` finds the eta that meets the bound, each evaluation one
+backward pass, one forward pass and one KL. GPS's step adds a KL term to the linearised policy
+to the cost; its search is the same.
 """
 
 from __future__ import annotations
