@@ -8,7 +8,8 @@ The data are ``--rollouts`` rollouts of the task's initial PD controller (the ru
 * **cost + gradient**: one evaluation of the expected cost over the T steps and its gradient in
   the policy (``propagate`` then ``backward``), which the policy optimisation repeats once per
   L-BFGS function evaluation; with ``--reference`` also the same through the plain moment
-  matching (``reference=True``), its value and gradient compared with the fast one's;
+  matching (tests/plain.py's ``moment_match_std``), its value and gradient compared with the
+  fast one's;
 * with ``--policy``, the whole policy optimisation (``optimise_policy``): its propagations and
   its wall and CPU time;
 * with ``--against TREE``, the cost + gradient of TREE's ``gp.py`` (another checkout's
@@ -64,6 +65,14 @@ def load_gp_module(path: Path):
     return mod
 
 
+def plain_moment_match():
+    """The plain moment matching the tests check the fast one against (tests/plain.py)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from plain import moment_match_std
+
+    return moment_match_std
+
+
 def timed(f, repeats: int):
     """(result of the last call, min wall, median wall, min CPU) over ``repeats`` calls, in s."""
     wall, cpu, out = [], [], None
@@ -117,7 +126,7 @@ def main(argv=None) -> int:
 
     def cost_and_gradient(reference: bool):
         K, k = (torch.tensor(a, requires_grad=True) for a in (ctrl.K, ctrl.k))
-        total = G.propagate(gp, K, k, Su, m0, S0, sat, reference=reference)
+        total = G.propagate(gp, K, k, Su, m0, S0, sat, match=plain_moment_match() if reference else None)
         total.backward()
         return float(total.detach()), K.grad.numpy(), k.grad.numpy()
 

@@ -160,11 +160,11 @@ def main(argv=None) -> int:
     Su = torch.tensor(ctrl.covar)
     inputs, plain_mm = [], G.moment_match
 
-    def record(gp_, m, S, reference=False):
+    def record(gp_, m, S, match=None):
         s = gp_.std
         in_std = torch.as_tensor(s.in_std)
         inputs.append(((m - torch.as_tensor(s.in_mean)) / in_std, S / (in_std[:, None] * in_std[None, :])))
-        return plain_mm(gp_, m, S, reference)
+        return plain_mm(gp_, m, S, match)
 
     G.moment_match = record
     try:

@@ -70,3 +70,58 @@ def log_joint(weights, means, covars, X):
         out[:, k] = (np.log(weights[k]) - np.log(np.diag(L[k])).sum() - 0.5 * X.shape[1] * np.log(2 * np.pi)
                      - 0.5 * (z * z).sum(axis=0))
     return out
+
+
+def moment_match_std(gp, m, S):
+    """gpskit.algorithms.pilco.gp._moment_match_std written directly, every term through
+    autograd: the reference the fast version is tested and benchmarked against (much slower and
+    far more memory under autograd at the peg3d sizes)."""
+    import torch
+
+    from gpskit.algorithms.pilco.gp import DT, _noise_std, _pairs
+
+    E, M = gp.beta.shape
+    D = m.shape[0]
+    eye = torch.eye(D, dtype=DT)
+    ell2 = torch.exp(2 * gp.log_ell)                                   # [E, D]
+    iL = 1.0 / ell2
+    sf2 = torch.exp(2 * gp.log_sf)
+    nu = gp.Z - m                                                       # [M, D]
+    # Mean: q_ai = sf² |S Λ⁻¹ + I|^(-1/2) exp(−½ ν_iᵀ (S + Λ)⁻¹ ν_i)
+    B = S[None] + torch.diag_embed(ell2)                                # [E, D, D]
+    LB = torch.linalg.cholesky(B)
+    t = torch.cholesky_solve(nu.T.expand(E, D, M), LB)                  # (S+Λ)⁻¹ ν  [E, D, M]
+    logdetB = 2 * torch.log(torch.diagonal(LB, dim1=1, dim2=2)).sum(-1)
+    logc = torch.log(sf2) - 0.5 * (logdetB - torch.log(ell2).sum(-1))   # [E]
+    q = torch.exp(logc[:, None] - 0.5 * (nu.T[None] * t).sum(1))       # [E, M]
+    bq = gp.beta * q
+    Mn = bq.sum(-1)
+    V = S @ (t @ bq[:, :, None])[..., 0].T                              # cov(z, Δ) [D, E]
+    # Covariance: Q_ab,ij = k_a(z_i, m) k_b(z_j, m) |R|^(-1/2) exp(½ ζᵀ R⁻¹ S ζ), ζ = Λa⁻¹ν_i + Λb⁻¹ν_j.
+    # With W_xy = Λx⁻¹ (R⁻¹S) Λy⁻¹ the exponent is ½ν_iᵀW_aa ν_i + ½ν_jᵀW_bb ν_j + ν_iᵀW_ab ν_j; each
+    # product with ν is one large matrix product over all pairs (a few batched small ones are slower).
+    ia, ib = _pairs(E)
+    P = ia.shape[0]
+    logk = torch.log(sf2)[:, None] - 0.5 * ((nu * nu) @ iL.T).T           # [E, M]
+    R = S[None] * (iL[ia] + iL[ib])[:, None, :] + eye                   # S diag(iLa + iLb) + I  [P, D, D]
+    Tm = torch.linalg.solve(R, S.expand(P, D, D))                       # R⁻¹ S
+    Tm = 0.5 * (Tm + Tm.transpose(1, 2))
+    logdetR = torch.linalg.slogdet(R)[1]
+    la, lb = iL[ia][:, :, None], iL[ib][:, None, :]
+    W = torch.cat([la * Tm * lb, la * Tm * la.transpose(1, 2), lb.transpose(1, 2) * Tm * lb])  # [3P, D, D]
+    nuW = (nu @ W.permute(1, 0, 2).reshape(D, 3 * P * D)).reshape(M, 3 * P, D).permute(1, 0, 2)  # [3P, M, D]
+    cross = (nuW[:P].reshape(P * M, D) @ nu.T).reshape(P, M, M)
+    qa = (nuW[P:2 * P] * nu).sum(-1)                                     # [P, M]
+    qb = (nuW[2 * P:] * nu).sum(-1)
+    logQ = (logk[ia][:, :, None] + logk[ib][:, None, :] + 0.5 * (qa[:, :, None] + qb[:, None, :])
+            + cross - 0.5 * logdetR[:, None, None])
+    Q = torch.exp(logQ)
+    Eff = ((gp.beta[ia][:, :, None] * gp.beta[ib][:, None, :]) * Q).sum((1, 2))
+    C = torch.zeros(E, E, dtype=DT)
+    C = C.index_put((ia, ib), Eff).index_put((ib, ia), Eff)
+    C = C - Mn[:, None] * Mn[None, :]
+    diag = ia == ib
+    trace = (gp.iK[ia[diag]] * Q[diag].transpose(1, 2)).sum((1, 2))
+    C = C + torch.diag(sf2 - trace + _noise_std(gp.log_sn) ** 2)
+    C = 0.5 * (C + C.T)
+    return Mn, C, V

@@ -9,12 +9,13 @@ torch = pytest.importorskip("torch")
 from gpskit.algorithms.pilco import PILCO, PILCOConfig  # noqa: E402
 from gpskit.algorithms.pilco.algorithm import GPHyper  # noqa: E402
 from gpskit.algorithms.pilco.gp import (Standardizer, _log_evidence_reference, _moment_match_std,  # noqa: E402
-                                        _moment_match_std_reference, _noise_std, fit_hyperparameters,
-                                        log_evidence, moment_match, posterior, propagate, saturating_cost_for)
+                                        _noise_std, fit_hyperparameters, log_evidence, moment_match,
+                                        posterior, propagate, saturating_cost_for)
 from gpskit.experiment.runner import sample_seeds  # noqa: E402
 from gpskit.experiment.storage import load_npz, save_npz  # noqa: E402
 from gpskit.sampling import Sampler, rollout  # noqa: E402
 from lq_toy import LinearToy  # noqa: E402
+from plain import moment_match_std as plain_moment_match  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -105,7 +106,7 @@ def _moments_and_gradients(f, gp, m, S, w):
 
 def covariance_long_double(gp, m, S):
     """The predicted covariance of moment matching (standardised units), term by term as
-    in :func:`_moment_match_std_reference` but in numpy's long double (80-bit on x86-64)."""
+    in tests/plain.py's ``moment_match_std`` but in numpy's long double (80-bit on x86-64)."""
     ld = np.longdouble
     Z, beta, iK = (t.numpy().astype(ld) for t in (gp.Z, gp.beta, gp.iK))
     ell2, sf2 = np.exp(2 * gp.log_ell.numpy().astype(ld)), np.exp(2 * gp.log_sf.numpy().astype(ld))
@@ -175,7 +176,7 @@ def test_fast_moment_matching_equals_the_plain_version(fitted, case):
     for S in (0.1 * A @ A.T / D + 0.01 * np.eye(D), 1e-8 * np.eye(D) + 1e-3 * np.outer(A[0], A[0])):
         m = torch.tensor(gp.Z.numpy().mean(0) + 0.3 * rng.standard_normal(D))
         fast = _moments_and_gradients(_moment_match_std, gp, m, torch.tensor(S), w)
-        plain = _moments_and_gradients(_moment_match_std_reference, gp, m, torch.tensor(S), w)
+        plain = _moments_and_gradients(plain_moment_match, gp, m, torch.tensor(S), w)
         exact = None
         for name, a, b in zip(["mean", "cov", "in-out cov", "d/dm", "d/dS"], fast, plain):
             tol = 1e-9 * np.abs(b).max()
@@ -247,7 +248,8 @@ def test_propagation_matches_rollouts_on_a_learned_linear_model():
     for reference in (False, True):
         K, k = (torch.tensor(a, requires_grad=True) for a in (ctrl.K, ctrl.k))
         total = propagate(gp, K, k, torch.tensor(ctrl.covar), torch.tensor(task.start),
-                          1e-8 * torch.eye(4, dtype=torch.float64), sat, reference=reference)
+                          1e-8 * torch.eye(4, dtype=torch.float64), sat,
+                          match=plain_moment_match if reference else None)
         total.backward()
         grads.append([total.detach().numpy(), K.grad.numpy(), k.grad.numpy()])
     for a, b in zip(*grads):

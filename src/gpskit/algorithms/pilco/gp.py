@@ -212,16 +212,17 @@ def posterior(Zn: np.ndarray, Yn: np.ndarray, hyp: GPHyper, std: Standardizer, i
 
 
 # ============================================================================ moment matching
-def moment_match(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, reference: bool = False):
+def moment_match(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, match=None):
     """Mean [E], covariance [E, E] and input-output covariance cov(z, Δ) [D, E] of the GP's
-    prediction Δ at a Gaussian input z ~ N(m, S) (original units); ``reference`` computes it with
-    :func:`_moment_match_std_reference` (the tests' and the benchmark's baseline)."""
+    prediction Δ at a Gaussian input z ~ N(m, S) (original units). ``match(gp, m, S)``: the
+    moment matching in standardised units (default :func:`_moment_match_std`; the tests and
+    benchmarks/bench_pilco.py pass the plain one of tests/plain.py)."""
     s = gp.std
     in_std = torch.as_tensor(s.in_std, dtype=DT)
     out_std = torch.as_tensor(s.out_std, dtype=DT)
     mn = (m - torch.as_tensor(s.in_mean, dtype=DT)) / in_std
     Sn = S / (in_std[:, None] * in_std[None, :])
-    Mn, Cn, Vn = (_moment_match_std_reference if reference else _moment_match_std)(gp, mn, Sn)
+    Mn, Cn, Vn = (match or _moment_match_std)(gp, mn, Sn)
     Mo = torch.as_tensor(s.out_mean, dtype=DT) + out_std * Mn
     So = Cn * (out_std[:, None] * out_std[None, :])
     Co = Vn * (in_std[:, None] * out_std[None, :])
@@ -241,7 +242,7 @@ def _pairs(E: int):
 def _moment_match_std(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor):
     """Mean [E], covariance [E, E] and cov(z, Δ) [D, E] at z ~ N(m, S), standardised units.
 
-    The same formulas as :func:`_moment_match_std_reference`; the covariance's sums over pairs of
+    The formulas of tests/plain.py's ``moment_match_std``; the covariance's sums over pairs of
     inducing inputs, which dominate at the peg3d sizes (351 output pairs x 50 x 50 terms), are
     one :class:`_PairSums` whose gradient is formed in the forward pass from the same
     intermediates, so that autograd keeps no [pairs, M, M] tensors."""
@@ -398,57 +399,6 @@ class _PairSums(torch.autograd.Function):
         return gF @ Jm, 0.25 * (gS + gS.T), None
 
 
-def _moment_match_std_reference(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor):
-    """:func:`_moment_match_std` written directly, every term through autograd: the reference
-    the fast version is tested and benchmarked against (much slower and far more memory under
-    autograd at the peg3d sizes)."""
-    E, M = gp.beta.shape
-    D = m.shape[0]
-    eye = torch.eye(D, dtype=DT)
-    ell2 = torch.exp(2 * gp.log_ell)                                   # [E, D]
-    iL = 1.0 / ell2
-    sf2 = torch.exp(2 * gp.log_sf)
-    nu = gp.Z - m                                                       # [M, D]
-    # Mean: q_ai = sf² |S Λ⁻¹ + I|^(-1/2) exp(−½ ν_iᵀ (S + Λ)⁻¹ ν_i)
-    B = S[None] + torch.diag_embed(ell2)                                # [E, D, D]
-    LB = torch.linalg.cholesky(B)
-    t = torch.cholesky_solve(nu.T.expand(E, D, M), LB)                  # (S+Λ)⁻¹ ν  [E, D, M]
-    logdetB = 2 * torch.log(torch.diagonal(LB, dim1=1, dim2=2)).sum(-1)
-    logc = torch.log(sf2) - 0.5 * (logdetB - torch.log(ell2).sum(-1))   # [E]
-    q = torch.exp(logc[:, None] - 0.5 * (nu.T[None] * t).sum(1))       # [E, M]
-    bq = gp.beta * q
-    Mn = bq.sum(-1)
-    V = S @ (t @ bq[:, :, None])[..., 0].T                              # cov(z, Δ) [D, E]
-    # Covariance: Q_ab,ij = k_a(z_i, m) k_b(z_j, m) |R|^(-1/2) exp(½ ζᵀ R⁻¹ S ζ), ζ = Λa⁻¹ν_i + Λb⁻¹ν_j.
-    # With W_xy = Λx⁻¹ (R⁻¹S) Λy⁻¹ the exponent is ½ν_iᵀW_aa ν_i + ½ν_jᵀW_bb ν_j + ν_iᵀW_ab ν_j; each
-    # product with ν is one large matrix product over all pairs (a few batched small ones are slower).
-    ia, ib = _pairs(E)
-    P = ia.shape[0]
-    logk = torch.log(sf2)[:, None] - 0.5 * ((nu * nu) @ iL.T).T           # [E, M]
-    R = S[None] * (iL[ia] + iL[ib])[:, None, :] + eye                   # S diag(iLa + iLb) + I  [P, D, D]
-    Tm = torch.linalg.solve(R, S.expand(P, D, D))                       # R⁻¹ S
-    Tm = 0.5 * (Tm + Tm.transpose(1, 2))
-    logdetR = torch.linalg.slogdet(R)[1]
-    la, lb = iL[ia][:, :, None], iL[ib][:, None, :]
-    W = torch.cat([la * Tm * lb, la * Tm * la.transpose(1, 2), lb.transpose(1, 2) * Tm * lb])  # [3P, D, D]
-    nuW = (nu @ W.permute(1, 0, 2).reshape(D, 3 * P * D)).reshape(M, 3 * P, D).permute(1, 0, 2)  # [3P, M, D]
-    cross = (nuW[:P].reshape(P * M, D) @ nu.T).reshape(P, M, M)
-    qa = (nuW[P:2 * P] * nu).sum(-1)                                     # [P, M]
-    qb = (nuW[2 * P:] * nu).sum(-1)
-    logQ = (logk[ia][:, :, None] + logk[ib][:, None, :] + 0.5 * (qa[:, :, None] + qb[:, None, :])
-            + cross - 0.5 * logdetR[:, None, None])
-    Q = torch.exp(logQ)
-    Eff = ((gp.beta[ia][:, :, None] * gp.beta[ib][:, None, :]) * Q).sum((1, 2))
-    C = torch.zeros(E, E, dtype=DT)
-    C = C.index_put((ia, ib), Eff).index_put((ib, ia), Eff)
-    C = C - Mn[:, None] * Mn[None, :]
-    diag = ia == ib
-    trace = (gp.iK[ia[diag]] * Q[diag].transpose(1, 2)).sum((1, 2))
-    C = C + torch.diag(sf2 - trace + _noise_std(gp.log_sn) ** 2)
-    C = 0.5 * (C + C.T)
-    return Mn, C, V
-
-
 # ============================================================================ propagation and cost
 @dataclass(frozen=True, eq=False)
 class SaturatingCost:
@@ -523,10 +473,10 @@ def saturating_cost_for(cost, width: float, action_weight: float = 0.0, T: int |
 
 
 def propagate(gp: GPPosterior, K: torch.Tensor, k: torch.Tensor, Su: torch.Tensor, m0: torch.Tensor,
-              S0: torch.Tensor, cost: SaturatingCost, return_path: bool = False, reference: bool = False):
+              S0: torch.Tensor, cost: SaturatingCost, return_path: bool = False, match=None):
     """Expected cost Σ_t E[c_t] of the linear policy (K [T, dU, dX], k [T, dU], noise Su [T, dU, dU])
     under the GP model from x_0 ~ N(m0, S0); with ``return_path`` also the state means and
-    covariances [T, dX], [T, dX, dX]; ``reference``: through :func:`_moment_match_std_reference`."""
+    covariances [T, dX], [T, dX, dX]; ``match``: as for :func:`moment_match`."""
     T, dU, dX = K.shape
     m, S = m0, S0
     total = torch.zeros((), dtype=DT)
@@ -545,7 +495,7 @@ def propagate(gp: GPPosterior, K: torch.Tensor, k: torch.Tensor, Su: torch.Tenso
             break
         mz = torch.cat([m, mu_u])
         Sz = torch.cat([torch.cat([S, SKt], 1), torch.cat([SKt.T, Suu], 1)], 0)
-        Md, Sd, Cd = moment_match(gp, mz, Sz, reference)
+        Md, Sd, Cd = moment_match(gp, mz, Sz, match)
         Cx = Cd[:dX]
         m = m + Md
         S = S + Sd + Cx + Cx.T
