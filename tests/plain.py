@@ -125,3 +125,11 @@ def moment_match_std(gp, m, S):
     C = C + torch.diag(sf2 - trace + _noise_std(gp.log_sn) ** 2)
     C = 0.5 * (C + C.T)
     return Mn, C, V
+
+
+def log_evidence(Zn, Yn, log_ell, log_sf, log_sn):
+    """gpskit.algorithms.pilco.gp.log_evidence differentiated by autograd (through the Cholesky
+    factor) instead of by its closed-form gradient."""
+    from gpskit.algorithms.pilco.gp import _log_evidence
+
+    return _log_evidence(Zn, Yn, log_ell, log_sf, log_sn, gradient=False)[0]

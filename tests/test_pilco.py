@@ -8,14 +8,14 @@ torch = pytest.importorskip("torch")
 
 from gpskit.algorithms.pilco import PILCO, PILCOConfig  # noqa: E402
 from gpskit.algorithms.pilco.algorithm import GPHyper  # noqa: E402
-from gpskit.algorithms.pilco.gp import (Standardizer, _log_evidence_reference, _moment_match_std,  # noqa: E402
+from gpskit.algorithms.pilco.gp import (Standardizer, _moment_match_std,  # noqa: E402
                                         _noise_std, fit_hyperparameters, log_evidence, moment_match,
                                         posterior, propagate, saturating_cost_for)
 from gpskit.experiment.runner import sample_seeds  # noqa: E402
 from gpskit.experiment.storage import load_npz, save_npz  # noqa: E402
 from gpskit.sampling import Sampler, rollout  # noqa: E402
 from lq_toy import LinearToy  # noqa: E402
-from plain import moment_match_std as plain_moment_match  # noqa: E402
+from plain import log_evidence as plain_log_evidence, moment_match_std as plain_moment_match  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -200,7 +200,7 @@ def test_closed_form_evidence_gradient_equals_autograd():
     Y = torch.tensor(np.tanh(Z.numpy() @ rng.standard_normal((D, E)) / 4) + 0.1 * rng.standard_normal((n, E)))
     init = [rng.normal(np.log(3.0), 0.5, (E, D)), rng.normal(0, 0.3, E), rng.normal(np.log(0.1), 0.3, E)]
     res = []
-    for f in (log_evidence, _log_evidence_reference):
+    for f in (log_evidence, plain_log_evidence):
         ps = [torch.tensor(a, requires_grad=True) for a in init]
         v = f(Z, Y, *ps)
         v.backward()

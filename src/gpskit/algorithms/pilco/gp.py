@@ -102,12 +102,6 @@ class _LogEvidence(torch.autograd.Function):
         return g * g_ell, g * g_sf, g * g_sn, None, None
 
 
-def _log_evidence_reference(Zn: torch.Tensor, Yn: torch.Tensor, log_ell, log_sf, log_sn) -> torch.Tensor:
-    """:func:`log_evidence` differentiated by autograd (through the Cholesky factor) instead of
-    :class:`_LogEvidence`'s closed form: the tests' baseline."""
-    return _log_evidence(Zn, Yn, log_ell, log_sf, log_sn, gradient=False)[0]
-
-
 def hyper_penalty(log_ell, log_sf, log_sn, ell_bound: float = 100.0, snr_bound: float = 500.0, p: int = 30):
     """The original's curb on the hyperparameters: (log(ell)/log(ell_bound))^p and
     (log(sf/sn)/log(snr_bound))^p (inputs are standardised, so ell is in units of the data std)."""
