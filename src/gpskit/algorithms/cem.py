@@ -1,12 +1,11 @@
 """The cross-entropy method (Rubinstein 1999; for policy search e.g. Mannor et al. 2003) over
 time-varying linear-Gaussian controllers.
 
-The ``elite_fraction`` of the samples with the lowest cost (total, or cost-to-go per step) get
-equal weights and the rest none (:func:`~gpskit.algorithms.episodic.cem_weights`); the controller
-is refitted to the elites by the weighted maximum-likelihood step shared with REPS and RWR (see
-:mod:`gpskit.algorithms.episodic`). With few elites the fitted covariance collapses within a few
-iterations; ``extra_noise`` adds that variance to every action dimension after each refit (the
-"noisy cross-entropy method" of Szita & Lőrincz 2006), decayed by ``noise_decay`` per iteration.
+Equal weights on the ``elite_fraction`` of the samples with the lowest cost
+(:func:`~gpskit.algorithms.episodic.cem_weights`), then the refit shared with REPS and RWR. With
+few elites the fitted covariance collapses within a few iterations; ``extra_noise`` adds that
+variance to every action dimension after each refit (the "noisy cross-entropy method" of Szita &
+Lőrincz 2006), decayed by ``noise_decay`` per iteration.
 """
 
 from __future__ import annotations

@@ -1,11 +1,9 @@
 """Reward-weighted regression (Peters & Schaal 2007) over time-varying linear-Gaussian controllers.
 
-Weights are the exponentiated, normalised negative costs
-``w_i ∝ exp(−(c_i − min c) / (τ (max c − min c)))`` (:func:`~gpskit.algorithms.episodic.rwr_weights`):
-dividing by the cost range of the batch makes the temperature ``τ`` independent of the cost's
-scale (the original transforms rewards with a fixed exponential, whose scale must be tuned per
-task). The refit is the weighted maximum-likelihood fit with a prior at the previous controller
-shared with REPS and CEM (see :mod:`gpskit.algorithms.episodic`).
+Weights are the exponentiated, normalised negative costs over the batch's cost range
+(:func:`~gpskit.algorithms.episodic.rwr_weights`), which makes the temperature independent of
+the cost's scale (the original's fixed exponential must be tuned per task); then the refit
+shared with REPS and CEM (:mod:`gpskit.algorithms.episodic`).
 """
 
 from __future__ import annotations

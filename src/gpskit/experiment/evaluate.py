@@ -69,16 +69,11 @@ def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None
     caller after it drew the figures).
 
     The top-level numbers are for the *final* controllers (after the last update, which no
-    training rollout has tried). ``last_sampled`` holds the same numbers for the controllers
-    that drew the last iteration's samples, when the algorithm keeps them, since an update can
-    make things worse and a user should see both.
-
-    Tasks with an environment reward (``gym:ENV_ID``) also get the episode returns by that reward:
-    per condition ``return_noiseless`` and ``returns``, and their mean and median.
-
-    Runs whose algorithm learns a policy (gps, mdgps), or any run given a ``policy`` file, also
-    get the policy's numbers (``policy``: on the run's conditions; with ``holes`` = K, ``holes``:
-    on K held-out hole positions); see :func:`gpskit.experiment.policy_eval.evaluate_policy`.
+    training rollout has tried); ``last_sampled`` holds the same for the controllers that drew
+    the last iteration's samples, when the algorithm keeps them, since an update can make things
+    worse. Tasks with an environment reward also get the episode returns; runs that learn a
+    policy, or any run given a ``policy`` file, the policy's numbers
+    (:func:`gpskit.experiment.policy_eval.evaluate_policy`).
     """
     run = Run.load(path)
     if run.iteration == 0:

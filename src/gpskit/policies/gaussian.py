@@ -8,11 +8,9 @@ fit sets it in closed form (see :mod:`gpskit.policies.fit`).
 
 Everything is float64, so the policy's means agree with the numpy math layers to rounding.
 
-Files: :meth:`GaussianPolicy.save` writes safetensors with a JSON ``spec`` (architecture and the
-observation layout: the names of the observation entries and the task) in the header metadata,
-and :meth:`GaussianPolicy.load` refuses, with a :class:`PolicyError` naming the problem, anything
-that is not such a file. :meth:`to_arrays` / :meth:`from_arrays` give the same content as plain
-numpy arrays for checkpoints of an algorithm's state. Nothing is ever pickled.
+Files: :meth:`GaussianPolicy.save` writes safetensors with a JSON :class:`PolicySpec` in the
+header metadata; :meth:`to_arrays` / :meth:`from_arrays` give the same content as plain numpy
+arrays for checkpoints. Nothing is ever pickled.
 """
 
 from __future__ import annotations

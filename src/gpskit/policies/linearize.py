@@ -2,17 +2,11 @@
 
 The trajectory optimiser works with linear-Gaussian controllers on the full state x; the policy
 acts on an observation o = x[obs_index]. Two ways to approximate ``pi(u|o(x))`` by
-``N(K_t x + k_t, S_t)`` per time step:
-
-* :func:`linearize_policy` (used by GPS): the mean of the policy's Jacobians at the samples of
-  step t, chained through the observation map, and ``k_t`` such that the linear model passes
-  through the mean of the policy's mean actions at the mean state; ``S_t`` = the policy's
-  covariance.
-* :func:`fit_policy_linearization` (used by MDGPS): a regression of the policy's mean actions on
-  the states of step t, i.e. a joint Gaussian over ``[x_t; mu(o_t)]`` conditioned on x_t, with an
-  optional normal-inverse-Wishart prior from :class:`PolicyPrior` (a Gaussian mixture over the
-  (x, mu) pairs of recent samples of all conditions) so that N samples fewer than dX still give a
-  well-posed fit; ``S_t`` = the policy's covariance.
+``N(K_t x + k_t, S_t)`` per time step, ``S_t`` the policy's covariance: :func:`linearize_policy`
+(GPS) from the policy's Jacobians at the samples, and :func:`fit_policy_linearization` (MDGPS),
+a regression of the policy's mean actions on the states with an optional prior
+(:class:`PolicyPrior`, a Gaussian mixture over the (x, mu) pairs of recent samples of all
+conditions) so that fewer samples than dX still give a well-posed fit.
 """
 
 from __future__ import annotations

@@ -9,12 +9,9 @@ where the tracked sites are given by name and ``axes`` picks the world coordinat
 then their velocities in the same order. Index arrays into the state are exposed as ``q_index``,
 ``qdot_index``, ``site_pos_index`` and ``site_vel_index`` ([n_sites, n_axes]).
 
-One control step holds the action for ``substeps`` simulator steps. The simulator clips the
-action to the actuators' ``ctrlrange``; an action that is not finite or beyond
-:data:`~gpskit.tasks.physics.MAX_ACTION` raises :class:`~gpskit.tasks.base.SimulationError`, as
-does any NaN/inf or MuJoCo warning during a step (:class:`~gpskit.tasks.physics.Physics` does the
-simulating, checking, state saving and rendering; this class gives it a state layout and
-conditions).
+One control step holds the action for ``substeps`` simulator steps, which clip it to the
+actuators' ``ctrlrange``. :class:`~gpskit.tasks.physics.Physics` does the simulating, checking,
+state saving and rendering; this class gives it a state layout and conditions.
 """
 
 from __future__ import annotations

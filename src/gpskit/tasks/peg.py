@@ -6,10 +6,10 @@ State: joint positions, joint velocities, then the world positions of the peg ti
 0.2 up the peg (x, z in 2D; x, y, z in 3D), then their velocities. Action: joint torques,
 clipped to +-10 by the simulator.
 
-Cost (as in Levine & Abbeel 2014): ``1e-3 * |u|^2 / 2`` plus, on both peg points,
-``10 * d^2 / 2 + log(d^2 + 1e-5) / 2`` where ``d`` is the distance to the point's position with
-the peg fully inserted (tip at the bottom of the hole, peg vertical); the last step counts 10x.
-Metric (:meth:`distance`): distance from the tip to the bottom of the hole at the last step.
+Cost (as in Levine & Abbeel 2014; docs/tasks.md, "Cost and metric"): an action term and, on
+both peg points, an L2 and a log term of the distance to the point's position with the peg fully
+inserted. Metric (:meth:`distance`): distance from the tip to the bottom of the hole at the last
+step.
 
 Conditions: each is a start configuration and a hole position (``q0`` and ``hole_x`` /
 ``hole_xy``; a single value is shared by all conditions). The hole moves by moving the body
