@@ -394,6 +394,7 @@ def _compare(args) -> int:
     from gpskit.experiment.methods import parse_counts, parse_methods, parse_sweeps
     from gpskit.experiment.summary import summary_markdown
     from gpskit.plots import plot_comparison
+    from gpskit.sampling_ray import ray_session
 
     _check_at_least(args, 1, "ilqg_iterations", "workers")
     _check_at_least(args, 0, "ray_retries")
@@ -416,12 +417,7 @@ def _compare(args) -> int:
                        ilqg_iterations=args.ilqg_iterations, rerun=args.rerun, workers=args.workers,
                        ray=on_ray, ray_retries=args.ray_retries)
     t0 = time.perf_counter()
-    if on_ray:
-        from gpskit.sampling_ray import ray_session
-
-        with ray_session(args.ray_address or args.ray or None, what="--ray"):
-            result = run_compare(spec)
-    else:
+    with ray_session(args.ray_address or args.ray or None, what="--ray") if on_ray else contextlib.nullcontext():
         result = run_compare(spec)
     if spec.task.startswith("gym:"):
         label, levels = "final distance", ()

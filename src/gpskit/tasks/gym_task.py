@@ -289,14 +289,13 @@ class GymTask(Task):
         get_obs = getattr(base, "_get_obs", None)
         if get_obs is None:
             raise ValueError(f"{self.name}: the env has no _get_obs, so the joints cannot be found in its observation")
+        ids = []
         if joints is None:
-            ids = []
             for a in range(m.nu):
                 if int(m.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT):
                     raise ValueError(f"{self.name}: actuator {a} does not drive a joint directly")
                 ids.append(int(m.actuator_trnid[a, 0]))
         else:
-            ids = []
             for name in joints:
                 j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, str(name))
                 if j < 0:

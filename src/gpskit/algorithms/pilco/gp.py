@@ -442,20 +442,17 @@ def saturating_cost_for(cost, width: float, action_weight: float = 0.0, T: int |
     w2 = float(width) ** 2
     for c in terms:
         if isinstance(c, StateTargetCost):
-            for idx, tgt in zip(c.points, c.targets):
-                if np.asarray(tgt).ndim != 1:
-                    raise ValueError("pilco: time-varying targets are not supported by the saturating cost")
-                index.append(np.asarray(idx))
-                targets.append(np.asarray(tgt, dtype=float))
-                Ws.append(np.eye(len(idx)) / w2)
+            points = [(np.asarray(idx), tgt, np.eye(len(idx)) / w2) for idx, tgt in zip(c.points, c.targets)]
         elif isinstance(c, StateQuadraticCost):
-            if c.target.ndim != 1:
-                raise ValueError("pilco: time-varying targets are not supported by the saturating cost")
-            index.append(np.arange(c.dX))
-            targets.append(np.asarray(c.target, dtype=float))
-            Ws.append(c.Q / w2)
+            points = [(np.arange(c.dX), c.target, c.Q / w2)]
         else:
             continue
+        for idx, tgt, W in points:
+            if np.asarray(tgt).ndim != 1:
+                raise ValueError("pilco: time-varying targets are not supported by the saturating cost")
+            index.append(idx)
+            targets.append(np.asarray(tgt, dtype=float))
+            Ws.append(W)
         if c.ramp is not None:
             ramp = c.ramp
     if not index:
