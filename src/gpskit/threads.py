@@ -3,8 +3,7 @@
 gpskit's matrices are small (33 x 33 in the backward pass, MLPs of a few hundred units), so
 threads inside one product gain little, and when processes share the cores (a second run,
 sampling workers, other programs) the libraries' default of one thread per core makes threads
-wait for each other: a short MDGPS run on hole2d took 4-10 times as long with the defaults as
-with one thread when a second run shared the 2 cores (BENCHMARKS.md, "Threads").
+wait for each other (BENCHMARKS.md, "Threads", measures it).
 
 The ``gpskit`` command calls :func:`set_threads` before it does anything else, with ``--threads``,
 else ``GPSKIT_THREADS``, else 1. Importing gpskit changes nothing: the thread counts belong to

@@ -108,12 +108,10 @@ def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int, limits=None):
     together.
 
     ``limits = (low [dU], high [dU], x_nominal [T, dX])`` makes the step control-limited (as in
-    Tassa, Mansard and Todorov 2014): where the unconstrained mean action at the nominal state
-    leaves the box, the action at that state is the box-constrained minimiser of the Q-function;
-    the dimensions it holds at a bound get a constant action and no feedback gain, the free
-    ones the gains of the Q-function with the clamped ones fixed, and the value function is
-    that of the resulting controller. The covariance stays Q_uu⁻¹ (the actuator clips the noise
-    of a clamped dimension). Steps whose mean action is inside the box are computed exactly as
+    Tassa, Mansard and Todorov 2014; docs/algorithms.md, "The control-limited step"): where the
+    mean action at the nominal state leaves the box, the dimensions :func:`box_qp` holds at a
+    bound get a constant action and no feedback gain, and the value function is that of the
+    resulting controller. Steps whose mean action is inside the box are computed exactly as
     without limits.
     """
     T = C.shape[0]
