@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -57,7 +58,6 @@ class RunLock:
 
     def acquire(self) -> None:
         import fcntl
-        import os
 
         if self._fd is not None:
             return
@@ -71,8 +71,6 @@ class RunLock:
         self._fd = fd
 
     def release(self) -> None:
-        import os
-
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None

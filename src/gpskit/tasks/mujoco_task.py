@@ -130,11 +130,9 @@ class MujocoTask(Task):
         return self.state()
 
     def step(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u = np.asarray(u, dtype=float)
+        u = np.asarray(u, dtype=float).reshape(-1)
         if u.shape != (self.dU,):
-            u = u.reshape(-1)
-            if u.shape != (self.dU,):
-                raise ValueError(f"u: expected shape [{self.dU}], got {list(np.shape(u))}")
+            raise ValueError(f"u: expected shape [{self.dU}], got {list(np.shape(u))}")
         self.physics.step(u, self.substeps, f"the step from time {self.data.time:.3f}", self._condition)
         return self.state()
 

@@ -4,7 +4,7 @@ the expected saturating cost and the policy optimisation. See :mod:`gpskit.algor
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 import torch
@@ -223,14 +223,10 @@ def moment_match(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor, match=None):
     return Mo, So, Co
 
 
-_PAIRS: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
-
-
-def _pairs(E: int):
-    if E not in _PAIRS:
-        ia, ib = np.triu_indices(E)
-        _PAIRS[E] = (torch.as_tensor(ia), torch.as_tensor(ib))
-    return _PAIRS[E]
+@lru_cache(maxsize=None)
+def _pairs(E: int) -> tuple[torch.Tensor, torch.Tensor]:
+    ia, ib = np.triu_indices(E)
+    return torch.as_tensor(ia), torch.as_tensor(ib)
 
 
 def _moment_match_std(gp: GPPosterior, m: torch.Tensor, S: torch.Tensor):
