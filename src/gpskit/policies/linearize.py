@@ -2,18 +2,11 @@
 
 The trajectory optimiser works with linear-Gaussian controllers on the full state x; the policy
 acts on an observation o = x[obs_index]. Two ways to approximate ``pi(u|o(x))`` by
-``N(K_t x + k_t, S_t)`` per time step:
-
-* :func:`linearize_policy` (used by GPS): the mean of the policy's Jacobians at the samples of
-  step t, chained through the observation map, and ``k_t`` such that the linear model passes
-  through the mean of the policy's mean actions at the mean state; ``S_t`` = the policy's
-  covariance.
-* :func:`fit_policy_linearization` (used by MDGPS): a regression of the policy's mean actions on
-  the states of step t, i.e. a joint Gaussian over ``[x_t; mu(o_t)]`` conditioned on x_t, with an
-  optional normal-inverse-Wishart prior from :class:`PolicyPrior` (a Gaussian mixture over the
-  (x, mu) pairs of recent samples of all conditions) so that N samples fewer than dX still give a
-  well-posed fit; ``S_t`` = the policy's covariance (see the function for why not plus the
-  regression's residual covariance, as the original MDGPS implementation has it).
+``N(K_t x + k_t, S_t)`` per time step, ``S_t`` the policy's covariance: :func:`linearize_policy`
+(GPS) from the policy's Jacobians at the samples, and :func:`fit_policy_linearization` (MDGPS),
+a regression of the policy's mean actions on the states with an optional prior
+(:class:`PolicyPrior`, a Gaussian mixture over the (x, mu) pairs of recent samples of all
+conditions) so that fewer samples than dX still give a well-posed fit.
 """
 
 from __future__ import annotations
@@ -28,7 +21,6 @@ from gpskit.dynamics.gmm import GaussianMixture
 from gpskit.dynamics.prior import MixturePrior
 from gpskit.policies.gaussian import GaussianPolicy, PolicyError
 from gpskit.types import LinearGaussianController
-
 
 
 def _check_XO(policy: GaussianPolicy, X, O, obs_index):
@@ -116,11 +108,8 @@ def fit_policy_linearization(X, U, policy_covar, prior: PolicyPrior | None = Non
     [x; u] (empirical, blended with the prior's NIW parameters when given) is conditioned on x
     (``regularization`` added to the x block). ``covar_t`` = ``policy_covar`` [dU, dU]: the
     policy's own noise. The conditional covariance of the fit is the error of a linear mean, not
-    noise of the policy, and is left out, a departure from the original MDGPS implementation,
-    which adds it. Added in (as gpskit first did), MDGPS's C-step, whose controllers inherit the
-    linearisation's covariance when the step is small, made the controllers noisier every
-    iteration, and the policy's covariance, fitted to the controllers' precisions, grew with them
-    (action variance 1.0 to 1.3-1.9 per joint for both in 20 iterations on peg2d).
+    noise of the policy, and is left out (the original MDGPS implementation adds it; why not:
+    docs/notes/2026-12-20-moved-from-the-code.md).
     """
     X = as_array("X", X, 3)
     U = as_array("U", U, 3)

@@ -9,12 +9,9 @@ where the tracked sites are given by name and ``axes`` picks the world coordinat
 then their velocities in the same order. Index arrays into the state are exposed as ``q_index``,
 ``qdot_index``, ``site_pos_index`` and ``site_vel_index`` ([n_sites, n_axes]).
 
-One control step holds the action for ``substeps`` simulator steps. The simulator clips the
-action to the actuators' ``ctrlrange``; an action that is not finite or beyond
-:data:`~gpskit.tasks.physics.MAX_ACTION` raises :class:`~gpskit.tasks.base.SimulationError`, as
-does any NaN/inf or MuJoCo warning during a step (:class:`~gpskit.tasks.physics.Physics` does the
-simulating, checking, state saving and rendering; this class gives it a state layout and
-conditions).
+One control step holds the action for ``substeps`` simulator steps, which clip it to the
+actuators' ``ctrlrange``. :class:`~gpskit.tasks.physics.Physics` does the simulating, checking,
+state saving and rendering; this class gives it a state layout and conditions.
 """
 
 from __future__ import annotations
@@ -30,21 +27,12 @@ from gpskit.tasks.physics import Physics, check_sane, load_asset, mujoco
 class MujocoTask(Task):
     """Base class for MuJoCo tasks with torque actuators.
 
-    Parameters
-    ----------
-    model:
-        An ``MjModel`` or the file name of an XML in ``gpskit/tasks/assets``.
-    T:
-        Steps per episode.
-    substeps:
-        Simulator steps per control step (``dt = substeps * model.opt.timestep``).
-    sites:
-        Names of the sites whose world positions and velocities are part of the state.
-    axes:
-        World coordinates kept for each site (0 = x, 1 = y, 2 = z).
-    qpos0, qvel0:
-        Initial joint positions / velocities, one per condition ([n_conditions, nq] and
-        [n_conditions, nv]; ``qvel0`` defaults to rest).
+    ``model``: an ``MjModel`` or the file name of an XML in ``gpskit/tasks/assets``; ``T``: steps
+    per episode; ``substeps``: simulator steps per control step (``dt = substeps *
+    model.opt.timestep``); ``sites``: names of the sites whose world positions and velocities are
+    part of the state; ``axes``: world coordinates kept for each site (0 = x, 1 = y, 2 = z);
+    ``qpos0``, ``qvel0``: initial joint positions / velocities, one per condition
+    ([n_conditions, nq] and [n_conditions, nv]; ``qvel0`` defaults to rest).
 
     Subclasses may override :meth:`_configure` (called by :meth:`reset` to change the model for a
     condition, e.g. move a hole) and :meth:`_observe` (observation from state).
@@ -142,11 +130,9 @@ class MujocoTask(Task):
         return self.state()
 
     def step(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u = np.asarray(u, dtype=float)
+        u = np.asarray(u, dtype=float).reshape(-1)
         if u.shape != (self.dU,):
-            u = u.reshape(-1)
-            if u.shape != (self.dU,):
-                raise ValueError(f"u: expected shape [{self.dU}], got {list(np.shape(u))}")
+            raise ValueError(f"u: expected shape [{self.dU}], got {list(np.shape(u))}")
         self.physics.step(u, self.substeps, f"the step from time {self.data.time:.3f}", self._condition)
         return self.state()
 
