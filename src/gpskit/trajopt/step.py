@@ -57,10 +57,11 @@ class TrajectoryStepConfig:
     """Factor on the covariance of a step taken from a batch whose every rollout succeeded by the
     task's success test (explore less once the task is solved; 1: no shrink; tasks without a
     success test are never solved). The rule off: ``solved_shrink`` 1 and
-    ``solved_max_step_mult`` at least ``max_step_mult``."""
+    ``solved_max_step_mult`` at least ``max_step_mult`` (GPS's default; MDGPS's keeps the step
+    bound; docs/algorithms.md, "Explore less once solved")."""
     solved_max_shrinks: int = 10
     """At most this many solved steps per condition shrink the covariance (to
-    ``solved_shrink ** solved_max_shrinks`` = 6e-6 of what the steps leave it by default, the
+    ``solved_shrink ** solved_max_shrinks``, 6e-6 of what the steps leave it at 0.3, the
     noise's spread to 0.0024): enough to stop the misses that exploration causes, short of
     round-off, where the KL of every step is noise and the eta search fails (unbounded, that
     happened after some 35 shrinks)."""
