@@ -1,5 +1,6 @@
 """Plain versions of gpskit's optimised routines: the same mathematics written directly, one
-expression per formula, as the tests' reference for the fast code (tests/test_fast_paths.py)."""
+expression per formula, as the tests' reference for the fast code (tests/test_fast_paths.py,
+tests/test_pilco.py; benchmarks/bench_pilco.py --reference)."""
 
 from __future__ import annotations
 
@@ -128,8 +129,17 @@ def moment_match_std(gp, m, S):
 
 
 def log_evidence(Zn, Yn, log_ell, log_sf, log_sn):
-    """gpskit.algorithms.pilco.gp.log_evidence differentiated by autograd (through the Cholesky
-    factor) instead of by its closed-form gradient."""
-    from gpskit.algorithms.pilco.gp import _log_evidence
+    """gpskit.algorithms.pilco.gp.log_evidence written directly (Σ_a log N(y_a; 0, K_a + σ_a² I)
+    through a Cholesky factor), for autograd to differentiate: the baseline of its closed-form
+    gradient and of its value."""
+    import torch
 
-    return _log_evidence(Zn, Yn, log_ell, log_sf, log_sn, gradient=False)[0]
+    from gpskit.algorithms.pilco.gp import DT, _noise_std, se_kernel
+
+    n = Zn.shape[0]
+    K = se_kernel(Zn, Zn, log_ell, log_sf) + (_noise_std(log_sn) ** 2)[:, None, None] * torch.eye(n, dtype=DT)
+    L = torch.linalg.cholesky(K)
+    y = Yn.T[:, :, None]
+    fit = -0.5 * (y * torch.cholesky_solve(y, L)).sum((1, 2))
+    logdet = torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum(-1)
+    return (fit - logdet - 0.5 * n * np.log(2 * np.pi)).sum()

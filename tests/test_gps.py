@@ -440,7 +440,8 @@ def test_trajectory_step_keeps_the_previous_controller_when_no_eta_fits(caplog):
         policy_constrained_update(dyn, cost, prev, pol, 1.0, 1e-3)
     assert err.value.kl_bound == 1e-3 and err.value.evaluations > 0
     step = TrajectoryStepConfig(kl_step=1e-3 / T)
-    upd = guided_step(step, dyn, cost, prev, pol, 1.0, step_mult=1.0, eta=3.0)
+    upd = guided_step(step, dyn, cost, prev, pol, 1.0, step_mult=1.0, eta=3.0, shrink=True)
+    # The previous controller itself, unshrunk: GPS counts a solved shrink only for a new one.
     assert not upd.converged and upd.controller is prev and upd.kl == 0.0 and upd.eta == 3.0
     assert upd.kl_bound == pytest.approx(1e-3) and upd.not_pd == err.value.not_pd
     assert "keeping the previous controller" in caplog.text

@@ -253,6 +253,27 @@ def test_solved_steps_shrink_at_most_max_times_and_never_widen_the_step():
     assert algo.load_state(algo.state_arrays(st)).conditions[0].solved_shrinks == 3
 
 
+def test_a_solved_batch_whose_step_fails_neither_shrinks_nor_counts(monkeypatch):
+    """When no eta meets the bound on a solved batch, LQR-FLM keeps the controller as it is (no
+    shrink) and the count of solved shrinks stays where it was."""
+    from gpskit.algorithms import lqr_flm
+    from gpskit.trajopt import EtaSearchError
+
+    task, state, _ = run_toy("gmm", 5, iterations=6)
+    cs = state.conditions[0]
+    state.conditions[0] = replace(cs, solved_shrinks=2)
+    batch = Sampler(PointMass).sample(cs.controller, 0, [51, 52, 53, 54, 55])
+    all_ok = replace(batch, success=np.ones(batch.N, dtype=bool))
+
+    def fail(*args, **kwargs):
+        raise EtaSearchError("eta search failed: no eta (test)")
+
+    monkeypatch.setattr(lqr_flm, "trajectory_step", fail)
+    new, row = iteration(LQRFLMConfig(fallback=False), state, [all_ok], [task.cost])
+    assert row["update_failed"] == 1
+    assert new.conditions[0].controller is cs.controller and new.conditions[0].solved_shrinks == 2
+
+
 @pytest.mark.parametrize("kw, field", [({"solved_shrink": 0.0}, "solved_shrink"), ({"solved_shrink": 1.5}, "solved_shrink"),
                                        ({"solved_shrink": float("nan")}, "solved_shrink"),
                                        ({"solved_max_shrinks": -1}, "solved_max_shrinks"),

@@ -208,6 +208,13 @@ def test_a_run_directory_from_before_the_solved_rule_keeps_its_settings():
     for step in (old_md, GPSConfig().step, MDGPSConfig().step):
         assert step.solved_shrink == 1.0
     assert GPSConfig().step.solved_max_step_mult >= GPSConfig().step.max_step_mult
+    # A wider maximum does not make the rule bind: an old GPS config with max_step_mult 20 loads
+    # with the rule off, and a floor above the bound is the bound.
+    data["gps"].update(max_step_mult=20.0, min_step_mult=12.0)
+    wide = from_dict(RunConfig, with_earlier_settings(data)).gps.step
+    assert wide.solved_step_mult(19.0, True) == 19.0 and wide.solved_shrink == 1.0
+    floor = replace(MDGPSConfig().step, min_step_mult=1.5)
+    assert floor.solved_step_mult(1.8, True) == 1.5 and floor.solved_step_mult(1.8, False) == 1.8
     data.update(algo="lqr-flm", task="peg2d")
     data["lqr_flm"].update(solved_shrink=0.3, solved_distance=0.1)
     morning = from_dict(RunConfig, with_earlier_settings(data)).lqr_flm

@@ -62,7 +62,7 @@ class GPSConfig(PolicyAlgorithmConfig):
     """Settings of guided policy search (trajectory step as LQR-FLM, plus the policy and the dual)."""
 
     step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(exploration_decay=1.0, solved_shrink=1.0,
-                                                                     solved_max_step_mult=10.0))
+                                                                     solved_max_step_mult=1e6))
     """The trajectory step (its KL bound to the previous controller; no exploration decay and no
     solved rule: on the hole tasks they cost the policy its held-out holes, see docs/algorithms.md)."""
     init_lambda: float = 1.0

@@ -50,6 +50,7 @@ class LQRFLMConfig:
     """A batch is dropped only if it also costs more than the best's mean by this many standard
     errors of the difference (from the best's own batch spread), so that sampling noise alone
     does not drop steps while little has been gained; 0: the tolerance alone."""
+
     def __post_init__(self):
         check_bools(self, ("fallback",))
         check_nonnegative(self, ("fallback_tolerance", "fallback_noise"))

@@ -60,14 +60,14 @@ class TrajectoryStepConfig:
     ``solved_max_step_mult`` at least ``max_step_mult`` (GPS's default; MDGPS's keeps the step
     bound; docs/algorithms.md, "Explore less once solved")."""
     solved_max_shrinks: int = 10
-    """At most this many solved steps per condition shrink the covariance (to
-    ``solved_shrink ** solved_max_shrinks``, 6e-6 of what the steps leave it at 0.3, the
-    noise's spread to 0.0024): enough to stop the misses that exploration causes, short of
-    round-off, where the KL of every step is noise and the eta search fails (unbounded, that
-    happened after some 35 shrinks)."""
+    """At most this many solved steps per condition shrink the covariance (where each step
+    starts from the previous controller, as LQR-FLM's and GPS's do, to ``solved_shrink **
+    solved_max_shrinks`` of what the steps leave it, 6e-6 at 0.3, the noise's spread to 0.0024):
+    enough to stop the misses that exploration causes, short of round-off, where the KL of every
+    step is noise and the eta search fails."""
     solved_max_step_mult: float = 1.0
-    """The step multiplier after a solved batch is at most this (the nominal KL step at 1; at
-    least ``min_step_mult``, and at ``max_step_mult`` or above it never binds): once
+    """The step multiplier after a solved batch is at most this (the nominal KL step at 1; below
+    ``min_step_mult`` it acts as ``min_step_mult``, at ``max_step_mult`` or above it never binds): once
     every rollout succeeds there is little left to gain from a wider step, and near convergence
     the adaptation's predicted and actual improvements are both near zero, so their ratio can
     take the multiplier to its maximum and the next step out of the hole."""
@@ -82,9 +82,6 @@ class TrajectoryStepConfig:
         if self.min_step_mult > self.max_step_mult:
             raise ValueError(f"min_step_mult: must not exceed max_step_mult ({self.max_step_mult}), "
                              f"got {self.min_step_mult}")
-        if self.solved_max_step_mult < self.min_step_mult:
-            raise ValueError(f"solved_max_step_mult: must be at least min_step_mult ({self.min_step_mult}), "
-                             f"got {self.solved_max_step_mult}")
         if isinstance(self.kl_tolerance, bool) or not 0 < self.kl_tolerance < 1:
             raise ValueError(f"kl_tolerance: expected a number in (0, 1), got {self.kl_tolerance!r}")
 
@@ -93,8 +90,9 @@ class TrajectoryStepConfig:
         return self.kl_step * T * step_mult
 
     def solved_step_mult(self, step_mult: float, solved: bool) -> float:
-        """The step multiplier of a step from a batch that is ``solved`` (or not)."""
-        return min(step_mult, self.solved_max_step_mult) if solved else step_mult
+        """The step multiplier of a step from a batch that is ``solved`` (or not): at most
+        ``solved_max_step_mult``, and never below ``min_step_mult``."""
+        return min(step_mult, max(self.solved_max_step_mult, self.min_step_mult)) if solved else step_mult
 
     def shrinks(self, solved: bool, shrinks: int) -> bool:
         """Whether a step from a batch that is ``solved`` shrinks the covariance, after
