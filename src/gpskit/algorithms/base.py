@@ -21,10 +21,9 @@ def inline(factory):
 
 @dataclass(frozen=True, eq=False)
 class StepCondition:
-    """What the trajectory step keeps per condition (LQR-FLM, GPS, MDGPS): the controller to
-    sample next, its step multiplier and eta, the controller, dynamics and cost the last
-    step used, and how many solved steps have shrunk its covariance
-    (:meth:`gpskit.trajopt.TrajectoryStepConfig.shrinks`)."""
+    """What the trajectory step keeps per condition (LQR-FLM, GPS, MDGPS): the controller to sample
+    next, its step multiplier and eta, the controller, dynamics and cost the last step used, and how
+    many solved steps have shrunk its covariance (:meth:`gpskit.trajopt.TrajectoryStepConfig.shrinks`)."""
 
     controller: LinearGaussianController
     step_mult: float = 1.0
@@ -36,14 +35,10 @@ class StepCondition:
 
 
 class Algorithm(ABC):
-    """An iterative algorithm over a task's conditions.
-
-    ``actors(state)`` are what the runner samples (one per condition; ``extra_actors`` may ask
-    for more rollouts, passed to ``iteration`` as ``extra``), ``iteration`` turns the batches
-    into the next state and a metrics row, and ``state_arrays``/``load_state`` give a
-    pickle-free round trip of the state (a dataclass, ``state_class``, stored field by field),
-    exact to the bit so a resumed run continues as an uninterrupted one would.
-    """
+    """An iterative algorithm over a task's conditions: the runner samples ``actors(state)`` (one
+    per condition; ``extra_actors`` may ask for more rollouts, passed to ``iteration`` as ``extra``),
+    ``iteration`` turns the batches into the next state and a metrics row, and ``state_arrays`` /
+    ``load_state`` round-trip the state (a ``state_class`` dataclass) to the bit, without pickle."""
 
     name: str
     #: The RunConfig field that holds this algorithm's settings.
@@ -67,9 +62,8 @@ class Algorithm(ABC):
     def actors(self, state) -> list: ...
 
     def extra_actors(self, state) -> tuple[list, int] | None:
-        """Actors (one per condition) and a number of rollouts each that the runner samples
-        besides ``actors`` and hands to ``iteration(state, batches, extra=...)``; None (the
-        default) for none."""
+        """(actors, rollouts each) that the runner samples besides ``actors`` and hands to
+        ``iteration(state, batches, extra=...)``; None (the default) for none."""
         return None
 
     def previous_actors(self, state) -> list | None:
@@ -92,8 +86,8 @@ class Algorithm(ABC):
         return to_tree(state)
 
     def load_state(self, arrays: dict) -> Any:
-        """The state from :meth:`state_arrays`' form; fields that the state's type alone does not
-        say how to load take their loader from :meth:`state_loaders`."""
+        """The state from :meth:`state_arrays`' form (loaders of fields the type does not say how
+        to load: :meth:`state_loaders`)."""
         return from_tree(self.state_class, arrays, self.state_loaders())
 
     def state_loaders(self) -> dict:

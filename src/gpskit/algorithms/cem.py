@@ -1,12 +1,6 @@
-"""The cross-entropy method (Rubinstein 1999; for policy search e.g. Mannor et al. 2003) over
-time-varying linear-Gaussian controllers.
-
-Equal weights on the ``elite_fraction`` of the samples with the lowest cost
-(:func:`~gpskit.algorithms.episodic.cem_weights`), then the refit shared with REPS and RWR. With
-few elites the fitted covariance collapses within a few iterations; ``extra_noise`` adds that
-variance to every action dimension after each refit (the "noisy cross-entropy method" of Szita &
-Lőrincz 2006), decayed by ``noise_decay`` per iteration.
-"""
+"""The cross-entropy method (Rubinstein 1999) over time-varying linear-Gaussian controllers: equal
+weights on the elites, the shared refit, and optional extra noise against covariance collapse (the
+noisy CEM of Szita & Lőrincz 2006); docs/comparison.md."""
 
 from __future__ import annotations
 

@@ -1,25 +1,6 @@
-"""Shared machinery of the episodic baselines (REPS, RWR, CEM): sample weights and the weighted
-maximum-likelihood refit of a time-varying linear-Gaussian controller (docs/comparison.md,
-"Documented choices of the episodic baselines").
-
-All three work on LQR-FLM's controller class, ``u_t ~ N(K_t x_t + k_t, S_t)``, explore with its
-action noise and differ only in how they turn the sampled costs into weights: **episodic**, one
-weight per rollout from its total cost ``Σ_t l_t``, used at every step; or **per-step**, at step
-``t`` from the rollouts' costs-to-go ``Σ_{s >= t} l_s`` (as in PI² and per-step REPS), each step
-with its own temperature (REPS) or elite set (CEM).
-
-The refit (:func:`weighted_refit`) is, at each step, a weighted linear regression of ``u_t`` on
-``[x_t; 1]`` with a conjugate prior centred at the previous controller:
-
-    Θ = (Σ_i W_i u_i x̄_iᵀ + Θ_old P)(Σ_i W_i x̄_i x̄_iᵀ + P)⁻¹,   x̄_i = [x_i − m_t; 1]
-
-with ``W_i = n_eff w_i`` (``n_eff = 1 / Σ w_i²`` for normalised weights), ``m_t`` the unweighted
-mean state, ``Θ_old`` the previous ``[K_t, K_t m_t + k_t]`` and ``P = ν · blockdiag(Σ_x + δ I,
-1)``: ``ν`` (``prior_strength``) pseudo-samples of the previous controller at states spread like
-the sampled ones (``Σ_x``) plus ``δ`` (``state_ridge``) in every direction, so that gains in
-directions the samples do not span stay where they were. The covariance is
-``S = (Σ_i W_i r_i r_iᵀ + ν S_old) / (n_eff + ν)``, eigenvalues floored at ``min_var``.
-"""
+"""What the episodic baselines (REPS, RWR, CEM) share: sample weights from the rollouts' total costs
+or costs-to-go, and the weighted refit of a time-varying linear-Gaussian controller
+(docs/comparison.md, "Documented choices of the episodic baselines")."""
 
 from __future__ import annotations
 
@@ -28,7 +9,7 @@ from typing import Literal
 
 import numpy as np
 
-from gpskit._checks import check_ints, check_literal
+from gpskit._checks import check_literal
 from gpskit._arrays import stored_as
 from gpskit.algorithms.base import ControllerAlgorithm
 from gpskit.dynamics import GMMPrior
@@ -82,18 +63,11 @@ class REPSWeights:
 
 
 def reps_weights(costs, epsilon: float, iterations: int = 100) -> REPSWeights:
-    """REPS weights of samples with ``costs`` [..., N] under the KL bound ``epsilon``.
-
-    The new distribution over the samples is p_i ∝ exp(−c_i/η) (the old one is uniform over the
-    samples, which were drawn from it); η minimises the convex dual
-    ``g(η) = η ε + η log( (1/N) Σ_i exp(−c_i/η) )``, whose derivative is ``ε − KL(p_η ‖ uniform)``.
-    The minimum is found by bisection on log η (every leading index at once) on the sign of
-    that derivative, so at the solution KL(p ‖ uniform) = ε to within the bisection's precision,
-    and never above it: the returned η is the upper end of the final bracket. When no η meets
-    the bound (ε >= the KL of putting all weight on the best samples, e.g. ε >= log N) the
-    smallest η of the search, 1e-8 times the cost range, is used, and when all costs are equal
-    the weights are uniform (η = inf).
-    """
+    """REPS weights p_i ∝ exp(−c_i/η) of samples with ``costs`` [..., N] under the KL bound ``epsilon``:
+    η minimises the dual ``g(η) = η ε + η log mean_i exp(−c_i/η)``, found by bisection on log η on
+    the sign of g' = ε − KL(p_η ‖ uniform); η is the final bracket's upper end, so the KL never
+    exceeds ε. Where no η meets the bound the smallest, 1e-8 times the cost range, is used; equal
+    costs give uniform weights (η = inf)."""
     c = _check_costs(costs)
     if not (np.isfinite(epsilon) and epsilon > 0):
         raise ValueError(f"epsilon: expected a positive number, got {epsilon!r}")
@@ -124,11 +98,8 @@ def reps_weights(costs, epsilon: float, iterations: int = 100) -> REPSWeights:
 
 
 def rwr_weights(costs, temperature: float) -> np.ndarray:
-    """Reward-weighted regression weights: ``w_i ∝ exp(−(c_i − min c) / (τ (max c − min c)))``,
-    normalised to sum to one along the last axis.
-
-    Dividing by the cost range makes the temperature ``τ`` scale-free: the best sample weighs
-    ``exp(1/τ)`` times the worst. Equal costs give uniform weights."""
+    """Reward-weighted regression weights ``w_i ∝ exp(−(c_i − min c) / (τ (max c − min c)))`` along
+    the last axis: the best sample weighs ``exp(1/τ)`` times the worst; equal costs give uniform weights."""
     c = _check_costs(costs)
     if not (np.isfinite(temperature) and temperature > 0):
         raise ValueError(f"temperature: expected a positive number, got {temperature!r}")
@@ -172,8 +143,13 @@ def weighted_refit(prev: LinearGaussianController, X: np.ndarray, U: np.ndarray,
                    prior_strength: float = 1.0, state_ridge: float = 1e-4,
                    min_var: float = 1e-6) -> LinearGaussianController:
     """Weighted maximum-likelihood refit of ``prev`` to samples X [N, T, dX], U [N, T, dU] with
-    normalised weights ``w`` [N] (episodic) or [T, N] (per step); see the module docstring for
-    the prior. All steps are solved at once with batched ``numpy.linalg``."""
+    normalised weights ``w`` [N] (episodic) or [T, N] (per step), all steps at once:
+
+        Θ = (Σ_i W_i u_i x̄_iᵀ + Θ_old P)(Σ_i W_i x̄_i x̄_iᵀ + P)⁻¹,   x̄_i = [x_i − m_t; 1]
+
+    with W_i = n_eff w_i, m_t the mean state, Θ_old = [K_t, K_t m_t + k_t] of ``prev`` and
+    P = ν blockdiag(Σ_x + δ I, 1) (ν ``prior_strength``, δ ``state_ridge``); the covariance is
+    (Σ_i W_i r_i r_iᵀ + ν S_old) / (n_eff + ν), eigenvalues floored at ``min_var``."""
     X = np.asarray(X, dtype=np.float64)
     U = np.asarray(U, dtype=np.float64)
     N, T, dX = X.shape
@@ -251,11 +227,6 @@ def check_number(cfg, name: str, lo: float | None = None, hi: float | None = Non
         raise ValueError(f"{name}: expected a number {'>' if strict else '>='} {lo}, got {v!r}")
     if hi is not None and (v >= hi if strict_hi else v > hi):
         raise ValueError(f"{name}: expected a number {'<' if strict_hi else '<='} {hi}, got {v!r}")
-
-
-def check_int(cfg, name: str, lo: int = 0) -> None:
-    """Refuse a field that is not an integer >= ``lo``."""
-    check_ints(cfg, ((name, lo),))
 
 
 # ---------------------------------------------------------------------------------- algorithm

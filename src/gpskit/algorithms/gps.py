@@ -1,36 +1,7 @@
-"""Guided policy search under unknown dynamics (Levine & Abbeel 2014, Section 4).
-
-The problem ``min_{theta, p} Σ_i E_{p_i}[l_i]  s.t.  p_i(u_t|x_t) = pi_theta(u_t|o_t)`` is
-relaxed into a Lagrangian with one multiplier lambda_{i,t} per condition i and time step t on the
-divergence between the policy and the local trajectory distribution, and solved by alternating,
-once per iteration (or ``inner_iterations`` times on the same samples):
-
-1. **Trajectory step** for each condition, on dynamics fitted to its samples (GMM prior as in
-   LQR-FLM)::
-
-       min_p  Σ_t E_p[l_t] + lambda_t E_{p(x_t)}[KL(p(u|x_t) ‖ pī_t(u|x_t))]
-       s.t.   Σ_t E_{p(x_t)}[KL(p(u|x_t) ‖ p_prev(u|x_t))] ≤ epsilon
-
-   where ``pī`` is the policy linearised around the samples (:func:`linearize_policy`) and
-   ``p_prev`` the controller that drew them. With the step multiplier eta the Lagrangian is
-   ``Σ_t E_p[l_t − lambda_t log pī_t − eta log p_prev] − (lambda_t + eta) H(p_t)``: a maximum-
-   entropy LQR with a time-varying entropy weight w_t = lambda_t + eta, whose gains are the usual
-   ones for that cost and whose covariance is ``w_t Q_uu⁻¹``. eta is found by a bracketing search
-   on log eta so that the KL to p_prev meets epsilon = kl_step · T · step_mult (as LQR-FLM,
-   including the adaptive step multiplier).
-2. **Policy step**: supervised learning of the policy on every condition's sample observations,
-   the targets being the new controllers' mean actions at the sample states, each point weighted
-   by lambda_{i,t} times the controller's precision covar_t⁻¹ (:func:`gpskit.policies.fit_policy`;
-   this minimises Σ lambda_t E[KL(pi ‖ p)]; the policy covariance comes out in closed form).
-3. **Dual step**: lambda_{i,t} ← clip(lambda_{i,t} + lambda_step · (D_{i,t} − kl_target)) with
-   D_{i,t} = E_{x_t}[KL(pi(u|o_t) ‖ p_i(u|x_t))] estimated on the samples: gradient ascent on the
-   dual, so the multipliers grow where policy and trajectory still disagree.
-
-The trajectory optimiser sees the full state x; the policy sees the task's observation
-o = x[observation_index] (all of x unless the task says otherwise; the hole tasks drop the hole).
-The runner samples the local controllers; :meth:`GPS.policy` is what evaluation runs (on
-observations).
-"""
+"""Guided policy search under unknown dynamics (Levine & Abbeel 2014, Section 4): per iteration a
+trajectory step against the policy linearised around the samples, a policy step weighted by the
+multipliers lambda, and a dual step on lambda (docs/gps.md, "GPS", gives the equations). The
+trajectory step sees the state x, the policy the observation o = x[observation_index]."""
 
 from __future__ import annotations
 
@@ -41,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gpskit._arrays import stored_as
-from gpskit._checks import check_ints, check_positive
+from gpskit._checks import check_ints, check_nonnegative, check_positive
 from gpskit.algorithms.base import StepCondition, inline
 from gpskit.algorithms.policy_algorithm import (PolicyAlgorithm, PolicyAlgorithmConfig,  # noqa: F401
                                                 PolicyFitConfig, check_policy_for, policy_spec,
@@ -81,8 +52,7 @@ class GPSConfig(PolicyAlgorithmConfig):
     def __post_init__(self):
         super().__post_init__()
         check_positive(self, ("init_lambda", "lambda_step", "lambda_min", "lambda_max"))
-        if self.kl_target < 0:
-            raise ValueError(f"kl_target: expected a non-negative number, got {self.kl_target!r}")
+        check_nonnegative(self, ("kl_target",))
         if not self.lambda_min <= self.init_lambda <= self.lambda_max:
             raise ValueError(f"init_lambda: expected a value in [lambda_min, lambda_max] = "
                              f"[{self.lambda_min}, {self.lambda_max}], got {self.init_lambda}")
@@ -91,11 +61,9 @@ class GPSConfig(PolicyAlgorithmConfig):
 
 def guided_step(step: TrajectoryStepConfig, dynamics, cost, prev_controller, policy_lin, lam, step_mult: float,
                 eta: float, limits=None, shrink: bool = False) -> KLUpdate:
-    """GPS's trajectory step (:func:`gpskit.trajopt.trajectory_step` with the policy term).
-
-    Where no eta meets the bound (fitted dynamics so stiff that even eta = 1e16 moves too far),
-    ``prev_controller`` itself (the limit eta -> inf, KL 0) is kept with a warning, unshrunk,
-    and ``eta`` is handed on so that the next search starts where this one did."""
+    """GPS's trajectory step (:func:`gpskit.trajopt.trajectory_step` with the policy term). Where no
+    eta meets the bound, ``prev_controller`` (the limit eta -> inf) is kept unshrunk, with a warning,
+    and ``eta`` handed on so that the next search starts where this one did."""
     try:
         return trajectory_step(step, dynamics, cost, prev_controller, step_mult, eta, (policy_lin, lam), limits,
                                shrink=shrink)
@@ -130,7 +98,7 @@ class GPSState:
 
 
 class GPS(PolicyAlgorithm):
-    """Guided policy search with per-step Lagrange multipliers (see the module docstring)."""
+    """Guided policy search with per-step Lagrange multipliers (docs/gps.md)."""
 
     name = "gps"
     config_field = "gps"

@@ -1,21 +1,8 @@
-"""iLQG with the true dynamics: the reference line of the comparison.
-
-Unlike every other algorithm here, iLQG is given the simulator: each iteration linearises the
-control-step map along the current controller's noiseless rollout with the task's
-``linearize_step(u) -> (Fx, Fu, x_next)`` (:meth:`gpskit.tasks.mujoco_task.MujocoTask.linearize_step`
-uses ``mujoco.mjd_transitionFD``; a test task can give exact Jacobians), expands the cost to
-second order along the same rollout (:func:`gpskit.costs.quadratic_expansion`), and solves the
-LQR problem with :func:`gpskit.trajopt.lqr_backward`. The update is applied with a backtracking
-line search on the true cost of noiseless rollouts, ``u_t = û_t + α(K_t x̂_t + k_t − û_t) + K_t (x_t − x̂_t)``,
-and a Levenberg-Marquardt term ``½ μ |u − û_t|²`` added to the cost (raised when Q_uu is not
-positive definite, which the log term of the peg cost makes common near the hole, or when no
-step improves the cost; lowered after an accepted step), as in Tassa, Erez & Todorov 2012.
-
-The dynamics are the deterministic mean (so this is iLQR on the exact Hessian of the cost); the
-controller handed to the runner keeps the LQR gains and a tiny covariance ``action_var``, so its
-samples are the nominal trajectory. Its samples are not comparable to the learning methods'
-(docs/comparison.md): the comparison draws it as a horizontal line at its final distance.
-"""
+"""iLQG with the true dynamics (Tassa, Erez & Todorov 2012), the reference line of the comparison
+(docs/comparison.md, "iLQG, the reference line"): each iteration linearises the simulator along the
+noiseless rollout (``task.linearize_step``), solves LQR on the cost's expansion and line-searches
+on the true cost with a Levenberg-Marquardt term ``½ μ |u − û_t|²``. The controller the runner
+samples keeps the LQR gains with a tiny covariance (``action_var``): the nominal trajectory."""
 
 from __future__ import annotations
 
@@ -25,7 +12,8 @@ import numpy as np
 
 from gpskit._arrays import stored_as
 from gpskit.algorithms.base import ControllerAlgorithm
-from gpskit.algorithms.episodic import check_int, check_number
+from gpskit._checks import check_ints
+from gpskit.algorithms.episodic import check_number
 from gpskit.costs import quadratic_expansion
 from gpskit.sampling import SampleBatch, rollout
 from gpskit.tasks.base import Task
@@ -58,7 +46,7 @@ class ILQGConfig:
             check_number(self, name, lo=0.0)
         check_number(self, "mu_max", lo=0.0, strict=True)
         check_number(self, "mu_factor", lo=1.0, strict=True)
-        check_int(self, "line_search", lo=1)
+        check_ints(self, (("line_search", 1),))
         check_number(self, "fd_eps", lo=0.0, strict=True)
         check_number(self, "action_var", lo=0.0, strict=True)
         if self.mu_min > self.mu_max:

@@ -1,25 +1,6 @@
-"""Mirror-descent guided policy search (Montgomery & Levine 2016), on samples of the local controllers.
-
-One iteration, given N samples per condition drawn from the local controllers p_i:
-
-1. fit each condition's dynamics (GMM prior, as LQR-FLM) and expand its cost;
-2. linearise the policy around each condition's samples: a per-step linear-Gaussian fit
-   ``pī_i(u|x)`` of the policy's mean actions on the states, with a Gaussian-mixture prior over the
-   (x, mu(o)) pairs of recent samples of all conditions (:func:`fit_policy_linearization`), or the
-   policy's Jacobians (``linearization="jacobian"``);
-3. **C-step**: ``p_i ← argmin E[l_i] s.t. Σ_t E[KL(p_i ‖ pī_i)] ≤ epsilon_i`` with
-   :func:`gpskit.trajopt.trajectory_step` (the bound is kl_step · T · step_mult_i);
-4. **S-step**: supervised learning of the policy on all conditions' samples, the targets the
-   new controllers' mean actions, weighted by their precisions (:func:`fit_policy`). With
-   ``policy_samples`` the policy's own rollouts (``extra``) join the training states; with
-   ``augment`` perturbed copies of the states do.
-
-The step multiplier of each condition is adapted (when ``adaptive_step``) from the improvement
-of the *policy*: with the previous iteration's models, the previous linearised policy's expected
-cost against the cost the previous C-step predicted for its controller, and the new linearised
-policy's cost under the new models (actual), by :func:`gpskit.trajopt.adapt_step_mult`.
-On the first iteration the fresh policy is first fitted to the initial controllers.
-"""
+"""Mirror-descent guided policy search (Montgomery & Levine 2016) on samples of the local controllers:
+per iteration the dynamics fits, the policy's linearisation, a C-step bounded by the KL to it and
+an S-step fitting the policy to the new controllers (docs/gps.md, "MDGPS")."""
 
 from __future__ import annotations
 
@@ -114,7 +95,7 @@ class MDGPSState:
 
 
 class MDGPS(PolicyAlgorithm):
-    """Mirror-descent guided policy search (see the module docstring)."""
+    """Mirror-descent guided policy search (docs/gps.md)."""
 
     name = "mdgps"
     config_field = "mdgps"

@@ -1,6 +1,5 @@
-"""What GPS and MDGPS share: the policy and its supervised fit, the per-condition models, the
-policy's extra rollouts and the metrics row, so that each algorithm's module says only its own
-steps."""
+"""What GPS and MDGPS share: the policy and its fit, the per-condition models, the policy's extra
+rollouts and the metrics row."""
 
 from __future__ import annotations
 
@@ -10,7 +9,7 @@ from typing import Literal
 
 import numpy as np
 
-from gpskit._checks import check_ints, check_literal, check_positive
+from gpskit._checks import check_ints, check_literal, check_nonnegative, check_positive
 from gpskit.algorithms.base import Algorithm, inline
 from gpskit.costs import quadratic_expansion
 from gpskit.dynamics import DynamicsConfig, fit_dynamics
@@ -45,8 +44,7 @@ class PolicyFitConfig:
 
     def __post_init__(self):
         check_positive(self, ("lr", "init_var"))
-        if self.weight_decay < 0:
-            raise ValueError(f"weight_decay: expected a non-negative number, got {self.weight_decay!r}")
+        check_nonnegative(self, ("weight_decay",))
         check_literal(self, "activation")
         check_ints(self, (("hidden_layers", 0), ("hidden_units", 1), ("epochs", 1), ("batch_size", 1)))
 
@@ -112,9 +110,7 @@ def torch_seed(seed: int, *keys: int) -> int:
 def policy_trajectory_kl(policy: GaussianPolicy, controller: LinearGaussianController, X, O,
                          limits=None) -> np.ndarray:
     """D_t = mean over samples of KL(pi(u|o_it) ‖ p(u|x_it)) for X [N, T, dX], O [N, T, dO]; returns [T].
-
-    ``limits`` = (low, high): the controller's means are clipped to the action limits first (as
-    the policy's training targets are)."""
+    ``limits`` = (low, high) clips the controller's means first, as the policy's targets are."""
     mu = policy.mean(O)                                          # [N, T, dU]
     m = np.einsum("tux,ntx->ntu", controller.K, X) + controller.k
     if limits is not None:
@@ -127,13 +123,9 @@ def policy_trajectory_kl(policy: GaussianPolicy, controller: LinearGaussianContr
 
 
 def policy_training_set(batches, controllers, weights=None, limits=None):
-    """Stack observations, teacher means and precisions over conditions: the policy step's data.
-
-    ``weights``: one [T] array per condition (e.g. lambda) or None; ``limits`` = (low, high)
-    clips the teacher means to the action limits (what the simulator would execute), so that a
-    linear controller's extrapolation at an outlying sample (a mean of ±150 where the motors
-    give ±10) cannot dominate the fit. Returns O [M, dO], U [M, dU], P [M, dU, dU], w [M] with
-    M = Σ_i N_i T."""
+    """The policy step's data, stacked over conditions: O [M, dO], teacher means U [M, dU], precisions
+    P [M, dU, dU] and weights w [M] (``weights``: one [T] array per condition, e.g. lambda, or None);
+    ``limits`` = (low, high) clips the teacher means to what the simulator would execute."""
     from gpskit.policies import teacher_targets
 
     Os, Us, Ps, ws = [], [], [], []
@@ -198,11 +190,9 @@ def update_prior(prior, batch, extra=None) -> None:
 
 # ----------------------------------------------------------------------------- the base
 class PolicyAlgorithm(Algorithm):
-    """An algorithm that trains a policy on observations besides its local controllers.
-
-    Its config is a :class:`PolicyAlgorithmConfig`; its state ``iteration``, ``samples``, ``seed``,
-    ``conditions`` (:class:`~gpskit.algorithms.base.StepCondition`), ``policy`` and ``priors``.
-    ``policy(state)`` is the actor that evaluation runs with ``observe=True``."""
+    """An algorithm that trains a policy on observations besides its local controllers: config a
+    :class:`PolicyAlgorithmConfig`, state ``iteration``, ``samples``, ``seed``, ``conditions``
+    (:class:`~gpskit.algorithms.base.StepCondition`), ``policy``, ``priors``."""
 
     def __init__(self, config, task):
         super().__init__(config, task)
@@ -227,6 +217,7 @@ class PolicyAlgorithm(Algorithm):
         return GaussianPolicy(policy_spec(cfg, self.task), seed=seed, init_var=cfg.init_var)
 
     def policy(self, state) -> GaussianPolicy:
+        """The policy, which evaluation runs on observations (``observe=True``)."""
         return state.policy
 
     def state_loaders(self) -> dict:

@@ -1,18 +1,6 @@
-"""Relative entropy policy search (Peters, Mülling & Altün 2010) over time-varying
-linear-Gaussian controllers, and the variant with synthetic samples from fitted time-varying
-linear dynamics (Lioutikov, Paraschos, Peters & Neumann 2014).
-
-The sampled costs (see :mod:`gpskit.algorithms.episodic`) give weights ``w_i ∝ exp(−c_i/η)``
-whose temperature solves the REPS dual, ``KL(w ‖ uniform) = epsilon``
-(:func:`~gpskit.algorithms.episodic.reps_weights`), with no context or baseline term (every
-condition has one start state); the controller is refitted to the weighted samples
-(:func:`~gpskit.algorithms.episodic.weighted_refit`).
-
-``reps-synthetic`` adds, before weighting, ``synthetic`` rollouts of the current controller on
-time-varying linear-Gaussian dynamics fitted to the iteration's real samples
-(:func:`gpskit.dynamics.fit_dynamics`, optionally with the GMM prior); real and synthetic
-rollouts are weighted and refitted together, but only the real ones count as samples.
-"""
+"""Relative entropy policy search (Peters, Mülling & Altün 2010) over time-varying linear-Gaussian
+controllers, and ``reps-synthetic``, whose refit also sees rollouts simulated on dynamics fitted to
+the real samples (Lioutikov et al. 2014); docs/comparison.md describes both."""
 
 from __future__ import annotations
 
@@ -21,9 +9,8 @@ from typing import Literal
 
 import numpy as np
 
-from gpskit._checks import check_literal
-from gpskit.algorithms.episodic import (EpisodicAlgorithm, EpisodicConfig, EpisodicState, check_int,
-                                        check_number, reps_weights)
+from gpskit._checks import check_ints, check_literal
+from gpskit.algorithms.episodic import EpisodicAlgorithm, EpisodicConfig, EpisodicState, check_number, reps_weights
 from gpskit.dynamics import GMMPrior, fit_dynamics
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics
 
@@ -54,7 +41,7 @@ class REPSSyntheticConfig(REPSConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        check_int(self, "synthetic", lo=0)
+        check_ints(self, (("synthetic", 0),))
         check_literal(self, "dynamics_prior")
         check_number(self, "regularization", lo=0.0)
 

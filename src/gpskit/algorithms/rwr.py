@@ -1,10 +1,5 @@
-"""Reward-weighted regression (Peters & Schaal 2007) over time-varying linear-Gaussian controllers.
-
-Weights are the exponentiated, normalised negative costs over the batch's cost range
-(:func:`~gpskit.algorithms.episodic.rwr_weights`), which makes the temperature independent of
-the cost's scale (the original's fixed exponential must be tuned per task); then the refit
-shared with REPS and CEM (:mod:`gpskit.algorithms.episodic`).
-"""
+"""Reward-weighted regression (Peters & Schaal 2007) over time-varying linear-Gaussian controllers,
+with a temperature relative to the batch's cost range (docs/comparison.md)."""
 
 from __future__ import annotations
 

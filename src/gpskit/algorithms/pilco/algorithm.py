@@ -1,24 +1,7 @@
-"""PILCO (Deisenroth & Rasmussen 2011) with Gaussian-process dynamics, in PyTorch.
-
-One iteration per condition:
-
-1. append the batch to the condition's data and form transitions: inputs ``z = [x_t; u_t]``,
-   targets ``Δ_t = x_{t+1} − x_t``;
-2. fit one GP per output dimension (squared-exponential ARD kernel, signal and noise variance) by
-   maximising the evidence (:func:`fit_hyperparameters`), warm-started from the last iteration;
-3. condition a sparse GP on the data (:func:`posterior`);
-4. propagate the state distribution through the GP and the policy by analytic moment matching
-   (:func:`moment_match`, :func:`propagate`) and minimise the expected saturating cost over the
-   policy's parameters with L-BFGS on autodiff gradients (:func:`optimise_policy`).
-
-What differs from the original (the MATLAB ``pilcoV0.9``), each a simplification that keeps the
-method tractable on two CPU cores and comparable to the other baselines, is listed in
-docs/comparison.md ("PILCO, simplifications against the original"): the time-varying linear
-controller class of the other methods with fixed exploration noise and no squashing, a DTC
-sparse GP on random inducing inputs, the evidence of a random subset of transitions, the
-saturating cost on the targets of the task's cost, autodiff gradients (closed form for the
-covariance's pair sums and the evidence), and one model per condition.
-"""
+"""PILCO (Deisenroth & Rasmussen 2011): per condition, GP dynamics fitted to all its transitions,
+the state distribution propagated by moment matching, and L-BFGS on the expected saturating cost
+over the controller (numerics in :mod:`gpskit.algorithms.pilco.gp`; docs/comparison.md, "PILCO,
+simplifications against the original")."""
 
 from __future__ import annotations
 
@@ -29,7 +12,8 @@ import numpy as np
 
 from gpskit._arrays import stored_as
 from gpskit.algorithms.base import ControllerAlgorithm
-from gpskit.algorithms.episodic import batch_metrics, check_int, check_number
+from gpskit._checks import check_ints
+from gpskit.algorithms.episodic import batch_metrics, check_number
 from gpskit.sampling import SampleBatch
 from gpskit.types import LinearGaussianController
 
@@ -68,9 +52,8 @@ class PILCOConfig:
     controller's covariance)."""
 
     def __post_init__(self):
-        for name, lo in (("inducing", 1), ("max_data", 1), ("hyp_points", 2), ("hyp_iterations", 0),
-                         ("policy_iterations", 1)):
-            check_int(self, name, lo=lo)
+        check_ints(self, (("inducing", 1), ("max_data", 1), ("hyp_points", 2), ("hyp_iterations", 0),
+                          ("policy_iterations", 1)))
         check_number(self, "cost_width", lo=0.0, strict=True)
         check_number(self, "action_weight", lo=0.0)
         check_number(self, "action_var", lo=0.0)
