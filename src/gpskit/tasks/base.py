@@ -1,9 +1,5 @@
-"""The task interface the samplers and algorithms see.
-
-A task is an episodic environment with a fixed horizon ``T`` and a set of *conditions* (initial
-states, hole positions, reset seeds). It knows its state, observation, cost and metric; it knows
-nothing of the algorithms that drive it.
-"""
+"""The task interface the samplers and algorithms see: an episodic environment with a fixed
+horizon ``T`` and *conditions* (initial states, hole positions, reset seeds)."""
 
 from __future__ import annotations
 
@@ -39,19 +35,9 @@ class Recommended:
 
 
 class Task(ABC):
-    """Episodic task with conditions.
-
-    Attributes set by subclasses: ``name``, ``T`` (steps per episode), ``dX`` (state size),
-    ``dU`` (action size), ``dO`` (observation size), ``n_conditions``, ``action_low`` and
-    ``action_high`` ([dU] arrays), ``cost`` (a :class:`gpskit.costs.Cost` on (x, u)).
-
-    Everything else the runner, the algorithms, evaluation and the plots read of a task is
-    declared here with a default that a task overrides where it has more to say: the control
-    period ``dt``, the joints' place in the state (``q_index``, ``qdot_index``), the
-    observation's place in the state (:attr:`observation_index`, :attr:`observation_names`), a
-    success test, the env's return, a hole region, plots, pictures and the true dynamics'
-    linearisation; and :attr:`recommended`, the settings that ``gpskit train TASK`` uses.
-    """
+    """Episodic task with conditions. Subclasses set the attributes below without a default; all
+    else the runner, the algorithms, evaluation and the plots read of a task is declared here with
+    a default that a task overrides where it has more to say (docs/architecture.md, "Tasks")."""
 
     name: str
     T: int
@@ -107,24 +93,20 @@ class Task(ABC):
         return self._condition
 
     def success(self, X: np.ndarray) -> np.ndarray | None:
-        """Whether each state trajectory X [..., T, dX] ends in success (a bool array [...]), for
-        tasks that define success (the ball lies in the basket; the peg is inserted, its final distance below 0.1); ``None``
-        (the default) for tasks that do not. The runner writes the share of an iteration's
-        rollouts that succeed as the ``success`` column of metrics.csv, and evaluation reports it
-        as ``success_rate``, only for tasks that define it."""
+        """Whether each state trajectory X [..., T, dX] ends in success (a bool array [...]; the
+        ``success`` column of metrics.csv, eval's ``success_rate``), or ``None`` (the default) for
+        tasks that define no success."""
         return None
 
     def episode_return(self) -> float | None:
-        """The return of the episode since the last :meth:`reset` by the environment's own reward,
-        for tasks that wrap an environment with one (None otherwise): reported next to the
-        task's metric, never optimised directly."""
+        """The episode's return since the last :meth:`reset` by a wrapped environment's own reward
+        (None otherwise): reported beside the metric, never optimised."""
         return None
 
     @property
     def observation_index(self) -> np.ndarray:
-        """State indices the observation consists of (``o = x[observation_index]``), which the
-        policy algorithms use to read observations from saved states. By default the whole
-        state; a task whose observation is a part of its state overrides this."""
+        """State indices the observation consists of (``o = x[observation_index]``), by which the
+        policy algorithms read observations from saved states (default: the whole state)."""
         if self.dO != self.dX:
             raise ValueError(f"{self.name}: the policy's observation must be a selection of the state; the task "
                              f"gives no observation_index and its observation (size {self.dO}) is not its state "
@@ -146,9 +128,8 @@ class Task(ABC):
         return self.reset(condition)[0]
 
     def describe(self) -> dict:
-        """What defines the task a run trains on, as JSON-ready values: its name, horizon, sizes and
-        each condition's initial state (subclasses add physical settings). A run directory keeps
-        it so that a run is not resumed or evaluated on a task whose defaults have changed since."""
+        """What defines the task, JSON-ready (name, horizon, sizes, each condition's initial state;
+        subclasses add physical settings): a run is refused on a task that differs from its record."""
         return {"name": self.name, "T": int(self.T), "dX": int(self.dX), "dU": int(self.dU),
                 "x0": [np.asarray(self.x0(c), dtype=float).tolist() for c in range(self.n_conditions)]}
 

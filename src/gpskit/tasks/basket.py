@@ -1,15 +1,7 @@
-"""A ball into a basket and out of it, in MuJoCo: :class:`BasketIn` ("basket-in") and
-:class:`BasketOut` ("basket-out"), and their variants with a via-point over the rim
-(:class:`BasketInVia`, :class:`BasketOutVia`); docs/tasks.md describes the model, the starts,
-the cost and the success tests.
-
-Planar (the x-z plane): a three-link arm with a two-finger gripper, a ball and an open basket on
-a table (``assets/basket2d.xml``); T = 50 steps of dt = 0.05. State (dX = 24): joint positions q
-(8: the arm's 3 hinges, the two fingers' openings, the ball's x, z and roll), their velocities
-(8), then the world (x, z) of the grip point and of the wrist, then those points' velocities.
-Action (dU = 4): the arm's three joint torques and the gripper action (positive opens).
-Conditions: one per basket position (``basket_x``; default ``BASKETS``).
-"""
+"""A ball into a basket and out of it, in MuJoCo (planar: a three-link arm with a two-finger
+gripper): :class:`BasketIn` ("basket-in"), :class:`BasketOut` ("basket-out") and their variants
+with a via-point over the rim; docs/tasks.md gives the model, the state, the starts, the cost and
+the success tests."""
 
 from __future__ import annotations
 
@@ -258,15 +250,9 @@ class BasketOut(BasketTask):
 
 
 class ViaPointMixin:
-    """A via-point for the ball above the basket's opening, for the "-via" variants.
-
-    The cost adds the ball to :meth:`via_point` = (x_basket, ``RIM + VIA_CLEARANCE``),
-    ``VIA_WEIGHT d^2 / 2`` weighted by :meth:`via_ramp`: a sin^2 bump that is zero before
-    ``VIA_WINDOW[0]`` and after ``VIA_WINDOW[1]`` (fractions of T) and 1 at its middle. The
-    start, target, metric and success test are those of the task it is mixed into. Why: the
-    straight line from the ball to its target passes through the basket's near wall, where the
-    plain cost leaves the ball; through the via-point the ball clears the walls (docs/tasks.md).
-    """
+    """The "-via" variants: the cost adds ``VIA_WEIGHT d^2 / 2`` of the ball to :meth:`via_point`,
+    weighted by :meth:`via_ramp`, so that the ball clears the near wall that the straight line to
+    its target passes through (docs/tasks.md)."""
 
     #: Height of the via-point above the walls' top: the line on to basket-out's target passes
     #: the near wall's top corner with the ball's surface 0.05 from it.

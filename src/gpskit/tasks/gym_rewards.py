@@ -1,15 +1,6 @@
-"""Costs from the rewards of gymnasium's MuJoCo environments, and the task ``gpskit train gym:ID`` builds
-(docs/gym.md, "Cost: the env's reward").
-
-gymnasium's MuJoCo envs compute the reward of step t *after* the step: r_t = r(x_{t+1}, u_t).
-gpskit's cost is per step on (x_t, u_t), so a reward-derived cost puts the reward's state terms
-on x_1 … x_{T-1} and its action term on u_0 … u_{T-2}; its sum over a trajectory is minus the
-episode's return, ``Σ_t l_t(x_t, u_t) = −Σ_{t<T-1} r(x_{t+1}, u_t)``. The weights are read from
-the env (``env.unwrapped._reward_*_weight``), so ``gymnasium.make`` keyword arguments that change
-them change the cost too. InvertedPendulum-v5's reward is a step function (1 while the pole is
-up), so its cost is a surrogate (:func:`_inverted_pendulum`). The distance terms are exact
-(:class:`gpskit.costs.DistanceCost`, smooth=0) unless ``smooth`` rounds them off near zero.
-"""
+"""Costs from the rewards of gymnasium's MuJoCo environments (minus the reward, whose state terms
+gymnasium computes after the step: on x_1 … x_{T-1}, its action term on u_0 … u_{T-2}), and the task
+``gpskit train gym:ID`` builds; docs/gym.md, "Cost: the env's reward"."""
 
 from __future__ import annotations
 

@@ -1,15 +1,6 @@
 """Any gymnasium MuJoCo environment as a gpskit :class:`~gpskit.tasks.base.Task` (the other
-direction: :mod:`gpskit.tasks.task_env`); docs/gym.md describes it in full.
-
-``GymTask("Reacher-v5", cost, seeds=(0, 1))`` wraps ``gymnasium.make("Reacher-v5")``. The state
-is the (1-d ``Box``) observation; the cost is the caller's (the env's reward is only summed into
-:meth:`GymTask.episode_return`); each condition is a reset seed whose observation and full MuJoCo
-integration state are saved at construction and restored exactly by :meth:`GymTask.reset`; a
-rollout is one gymnasium episode (``T = max_episode_steps + 1`` states); after ``terminated`` the
-condition restarts, the terminal observation is held or the env is stepped on (``terminate``).
-A non-finite value or a MuJoCo warning during a step raises
-:class:`~gpskit.tasks.base.SimulationError`.
-"""
+direction: :mod:`gpskit.tasks.task_env`): the state is the observation, the cost the caller's, each
+condition a reset seed whose start is restored exactly; docs/gym.md describes it in full."""
 
 from __future__ import annotations
 
@@ -23,7 +14,7 @@ from gpskit.tasks.base import SimulationError, Task
 # value that mujoco refuses into a RenderError.
 from gpskit.tasks.physics import Physics, mujoco
 
-#: What happens after the env says ``terminated`` (see the module docstring).
+#: What happens after the env says ``terminated`` (docs/gym.md, "Horizon and termination").
 TERMINATE = ("restart", "hold", "continue")
 
 
@@ -60,20 +51,8 @@ def _box_size(space, what: str, env_name: str) -> int:
 
 
 class GymTask(Task):
-    """A gymnasium MuJoCo environment as a gpskit task (see the module docstring).
-
-    ``env_or_id``: a gymnasium id (made with ``gymnasium.make(env_or_id, **env_kwargs)``) or an
-    env already made, wrappers allowed, whose ``env.unwrapped`` has a MuJoCo ``model``/``data``;
-    ``cost``: a :class:`gpskit.costs.Cost` on (observation, action), or a PyTorch function
-    ``fn(x, u)`` / ``fn(x, u, t)`` on batches (wrapped in :class:`gpskit.costs.FunctionCost`);
-    ``seeds``: one reset seed (an integer >= 0) per condition; ``T``: states per episode
-    (``T - 1`` env steps; default the env's ``max_episode_steps + 1``); ``metric``:
-    ``metric(o) -> float`` of the final observation, the run's ``distance`` (default: the cost
-    of the final step with a zero action); ``q_index``, ``qdot_index``: observation indices of
-    the dU actuated joints' positions and velocities, for ``init_pd``/``init_lqr`` (set only when
-    given); ``trace_index``: two observation indices for trace plots (default the first two);
-    ``name``: default the env id; ``terminate``: ``"restart"``, ``"hold"`` or ``"continue"``.
-    """
+    """A gymnasium MuJoCo environment as a gpskit task; the arguments are those of docs/gym.md,
+    "Signature" (``name``: default the env id)."""
 
     def __init__(self, env_or_id, cost: Cost | Callable, seeds: Sequence[int] = (0,), T: int | None = None,
                  env_kwargs: Mapping[str, Any] | None = None, *, metric: Callable[[np.ndarray], float] | None = None,
@@ -280,11 +259,9 @@ class GymTask(Task):
         return out
 
     def find_joints(self, joints: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Observation indices (q_index, qdot_index) of hinge or slide joints: by default those
-        the actuators drive, in actuator order. Each joint's position and velocity are found by
-        moving them in the MuJoCo data and seeing which observation entry moves by exactly as
-        much (the env's ``_get_obs``, which gymnasium's MuJoCo envs all have); ValueError names
-        the first joint the observation does not hold. The physics state is restored."""
+        """Observation indices (q_index, qdot_index) of hinge or slide joints (default: those the
+        actuators drive, in order), found by moving each in the MuJoCo data and seeing which entry of
+        the env's ``_get_obs`` moves by as much; ValueError names the first joint it does not hold."""
         m, base = self.model, self.env.unwrapped
         get_obs = getattr(base, "_get_obs", None)
         if get_obs is None:
@@ -354,9 +331,6 @@ class GymTask(Task):
     # ------------------------------------------------------------------ rendering
     def render(self, width: int = 320, height: int = 240, camera: str | int | None = None,
                trace: np.ndarray | None = None) -> np.ndarray:
-        """An RGB image [height, width, 3] (uint8) of the current state, rendered offscreen with
-        ``mujoco.Renderer`` (``camera``: a name or id from the env's XML; default the free camera;
-        ``trace``: world points [N, 3] drawn as small spheres)."""
         return self.physics.render(width, height, camera, markers=trace)
 
     def close(self) -> None:

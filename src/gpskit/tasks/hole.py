@@ -1,15 +1,6 @@
-"""Peg insertion with the hole at an unknown position: :class:`Hole2D` and :class:`Hole3D`
-(docs/tasks.md: the region, the holes, and why the friction and the bevel make the blind
-search learnable).
-
-The peg tasks of :mod:`gpskit.tasks.peg`, with one condition per hole position and the policy
-kept blind to where the hole is (Levine & Abbeel 2014, Section 6, Figure 2 bottom). The state is
-the peg task's state with the hole's position in the plane of the floor appended at
-``hole_index`` (constant within a condition, so that every saved sample says which hole it
-belongs to); the policy's observation is the state without it (``observation_index``).
-``TRAIN_HOLES`` cover the region evenly; :meth:`~_HoleMixin.sample_holes` draws held-out
-positions uniformly from it. :meth:`describe` records the friction and the bevel too.
-"""
+"""Peg insertion with the hole at an unknown position, :class:`Hole2D` and :class:`Hole3D` (Levine &
+Abbeel 2014, Figure 2 bottom; docs/tasks.md): one condition per hole, the hole's plane coordinates
+appended to the state at ``hole_index`` and left out of the policy's observation."""
 
 from __future__ import annotations
 
@@ -26,9 +17,9 @@ class _HoleMixin:
 
     #: Number of hole coordinates appended to the state.
     n_hole: int
-    #: Sliding friction of the peg and the surface (see the module docstring).
+    #: Sliding friction of the peg and the surface (docs/tasks.md says why it is low).
     FRICTION = 0.05
-    #: Bevel of the hole's mouth edges (see the module docstring and :func:`bevelled_model`).
+    #: Bevel of the hole's mouth edges (:func:`bevelled_model`).
     CHAMFER = 0.03
     NOMINAL: tuple[float, ...]
     RADIUS: float
@@ -127,16 +118,10 @@ def _cut_back(geom, axis: int, sgn: int, c: float) -> None:
 
 
 def bevelled_model(xml: str, chamfer: float):
-    """The peg task's model ``xml`` with each edge of the hole's mouth bevelled at 45 degrees:
-    the top ``chamfer`` of every wall slopes outwards by ``chamfer``, so the mouth is
-    ``2 (HOLE_HALF_WIDTH + chamfer)`` wide at the surface and the hole keeps its width below
-    depth ``chamfer``.
-
-    The surface boxes next to the hole (peg2d: ``floor_left``, ``floor_right``; peg3d: ``table_px``,
-    ``table_nx``, ``table_py``, ``table_ny``) are cut back by ``chamfer``; per wall, a box fills the
-    wall below the bevel and a box turned 45 degrees (a diamond in section) makes the slope. The new
-    boxes copy the surface's collision settings and material.
-    """
+    """The peg task's model ``xml`` with each edge of the hole's mouth bevelled at 45 degrees by
+    ``chamfer``: the surface boxes next to the hole are cut back, and per wall one box fills the wall
+    below the bevel and one turned 45 degrees makes the slope (copying the surface's collision
+    settings and material)."""
     import mujoco
 
     from gpskit.tasks.physics import load_spec
@@ -204,15 +189,9 @@ def _check_holes(holes, n_hole: int, name: str) -> np.ndarray:
 
 
 class Hole2D(_HoleMixin, Peg2D):
-    """Planar peg insertion into a hole at an unknown x within 0.2 of x = 1.0.
-
-    State (15): the Peg2D state (14) then ``hole_x``. Observation (14): the Peg2D state.
-    ``holes``: one x per condition (default: ``TRAIN_HOLES``); ``q0``: the start pose shared by
-    all conditions (default ``DEFAULT_Q0``: the peg upright with its tip at (0.50, 0.30), left of
-    the region, where Peg2D's starts up and to the right of the hole); ``T``: steps;
-    ``friction``: sliding friction of the peg and the floor (default ``FRICTION``); ``chamfer``:
-    the bevel of the hole's mouth (default ``CHAMFER``).
-    """
+    """Planar peg insertion into a hole at an unknown x within 0.2 of x = 1.0: the Peg2D state then
+    ``hole_x``, observed without it. ``holes``: one x per condition; ``q0``: the start shared by all
+    conditions; ``friction``: of the peg and the floor; ``chamfer``: the bevel of the hole's mouth."""
 
     name = "hole2d"
     #: MDGPS, 1600 samples (docs/results.md, "Guided policy search on the hole search").
@@ -237,14 +216,8 @@ class Hole2D(_HoleMixin, Peg2D):
 
 
 class Hole3D(_HoleMixin, Peg3D):
-    """Peg insertion with the 7-joint arm into a hole within a disc of radius 0.1 around
-    (x, y) = (1.2, 0).
-
-    State (28): the Peg3D state (26) then ``hole_x, hole_y``. Observation (26): the Peg3D state.
-    ``holes``: one (x, y) per condition (default: ``TRAIN_HOLES``); ``q0``: the start pose
-    (default Peg3D's); ``friction``: sliding friction of the peg and the table (default
-    ``FRICTION``); ``chamfer``: the bevel of the hole's mouth (default ``CHAMFER``).
-    """
+    """Peg insertion with the 7-joint arm into a hole within 0.1 of (x, y) = (1.2, 0): the Peg3D
+    state then ``hole_x, hole_y``, observed without them; arguments as :class:`Hole2D`'s."""
 
     name = "hole3d"
     #: GPS, 1600 samples (docs/results.md, "Guided policy search on the hole search").

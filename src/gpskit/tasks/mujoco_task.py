@@ -1,18 +1,7 @@
-"""A :class:`~gpskit.tasks.base.Task` on the official ``mujoco`` bindings.
-
-The state of a :class:`MujocoTask` is laid out as::
-
-    x = [q (nq), qdot (nv), site positions (n_sites * n_axes), site velocities (n_sites * n_axes)]
-
-where the tracked sites are given by name and ``axes`` picks the world coordinates kept for each
-(``(0, 2)`` for x, z in a planar task, ``(0, 1, 2)`` in 3D). Positions of all sites come first,
-then their velocities in the same order. Index arrays into the state are exposed as ``q_index``,
-``qdot_index``, ``site_pos_index`` and ``site_vel_index`` ([n_sites, n_axes]).
-
-One control step holds the action for ``substeps`` simulator steps, which clip it to the
-actuators' ``ctrlrange``. :class:`~gpskit.tasks.physics.Physics` does the simulating, checking,
-state saving and rendering; this class gives it a state layout and conditions.
-"""
+"""A :class:`~gpskit.tasks.base.Task` on the official ``mujoco`` bindings. Its state is
+``[q (nq), qdot (nv), site positions (n_sites * n_axes), site velocities (n_sites * n_axes)]`` with
+the sites given by name and ``axes`` the world coordinates kept of each (``(0, 2)``: x, z);
+:class:`~gpskit.tasks.physics.Physics` does the simulating, checking and rendering."""
 
 from __future__ import annotations
 
@@ -25,18 +14,12 @@ from gpskit.tasks.physics import Physics, check_sane, load_asset, mujoco
 
 
 class MujocoTask(Task):
-    """Base class for MuJoCo tasks with torque actuators.
-
-    ``model``: an ``MjModel`` or the file name of an XML in ``gpskit/tasks/assets``; ``T``: steps
-    per episode; ``substeps``: simulator steps per control step (``dt = substeps *
-    model.opt.timestep``); ``sites``: names of the sites whose world positions and velocities are
-    part of the state; ``axes``: world coordinates kept for each site (0 = x, 1 = y, 2 = z);
-    ``qpos0``, ``qvel0``: initial joint positions / velocities, one per condition
-    ([n_conditions, nq] and [n_conditions, nv]; ``qvel0`` defaults to rest).
-
-    Subclasses may override :meth:`_configure` (called by :meth:`reset` to change the model for a
-    condition, e.g. move a hole) and :meth:`_observe` (observation from state).
-    """
+    """Base class for MuJoCo tasks with torque actuators. ``model``: an ``MjModel`` or the name of an
+    XML in ``gpskit/tasks/assets``; ``T``: steps per episode; ``substeps``: simulator steps per control
+    step, which hold the action (the simulator clips it to ``ctrlrange``); ``sites``, ``axes``: the
+    state's sites and world coordinates (0 = x, 1 = y, 2 = z); ``qpos0``, ``qvel0``: initial joint
+    positions / velocities per condition (``qvel0`` defaults to rest). Subclasses may override
+    :meth:`_configure` (the model for a condition, e.g. where the hole is) and :meth:`_observe`."""
 
     def __init__(self, model: mujoco.MjModel | str, *, T: int, substeps: int, sites: Sequence[str],
                  axes: Sequence[int], qpos0: Sequence[Sequence[float]],
@@ -143,16 +126,13 @@ class MujocoTask(Task):
 
     # ------------------------------------------------------------------ physics state
     def get_physics_state(self) -> np.ndarray:
-        """The simulator's full integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel,
-        act, controls, applied forces, warm start), a copy. The model (e.g. the hole position)
-        belongs to the condition and is set by :meth:`reset`, not by this state."""
+        """The simulator's full integration state, a copy (:meth:`Physics.get_state`); the model
+        (e.g. the hole position) belongs to the condition and is set by :meth:`reset`."""
         return self.physics.get_state()
 
     def set_physics_state(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Restore a state from :meth:`get_physics_state`; returns (state, observation).
-
-        Raises :class:`SimulationError` if the state is not finite or beyond MuJoCo's bound
-        (checked before it reaches the simulator)."""
+        """Restore a state of :meth:`get_physics_state`; returns (state, observation). Raises
+        :class:`SimulationError` on a non-finite state or one beyond MuJoCo's bound."""
         self.physics.set_state(state)
         self.physics.mark()
         self.physics.check(f"set_physics_state (time {self.data.time:.3f})", self._condition)
@@ -176,10 +156,9 @@ class MujocoTask(Task):
 
     def inverse_kinematics(self, targets: Mapping[str, np.ndarray], q_init: np.ndarray,
                            reg: float = 1e-3, tol: float = 1e-10) -> tuple[np.ndarray, float]:
-        """Joint positions putting each named site at its world-position target (3-vectors, or
-        ``len(axes)``-vectors in the task's coordinates). Solved by ``scipy.optimize.least_squares``
-        from ``q_init``, first with a small pull towards ``q_init`` (weight ``reg``, to choose
-        among redundant solutions), then without it. Returns (q, largest site error)."""
+        """(q, largest site error): joint positions putting each named site at its target (3-vectors or
+        the task's coordinates), by least squares from ``q_init``, first with a pull ``reg`` towards
+        it (to choose among redundant solutions), then without."""
         from scipy.optimize import least_squares
 
         m = self.model
@@ -222,18 +201,11 @@ class MujocoTask(Task):
 
     # ------------------------------------------------------------------ linearisation
     def linearize_step(self, u: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Jacobians of one control step from the current simulation state under action ``u``
-        (for reference methods that may use the true dynamics, e.g. iLQG).
-
-        Returns ``(Fx [dX, dX], Fu [dX, dU], x_next [dX])``: the next task state is
-        ``x_next + Fx dx + Fu du`` to first order. A perturbation ``dx`` of the task state acts
-        through its joint positions and velocities (the site coordinates are functions of those,
-        so their columns of ``Fx`` are zero). Each of the ``substeps`` simulator steps is
-        linearised by ``mujoco.mjd_transitionFD`` (centred differences, step ``eps``) and the
-        Jacobians are chained; the map from (qpos, qvel) to the task state at the next step is
-        differenced centrally on scratch data. The simulation is left exactly as it was. Needs
-        nq == nv (hinge and slide joints) and no actuator activations.
-        """
+        """``(Fx [dX, dX], Fu [dX, dU], x_next [dX])`` of one control step from the current state under
+        ``u``: the next state is ``x_next + Fx dx + Fu du`` to first order (the site columns of ``Fx``
+        are zero: sites follow the joints). The substeps' ``mujoco.mjd_transitionFD`` Jacobians (step
+        ``eps``) are chained, and the map from (qpos, qvel) to the task state differenced centrally;
+        the simulation is left as it was. Needs nq == nv and no actuator activations."""
         m, d = self.model, self.data
         if m.nq != m.nv or m.na:
             raise ValueError(f"{self.name}: linearize_step needs nq == nv and no activations "
@@ -277,9 +249,6 @@ class MujocoTask(Task):
     # ------------------------------------------------------------------ rendering
     def render(self, width: int = 640, height: int = 480, camera: str | int | None = None,
                trace: np.ndarray | None = None) -> np.ndarray:
-        """An RGB image [height, width, 3] (uint8) of the current state. ``camera``: a camera
-        name or id from the XML, or ``None`` for the default free camera; ``trace``: world points
-        [N, 3] drawn as small spheres."""
         return self.physics.render(width, height, camera, markers=trace)
 
     def end_effector_position(self) -> np.ndarray:

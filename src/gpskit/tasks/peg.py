@@ -1,21 +1,6 @@
 """Peg insertion in MuJoCo: a planar three-link arm (:class:`Peg2D`) and a seven-joint arm with
-PR2-like kinematics (:class:`Peg3D`), each holding a peg over a hole 0.5 deep with 0.01
-clearance per side. Gravity is off, T = 100 steps of dt = 0.05 (timestep 0.01 x 5 substeps).
-
-State: joint positions, joint velocities, then the world positions of the peg tip and of a point
-0.2 up the peg (x, z in 2D; x, y, z in 3D), then their velocities. Action: joint torques,
-clipped to +-10 by the simulator.
-
-Cost (as in Levine & Abbeel 2014; docs/tasks.md, "Cost and metric"): an action term and, on
-both peg points, an L2 and a log term of the distance to the point's position with the peg fully
-inserted. Metric (:meth:`distance`): distance from the tip to the bottom of the hole at the last
-step.
-
-Conditions: each is a start configuration and a hole position (``q0`` and ``hole_x`` /
-``hole_xy``; a single value is shared by all conditions). The hole moves by moving the body
-that holds the floor or table; the cost targets move with it, so each condition has its own cost
-(:meth:`cost_for`).
-"""
+PR2-like kinematics (:class:`Peg3D`) holding a peg over a hole with 0.01 clearance per side;
+docs/tasks.md gives the models, the state layout, the cost, the metric and the conditions."""
 
 from __future__ import annotations
 
@@ -46,11 +31,9 @@ def _broadcast_conditions(name_a: str, a: np.ndarray, name_b: str, b: np.ndarray
 
 
 class PegTask(MujocoTask):
-    """Common part of the peg tasks: hole placement, targets, cost and metric.
-
-    Subclasses give the XML, the start pose, the hole coordinates in the plane of the floor
-    (``hole_plane``: [n_conditions, n_axes - 1]) and an IK seed for the inserted pose.
-    """
+    """Common part of the peg tasks: hole placement, targets, cost and metric. Subclasses give the
+    XML, the start pose, the hole's coordinates in the floor's plane (``hole_plane``:
+    [n_conditions, n_axes - 1]) and an IK seed for the inserted pose."""
 
     xml: str
     tip_site = "tip"
@@ -187,15 +170,9 @@ class PegTask(MujocoTask):
 
 
 class Peg2D(PegTask):
-    """Planar peg insertion: 3 hinge joints, 14-d state, 3 torques.
-
-    State indices: q 0-2, qdot 3-5, tip (x, z) 6-7, peg point (x, z) 8-9, tip velocity 10-11,
-    peg point velocity 12-13. Default start q0 = (-0.6, 0.4, 1.3): tip at (1.76, 0.99), 1.67 from
-    the hole bottom (1.0, -0.5), peg tilted 0.47 rad.
-
-    Parameters: ``q0`` one start configuration [3] or one per condition [n, 3]; ``hole_x`` the
-    x of the hole's centre, a float or one per condition; ``T`` steps.
-    """
+    """Planar peg insertion: 3 hinge joints, 14-d state, 3 torques (docs/tasks.md, "peg2d"). ``q0``:
+    one start [3] or one per condition [n, 3]; ``hole_x``: the hole centre's x, one or one per
+    condition; ``T``: steps."""
 
     name = "peg2d"
     xml = "peg2d.xml"
@@ -214,17 +191,8 @@ class Peg2D(PegTask):
 
 
 class Peg3D(PegTask):
-    """Peg insertion with a 7-joint arm (shoulder pan, shoulder lift, upper-arm roll, elbow flex,
-    forearm roll, wrist flex, wrist roll): 26-d state, 7 torques.
-
-    State indices: q 0-6, qdot 7-13, tip (x, y, z) 14-16, peg point (x, y, z) 17-19, tip velocity
-    20-22, peg point velocity 23-25. Shoulder at (0, 0, 1.0); hole at (1.2, 0) by default, its
-    bottom at (1.2, 0, -0.5). Default start q0 = (0.5, -0.8, 0.5, 1.4, 0, 0.6, 0): tip at
-    (0.96, 1.22, 0.67), 1.70 from the hole bottom, peg tilted 0.55 rad.
-
-    Parameters: ``q0`` [7] or [n, 7]; ``hole_xy`` the (x, y) of the hole's centre, one pair or
-    one per condition [n, 2]; ``T`` steps.
-    """
+    """Peg insertion with a 7-joint arm: 26-d state, 7 torques (docs/tasks.md, "peg3d"). ``q0``: [7]
+    or [n, 7]; ``hole_xy``: the hole centre's (x, y), one pair or one per condition [n, 2]; ``T``: steps."""
 
     name = "peg3d"
     xml = "peg3d.xml"

@@ -1,13 +1,7 @@
-"""One MuJoCo simulation: model and data, its checks, its state, its pictures.
-
-:class:`Physics` is what the MuJoCo tasks (:class:`~gpskit.tasks.mujoco_task.MujocoTask`) and
-the gymnasium adapter (:class:`~gpskit.tasks.gym_task.GymTask`) share, in the way dm_control
-separates a ``Physics`` from the ``Task`` that gives it a meaning: a task owns the state layout,
-the conditions, the cost and the metric; the physics owns the simulator. MuJoCo resets a
-simulation by itself when its state goes bad and only counts a warning, so the warning counters
-are how :meth:`Physics.check` detects it. Importing this module sets ``MUJOCO_GL=egl``
-(headless) unless the user chose a backend.
-"""
+"""One MuJoCo simulation, model and data, with its checks, its state and its pictures: what
+:class:`~gpskit.tasks.mujoco_task.MujocoTask` and :class:`~gpskit.tasks.gym_task.GymTask` share (as
+dm_control separates ``Physics`` from ``Task``). Importing it sets ``MUJOCO_GL=egl`` unless the user
+chose a backend."""
 
 from __future__ import annotations
 

@@ -1,9 +1,5 @@
-"""The plain peg tasks with four conditions of arm start (the hole where it always is).
-
-:class:`Peg2DStarts` ("peg2d-starts") and :class:`Peg3DStarts` ("peg3d-starts") are Peg2D/Peg3D
-with four start poses around the default one (the tip 1.55-1.85 from the hole's bottom), for
-training one policy over several starts. The observation is the whole state.
-"""
+"""The plain peg tasks with four arm starts around the default one (the hole where it always is):
+:class:`Peg2DStarts` ("peg2d-starts") and :class:`Peg3DStarts` ("peg3d-starts")."""
 
 from __future__ import annotations
 

@@ -1,11 +1,6 @@
 """Any gpskit :class:`~gpskit.tasks.base.Task` as a ``gymnasium.Env`` (the other direction:
-:mod:`gpskit.tasks.gym_task`).
-
-Episodes follow gpskit's rollout exactly: ``reset`` gives x_0; step t applies u_t and returns
-x_{t+1} with reward ``-l_t(x_t, u_t)`` (the task's cost at step t). At the last step (t = T-1)
-the action is scored but not applied (gpskit's trajectories hold T states and T actions), and
-the episode is truncated. So the return of an episode is minus the gpskit trajectory cost.
-"""
+:mod:`gpskit.tasks.gym_task`), following gpskit's rollout: reward ``-l_t(x_t, u_t)``, the last
+action scored but not applied, so an episode's return is minus the trajectory's cost."""
 
 from __future__ import annotations
 
@@ -19,15 +14,10 @@ from gpskit.tasks.base import Task
 
 
 class TaskEnv(gym.Env):
-    """``TaskEnv(task, condition=None)``: a gpskit task as a gymnasium env.
-
-    ``condition``: the condition every reset starts from; ``None`` draws one uniformly with the
-    env's seeded generator. ``reset(options={"condition": i})`` overrides either for one episode.
-    ``render_mode="rgb_array"`` renders with ``task.render``.
-    Observations are the task's observation (float64); actions are float64 in the task's limits.
-    ``info`` holds the state (``"x"``), the condition, the step and, at the end, the task's
-    metric over the episode (``"distance"``) and, for a task that defines success, ``"success"``.
-    """
+    """A gpskit task as a gymnasium env. ``condition``: the one every reset starts from (``None``: drawn
+    with the env's seeded generator; ``reset(options={"condition": i})`` overrides either). ``info``
+    holds the state ``"x"``, the condition, the step and, at the end, ``"distance"`` and, for a task
+    that defines success, ``"success"``."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 

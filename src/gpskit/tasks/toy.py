@@ -1,9 +1,5 @@
-"""A nonlinear point mass simulated in numpy: the toy task for tests and examples.
-
-State x = [p (2), v (2)], action u = force (2). The mass feels quadratic drag and a bumpy
-conservative force field, so its dynamics are nonlinear and a single linear model is only
-locally right. The goal is to bring the mass to rest at ``target``.
-"""
+"""A nonlinear point mass simulated in numpy, the toy task for tests and examples: quadratic drag and
+a bumpy force field make one linear model only locally right; the goal is rest at ``target``."""
 
 from __future__ import annotations
 
@@ -14,16 +10,9 @@ from gpskit.tasks.base import SimulationError, Task
 
 
 class PointMass(Task):
-    """Point mass with drag and a sinusoidal force field.
-
-    Args:
-        T: steps per episode.
-        dt: control period (simulated with ``substeps`` semi-implicit Euler steps).
-        starts: one start position per condition.
-        target: goal position.
-        drag: quadratic drag coefficient.
-        bumps: amplitude of the force field −bumps·sin(3p).
-    """
+    """Point mass, state [p (2), v (2)], action a force (2); ``dt`` is simulated with ``substeps``
+    semi-implicit Euler steps, ``starts`` are one position per condition, ``drag`` the quadratic
+    drag and ``bumps`` the amplitude of the force field −bumps·sin(3p)."""
 
     name = "pointmass"
 
