@@ -1,15 +1,10 @@
-"""`gpskit compare`: the paper's comparison of LQR-FLM with the episodic and model-based baselines
-(docs/comparison.md).
+"""`gpskit compare`: the paper's comparison of LQR-FLM with the baselines (docs/comparison.md).
 
-Each (method, seed) (methods: :mod:`gpskit.experiment.methods`) is an ordinary run directory under
-``OUT/runs/`` trained for ``budget // samples`` iterations (iLQG, the reference with the true
-model, for ``ilqg_iterations``). Writes in ``OUT``: ``comparison.csv`` (one row per iteration of
-every run), ``summary.csv`` and ``summary.md`` (:mod:`gpskit.experiment.summary`), ``runs.csv``
-(wall time of each run) and, with sweeps, ``sweep.csv`` and ``chosen.json``. Sweeps run every
-value of a baseline's setting on seeds numbered from ``SWEEP_SEED0`` and use the value with the
-lowest :func:`late_distance` averaged over those seeds (ties: the lower mean distance over the
-whole curve). Finished runs are skipped unless ``rerun``; a run with fewer iterations than
-needed is continued.
+Each (method, seed) is an ordinary run directory under ``OUT/runs/`` trained for ``budget //
+samples`` iterations (iLQG for ``ilqg_iterations``); finished runs are skipped unless ``rerun``,
+shorter ones continued. ``OUT`` gets ``comparison.csv``, ``summary.csv``, ``summary.md``,
+``runs.csv`` (wall times) and, with sweeps, ``sweep.csv`` and ``chosen.json``: the value of
+lowest :func:`late_distance` over the seeds from ``SWEEP_SEED0`` (ties: lowest mean distance).
 """
 
 from __future__ import annotations
@@ -138,31 +133,33 @@ def _check_held(path: Path, cfg: RunConfig) -> None:
                            "pass --rerun to replace it or choose another --out")
 
 
-def finished_rows(path: Path, cfg: RunConfig, rerun: bool) -> list[dict] | None:
-    """The rows of the run in ``path`` if it has finished ``cfg``'s iterations (and is not to be
-    rerun), else None; refuses a run with other settings."""
+def _held_run(path: Path, cfg: RunConfig, rerun: bool):
+    """The run in ``path`` unless there is none or it is to be rerun; refuses one with other settings."""
     from gpskit.experiment.runner import CHECKPOINT, Run
 
     if rerun or not (path / CHECKPOINT).exists():
         return None
     _check_held(path, cfg)
-    run = Run.load(path)
-    return run.rows[:cfg.iterations] if run.iteration >= cfg.iterations else None
+    return Run.load(path)
+
+
+def finished_rows(path: Path, cfg: RunConfig, rerun: bool) -> list[dict] | None:
+    """The rows of the run in ``path`` if it has finished ``cfg``'s iterations (see :func:`_held_run`)."""
+    run = _held_run(path, cfg, rerun)
+    return run.rows[:cfg.iterations] if run is not None and run.iteration >= cfg.iterations else None
 
 
 def train_one(path: Path, cfg: RunConfig, rerun: bool) -> tuple[list[dict], float, str]:
     """Train (or skip, or continue) one run; returns its rows, wall time and what was done."""
-    from gpskit.experiment.runner import CHECKPOINT, Run
+    from gpskit.experiment.runner import Run
 
     t0 = time.perf_counter()
-    if (path / CHECKPOINT).exists() and not rerun:
-        _check_held(path, cfg)
-        run = Run.load(path)
-        if run.iteration >= cfg.iterations:
-            return run.rows[:cfg.iterations], 0.0, "skipped"
-        return _train(run, cfg, t0, "continued")
-    run = Run.create(path, cfg, overwrite=True)
-    return _train(run, cfg, t0, "trained")
+    run = _held_run(path, cfg, rerun)
+    if run is None:
+        return _train(Run.create(path, cfg, overwrite=True), cfg, t0, "trained")
+    if run.iteration >= cfg.iterations:
+        return run.rows[:cfg.iterations], 0.0, "skipped"
+    return _train(run, cfg, t0, "continued")
 
 
 def _train(run, cfg: RunConfig, t0: float, what: str) -> tuple[list[dict], float, str]:
@@ -327,11 +324,9 @@ def run_sweeps(spec: CompareSpec, report) -> tuple[dict[str, dict], list[dict]]:
 
 
 def run_compare(spec: CompareSpec, report=print) -> dict:
-    """Run the comparison described by ``spec``; returns paths and the summary rows.
-
-    comparison.csv and runs.csv are rewritten as each run finishes (holding the runs finished so
-    far, in the order of the methods and seeds), so that a comparison stopped half-way shows what
-    it has; the summary is written at the end. Returns the comparison's rows for the figure."""
+    """Run the comparison described by ``spec``; returns the csv's path, its rows (for the figure),
+    the summary rows and the sweeps' choices. comparison.csv and runs.csv are rewritten as each run
+    finishes, so that a comparison stopped half-way shows what it has."""
     check_budget(spec)
     for m in spec.methods:                    # refuse bad settings before any training
         run_config(spec, m, 0, spec.count("budget", m))

@@ -53,9 +53,8 @@ def _evaluate(sampler, actors, samples, seed):
 
 @dataclass
 class Evaluation:
-    """What :func:`evaluate` measured: ``result`` (the content of ``eval.json``), the run's
-    ``task`` and, with held-out holes, the policy's rollouts there (``held_out``), which the face
-    draws (:func:`gpskit.plots.draw_evaluation`)."""
+    """What :func:`evaluate` measured: ``result`` (eval.json's content), the run's ``task`` and the
+    policy's rollouts on held-out holes (``held_out``, for :func:`gpskit.plots.draw_evaluation`)."""
 
     result: dict
     task: Task
@@ -64,17 +63,10 @@ class Evaluation:
 
 def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None = None,
              policy: Path | None = None) -> Evaluation:
-    """Roll out each condition's final controller once without noise and ``samples`` times with
-    its noise; returns the numbers of ``eval.json`` (written by :func:`evaluate_run`, or by the
-    caller after it drew the figures).
-
-    The top-level numbers are for the *final* controllers (after the last update, which no
-    training rollout has tried); ``last_sampled`` holds the same for the controllers that drew
-    the last iteration's samples, when the algorithm keeps them, since an update can make things
-    worse. Tasks with an environment reward also get the episode returns; runs that learn a
-    policy, or any run given a ``policy`` file, the policy's numbers
-    (:func:`gpskit.experiment.policy_eval.evaluate_policy`).
-    """
+    """Roll out each condition's final controller (after the last update, which no training rollout
+    has tried) once without noise and ``samples`` times with it; ``last_sampled`` holds the same for
+    the controllers that drew the last samples, where the algorithm keeps them. Env returns where the
+    task has them, and the policy's numbers for a run with a policy or a ``policy`` file."""
     run = Run.load(path)
     if run.iteration == 0:
         raise ValueError(f"{path}: the run has no finished iteration to evaluate")

@@ -1,9 +1,5 @@
-"""Evaluate a learned policy: on the run's conditions and on held-out hole positions.
-
-The policy acts on observations (``rollout(..., observe=True)``), never on the full state, so a
-policy evaluated on a hole task does not know where the hole is. Used by
-:func:`gpskit.experiment.evaluate.evaluate_run` (``gpskit eval RUN [--holes K] [--policy FILE]``).
-"""
+"""Evaluate a learned policy, on observations only, on the run's conditions and on held-out hole
+positions (``gpskit eval RUN [--holes K] [--policy FILE]``), and rank runs by it (``gpskit select``)."""
 
 from __future__ import annotations
 
@@ -64,10 +60,8 @@ def _rollouts(task, policy, samples: int, seed: int):
 
 @dataclass
 class HeldOutRollouts:
-    """The policy's rollouts on held-out hole positions, for the face to draw
-    (:func:`gpskit.plots.draw_evaluation`): the positions [K, n_hole], the noiseless rollouts'
-    states mean_X [K, T, dX] and final distances [K], and per position the noisy rollouts'
-    states [n, T, dX]."""
+    """The policy's rollouts on held-out holes [K, n_hole]: the noiseless ones' states [K, T, dX] and
+    final distances [K], and per hole the noisy ones' states [n, T, dX]."""
 
     positions: np.ndarray
     mean_X: np.ndarray
@@ -90,12 +84,9 @@ def _summary(mean_d, noisy_d) -> dict:
 
 def evaluate_policy(run, samples: int = 10, seed: int = 12345, holes: int | None = None,
                     policy_path: Path | None = None) -> tuple[dict, HeldOutRollouts | None]:
-    """The ``policy`` section (the run's conditions) and, with ``holes``, the ``holes`` section
-    (K positions drawn uniformly from the task's region with ``default_rng(seed)``: the mean
-    policy's success rate, final distance < 0.1, its mean distance, the same with the policy's
-    noise over ``samples`` rollouts per position, and the positions), with the held-out rollouts
-    themselves (None without ``holes``) for the figure. For the run's own policy, also writes
-    ``policy.safetensors``."""
+    """eval.json's ``policy`` section (the run's conditions) and, with ``holes``, its ``holes`` section
+    (``holes`` positions drawn with ``default_rng(seed)``), with the held-out rollouts (or None). The
+    run's own policy is also written to ``policy.safetensors``."""
     policy = run_policy(run, policy_path)
     path = Path(run.path)
     out: dict = {"policy_source": str(policy_path) if policy_path else str(path / POLICY_FILE)}
@@ -122,15 +113,9 @@ def evaluate_policy(run, samples: int = 10, seed: int = 12345, holes: int | None
 
 
 def select_run(paths) -> dict:
-    """Rank runs of one task (several seeds, say) by their policy's mean on the runs' own
-    training conditions, without looking at held-out holes: most conditions inserted (final
-    distance < 0.1) first, then the lowest mean final distance. One noiseless rollout of each
-    policy per condition; they are real samples and counted in ``selection_samples``.
-
-    Returns ``{"task", "chosen", "rule", "training_samples", "selection_samples", "runs": [...]}``
-    with the runs best first, each with its ``inserted`` count, ``conditions``, ``mean_distance``,
-    ``distances`` and ``samples`` (its training rollouts). Raises ValueError for no runs, a run
-    that learns no policy or has not finished an iteration, or runs of different tasks."""
+    """Rank runs of one task by one noiseless rollout of their policy per training condition (no
+    held-out holes; :func:`selection_key`); returns the ranking, best first, with the rule and the
+    training and selection samples spent (docs/gps.md, "Choosing among seeds")."""
     from gpskit.experiment.runner import Run
 
     paths = [Path(p) for p in paths]

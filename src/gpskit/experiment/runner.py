@@ -1,17 +1,5 @@
-"""The runner: wires a task, a sampler and an algorithm into a run directory.
-
-A run directory (docs/architecture.md, "Run directories") holds ``config.json`` (the RunConfig
-with the run's own algorithm section only), ``task.json`` (``Task.describe()``, checked when the
-run is loaded), ``metrics.csv`` (one row per finished iteration), ``checkpoint.npz`` (the
-algorithm state after the last finished iteration and the metric rows), ``samples/iter_NNNN.npz``
-(each iteration's rollouts per condition, ``cond<c>``, and an algorithm's extra rollouts,
-``extra<c>``) and ``plots/``.
-
-The checkpoint is the source of truth: it is written (atomically) after the iteration's samples,
-and metrics.csv is rewritten from it. Sampling seeds depend only on (seed, iteration,
-condition) and, for an algorithm's extra rollouts, a stream number, so a resumed run draws
-exactly the rollouts an uninterrupted one would.
-"""
+"""The runner: wires a task, a sampler and an algorithm into a run directory (docs/architecture.md,
+"Run directories": its files, and what is checked when a run is loaded)."""
 
 from __future__ import annotations
 
@@ -48,9 +36,8 @@ RUN_GLOBS = ("samples/iter_*.npz", "plots/*.png", "plots/final.gif", "plots/fina
 
 
 class RunLock:
-    """An exclusive OS lock (``flock``) on ``RUN/.lock`` for as long as a process writes a run.
-
-    The kernel drops the lock when its process dies, so a killed run never blocks its resume."""
+    """An exclusive OS lock (``flock``) on ``RUN/.lock`` while a process writes a run; the kernel drops
+    it when its process dies, so a killed run never blocks its resume."""
 
     def __init__(self, path: Path):
         self.path = Path(path) / LOCK
@@ -95,8 +82,6 @@ def make_task_factory(cfg: RunConfig) -> Callable[[], Task]:
 def make_algorithm(cfg: RunConfig, task: Task) -> Algorithm:
     from gpskit.algorithms import ALGORITHMS
 
-    if cfg.algo not in ALGORITHMS:
-        raise ValueError(f"algo: unknown algorithm {cfg.algo!r}; allowed: {', '.join(sorted(ALGORITHMS))}")
     return ALGORITHMS[cfg.algo](cfg.algo_config, task)
 
 
@@ -109,16 +94,11 @@ def initial_controllers(cfg: RunConfig, task: Task):
         why = task.joints_missing or f"{task.name} does not say where its joints are in the state"
         raise ValueError(f"init: {cfg.init} needs the actuated joints' positions and velocities in the "
                          f"state ({why}); use --init zero")
-    out = []
-    for c in range(task.n_conditions):
-        x0 = task.x0(c)
-        if cfg.init == "pd":
-            out.append(init_pd(x0, task.q_index[:task.dU], task.qdot_index[:task.dU], task.T,
-                               kp=cfg.init_kp, kd=cfg.init_kd, init_var=cfg.init_var))
-        else:
-            out.append(init_lqr(x0, task.q_index[:task.dU], task.qdot_index[:task.dU], task.T,
-                                task.dt, init_var=cfg.init_var))
-    return out
+    q, qdot = task.q_index[:task.dU], task.qdot_index[:task.dU]
+    if cfg.init == "pd":
+        return [init_pd(task.x0(c), q, qdot, task.T, kp=cfg.init_kp, kd=cfg.init_kd, init_var=cfg.init_var)
+                for c in range(task.n_conditions)]
+    return [init_lqr(task.x0(c), q, qdot, task.T, task.dt, init_var=cfg.init_var) for c in range(task.n_conditions)]
 
 
 def zero_controller(T: int, dU: int, dX: int, var: float):

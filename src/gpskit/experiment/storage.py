@@ -1,10 +1,5 @@
-"""Atomic, pickle-free files of a run directory: .npz checkpoints, JSON and CSV.
-
-Every write goes to a temporary file in the same directory and is renamed over the target, so a
-killed run leaves either the old file or the new one, never half of one. Arrays are stored in
-``.npz`` without pickle; nested structures are flattened to ``a/b/c`` keys, and non-array
-metadata travels as a JSON string in the key ``__meta__``.
-"""
+"""Atomic, pickle-free files of a run directory: .npz checkpoints (nested keys ``a/b/c``, metadata
+as JSON in ``__meta__``), JSON and CSV, each written to a temporary file and renamed over the target."""
 
 from __future__ import annotations
 

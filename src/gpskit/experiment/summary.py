@@ -70,11 +70,8 @@ def summary_markdown(summary: list[dict]) -> str:
             "samples to 0.1 |\n|---|---|---|---|---|---|---|")
     lines = [head]
     for r in summary:
-        k = r["seeds"]
-        s5 = f"{r['samples_to_0.5']} ({r['seeds_reaching_0.5']}/{k})" if r["samples_to_0.5"] != "" else \
-            f"never ({r['seeds_reaching_0.5']}/{k})"
-        s1 = f"{r['samples_to_0.1']} ({r['seeds_reaching_0.1']}/{k})" if r["samples_to_0.1"] != "" else \
-            f"never ({r['seeds_reaching_0.1']}/{k})"
+        s5, s1 = (f"{r[f'samples_to_{t}'] if r[f'samples_to_{t}'] != '' else 'never'} "
+                  f"({r[f'seeds_reaching_{t}']}/{r['seeds']})" for t in THRESHOLDS)
         early = f" ({r['ended_early']} ended early)" if r.get("ended_early") else ""
         lines.append(f"| {r['algo']} | {r['settings'] or '-'} | {r['samples']} | {r['final_mean']:.3f} ± "
                      f"{r['final_std']:.3f}{early} | {r['final_min']:.3f}-{r['final_max']:.3f} | {s5} | {s1} |")
