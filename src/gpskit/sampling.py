@@ -1,9 +1,5 @@
-"""Rollouts and sample batches: serial or process-pool sampling with identical results per seed.
-
-Each rollout draws its exploration noise from ``numpy.random.default_rng(seed)`` before it starts,
-so a (task, controller, condition, seed) quadruple always gives the same trajectory, whichever
-sampler runs it.
-"""
+"""Rollouts and sample batches, serial or in a process pool: each rollout draws its noise from
+``default_rng(seed)`` before it starts, so a seed gives the same trajectory on every sampler."""
 
 from __future__ import annotations
 
@@ -11,7 +7,7 @@ import logging
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-from typing import Callable, Protocol, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -21,17 +17,10 @@ from gpskit.threads import apply_threads, chosen_threads
 log = logging.getLogger(__name__)
 
 
-class Actor(Protocol):
-    """Anything that maps (t, state, observation, standard-normal noise) to an action."""
-
-    def act(self, t: int, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray: ...
-
-
 @dataclass(frozen=True, eq=False)
 class Trajectory:
-    """One rollout: X [T, dX], U [T, dU], O [T, dO], its metric, its seed, for a task that defines
-    success (:meth:`Task.success`) whether it succeeded (else ``None``), and for tasks that have
-    one (:meth:`Task.episode_return`) the return by the environment's own reward (NaN otherwise)."""
+    """One rollout: X [T, dX], U [T, dU], O [T, dO], its metric and seed, whether it succeeded
+    (:meth:`Task.success`; else ``None``) and the env's return (:meth:`Task.episode_return`; else NaN)."""
 
     X: np.ndarray
     U: np.ndarray
@@ -45,9 +34,8 @@ class Trajectory:
 
 @dataclass(frozen=True, eq=False)
 class SampleBatch:
-    """N rollouts of one condition: X [N, T, dX], U [N, T, dU], O [N, T, dO], distance [N], for a
-    task that defines success success [N] (bool; else ``None``), and returns [N] (the
-    environment's own episode returns; None for tasks without one)."""
+    """N rollouts of one condition: X [N, T, dX], U [N, T, dU], O [N, T, dO], distance [N], and
+    success [N] and the env's returns [N] where the task has them (else ``None``)."""
 
     X: np.ndarray
     U: np.ndarray
@@ -65,8 +53,7 @@ class SampleBatch:
 
     @property
     def solved(self) -> bool:
-        """Every rollout succeeded by the task's success test (never, for a task without one:
-        its metric alone does not say what solved means)."""
+        """Every rollout succeeded by the task's success test (never for a task without one)."""
         return self.success is not None and bool(np.all(self.success))
 
     @classmethod
@@ -88,12 +75,9 @@ class SampleBatch:
 
 def rollout(task: Task, actor, condition: int, seed: int | None, noisy: bool = True,
             observe: bool = False) -> Trajectory:
-    """Run one episode of ``task`` from ``condition`` under ``actor``.
-
-    ``seed`` fixes the exploration noise (``noisy=False`` or ``seed=None`` runs the mean).
-    If ``observe`` the actor is given the observation instead of the state (policies).
-    Raises :class:`SimulationError` when the simulation goes unstable.
-    """
+    """One episode of ``task`` from ``condition`` under ``actor`` (``actor.act(t, x, noise)``; with
+    ``observe`` given the observation instead of the state). ``seed`` fixes the noise (``noisy=False``
+    or ``seed=None``: the mean); :class:`SimulationError` when the simulation goes unstable."""
     condition = task.check_condition(condition)
     T, dU = task.T, task.dU
     noise = np.random.default_rng(seed).standard_normal((T, dU)) if (noisy and seed is not None) else None
@@ -152,19 +136,11 @@ def _safe_rollout(task, actor, condition, seed, noisy, observe):
 
 
 class Sampler:
-    """Draws N rollouts per condition, serially or in a process pool.
-
-    Each of the pool's processes builds the task once, when the pool starts, and runs its chunks
-    of every later batch on it, with its math on the thread count :func:`gpskit.threads.set_threads`
-    chose in this process when the pool starts (the libraries' defaults if it was never called).
-    A pool whose process dies is replaced and the batch drawn again with the same seeds, up to
-    ``max_worker_failures`` times in the sampler's life; then a :class:`WorkersLostError` stops
-    the run.
-
-    Rollouts whose simulation goes unstable are reported (logged and listed in
-    ``SampleBatch.failed_seeds``) and replaced by rollouts with fresh seeds, up to
-    ``max_failures`` per batch; beyond that a :class:`SimulationError` stops the run.
-    """
+    """Draws N rollouts per condition, serially or in a process pool whose processes build the task
+    once and use this process's thread count. A dead pool is replaced and the batch drawn again with
+    the same seeds, up to ``max_worker_failures`` times (then :class:`WorkersLostError`); unstable
+    rollouts are logged, listed in ``failed_seeds`` and replaced by fresh seeds, up to
+    ``max_failures`` per batch (then :class:`SimulationError`)."""
 
     def __init__(self, task_factory: Callable[[], Task], workers: int = 1, max_failures: int = 5,
                  max_worker_failures: int = MAX_WORKER_FAILURES):

@@ -1,18 +1,7 @@
-"""Sampling on Ray (the optional ``gpskit[ray]`` extra), for when one machine is not enough
-(docs/ray.md).
-
-:class:`RaySampler` has the interface and the results of :class:`gpskit.sampling.Sampler`: it
-keeps ``workers`` Ray actors, each of which builds the task once from the picklable factory and
-then runs chunks of rollouts, split from a batch's seeds as the process pool splits them, so the
-three samplers give the same batches bit for bit. An actor that dies is replaced by a new one,
-which redraws the dead actor's chunk with the same seeds; after ``max_worker_failures`` such
-deaths in one sampler's life a :class:`WorkersLostError` stops the run.
-
-Ray is started by whoever needs it first: the caller (``ray.init(...)``, or :func:`ray_session`,
-which the command uses for ``--ray-address``), else the first sample, which starts a local Ray of
-``workers`` CPUs and shuts it down on :meth:`RaySampler.close`. Each actor runs its math on the
-thread count :func:`gpskit.threads.set_threads` chose in the calling process.
-"""
+"""Sampling on Ray (the optional ``gpskit[ray]`` extra; docs/ray.md): :class:`RaySampler` gives the
+process pool's batches bit for bit on long-lived Ray actors, each of which builds the task once;
+a dead actor is replaced and its chunk redrawn with the same seeds. Ray is the caller's where it
+started one (``ray.init``, :func:`ray_session`), else a local one the sampler starts and stops."""
 
 from __future__ import annotations
 
@@ -46,10 +35,8 @@ def lost_worker_errors(ray) -> tuple[type[BaseException], ...]:
 
 @contextlib.contextmanager
 def ray_session(address: str | None = None, num_cpus: int | None = None, what: str = "--ray-address"):
-    """Ray for the duration of a command: connect to ``address`` (a cluster's, e.g.
-    ``ray://head:10001`` or ``auto``), or without one start a local Ray of ``num_cpus`` CPUs (all
-    of this machine's by default), and shut it down afterwards. A Ray the caller already started is
-    used as it is and left running."""
+    """Ray for the duration of a command: connect to ``address`` (``ray://head:10001``, ``auto``), or
+    start a local Ray of ``num_cpus`` CPUs, and shut it down after; a Ray already started is left running."""
     ray = require_ray(what)
     if ray.is_initialized():
         yield ray

@@ -1,8 +1,4 @@
-"""Neural-network policies: a Gaussian MLP policy, supervised fitting and linearisation.
-
-Pure PyTorch and numpy; the only files this package touches are policy files in
-:meth:`GaussianPolicy.save` / :meth:`GaussianPolicy.load`.
-"""
+"""Neural-network policies: a Gaussian MLP policy, supervised fitting and linearisation."""
 
 from gpskit.policies.fit import FitResult, fit_policy, perturbed_states, teacher_targets, weighted_loss
 from gpskit.policies.gaussian import (ACTIVATIONS, POLICY_FORMAT, GaussianPolicy, PolicyError, PolicySpec,

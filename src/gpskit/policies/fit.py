@@ -1,19 +1,7 @@
-"""Supervised training of a :class:`GaussianPolicy` on linear-Gaussian teachers.
-
-The guided-policy-search projection minimises, over the policy ``pi = N(mu_theta(o), Sigma)``,
-
-    Σ_i w_i KL(pi(u | o_i) ‖ p_i(u | x_i)),   p_i(u | x_i) = N(m_i, C_i)
-
-over training points i (a sample's state x_i and observation o_i at one step, the teacher's
-mean action m_i = K_t x_i + k_t and covariance C_i = covar_t, a weight w_i such as lambda_t).
-With P_i = C_i⁻¹ that is, up to constants,
-
-    ½ Σ_i w_i [(mu_theta(o_i) − m_i)ᵀ P_i (mu_theta(o_i) − m_i) + tr(P_i Sigma) − log det Sigma].
-
-The mean is trained by precision-weighted least squares (Adam on minibatches); the covariance
-term is minimised in closed form by ``Sigma = (Σ_i w_i P_i / Σ_i w_i)⁻¹``. Training is
-deterministic: minibatches come from a torch generator seeded with ``seed``.
-"""
+"""Supervised training of a :class:`GaussianPolicy` on linear-Gaussian teachers: minimising
+``Σ_i w_i KL(pi(u | o_i) ‖ N(m_i, C_i))`` is precision-weighted least squares for the mean (Adam on
+minibatches from a seeded generator) and ``Sigma = (Σ_i w_i C_i⁻¹ / Σ_i w_i)⁻¹`` in closed form
+(docs/gps.md, "The policy step")."""
 
 from __future__ import annotations
 
@@ -62,15 +50,9 @@ def weighted_loss(policy: GaussianPolicy, O, U, P, w=None) -> float:
 def fit_policy(policy: GaussianPolicy, O, U, P, w=None, *, epochs: int = 100, batch_size: int = 256,
                lr: float = 1e-3, weight_decay: float = 0.0, seed: int = 0,
                update_normalization: bool = True, fit_covariance: bool = True) -> FitResult:
-    """Train ``policy`` in place on observations O [M, dO], teacher means U [M, dU], teacher
-    precisions P [M, dU, dU] and weights w [M] (default 1).
-
-    ``update_normalization``: set the observation/action normalisation from this data first
-    (function-preserving when the policy already has one; see
-    :meth:`GaussianPolicy.set_normalization`). Each epoch visits every point once in a fresh
-    random order. The optimiser (Adam) starts afresh on every call, so a policy's future depends
-    only on its weights: checkpoints need no optimiser state.
-    """
+    """Train ``policy`` in place on observations O [M, dO], teacher means U [M, dU], precisions
+    P [M, dU, dU] and weights w [M] (default 1), first setting its normalisation from the data
+    (``update_normalization``). Adam starts afresh on every call, so checkpoints need no optimiser state."""
     O, U, P, w = _check(policy, O, U, P, w)
     for name, v, lo in (("epochs", epochs, 0), ("batch_size", batch_size, 1)):
         if not isinstance(v, (int, np.integer)) or v < lo:
@@ -105,11 +87,8 @@ def fit_policy(policy: GaussianPolicy, O, U, P, w=None, *, epochs: int = 100, ba
 
 
 class _Adam:
-    """Adam (Kingma & Ba 2015) with L2 weight decay added to the gradient, on a list of tensors.
-
-    Written out here (a dozen lines) rather than ``torch.optim.Adam`` because the latter imports
-    torch's compiler stack on first use, several seconds per process for nothing this needs.
-    """
+    """Adam (Kingma & Ba 2015) with L2 weight decay added to the gradient, on a list of tensors
+    (``torch.optim.Adam`` imports torch's compiler stack on first use: seconds per process)."""
 
     def __init__(self, params, lr: float, weight_decay: float = 0.0, betas=(0.9, 0.999), eps: float = 1e-8):
         self.params, self.lr, self.wd, self.betas, self.eps = params, float(lr), float(weight_decay), betas, eps
@@ -131,14 +110,9 @@ class _Adam:
 
 
 def perturbed_states(X, index, copies: int, scale: float, rng: np.random.Generator) -> np.ndarray:
-    """X [N, T, dX] followed by ``copies`` perturbed copies of it, [(1 + copies) N, T, dX].
-
-    Only the entries ``index`` are perturbed (e.g. the observed ones: entries the policy cannot
-    see must not move the teacher's label), each by Gaussian noise of ``scale`` times its
-    standard deviation over the N rollouts at that step. Labelled by a linear teacher, the
-    copies show the policy the teacher's feedback gains, which a few nearby rollouts leave
-    under-determined (the fitted policy's Jacobian comes out far smaller than the teacher's K).
-    """
+    """X [N, T, dX] followed by ``copies`` perturbed copies of it, [(1 + copies) N, T, dX]: only the
+    entries ``index`` move (the observed ones: those the policy cannot see must not move the teacher's
+    label), each by ``scale`` times its spread over the rollouts at that step (docs/gps.md, ``augment``)."""
     X = np.asarray(X, dtype=np.float64)
     if X.ndim != 3:
         raise ValueError(f"X: expected shape [N, T, dX], got {list(X.shape)}")

@@ -1,17 +1,7 @@
-"""A Gaussian policy with an MLP mean and a learned state-independent covariance.
-
-``pi(u | o) = N(mu_theta(o), Sigma)``. The mean network sees the normalised observation
-``(o - obs_mean) / obs_scale`` and its output is de-normalised as ``out * act_scale + act_mean``;
-the four normalisation vectors are set from training data (:meth:`GaussianPolicy.set_normalization`)
-and then travel with the weights. ``Sigma`` is a full covariance held as a buffer; the supervised
-fit sets it in closed form (see :mod:`gpskit.policies.fit`).
-
-Everything is float64, so the policy's means agree with the numpy math layers to rounding.
-
-Files: :meth:`GaussianPolicy.save` writes safetensors with a JSON :class:`PolicySpec` in the
-header metadata; :meth:`to_arrays` / :meth:`from_arrays` give the same content as plain numpy
-arrays for checkpoints. Nothing is ever pickled.
-"""
+"""A Gaussian policy ``pi(u | o) = N(mu_theta(o), Sigma)``, float64: an MLP mean on the normalised
+observation with de-normalised output (the normalisation set from training data travels with the
+weights) and a full state-independent covariance, which the fit sets in closed form. Saved as
+safetensors with a JSON :class:`PolicySpec` in the header, or as numpy arrays; never pickled."""
 
 from __future__ import annotations
 
@@ -53,13 +43,9 @@ class PolicyError(ValueError):
 
 @dataclass(frozen=True)
 class PolicySpec:
-    """Everything needed to rebuild a policy besides its numbers.
-
-    dO, dU: observation and action sizes. hidden_layers, hidden_units, activation: the MLP
-    (``hidden_layers`` layers of ``hidden_units`` units; 0 layers is a linear policy).
-    obs_names: one name per observation entry (the layout the policy was trained on).
-    task: the name of the task it was trained on ("" if none).
-    """
+    """Everything needed to rebuild a policy besides its numbers: the observation and action sizes,
+    the MLP (0 hidden layers: linear), one name per observation entry (the layout trained on) and
+    the task trained on ("" if none)."""
 
     dO: int
     dU: int
@@ -121,11 +107,8 @@ def check_layout(spec: PolicySpec, obs_names: Sequence[str], task: str | None = 
 
 
 class GaussianPolicy(nn.Module):
-    """``pi(u|o) = N(mu_theta(o), covar)`` with an MLP mean; build with a :class:`PolicySpec`.
-
-    ``seed`` fixes the initial weights (drawn without touching torch's global generator).
-    ``init_var`` is the initial covariance ``init_var * I``.
-    """
+    """``pi(u|o) = N(mu_theta(o), covar)`` with an MLP mean; ``seed`` fixes the initial weights (without
+    touching torch's global generator), ``init_var`` the initial covariance ``init_var * I``."""
 
     def __init__(self, spec: PolicySpec, seed: int = 0, init_var: float = 1.0):
         super().__init__()
@@ -242,13 +225,9 @@ class GaussianPolicy(nn.Module):
 
     # ------------------------------------------------------------------ setting
     def set_normalization(self, O, U, min_scale: float = 1e-6, preserve: bool = True) -> None:
-        """Observation and action normalisation from data O [M, dO] and target actions U [M, dU]:
-        means, and standard deviations (those below ``min_scale`` are replaced by 1).
-
-        With ``preserve`` (and a normalisation already set) the first and last layers are
-        re-parameterised so that the policy computes exactly the same function as before (to
-        rounding): renormalising as the data moves never throws away what was learned.
-        """
+        """Normalisation from observations O [M, dO] and target actions U [M, dU]: means and standard
+        deviations (below ``min_scale``: 1). With ``preserve`` the first and last layers are
+        re-parameterised so that the policy computes the same function as before (to rounding)."""
         O = np.asarray(O, dtype=np.float64).reshape(-1, self.dO)
         U = np.asarray(U, dtype=np.float64).reshape(-1, self.dU)
 

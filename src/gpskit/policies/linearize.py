@@ -1,13 +1,6 @@
-"""Time-varying linear-Gaussian approximations of a policy around sample trajectories.
-
-The trajectory optimiser works with linear-Gaussian controllers on the full state x; the policy
-acts on an observation o = x[obs_index]. Two ways to approximate ``pi(u|o(x))`` by
-``N(K_t x + k_t, S_t)`` per time step, ``S_t`` the policy's covariance: :func:`linearize_policy`
-(GPS) from the policy's Jacobians at the samples, and :func:`fit_policy_linearization` (MDGPS),
-a regression of the policy's mean actions on the states with an optional prior
-(:class:`PolicyPrior`, a Gaussian mixture over the (x, mu) pairs of recent samples of all
-conditions) so that fewer samples than dX still give a well-posed fit.
-"""
+"""Time-varying linear-Gaussian approximations ``N(K_t x + k_t, S_t)`` of a policy on observations
+o = x[obs_index] around sample trajectories, ``S_t`` the policy's covariance: from its Jacobians
+(:func:`linearize_policy`, GPS) or by regression with a mixture prior (:func:`fit_policy_linearization`, MDGPS)."""
 
 from __future__ import annotations
 
@@ -49,15 +42,9 @@ def linearize_policy(policy: GaussianPolicy, X, O, obs_index) -> LinearGaussianC
 
 
 class PolicyPrior(MixturePrior):
-    """Gaussian-mixture prior over (x, mu(o)) pairs for :func:`fit_policy_linearization`.
-
-    ``update(X, U)`` adds trajectories (states X [N, T, dX], policy mean actions U [N, T, dU]; all
-    conditions may share one prior) to a buffer of the newest ``max_trajectories`` and refits the
-    mixture (K = clip(points // min_points_per_cluster, 1, max_clusters), warm-started).
-    ``niw(XU)`` returns, per step, the mixture's moments with the components weighted by the mean
-    responsibility of that step's points, as a normal-inverse-Wishart prior of pseudo-count
-    ``strength``.
-    """
+    """Gaussian-mixture prior over (x, mu(o)) pairs for :func:`fit_policy_linearization`, as the
+    dynamics prior over transitions: ``update(X, U)`` adds trajectories of any condition to the
+    buffer and refits, ``niw(XU)`` gives each step's normal-inverse-Wishart parameters."""
 
     def __init__(self, max_clusters: int = 20, min_points_per_cluster: int = 40, max_trajectories: int = 40,
                  strength: float = 1.0, em_iterations: int = 100, em_tol: float = 1e-3,
@@ -101,16 +88,9 @@ class PolicyPrior(MixturePrior):
 
 def fit_policy_linearization(X, U, policy_covar, prior: PolicyPrior | None = None,
                              regularization: float = 1e-6) -> LinearGaussianController:
-    """Per-step linear-Gaussian fit ``u ~ N(K_t x + k_t, covar_t)`` to states X [N, T, dX] and the
-    policy's mean actions U [N, T, dU] there.
-
-    As :func:`gpskit.dynamics.fit_dynamics` does for dynamics: per step a joint Gaussian over
-    [x; u] (empirical, blended with the prior's NIW parameters when given) is conditioned on x
-    (``regularization`` added to the x block). ``covar_t`` = ``policy_covar`` [dU, dU]: the
-    policy's own noise. The conditional covariance of the fit is the error of a linear mean, not
-    noise of the policy, and is left out (the original MDGPS implementation adds it; why not:
-    docs/notes/2026-12-20-moved-from-the-code.md).
-    """
+    """Per-step fit ``u ~ N(K_t x + k_t, policy_covar)`` to states X [N, T, dX] and the policy's mean
+    actions U [N, T, dU], as :func:`gpskit.dynamics.fit_dynamics` fits dynamics. The fit's residual
+    is the error of a linear mean, not policy noise, and is left out (docs/gps.md, "MDGPS")."""
     X = as_array("X", X, 3)
     U = as_array("U", U, 3)
     N, T, dX = X.shape
