@@ -10,11 +10,7 @@ from gpskit.costs.ramps import _check_nonneg, _check_ramp, _check_xu, _ramped, _
 
 
 class ActionCost(Cost):
-    """``l_t = ramp_t · ½ Σ_i w_i u_i²``.
-
-    weights: a scalar (same weight on every action dimension) or a vector [dU], all >= 0.
-    ramp: optional per-step multiplier [T] (see :func:`gpskit.costs.time_ramp`).
-    """
+    """``l_t = ramp_t · ½ Σ_i w_i u_i²``: weights a scalar or a vector [dU], all >= 0; ramp optional [T]."""
 
     def __init__(self, weights, ramp=None):
         w = as_array("weights", weights)

@@ -1,10 +1,5 @@
-"""The cost interface: values and exact derivatives on state-action trajectories.
-
-A cost maps X [..., T, dX] and U [..., T, dU] to per-step values l [..., T]. ``derivatives``
-returns the value with its first and second derivatives, batched over the same leading axes.
-``quadratic_expansion`` turns these into a :class:`gpskit.types.QuadraticCost` in absolute
-coordinates, averaged over samples.
-"""
+"""The cost interface: per-step values l [..., T] and exact derivatives on trajectories
+X [..., T, dX], U [..., T, dU], and their quadratic expansion around samples."""
 
 from __future__ import annotations
 
@@ -19,11 +14,8 @@ from gpskit.types import QuadraticCost
 
 @dataclass(frozen=True, eq=False)
 class CostDerivatives:
-    """Per-step value and derivatives, each batched over leading axes ``...``.
-
-    l [..., T], lx [..., T, dX], lu [..., T, dU], lxx [..., T, dX, dX], luu [..., T, dU, dU],
-    lux [..., T, dU, dX].
-    """
+    """Per-step value and derivatives: l [..., T], lx [..., T, dX], lu [..., T, dU],
+    lxx [..., T, dX, dX], luu [..., T, dU, dU], lux [..., T, dU, dX]."""
 
     l: np.ndarray
     lx: np.ndarray
@@ -64,12 +56,9 @@ class Cost(ABC):
 
 
 def quadratic_expansion(cost: Cost, X: np.ndarray, U: np.ndarray) -> QuadraticCost:
-    """Second-order expansion of ``cost`` around samples X [N, T, dX], U [N, T, dU].
-
-    The expansion at each sample is written in absolute coordinates
-    (l(z) ≈ ½ zᵀ H z + zᵀ (g − H z₀) + l₀ − gᵀz₀ + ½ z₀ᵀ H z₀) and averaged over the samples, so
-    the result is the mean of the per-sample local models. A single trajectory [T, dX] is allowed.
-    """
+    """Second-order expansion of ``cost`` around samples X [N, T, dX], U [N, T, dU] (or one
+    trajectory): the mean of the per-sample expansions in absolute coordinates,
+    l(z) ≈ ½ zᵀ H z + zᵀ (g − H z₀) + l₀ − gᵀz₀ + ½ z₀ᵀ H z₀."""
     X = as_array("X", X)
     U = as_array("U", U)
     if X.ndim == 2:

@@ -13,11 +13,8 @@ from gpskit.costs.ramps import _check_nonneg, _check_xu, _zeros_derivs
 
 
 class CostSum(Cost):
-    """``l = Σ_i weights_i · costs_i``; derivatives add the same way.
-
-    costs: a non-empty sequence of :class:`Cost`; weights: None (all 1) or one number >= 0 per cost.
-    ``a + b`` on costs builds one of these; adding to a CostSum appends rather than nests.
-    """
+    """``l = Σ_i weights_i · costs_i`` (weights: None, all 1, or one number >= 0 per cost); ``a + b``
+    on costs builds one, and adding to a CostSum appends rather than nests."""
 
     def __init__(self, costs: Sequence[Cost], weights=None):
         costs = list(costs)
@@ -86,15 +83,10 @@ def _takes_time(fn: Callable) -> bool:
 
 
 class FunctionCost(Cost):
-    """A cost given as a differentiable PyTorch function, differentiated with ``torch.func``.
-
-    ``fn(x, u) -> l`` or ``fn(x, u, t) -> l`` with x [B, dX], u [B, dU] float64 tensors,
-    t [B] int64 time indices, and l [B]. Rows must be independent (row b of l depends only on
-    row b of the inputs) and fn must be traceable by ``torch.func.vmap``/``jacfwd``/``jacrev``
-    (no in-place updates of the inputs, no ``.item()`` or NumPy round trips, no data-dependent
-    Python control flow). Derivatives are
-    exact (automatic differentiation) in float64.
-    """
+    """A cost given as a PyTorch function ``fn(x, u)`` or ``fn(x, u, t)`` -> l [B] on x [B, dX], u [B, dU]
+    (float64) and t [B] (int64), differentiated exactly with ``torch.func``: rows must be independent
+    and fn traceable by ``vmap``/``jacrev`` (no in-place updates of the inputs, no ``.item()`` or
+    NumPy round trips, no data-dependent Python control flow)."""
 
     def __init__(self, fn: Callable, dX: int, dU: int):
         if not callable(fn):

@@ -1,8 +1,5 @@
-"""Per-step cost weights ("ramps") and the input checks shared by the cost classes.
-
-A ramp is a non-negative vector ``[T]`` that multiplies a cost's value and derivatives at each
-step. :func:`time_ramp` builds the usual ones; any cost also accepts a hand-made array.
-"""
+"""Per-step cost weights ("ramps", non-negative vectors [T] that multiply a cost at each step)
+and the input checks shared by the cost classes."""
 
 from __future__ import annotations
 
@@ -14,15 +11,8 @@ RAMP_KINDS = ("constant", "linear", "quadratic", "final_only")
 
 
 def time_ramp(kind: str, T: int, final_weight: float = 1.0) -> np.ndarray:
-    """Per-step weights ``[T]`` of the given ``kind``, the last step multiplied by ``final_weight``.
-
-    - ``"constant"``: 1 at every step;
-    - ``"linear"``: (t+1)/T;
-    - ``"quadratic"``: ((t+1)/T)²;
-    - ``"final_only"``: 0 except 1 at the last step.
-
-    ``final_weight=10`` gives the common "×10 at the last step".
-    """
+    """Per-step weights ``[T]``: ``"constant"`` 1, ``"linear"`` (t+1)/T, ``"quadratic"`` ((t+1)/T)²,
+    ``"final_only"`` 0 but 1 at the last step; the last step multiplied by ``final_weight``."""
     if not isinstance(kind, str) or kind not in RAMP_KINDS:
         raise ValueError(f"kind: unknown ramp kind {kind!r}; allowed: {', '.join(RAMP_KINDS)}")
     if isinstance(T, bool) or not isinstance(T, (int, np.integer)) or T < 1:

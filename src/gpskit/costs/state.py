@@ -61,23 +61,11 @@ def _per_point(name: str, value, n: int, positive: bool = False) -> np.ndarray:
 
 
 class StateTargetCost(Cost):
-    """Distance of points in the state to their targets, with an L2 and a log term.
-
-    For each point p with state indices ``points[p]`` and target ``targets[p]``
-    (a vector, or [T, dim] for a target that moves with time)::
-
-        d²  = |x[points[p]] − targets[p]|²
-        l_t = ramp_t · Σ_p ( ½ w_l2 d² + ½ w_log log(d² + alpha) )
-
-    The log term rewards getting very close (it is what makes a peg go into a tight hole); its
-    exact Hessian is indefinite within about sqrt(alpha) of the target (smallest eigenvalue near
-    −w_log/(8·alpha)). :meth:`derivatives` returns that exact Hessian by default; with
-    ``gauss_newton=True`` it drops the negative-curvature part of the log term,
-    −w_log·2 r rᵀ/(d²+alpha)², leaving the positive-definite w_l2·I + w_log·I/(d²+alpha).
-    The value and gradient are the same either way. w_l2, w_log and alpha may be given per point.
-    ``dX``, if given, is checked against the indices here and against X in ``derivatives``.
-    The cost does not depend on u.
-    """
+    """``l_t = ramp_t · Σ_p (½ w_l2 d_p² + ½ w_log log(d_p² + alpha))``, d_p = |x[points[p]] − targets[p]|
+    (a target [dim], or [T, dim] moving with time; w_l2, w_log, alpha scalars or one per point).
+    The log term's exact Hessian is indefinite within about sqrt(alpha) of the target;
+    ``gauss_newton=True`` drops its negative part, −w_log·2 r rᵀ/(d²+alpha)², leaving value and
+    gradient as they are. ``dX``, if given, is checked against the indices and against X."""
 
     def __init__(self, points: Sequence, targets: Sequence, w_l2=1.0, w_log=1.0, alpha=1e-5,
                  ramp=None, dX: int | None = None, gauss_newton: bool = False):
@@ -144,10 +132,8 @@ class StateTargetCost(Cost):
 
 
 class StateQuadraticCost(Cost):
-    """``l_t = ramp_t · ½ (x_t − x*_t)ᵀ Q (x_t − x*_t)``.
-
-    Q: [dX, dX] symmetric positive semi-definite; target: [dX] or [T, dX]; ramp: optional [T].
-    """
+    """``l_t = ramp_t · ½ (x_t − x*_t)ᵀ Q (x_t − x*_t)``: Q [dX, dX] positive semi-definite, target [dX]
+    or [T, dX], ramp optional [T]."""
 
     def __init__(self, Q, target, ramp=None):
         Q = as_array("Q", Q, 2)
@@ -188,19 +174,10 @@ class StateQuadraticCost(Cost):
 
 
 class DistanceCost(Cost):
-    """Euclidean distance between two points of the state, or between a point and a target,
-    weighted linearly (not squared): the distance terms of gymnasium's MuJoCo rewards.
-
-    With r = x[a] − x[b] (``b`` state indices) or r = x[a] − target (``b=None``)::
-
-        l_t = ramp_t · w · ( sqrt(|r|² + smooth²) − smooth )
-
-    ``smooth = 0`` is the distance |r| itself, with its exact derivatives w r/|r| and
-    w (I − r̂ r̂ᵀ)/|r| (which grow without bound as |r| → 0; at r = 0 exactly the gradient is 0 and
-    the curvature is that of ``smooth = 1e-9``). ``smooth > 0`` rounds the cone's tip into a
-    paraboloid of curvature w/smooth within about ``smooth`` of the target and equals
-    |r| − smooth + O(smooth²/|r|) away from it. The cost does not depend on u.
-    """
+    """``l_t = ramp_t · w · (sqrt(|r|² + smooth²) − smooth)`` with r = x[a] − x[b] or x[a] − target: the
+    distance terms of gymnasium's MuJoCo rewards. ``smooth = 0`` is |r| itself with its exact
+    derivatives (at r = 0 the gradient 0 and the curvature of ``smooth = 1e-9``); ``smooth > 0``
+    rounds the cone's tip into a paraboloid of curvature w/smooth."""
 
     def __init__(self, a, b=None, target=None, weight=1.0, smooth=0.0, ramp=None, dX: int | None = None):
         if dX is not None and (isinstance(dX, bool) or not isinstance(dX, (int, np.integer)) or dX < 1):
@@ -257,14 +234,9 @@ class DistanceCost(Cost):
 
 
 class QuadraticObsCost(Cost):
-    """``l_t = ramp_t · ½ (o_t − o*_t)ᵀ Q (o_t − o*_t) + ½ u_tᵀ R u_t``.
-
-    Q: [dO, dO] symmetric positive semi-definite, or a vector [dO] of diagonal weights (zeros
-    leave an observation entry out of the cost). target: [dO] or [T, dO]. R: a scalar, a vector
-    [dU] of diagonal weights or a [dU, dU] matrix, positive semi-definite. ramp: optional per-step
-    multiplier [T] of the observation term (e.g. :func:`gpskit.costs.time_ramp` with a heavier
-    last step); the action term is not ramped.
-    """
+    """``l_t = ramp_t · ½ (o_t − o*_t)ᵀ Q (o_t − o*_t) + ½ u_tᵀ R u_t`` (docs/gym.md): Q [dO, dO] PSD or
+    diagonal weights [dO], target [dO] or [T, dO], R a scalar, [dU] or [dU, dU] PSD; the ramp
+    multiplies the observation term only."""
 
     def __init__(self, Q, target, R=0.0, ramp=None):
         Q = as_array("Q", Q)
