@@ -1,23 +1,15 @@
-"""(Nested) dataclasses of arrays as nested dicts of arrays and back, for pickle-free checkpoints.
-
-:func:`to_tree` walks a dataclass's fields; :func:`from_tree` rebuilds it from the fields' type
-annotations, so an algorithm's state needs no hand-written save and load. A field's value is
+"""(Nested) dataclasses of arrays as nested dicts of arrays and back, for pickle-free checkpoints:
+:func:`from_tree` rebuilds what :func:`to_tree` stores from the fields' type annotations. A field is
 stored by its kind:
 
 * a dataclass: its own fields, as a nested dict;
-* an object with ``to_arrays()``: what that gives, loaded by the class's ``from_arrays`` where it
-  has one (the controller, which records its memory layout), else as a dataclass;
-* an object with ``state_dict()`` and ``load_state_dict()`` (the mixture priors): its state dict,
-  loaded into ``cls()``;
-* a list: one entry per element under the key ``pattern.format(i)`` (default ``NAME{}``; a
-  pattern such as ``cond{}/controller`` files the element inside a per-condition dict). Elements
-  that are None are not stored; the lists of one dataclass are per condition, so every one of
-  them loads as long as the longest, None where nothing was stored;
-* a dict of arrays, an array or a scalar: as it is. None is not stored and loads as None (a
-  field with a default loads as its default when its key is missing).
+* an object with ``to_arrays()``: that, loaded by its class's ``from_arrays`` (else as a dataclass);
+* an object with ``state_dict()``/``load_state_dict()`` (the mixture priors): its state dict;
+* a list: each element not None under ``pattern.format(i)`` (default ``NAME{}``; ``cond{}/controller``
+  files it in a per-condition dict); every list of one dataclass loads as long as the longest;
+* anything else as it is. None is not stored (a field with a default loads as its default).
 
-``field(metadata=stored_as("cond{}"))`` gives a field another key than its name, so that one
-layout of keys serves the states of every algorithm.
+``field(metadata=stored_as("cond{}"))`` gives a field another key than its name.
 """
 
 from __future__ import annotations

@@ -1,9 +1,6 @@
-"""The core dataclasses: linear-Gaussian controllers, dynamics and quadratic costs.
-
-Shapes follow the papers: ``T`` time steps, ``dX`` state size, ``dU`` action size.
-All arrays are float64; construction validates shapes, finiteness, symmetry and definiteness
-and raises ``ValueError`` naming the offending field.
-"""
+"""The core dataclasses, linear-Gaussian controllers and dynamics and quadratic costs (float64; ``T``
+steps, ``dX`` state and ``dU`` action sizes): construction checks shapes, finiteness, symmetry
+and definiteness, with a ``ValueError`` naming the field."""
 
 from __future__ import annotations
 
@@ -20,8 +17,7 @@ class _Arrays:
 
     @classmethod
     def _unchecked(cls, *values):
-        """Build from the fields' values in order, without validation; for arrays the math
-        layer produced itself."""
+        """Build from the fields' values in order, unchecked (for arrays the math layer made)."""
         obj = object.__new__(cls)
         obj._store(*values)
         return obj
@@ -37,10 +33,8 @@ class _Arrays:
 
 @dataclass(frozen=True, eq=False)
 class LinearGaussianController(_Arrays):
-    """Time-varying linear-Gaussian controller: ``u_t ~ N(K_t x_t + k_t, covar_t)``.
-
-    K: [T, dU, dX], k: [T, dU], covar: [T, dU, dU] (symmetric positive definite).
-    """
+    """Time-varying linear-Gaussian controller ``u_t ~ N(K_t x_t + k_t, covar_t)``: K [T, dU, dX],
+    k [T, dU], covar [T, dU, dU] positive definite."""
 
     K: np.ndarray
     k: np.ndarray
@@ -109,10 +103,9 @@ class LinearGaussianController(_Arrays):
 
     @classmethod
     def from_arrays(cls, a) -> "LinearGaussianController":
-        """Inverse of :meth:`to_arrays`, laid out in memory as the controller was: K and k as views
-        of one [T, dU, dX+1] array (also where ``joint_gains`` is missing) or contiguous. numpy
-        rounds products of strided and of contiguous arrays differently, and a resumed run must
-        take the same paths as an uninterrupted one."""
+        """Inverse of :meth:`to_arrays`, laid out as the controller was (K and k views of one
+        [T, dU, dX+1] array, also where ``joint_gains`` is missing, or contiguous): numpy rounds
+        products of strided and contiguous arrays differently, and a resume must be exact."""
         c = cls(a["K"], a["k"], a["covar"])
         if not bool(np.asarray(a.get("joint_gains", True))):
             return c
@@ -124,11 +117,8 @@ class LinearGaussianController(_Arrays):
 
 @dataclass(frozen=True, eq=False)
 class LinearGaussianDynamics(_Arrays):
-    """Time-varying linear-Gaussian dynamics ``x_{t+1} ~ N(Fm_t [x_t; u_t] + fv_t, covar_t)``.
-
-    Fm: [T-1, dX, dX+dU], fv: [T-1, dX], covar: [T-1, dX, dX] (symmetric PSD),
-    x0_mean: [dX], x0_covar: [dX, dX] (symmetric PSD).
-    """
+    """Time-varying linear-Gaussian dynamics ``x_{t+1} ~ N(Fm_t [x_t; u_t] + fv_t, covar_t)``: Fm
+    [T-1, dX, dX+dU], fv [T-1, dX], covar [T-1, dX, dX] PSD, x0_mean [dX], x0_covar [dX, dX] PSD."""
 
     Fm: np.ndarray
     fv: np.ndarray
@@ -168,10 +158,8 @@ class LinearGaussianDynamics(_Arrays):
 
 @dataclass(frozen=True, eq=False)
 class QuadraticCost(_Arrays):
-    """Quadratic cost ``l_t(z) = ½ zᵀ Cm_t z + zᵀ cv_t + cc_t`` with ``z = [x; u]`` (absolute).
-
-    Cm: [T, dX+dU, dX+dU] (symmetric), cv: [T, dX+dU], cc: [T].
-    """
+    """Quadratic cost ``l_t(z) = ½ zᵀ Cm_t z + zᵀ cv_t + cc_t`` in ``z = [x; u]`` (absolute): Cm
+    [T, dX+dU, dX+dU] symmetric, cv [T, dX+dU], cc [T]."""
 
     Cm: np.ndarray
     cv: np.ndarray
