@@ -1,9 +1,5 @@
-"""Atomic file writes shared by every layer that writes files (run directories, policy files).
-
-The data goes to a temporary file in the target's folder, is flushed and synced, and is renamed
-over the target, so a killed writer leaves the old file or the new one, never half of one; a
-symbolic link at the target is replaced, not followed.
-"""
+"""Atomic file writes: to a temporary file in the target's folder, flushed, synced and renamed
+over the target (a symbolic link there is replaced, not followed), so a kill leaves the old file or the new."""
 
 from __future__ import annotations
 

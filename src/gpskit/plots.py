@@ -51,11 +51,8 @@ def _label_axes(ax, xlabel: str, ylabel: str, title: str, **legend) -> None:
 
 
 def plot_distance(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path: Path, title: str = "") -> Path:
-    """curves: (label, samples [n], distance [n]) or (label, samples [n], distance [seeds, n]).
-
-    Several seeds are drawn as their mean with a min-max band. The 0.5 line marks "peg in the
-    hole at all", the 0.1 line "fully inserted".
-    """
+    """curves: (label, samples [n], distance [n] or [seeds, n]; seeds drawn as their mean with a
+    min-max band), with the levels 0.5 (peg in hole) and 0.1 (inserted)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, samples, dist in curves:
@@ -107,14 +104,10 @@ def plot_traces(task, traces: Sequence[tuple[str, np.ndarray]], path: Path, titl
 
 def plot_policy_holes(task, mean_X: np.ndarray, noisy_X: Sequence[np.ndarray], distances: np.ndarray,
                       path: Path, title: str = "", max_panels: int = 8, threshold: float = 0.1) -> Path:
-    """Peg-tip traces of a policy on several hole positions (the paper's Figure 2, bottom).
-
-    ``task`` has one condition per hole; mean_X [K, T, dX] are the noiseless rollouts, noisy_X
-    one [n, T, dX] per hole. Up to ``max_panels`` holes (spread over the region, in order of
-    position) get a panel: the side view (tip x, z) over the surface with that condition's hole,
-    the noiseless trace bold, the noisy ones thin. A task with a y coordinate of the hole (3D)
-    gets a second row: the top view (tip x, y) near the table with the hole's square opening.
-    """
+    """Peg-tip traces of a policy on several holes (the paper's Figure 2, bottom): ``task`` has one
+    condition per hole, mean_X [K, T, dX] the noiseless rollouts (bold), noisy_X one [n, T, dX] per
+    hole (thin). Up to ``max_panels`` holes, spread over the region, get a side view, and in 3D also
+    a top view near the table."""
     plt = _pyplot()
     K = len(mean_X)
     holes = np.zeros((K, 1)) if task.holes is None else np.asarray(task.holes)
@@ -169,9 +162,8 @@ def plot_policy_holes(task, mean_X: np.ndarray, noisy_X: Sequence[np.ndarray], d
 
 
 def draw_evaluation(ev, run_path: Path) -> list[Path]:
-    """The figures of an evaluation (:func:`gpskit.experiment.evaluate.evaluate`): with held-out
-    holes, ``RUN/plots/policy_holes.png`` (:func:`plot_policy_holes` on the run's task moved to
-    those holes), its path recorded in the ``holes`` section as ``figure``. Returns the files."""
+    """The figures of an evaluation: with held-out holes ``RUN/plots/policy_holes.png``, its path
+    recorded in the ``holes`` section as ``figure``. Returns the files."""
     if ev.held_out is None:
         return []
     h = ev.held_out
@@ -249,9 +241,8 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
 
 def plot_comparison(rows: list[dict], path: Path, title: str = "", ylabel: str = "distance to hole bottom",
                     levels: Sequence[tuple[float, str]] = ((0.5, "peg in hole"), (0.1, "inserted"))) -> Path:
-    """Mean (line) and min-max over seeds (band) of distance against real samples per method,
-    iLQG (true dynamics) as a horizontal line at its final distance, and a dashed / dotted line
-    per level (value, meaning) of the task's distance (the defaults: the peg tasks')."""
+    """Per method the mean (line) and min-max over seeds (band) of distance against real samples,
+    iLQG as a horizontal line at its final distance, and a line per ``levels`` (value, meaning)."""
     from gpskit.experiment.summary import curves, final_distances, seed_mean
 
     plt = _pyplot()

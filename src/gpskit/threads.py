@@ -1,16 +1,7 @@
-"""Thread counts of the math libraries: BLAS/LAPACK under numpy and scipy, OpenMP, torch.
-
-gpskit's matrices are small (33 x 33 in the backward pass, MLPs of a few hundred units), so
-threads inside one product gain little, and when processes share the cores (a second run,
-sampling workers, other programs) the libraries' default of one thread per core makes threads
-wait for each other (BENCHMARKS.md, "Threads", measures it).
-
-The ``gpskit`` command calls :func:`set_threads` before it does anything else, with ``--threads``,
-else ``GPSKIT_THREADS``, else 1. Importing gpskit changes nothing: the thread counts belong to
-the whole process, and a program that uses gpskit as a library may run other work that wants
-the defaults, so it calls :func:`set_threads` itself when it wants the command's behaviour.
-Once set, the process sampler's workers and the Ray sampler's tasks get the same count.
-"""
+"""Thread counts of the math libraries (BLAS/LAPACK under numpy and scipy, OpenMP, torch): the
+matrices are small, so threads gain little and slow processes that share the cores. The command
+sets them (``--threads``, else ``GPSKIT_THREADS``, else 1); importing gpskit sets nothing
+(docs/architecture.md, "Threads")."""
 
 from __future__ import annotations
 
@@ -49,13 +40,9 @@ def threads_from_env(default: int = DEFAULT) -> int:
 
 
 def set_threads(n: int) -> None:
-    """Run the math libraries of this process, and of the processes it starts, on ``n`` threads.
-
-    Sets the libraries already loaded (through threadpoolctl, and torch's intra- and inter-op
-    pools when torch is imported) and the environment variables that libraries loaded later and
-    child processes read. torch's inter-op count can only be set before torch first uses it;
-    after that the call leaves it (gpskit runs no inter-op parallel work).
-    """
+    """Run the math libraries of this process, and of the processes it starts, on ``n`` threads:
+    those loaded (threadpoolctl, torch's pools; torch's inter-op count only before its first use)
+    and, through the environment, those loaded later and child processes."""
     global _chosen
     n = check_threads(n)
     for var in ENV_VARS:

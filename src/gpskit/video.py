@@ -13,9 +13,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 def render_frames(task, actor, condition: int, noisy: bool = False, width: int = 640, height: int = 480,
                   trace: bool = False):
-    """Frames [T, H, W, 3] of one rollout, seen by the task's ``render_camera`` (a named camera of
-    its model that frames the scene) where it has one; the task must implement ``render``. With
-    ``trace`` each frame also shows the end effector's path up to that step as small spheres."""
+    """Frames [T, H, W, 3] of one rollout through the task's ``render_camera``; with ``trace`` each
+    frame also shows the end effector's path so far as small spheres."""
     condition = task.check_condition(condition)
     noise = np.random.default_rng(0).standard_normal((task.T, task.dU)) if noisy else None
     camera = task.render_camera
@@ -61,10 +60,8 @@ def filmstrip(frames: np.ndarray, n: int, gap: int = 4) -> np.ndarray:
 def render_run(path: Path, out: Path | None = None, condition: int = 0, noisy: bool = False,
                width: int = 640, height: int = 480, stride: int = 1, filmstrip_frames: int = 0,
                trace: bool = False) -> Path:
-    """Render ``path``'s final controller on ``condition``. ``stride``: keep every stride-th frame
-    of an animation (each shown stride times as long, so it plays in real time); with
-    ``filmstrip_frames`` > 0 write that many frames side by side as one PNG instead; ``trace``:
-    draw the end effector's path into the frames."""
+    """Render ``path``'s final controller on ``condition`` (the options of ``gpskit video``): every
+    ``stride``-th frame, shown as long, or ``filmstrip_frames`` frames side by side as one PNG."""
     import imageio.v2 as imageio
 
     from gpskit.experiment.runner import Run
