@@ -1,8 +1,5 @@
-"""gpskit: guided policy search under unknown dynamics.
-
-The core objects and functions are importable from here; tasks, algorithms and the runner live
-in their subpackages (``gpskit.tasks``, ``gpskit.algorithms``, ``gpskit.experiment``).
-"""
+"""gpskit: guided policy search under unknown dynamics. The core objects and functions are
+importable from here; tasks, algorithms and the runner live in their subpackages."""
 
 from gpskit.dynamics import GMMPrior, fit_dynamics
 from gpskit.trajopt import (forward_pass, kl_augmented_cost, kl_constrained_update, lqr_backward,

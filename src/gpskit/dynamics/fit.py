@@ -1,10 +1,5 @@
-"""Time-varying linear-Gaussian dynamics fitted by conditioning a per-step joint Gaussian.
-
-For each step t the N samples give points ``z = [x_t; u_t; x_{t+1}]`` (D = dX + dU + dX). A joint
-Gaussian N(mu_t, Sigma_t) over z is estimated (optionally with a normal-inverse-Wishart prior) and
-conditioned on ``[x_t; u_t]`` to give ``x_{t+1} ~ N(Fm_t [x_t; u_t] + fv_t, covar_t)``. All steps
-are handled at once with batched ``numpy.linalg``.
-"""
+"""Time-varying linear-Gaussian dynamics fitted by conditioning a per-step joint Gaussian over
+``[x_t; u_t; x_{t+1}]`` on ``[x_t; u_t]`` (docs/algorithms.md, "Dynamics fitting")."""
 
 from __future__ import annotations
 
@@ -45,28 +40,11 @@ def transition_points(X: np.ndarray, U: np.ndarray) -> np.ndarray:
 
 def fit_dynamics(X, U, prior: "DynamicsPrior | None" = None,
                  regularization: float = 1e-6) -> LinearGaussianDynamics:
-    """Fit ``x_{t+1} ~ N(Fm_t [x_t; u_t] + fv_t, covar_t)`` to samples X [N, T, dX], U [N, T, dU].
-
-    Per step t = 0..T-2, with points z_i = [x_t, u_t, x_{t+1}] (i = 1..N), the empirical mean
-    ``mu_emp`` and the scatter ``S = Σ_i (z_i - mu_emp)(z_i - mu_emp)ᵀ`` (so ``S = N * empcov``
-    with the maximum-likelihood, 1/N, covariance) give
-
-    * without a prior: ``mu = mu_emp``, ``Sigma = S / N``;
-    * with a prior, ``(mu0, Phi, m, n0) = prior.niw(points)`` (see
-      :class:`gpskit.dynamics.DynamicsPrior`):
-      ``mu = (m mu0 + N mu_emp) / (m + N)`` and
-      ``Sigma = (Phi + S + (N m / (N + m)) (mu_emp - mu0)(mu_emp - mu0)ᵀ) / (N + n0)``.
-
-    Then ``regularization * I`` is added to the [x_t, u_t] block of Sigma (ridge), and
-    ``Fm = Sigma_{x',xu} Sigma_{xu,xu}^{-1}``, ``fv = mu_{x'} - Fm mu_{xu}``,
-    ``covar = Sigma_{x',x'} - Fm Sigma_{xu,x'}`` (symmetrised; the ridge keeps it PSD).
-    The initial state: ``x0_mean`` is the mean of X[:, 0] and ``x0_covar`` its 1/N covariance
-    plus ``regularization * I``; the prior does not touch them.
-
-    Works for any N >= 1; with N < dX + dU the result without a prior is only as good as the
-    ridge makes it, which is what the prior is for. Raises ``ValueError`` naming the argument for
-    wrong shapes, T < 2, NaN/inf or a negative regularization.
-    """
+    """Fit ``x_{t+1} ~ N(Fm_t [x_t; u_t] + fv_t, covar_t)`` to samples X [N, T, dX], U [N, T, dU]: per
+    step the empirical joint Gaussian (blended with ``prior.niw``'s normal-inverse-Wishart
+    parameters when given, docs/algorithms.md) with ``regularization * I`` on the [x_t, u_t] block,
+    conditioned on it. ``x0_mean``, ``x0_covar``: the mean and 1/N covariance (plus the ridge) of
+    X[:, 0]. Any N >= 1 works; below dX + dU only the ridge or the prior keeps the fit defined."""
     X, U = check_samples(X, U)
     reg = check_float("regularization", regularization, 0.0, strict=False)
     N, T, dX = X.shape
@@ -101,12 +79,8 @@ def fit_dynamics(X, U, prior: "DynamicsPrior | None" = None,
 
 def condition(mu: np.ndarray, sigma: np.ndarray, dXU: int,
               regularization: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Condition joint Gaussians over ``[xu; x']`` on xu, batched over the leading axis.
-
-    mu [B, D], sigma [B, D, D] with the first ``dXU`` entries the inputs; returns
-    Fm [B, D-dXU, dXU], fv [B, D-dXU], covar [B, D-dXU, D-dXU]. ``regularization`` is added to
-    the diagonal of the input block first.
-    """
+    """Condition joint Gaussians mu [B, D], sigma [B, D, D] over ``[xu; x']`` (``dXU`` inputs first,
+    ``regularization`` added to their diagonal) on xu: Fm [B, D-dXU, dXU], fv [B, D-dXU], covar."""
     A = sigma[:, :dXU, :dXU] + regularization * np.eye(dXU)
     B = sigma[:, :dXU, dXU:]
     try:

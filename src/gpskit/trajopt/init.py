@@ -29,11 +29,8 @@ def _joints(x0, q_index, qdot_index):
 
 def init_pd(x0: np.ndarray, q_index, qdot_index, T: int, kp: float = 2.0, kd: float = 0.5,
             init_var: float = 1.0) -> LinearGaussianController:
-    """PD controller holding the actuated joints at their start: u = kp (q0 − q) − kd q̇ + noise.
-
-    ``q_index``/``qdot_index`` give the state indices of the dU actuated joint positions and
-    velocities; the action covariance is ``init_var·I``.
-    """
+    """PD controller holding the actuated joints (state indices ``q_index``, ``qdot_index``) at
+    their start: u = kp (q0 − q) − kd q̇, action covariance ``init_var·I``."""
     x0, q_index, qdot_index = _joints(x0, q_index, qdot_index)
     dX, dU = x0.shape[0], q_index.shape[0]
     for n, v in (("kp", kp), ("init_var", init_var)):
@@ -50,13 +47,9 @@ def init_pd(x0: np.ndarray, q_index, qdot_index, T: int, kp: float = 2.0, kd: fl
 def init_lqr(x0: np.ndarray, q_index, qdot_index, T: int, dt: float, init_var: float = 1.0,
              stiffness: float = 1.0, damping: float = 1.0, action_weight: float = 1.0,
              x0_var: float = 1e-4) -> LinearGaussianController:
-    """LQR controller holding x0 on a double-integrator guess of the dynamics.
-
-    The guess treats each actuated joint as a unit mass (q' = q + dt q̇ + ½dt² u, q̇' = q̇ + dt u)
-    and every other state component as constant. The cost is
-    ½ stiffness |q − q0|² + ½ damping |q̇|² + ½ action_weight |u|² at every step; the gains come
-    from :func:`lqr_backward`, the covariance is ``init_var·I`` (not the LQR's own).
-    """
+    """LQR controller holding x0 on a double-integrator guess (each actuated joint a unit mass, the
+    rest of the state constant) under ½ stiffness |q − q0|² + ½ damping |q̇|² + ½ action_weight |u|²
+    per step; the covariance is ``init_var·I``, not the LQR's own."""
     x0, q_index, qdot_index = _joints(x0, q_index, qdot_index)
     dX, dU = x0.shape[0], q_index.shape[0]
     for n, v in (("dt", dt), ("init_var", init_var), ("stiffness", stiffness),

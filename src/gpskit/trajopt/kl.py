@@ -8,10 +8,7 @@ from gpskit.types import LinearGaussianController, QuadraticCost
 
 
 def neg_log_prob_quadratic(controller: LinearGaussianController):
-    """−log p(u|x) as quadratic terms in z=[x;u] (the log-det and 2π constants dropped).
-
-    Returns (Cm [T,dZ,dZ], cv [T,dZ], cc [T]).
-    """
+    """−log p(u|x) as quadratic terms (Cm [T,dZ,dZ], cv [T,dZ], cc [T]) in z=[x;u], constants dropped."""
     K, k, P = controller.K, controller.k, controller.inv_covar
     T, dU, dX = K.shape
     PK = P @ K                                   # [T,dU,dX]
@@ -39,10 +36,8 @@ def kl_augmented_cost(cost: QuadraticCost, prev_controller: LinearGaussianContro
 
 
 def expected_kl_per_step(K1, k1, S1, K2, k2, P2, logdet1, logdet2, mu_x, sig_x):
-    """E_{x_t}[KL(N(K1 x + k1, S1) ‖ N(K2 x + k2, P2⁻¹))] per step, batched over leading axes.
-
-    x_t ~ N(mu_x [...,T,dX], sig_x [...,T,dX,dX]); returns [..., T].
-    """
+    """E_{x_t}[KL(N(K1 x + k1, S1) ‖ N(K2 x + k2, P2⁻¹))] [..., T] under x_t ~ N(mu_x [...,T,dX],
+    sig_x [...,T,dX,dX]), batched over leading axes."""
     dU = K1.shape[-2]
     dK = K1 - K2
     dm = np.einsum("...tux,...tx->...tu", dK, mu_x) + (k1 - k2)
@@ -54,10 +49,8 @@ def expected_kl_per_step(K1, k1, S1, K2, k2, P2, logdet1, logdet2, mu_x, sig_x):
 
 def trajectory_kl(new: LinearGaussianController, prev: LinearGaussianController,
                   mu: np.ndarray, sigma: np.ndarray) -> float:
-    """Σ_t E_{x_t}[KL(new(u|x_t) ‖ prev(u|x_t))] with x_t from ``new``'s marginals mu, sigma.
-
-    mu [T, dX+dU], sigma [T, dX+dU, dX+dU] as returned by :func:`forward_pass`.
-    """
+    """Σ_t E_{x_t}[KL(new(u|x_t) ‖ prev(u|x_t))] with x_t from ``new``'s marginals mu [T, dX+dU], sigma
+    [T, dX+dU, dX+dU] (as :func:`forward_pass` returns them)."""
     if (new.T, new.dX, new.dU) != (prev.T, prev.dX, prev.dU):
         raise ValueError(f"prev: shape (T, dX, dU) {(prev.T, prev.dX, prev.dU)} does not match new "
                          f"{(new.T, new.dX, new.dU)}")
