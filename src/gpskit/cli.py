@@ -1,13 +1,7 @@
-"""The ``gpskit`` command: train, resume, eval, plot and video.
-
-Options of ``train`` are generated from the config dataclasses (their field docstrings are the
-help): the run's, whose defaults are the task's recommended settings, and the chosen algorithm's
-only. User errors (unknown task, bad value, missing or corrupt run directory) end in a one-line
-message and exit status 2, never a traceback.
-
-Every command first sets the math libraries' thread count for the process and the processes it
-starts: ``--threads N``, else ``GPSKIT_THREADS``, else 1 (gpskit.threads says why).
-"""
+"""The ``gpskit`` command. Options of ``train`` are generated from the config dataclasses (their
+field docstrings are the help): the run's, with the task's recommended settings as defaults, and
+the chosen algorithm's. User errors end in a one-line message and exit status 2. Every command
+first sets the math libraries' thread count (``--threads N``, else ``GPSKIT_THREADS``, else 1)."""
 
 from __future__ import annotations
 
@@ -164,18 +158,23 @@ def add_train_options(parser, task: str | None, algo: str, algo_given: bool) -> 
                             owners=" or ".join(dict.fromkeys(owners)), chosen=algo + why)
 
 
-def train_choice(argv: list[str]) -> tuple[str | None, str | None]:
-    """(TASK, the --algo value) of a ``gpskit ... train TASK ...`` command line, for building the
-    options of the chosen algorithm before the line is parsed; (None, None) for other commands."""
+def _is_task(word: str) -> bool:
+    """Whether ``word`` names a task: a registered one, or gym:ENV_ID."""
     from gpskit.experiment.config import GYM_PREFIX, is_gym_task
     from gpskit.tasks.registry import TASKS
 
+    return word in TASKS or (is_gym_task(word) and bool(word[len(GYM_PREFIX):].strip()))
+
+
+def train_choice(argv: list[str]) -> tuple[str | None, str | None]:
+    """(TASK, the --algo value) of a ``gpskit ... train TASK ...`` command line, for building the
+    options of the chosen algorithm before the line is parsed; (None, None) for other commands."""
     words = [w for w in argv if not w.startswith("-")]
     if not words or words[0] != "train":
         return None, None
     rest = argv[argv.index("train") + 1:]
-    task = next((w for i, w in enumerate(rest) if (w in TASKS or (is_gym_task(w) and w[len(GYM_PREFIX):].strip()))
-                 and (i == 0 or rest[i - 1] not in ("--algo", "--out"))), None)
+    task = next((w for i, w in enumerate(rest) if _is_task(w) and (i == 0 or rest[i - 1] not in ("--algo", "--out"))),
+                None)
     algo = None
     for i, w in enumerate(rest):        # the last one counts, as for argparse
         if w.startswith("--algo="):
@@ -222,12 +221,9 @@ def _common_options() -> argparse.ArgumentParser:
 def task_name(text: str) -> str:
     """A TASK argument: a registered task's name or gym:ENV_ID (argparse's type, so a bad one is a
     one-line usage error naming TASK)."""
-    from gpskit.experiment.config import GYM_PREFIX, is_gym_task
     from gpskit.tasks.registry import TASKS
 
-    if is_gym_task(text) and text[len(GYM_PREFIX):].strip():
-        return text
-    if text in TASKS:
+    if _is_task(text):
         return text
     raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(sorted(TASKS))}, "
                                      "or gym:ENV_ID, e.g. gym:Reacher-v5)")
@@ -501,11 +497,8 @@ def _dispatch(args) -> int:
 
     progress = None if not args.quiet else False
     if args.command == "train":
-        out = args.__dict__.pop("out")
-        overwrite = args.__dict__.pop("overwrite")
-        for k in ("command", "quiet"):
-            args.__dict__.pop(k)
-        address = args.__dict__.pop("ray_address")
+        out, overwrite, address, _, _ = (args.__dict__.pop(k) for k in ("out", "overwrite", "ray_address",
+                                                                        "command", "quiet"))
         cfg = _build_config(args)
         if out is None:
             out = Path("runs") / f"{cfg.task.replace(':', '-')}-{cfg.algo}-seed{cfg.seed}"
