@@ -220,20 +220,15 @@ def config_file_dict(cfg) -> dict:
     return {k: v for k, v in to_dict(cfg).items() if k not in others}
 
 
-#: Settings added with a default that changes results, and the value that reproduces a run
-#: written before them: a config.json without the key gets that value, so an older run
-#: directory resumes (and evaluates) as it was trained.
-#: (The solved rule's bounds came after the rule: unbounded is how it ran before them. GPS and
-#: MDGPS ran without the rule.)
+#: Settings whose default changes results, and the value a config.json without the key gets: how
+#: runs written before the setting ran, so that they resume (and evaluate) as they were trained.
 EARLIER = {"lqr_flm": {"exploration_decay": 1.0, "fallback": False, "fallback_noise": 0.0,
                        "solved_shrink": 1.0, "solved_max_shrinks": 10**6, "solved_max_step_mult": 1e6},
            "gps": {"solved_shrink": 1.0, "solved_max_step_mult": 1e6},
            "mdgps": {"solved_shrink": 1.0, "solved_max_step_mult": 1e6}}
 
-#: Settings removed, and the one value of each that the current code reproduces where it acted.
-#: ``solved_distance`` (an option of one day, 2026-12-20) acted where ``solved_shrink`` was not 1,
-#: on tasks without a success test of their own: the pegs, whose test is now a final distance
-#: below 0.1, and the gymnasium tasks and the toy, which are now never solved.
+#: Settings removed, and the one value of each that the current code reproduces where it acted
+#: (:func:`_reproduced`).
 REMOVED = {"lqr_flm": {"solved_distance": 0.1}}
 
 
