@@ -462,8 +462,7 @@ def _set_threads(args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one command. Sets the process's thread counts (``--threads``), also when called from
-    Python."""
+    """Run one command. Sets the process's thread counts (``--threads``), also when called from Python."""
     parser = _parser(argv)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,

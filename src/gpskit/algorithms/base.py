@@ -52,7 +52,7 @@ class Algorithm(ABC):
 
     @staticmethod
     def default_samples(config) -> int:
-        """Rollouts per condition per iteration when the run does not set them."""
+        """Rollouts per condition per iteration when the run does not set them (PILCO's: the paper's 5)."""
         return 5
 
     @abstractmethod

@@ -217,16 +217,15 @@ class EpisodicConfig:
         check_number(self, "min_var", lo=0.0, strict=True)
 
 
-def check_number(cfg, name: str, lo: float | None = None, hi: float | None = None,
-                 strict: bool = False, strict_hi: bool = False) -> None:
+def check_number(cfg, name: str, lo: float | None = None, hi: float | None = None, strict: bool = False) -> None:
     """Refuse a non-numeric or out-of-range field by name."""
     v = getattr(cfg, name)
     if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
         raise ValueError(f"{name}: expected a finite number, got {v!r}")
     if lo is not None and (v <= lo if strict else v < lo):
         raise ValueError(f"{name}: expected a number {'>' if strict else '>='} {lo}, got {v!r}")
-    if hi is not None and (v >= hi if strict_hi else v > hi):
-        raise ValueError(f"{name}: expected a number {'<' if strict_hi else '<='} {hi}, got {v!r}")
+    if hi is not None and v > hi:
+        raise ValueError(f"{name}: expected a number <= {hi}, got {v!r}")
 
 
 # ---------------------------------------------------------------------------------- algorithm
@@ -276,8 +275,7 @@ class EpisodicAlgorithm(ControllerAlgorithm):
 
     # hooks ------------------------------------------------------------------------------
     def weights(self, costs: np.ndarray) -> tuple[np.ndarray, dict]:
-        """Normalised weights [B, N] from costs [B, N] (B = 1 episodic, T per step) and
-        diagnostics (scalars)."""
+        """Normalised weights [B, N] from costs [B, N] (B = 1 episodic, T per step) and diagnostics (scalars)."""
         raise NotImplementedError
 
     def refit_data(self, state: EpisodicState, condition: int, batch: SampleBatch, step_costs: np.ndarray):

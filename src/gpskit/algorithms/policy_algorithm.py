@@ -286,8 +286,7 @@ class PolicyAlgorithm(Algorithm):
         return costs, dyns, qcs
 
     def catch_up(self, state, batches) -> None:
-        """On the first iteration, fit the fresh policy to the initial controllers before it
-        guides them."""
+        """On the first iteration, fit the fresh policy to the initial controllers before it guides them."""
         if state.iteration == 0:
             train_policy(self.config.policy, state.policy, batches, [cs.controller for cs in state.conditions],
                          None, torch_seed(state.seed, 0, 0, 1), self.limits())

@@ -13,8 +13,7 @@ class RWRConfig(EpisodicConfig):
     """Settings of RWR (reward-weighted regression)."""
 
     temperature: float = 0.1
-    """Temperature as a fraction of the batch's cost range: the best sample weighs exp(1/τ)
-    times the worst."""
+    """Temperature as a fraction of the batch's cost range: the best sample weighs exp(1/τ) times the worst."""
 
     def __post_init__(self):
         super().__post_init__()

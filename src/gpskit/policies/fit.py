@@ -48,17 +48,15 @@ def weighted_loss(policy: GaussianPolicy, O, U, P, w=None) -> float:
 
 
 def fit_policy(policy: GaussianPolicy, O, U, P, w=None, *, epochs: int = 100, batch_size: int = 256,
-               lr: float = 1e-3, weight_decay: float = 0.0, seed: int = 0,
-               update_normalization: bool = True, fit_covariance: bool = True) -> FitResult:
+               lr: float = 1e-3, weight_decay: float = 0.0, seed: int = 0) -> FitResult:
     """Train ``policy`` in place on observations O [M, dO], teacher means U [M, dU], precisions
-    P [M, dU, dU] and weights w [M] (default 1), first setting its normalisation from the data
-    (``update_normalization``). Adam starts afresh on every call, so checkpoints need no optimiser state."""
+    P [M, dU, dU] and weights w [M] (default 1), first setting its normalisation from the data.
+    Adam starts afresh on every call, so checkpoints need no optimiser state."""
     O, U, P, w = _check(policy, O, U, P, w)
     for name, v, lo in (("epochs", epochs, 0), ("batch_size", batch_size, 1)):
         if not isinstance(v, (int, np.integer)) or v < lo:
             raise PolicyError(f"{name}: expected an integer >= {lo}, got {v!r}")
-    if update_normalization or not policy.is_normalized:
-        policy.set_normalization(O, U)
+    policy.set_normalization(O, U)
     M = O.shape[0]
     # Scale the loss to O(1) by the mean precision so that Adam's step size means the same thing
     # whatever the teachers' noise level (this does not change the minimiser).
@@ -81,8 +79,7 @@ def fit_policy(policy: GaussianPolicy, O, U, P, w=None, *, epochs: int = 100, ba
             opt.step(torch.autograd.grad(loss, opt.params))
             steps += 1
     policy.eval()
-    if fit_covariance:
-        policy.set_covariance(np.linalg.inv(np.einsum("m,mij->ij", w, P) / w.sum()))
+    policy.set_covariance(np.linalg.inv(np.einsum("m,mij->ij", w, P) / w.sum()))
     return FitResult(before, weighted_loss(policy, O, U, P, w), steps)
 
 

@@ -152,8 +152,7 @@ class Task(ABC):
         return []
 
     def sample_holes(self, K: int, rng: np.random.Generator | int | None = None) -> np.ndarray:
-        """K hole positions drawn uniformly from the task's hole region, [K, n] (tasks with
-        :attr:`holes` only)."""
+        """K hole positions drawn uniformly from the task's hole region, [K, n] (tasks with :attr:`holes` only)."""
         raise ValueError(f"task {self.name!r} has no hole region to draw from (use hole2d or hole3d)")
 
     def with_holes(self, holes) -> "Task":

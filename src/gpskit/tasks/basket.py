@@ -141,8 +141,7 @@ class BasketTask(MujocoTask):
 
     @property
     def cost(self):
-        """The cost shared by all conditions; raises when the conditions' targets differ (use
-        :meth:`cost_for`)."""
+        """The cost shared by all conditions; raises when the conditions' targets differ (use :meth:`cost_for`)."""
         if not np.allclose(self.targets, self.targets[0]):
             raise ValueError(f"{self.name}: the conditions have different targets, so no single cost fits "
                              "them all; use task.cost_for(condition)")

@@ -85,11 +85,6 @@ class PILCO(ControllerAlgorithm):
     config_field = "pilco"
     state_class = PILCOState
 
-    @staticmethod
-    def default_samples(config) -> int:
-        """5 rollouts per iteration (the paper's setting for PILCO)."""
-        return 5
-
     def init_state(self, initial_controllers, seed):
         if not initial_controllers:
             raise ValueError("controllers: need one initial controller per condition, got none")
