@@ -24,8 +24,7 @@ import numpy as np
 
 
 def stored_as(pattern: str) -> dict:
-    """Field metadata: store the field under ``pattern`` (for a list, with ``{}`` for the index
-    in its first path component)."""
+    """Field metadata: store the field under ``pattern`` (a list's with ``{}`` for the index)."""
     return {"key": pattern}
 
 
@@ -75,8 +74,7 @@ def to_tree(obj) -> dict:
 
 
 def _hint(cls, f: dataclasses.Field):
-    """The field's annotation, evaluated in the module of the class that declares it (``from
-    __future__ import annotations`` leaves it a string)."""
+    """The field's annotation evaluated in its class's module (``from __future__ import annotations``)."""
     if not isinstance(f.type, str):
         return f.type
     owner = next(c for c in cls.__mro__ if f.name in vars(c).get("__annotations__", {}))

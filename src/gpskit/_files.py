@@ -9,8 +9,7 @@ from pathlib import Path
 
 
 def _file_mode() -> int:
-    """The mode a plain ``open`` would give a new file under the process's umask (read at each
-    write: the umask may change while a program runs)."""
+    """The mode ``open`` would give a new file under the process's umask (read at each write)."""
     mask = os.umask(0)
     os.umask(mask)
     return 0o666 & ~mask

@@ -194,8 +194,7 @@ def _refuse_gym_options(args: argparse.Namespace) -> None:
 
 
 def _build_config(args: argparse.Namespace) -> RunConfig:
-    """The RunConfig of the options given (dotted dests, as config.json nests them), the task's
-    recommended settings where no option sets them."""
+    """The RunConfig of the options given, the task's recommended settings where no option sets them."""
     _refuse_gym_options(args)
     data: dict = {}
     for dest, value in vars(args).items():
@@ -219,8 +218,7 @@ def _common_options() -> argparse.ArgumentParser:
 
 
 def task_name(text: str) -> str:
-    """A TASK argument: a registered task's name or gym:ENV_ID (argparse's type, so a bad one is a
-    one-line usage error naming TASK)."""
+    """A TASK argument: a task's name or gym:ENV_ID (argparse's type: a bad one is a one-line usage error)."""
     from gpskit.tasks.registry import TASKS
 
     if _is_task(text):

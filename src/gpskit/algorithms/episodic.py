@@ -243,8 +243,7 @@ def batch_metrics(state, batches: list[SampleBatch], totals: list[np.ndarray], i
 
 @dataclass(eq=False)
 class EpisodicState:
-    """State of an episodic baseline: the controller to sample next per condition, the ones that
-    drew the last batch, and the counters."""
+    """State of an episodic baseline: the controllers to sample next and those that drew the last batch."""
 
     iteration: int
     samples: int

@@ -75,8 +75,7 @@ class MDGPSConfig(PolicyAlgorithmConfig):
 
 @dataclass(frozen=True, eq=False)
 class MDGPSCondition(StepCondition):
-    """Per-condition state: the trajectory step's, and the policy linearisation the last C-step
-    was constrained to (``prev_policy_lin``)."""
+    """Per-condition state: the trajectory step's, and the policy linearisation of the last C-step."""
 
     prev_policy_lin: LinearGaussianController | None = None
 

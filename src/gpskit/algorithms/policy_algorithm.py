@@ -51,8 +51,7 @@ class PolicyFitConfig:
 
 @dataclass(frozen=True)
 class PolicyAlgorithmConfig:
-    """The settings GPS and MDGPS share: the trajectory step, the dynamics, the policy and the
-    rollouts the policy step trains on."""
+    """The settings GPS and MDGPS share: the step, the dynamics, the policy and its training rollouts."""
 
     step: TrajectoryStepConfig = inline(TrajectoryStepConfig)
     """The trajectory step."""
@@ -296,8 +295,7 @@ class PolicyAlgorithm(Algorithm):
         return [policy_trajectory_kl(state.policy, c, b.X, b.O, self.limits()) for c, b in zip(controllers, batches)]
 
     def next_state(self, state, conditions, batches, costs, extra, updates, kl_before, kl_after, fit, **more):
-        """The state after an iteration, and its metrics row; ``more`` are the algorithm's own
-        columns (before ``policy_loss``)."""
+        """The next state and its metrics row; ``more``: the algorithm's own columns (before ``policy_loss``)."""
         n = sum(b.N for b in batches)
         total = np.concatenate([c.evaluate(b.X, b.U).sum(axis=1) for b, c in zip(batches, costs)])
         row = {"iteration": state.iteration, "samples": state.samples + n,

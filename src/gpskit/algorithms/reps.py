@@ -61,8 +61,7 @@ class REPS(EpisodicAlgorithm):
 
 def simulate(dynamics: LinearGaussianDynamics, controller: LinearGaussianController, n: int,
              rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` rollouts of ``controller`` on ``dynamics`` (vectorised over rollouts);
-    returns X [n, T, dX], U [n, T, dU]."""
+    """``n`` rollouts of ``controller`` on ``dynamics`` at once: X [n, T, dX], U [n, T, dU]."""
     T, dX, dU = dynamics.T, dynamics.dX, dynamics.dU
     X = np.empty((n, T, dX))
     U = np.empty((n, T, dU))

@@ -388,8 +388,7 @@ def _read_runs_csv(path: Path) -> dict:
 
 
 def _merge_runs_csv(path: Path, runs: list[dict], old: dict) -> None:
-    """Write ``runs``, keeping the wall time of a run trained by an earlier call (``old``) when
-    this call only skipped it."""
+    """Write ``runs``, keeping the wall time from ``old`` of a run this call only skipped."""
     for r in runs:
         prev = old.get((r["algo"], r["seed"]))
         if r["status"] == "skipped" and prev is not None:

@@ -188,8 +188,7 @@ def is_inline(f: dataclasses.Field) -> bool:
 
 
 def flat_hints(cls) -> dict:
-    """Type hint of every field of ``cls`` by the name it has in config.json (inline sections'
-    fields under their own names)."""
+    """Type hint of every field of ``cls`` by its name in config.json (inline sections' fields flat)."""
     hints = typing.get_type_hints(cls)
     out = {}
     for f in dataclasses.fields(cls):

@@ -17,8 +17,7 @@ POLICY_FILE = "policy.safetensors"
 
 
 def run_policy(run, policy_path: Path | None = None):
-    """The policy to evaluate: from ``policy_path`` (checked against the run's task), or the
-    run's own (the algorithm must have one)."""
+    """The policy to evaluate: from ``policy_path`` (checked against the task), or the run's own."""
     from gpskit.algorithms.policy_algorithm import PolicyAlgorithm
     from gpskit.policies import GaussianPolicy, check_layout
 

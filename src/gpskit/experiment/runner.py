@@ -373,8 +373,7 @@ class Run:
 
 
 def _thread_record() -> int | str:
-    """The thread count this process set (:func:`gpskit.threads.set_threads`), or ``"default"``
-    where it set none and the libraries choose theirs."""
+    """The thread count this process set (:func:`gpskit.threads.set_threads`), else ``'default'``."""
     n = chosen_threads()
     return "default" if n is None else n
 

@@ -9,8 +9,7 @@ THRESHOLDS = (0.5, 0.1)
 
 
 def curves(rows: list[dict]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{algo: (samples [n], distance [seeds, n])}; a run that ended early (failed) is padded
-    with NaN after its last iteration."""
+    """{algo: (samples [n], distance [seeds, n])}, a run that ended early padded with NaN."""
     by: dict[str, dict[int, dict]] = {}
     for r in rows:
         by.setdefault(r["algo"], {}).setdefault(int(r["seed"]), {})[int(r["samples"])] = float(r["distance"])

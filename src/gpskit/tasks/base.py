@@ -115,8 +115,7 @@ class Task(ABC):
 
     @property
     def observation_names(self) -> list[str]:
-        """Names of the observation's entries, in order: the layout a saved policy is checked
-        against (default ``o0, o1, ...``)."""
+        """Names of the observation's entries, the layout a saved policy is checked against (``o0, o1, ...``)."""
         return [f"o{i}" for i in range(self.dO)]
 
     def cost_for(self, condition: int) -> "Cost":
@@ -166,8 +165,7 @@ class Task(ABC):
         raise ValueError(f"task {self.name!r} cannot render (it has no simulator view)")
 
     def end_effector_position(self) -> np.ndarray | None:
-        """The end effector's world position [3] in the current state, the point a video's trace
-        follows; ``None`` for tasks without one."""
+        """The end effector's world position [3] now, which a video's trace follows (None: no end effector)."""
         return None
 
     def linearize_step(self, u: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -155,8 +155,7 @@ class BasketTask(MujocoTask):
         return X[..., -1, self.ball_index], c
 
     def distance(self, X: np.ndarray, condition: int | None = None) -> np.ndarray:
-        """The ball's distance to the target at the last step of X [..., T, dX]. ``condition``
-        defaults to the one of the last :meth:`reset`."""
+        """The ball's distance to the target at the last step of X [..., T, dX] (default: the last reset's)."""
         ball, c = self._final_ball(X, condition)
         return np.linalg.norm(ball - self.targets[c], axis=-1)
 

@@ -251,8 +251,7 @@ class GymTask(Task):
         return self._return
 
     def describe(self) -> dict:
-        """The task record (:meth:`Task.describe`) plus the env's id, its ``gymnasium.make``
-        keyword arguments, the reset seeds and the termination rule."""
+        """The task record plus the env's id, ``gymnasium.make`` keywords, reset seeds and termination rule."""
         out = super().describe()
         out.update(env=_env_name(self.env), env_kwargs=self.env_kwargs, seeds=list(self.seeds),
                    terminate=self.terminate, dO=int(self.dO))
@@ -304,8 +303,7 @@ class GymTask(Task):
         return np.array(q_index, dtype=np.intp), np.array(qdot_index, dtype=np.intp)
 
     def distance(self, X: np.ndarray) -> np.ndarray:
-        """``metric`` of the final observation of X [..., T, dX]; by default the final step's cost
-        with a zero action. Returns [...]."""
+        """``metric`` of the final observations of X [..., T, dX] (default: the last step's cost at u = 0)."""
         X = np.asarray(X, dtype=np.float64)
         if X.ndim < 2 or X.shape[-1] != self.dX:
             raise ValueError(f"X: expected shape [..., T, {self.dX}], got {list(X.shape)}")

@@ -140,8 +140,7 @@ class MujocoTask(Task):
 
     # ------------------------------------------------------------------ kinematics
     def forward_kinematics(self, q: np.ndarray, condition: int | None = None) -> np.ndarray:
-        """State at joint positions ``q`` with zero velocity, computed on scratch data (the
-        running simulation is untouched)."""
+        """State at joint positions ``q`` and zero velocity, on scratch data (the simulation is untouched)."""
         if condition is not None:
             self._configure(self.check_condition(condition))
         q = np.asarray(q, dtype=float)

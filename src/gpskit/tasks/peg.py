@@ -132,8 +132,7 @@ class PegTask(MujocoTask):
 
     @property
     def cost(self):
-        """The cost shared by all conditions. Conditions with different holes have different
-        targets: then this raises and :meth:`cost_for` must be used."""
+        """The cost shared by all conditions; raises where the holes differ (use :meth:`cost_for`)."""
         if not np.allclose(self._hole_plane, self._hole_plane[0]):
             raise ValueError(f"{self.name}: the conditions have different hole positions, so no single "
                              "cost fits them all; use task.cost_for(condition)")
@@ -150,13 +149,11 @@ class PegTask(MujocoTask):
         return np.linalg.norm(X[..., -1, self.tip_index] - self.targets[c, 0], axis=-1)
 
     def success(self, X: np.ndarray, condition: int | None = None) -> np.ndarray:
-        """Whether the peg is inserted at the last step of X [..., T, dX]: its final distance
-        below ``inserted_distance``."""
+        """Whether the peg is inserted at the last step of X [..., T, dX] (final distance < ``inserted_distance``)."""
         return self.distance(X, condition) < self.inserted_distance
 
     def inserted_pose(self, condition: int = 0) -> np.ndarray:
-        """Joint positions with the peg fully inserted (tip at the hole's bottom, peg vertical),
-        by inverse kinematics; raises if none is found to 1e-6."""
+        """Joint positions with the peg fully inserted, by inverse kinematics (raises if none is found to 1e-6)."""
         c = self.check_condition(condition)
         q, err = self.inverse_kinematics(
             {self.tip_site: self.targets[c, 0], self.point_site: self.targets[c, 1]},

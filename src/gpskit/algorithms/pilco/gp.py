@@ -164,8 +164,7 @@ class GPPosterior:
         return _pair_constants(self)
 
     def predict(self, Zin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Predictive mean and variance (of f, without noise) at inputs [n, D] in original units;
-        returns [n, E] each."""
+        """Predictive mean and variance of f (no noise), [n, E] each, at inputs [n, D] in original units."""
         s = self.std
         Zn = torch.as_tensor((Zin - s.in_mean) / s.in_std, dtype=DT)
         with torch.no_grad():
