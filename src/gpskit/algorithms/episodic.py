@@ -272,7 +272,6 @@ class EpisodicAlgorithm(ControllerAlgorithm):
         return EpisodicState(0, 0, int(seed), list(initial_controllers),
                              [None] * len(initial_controllers))
 
-    # hooks ------------------------------------------------------------------------------
     def weights(self, costs: np.ndarray) -> tuple[np.ndarray, dict]:
         """Normalised weights [B, N] from costs [B, N] (B = 1 episodic, T per step) and diagnostics (scalars)."""
         raise NotImplementedError
@@ -284,7 +283,6 @@ class EpisodicAlgorithm(ControllerAlgorithm):
     def post_refit(self, controller: LinearGaussianController, state: EpisodicState) -> LinearGaussianController:
         return controller
 
-    # --------------------------------------------------------------------------------------
     def iteration(self, state: EpisodicState, batches: list[SampleBatch], extra=None):
         self.check_batches(state, batches, extra)
         cfg = self.config

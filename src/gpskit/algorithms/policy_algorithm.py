@@ -197,7 +197,6 @@ class PolicyAlgorithm(Algorithm):
         super().__init__(config, task)
         self.obs_index = np.asarray(task.observation_index, dtype=int)
 
-    # -- state
     def new_condition(self, controller: LinearGaussianController):
         """A condition's state before the first iteration."""
         raise NotImplementedError
@@ -229,7 +228,6 @@ class PolicyAlgorithm(Algorithm):
         check_policy_for(policy, self.config.policy, self.task)
         return policy
 
-    # -- what the runner samples
     def actors(self, state):
         """The local controllers, or (with ``sample_policy``, after the first iteration) the
         policy itself, acting on each state's observation."""
@@ -263,7 +261,6 @@ class PolicyAlgorithm(Algorithm):
                 raise ValueError(f"{name}, condition {b.condition}: observations of size {b.O.shape[-1]}, the "
                                  f"policy takes {state.policy.dO}")
 
-    # -- the steps both algorithms take
     def limits(self):
         """Action limits for the policy's targets (None unless ``clip_targets``)."""
         if self.config.clip_targets:

@@ -171,7 +171,6 @@ class Run:
         #: recorded, or a new run).
         self.threads_then: int | str | None = None
 
-    # -- creation and loading ------------------------------------------------------------
     @classmethod
     def create(cls, path: Path, cfg: RunConfig, overwrite: bool = False) -> "Run":
         path = Path(path)
@@ -282,7 +281,6 @@ class Run:
     def iteration(self) -> int:
         return len(self.rows)
 
-    # -- training ------------------------------------------------------------------------
     def train(self, iterations: int | None = None, progress: bool | None = None) -> list[dict]:
         """Run until ``iterations`` (default: the config's) have finished, checkpointing each.
         The run directory is locked from :meth:`create` (or from here) until this returns."""

@@ -136,7 +136,6 @@ class GaussianPolicy(nn.Module):
         self.register_buffer("normalized", torch.zeros((), dtype=torch.bool))
         self._cache: dict[str, np.ndarray] | None = None
 
-    # ------------------------------------------------------------------ properties
     @property
     def dO(self) -> int:
         return self.spec.dO
@@ -180,7 +179,6 @@ class GaussianPolicy(nn.Module):
     def logdet_covar(self) -> float:
         return self._numpy()["logdet"]
 
-    # ------------------------------------------------------------------ evaluation
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Mean action for observations [..., dO] (a tensor); returns [..., dU]."""
         z = (obs - self.obs_mean) / self.obs_scale
@@ -223,7 +221,6 @@ class GaussianPolicy(nn.Module):
         maha = np.einsum("...i,ij,...j->...", d, self.inv_covar, d)
         return -0.5 * (maha + self.logdet_covar + self.dU * np.log(2 * np.pi))
 
-    # ------------------------------------------------------------------ setting
     def set_normalization(self, O, U, min_scale: float = 1e-6, preserve: bool = True) -> None:
         """Normalisation from observations O [M, dO] and target actions U [M, dU]: means and standard
         deviations (below ``min_scale``: 1). With ``preserve`` the first and last layers are
@@ -261,7 +258,6 @@ class GaussianPolicy(nn.Module):
             self.covar.copy_(torch.from_numpy(covar))
         self.changed()
 
-    # ------------------------------------------------------------------ arrays and files
     def tensors(self) -> dict[str, torch.Tensor]:
         return {k: v.detach().clone().contiguous() for k, v in self.state_dict().items()}
 

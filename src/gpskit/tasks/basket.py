@@ -61,7 +61,6 @@ class BasketTask(MujocoTask):
         self._costs: dict[int, object] = {}
         self._configure(0)
 
-    # -- starts --------------------------------------------------------------------------
     def _starts(self, model, basket_x: np.ndarray) -> np.ndarray:
         """Initial qpos per condition [n_conditions, nq]."""
         raise NotImplementedError
@@ -97,7 +96,6 @@ class BasketTask(MujocoTask):
         qpos[model.joint("ball_z").qposadr[0]] = ball[1]
         return qpos
 
-    # -- geometry ------------------------------------------------------------------------
     def basket_x(self, condition: int) -> float:
         """The x of the basket's centre for ``condition``."""
         return float(self._basket_x[self.check_condition(condition)])
@@ -115,7 +113,6 @@ class BasketTask(MujocoTask):
                    rim=float(RIM), inner_half_width=float(INNER_HALF_WIDTH))
         return out
 
-    # -- cost, metric, success -------------------------------------------------------------
     def cost_for(self, condition: int):
         """Action cost, grip point to ball early, ball to this condition's target late."""
         from gpskit.costs import ActionCost, StateQuadraticCost, StateTargetCost, time_ramp
@@ -166,7 +163,6 @@ class BasketTask(MujocoTask):
         bx = self.basket_x(condition)
         return (np.abs(ball[..., 0] - bx) < INNER_HALF_WIDTH) & (ball[..., 1] < RIM)
 
-    # -- plots -----------------------------------------------------------------------------
     def trace_index(self) -> np.ndarray:
         """The grip point's x and z."""
         return self.grip_index.copy()

@@ -133,7 +133,6 @@ class GymTask(Task):
                              else self._check_index("trace_index", trace_index, 2))
         self._begin_episode(None)
 
-    # ------------------------------------------------------------------ checks
     def _check_index(self, name: str, idx, n: int) -> np.ndarray:
         arr = np.asarray(idx)
         if (arr.shape != (n,) or not np.issubdtype(arr.dtype, np.integer) or arr.dtype == bool
@@ -174,7 +173,6 @@ class GymTask(Task):
                                   f"(condition {self._condition})")
         return o
 
-    # ------------------------------------------------------------------ Task API
     def reset(self, condition: int) -> tuple[np.ndarray, np.ndarray]:
         condition = self.check_condition(condition)
         s = self.seeds[condition]
@@ -317,7 +315,6 @@ class GymTask(Task):
     def trace_index(self) -> np.ndarray:
         return self._trace_index.copy()
 
-    # ------------------------------------------------------------------ physics state
     def start_observation(self, condition: int) -> np.ndarray:
         """The saved start observation of ``condition`` (no reset)."""
         return self._obs0[self.check_condition(condition)].copy()
@@ -326,7 +323,6 @@ class GymTask(Task):
         """The current full integration state of the env's MuJoCo data (``mjSTATE_INTEGRATION``)."""
         return self.physics.get_state()
 
-    # ------------------------------------------------------------------ rendering
     def render(self, width: int = 320, height: int = 240, camera: str | int | None = None,
                trace: np.ndarray | None = None) -> np.ndarray:
         return self.physics.render(width, height, camera, markers=trace)

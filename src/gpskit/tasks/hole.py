@@ -86,7 +86,6 @@ class _HoleMixin:
         x[self._base_dX:] = self._hole_plane[c]
         return x
 
-    # -- hole positions ------------------------------------------------------------
     def sample_holes(self, K: int, rng: np.random.Generator | int | None = None) -> np.ndarray:
         """K hole positions drawn uniformly from the region, [K, n_hole]."""
         if not isinstance(K, (int, np.integer)) or K < 1:

@@ -67,7 +67,6 @@ class MujocoTask(Task):
         self._jacp = np.zeros((ns, 3, nv))
         self.dO = len(self._observe(self._state()))
 
-    # ------------------------------------------------------------------ helpers
     def _id(self, objtype, name: str, kind: str) -> int:
         i = mujoco.mj_name2id(self.model, objtype, name)
         if i < 0:
@@ -95,7 +94,6 @@ class MujocoTask(Task):
     def _configure(self, condition: int) -> None:
         """Change the model for ``condition`` (called by :meth:`reset` before the state is set)."""
 
-    # ------------------------------------------------------------------ Task API
     def q0(self, condition: int) -> np.ndarray:
         """Initial joint positions of ``condition``."""
         return self._qpos0[self.check_condition(condition)].copy()
@@ -124,7 +122,6 @@ class MujocoTask(Task):
         x = self._state()
         return x, self._observe(x)
 
-    # ------------------------------------------------------------------ physics state
     def get_physics_state(self) -> np.ndarray:
         """The simulator's full integration state, a copy (:meth:`Physics.get_state`); the model
         (e.g. the hole position) belongs to the condition and is set by :meth:`reset`."""
@@ -138,7 +135,6 @@ class MujocoTask(Task):
         self.physics.check(f"set_physics_state (time {self.data.time:.3f})", self._condition)
         return self.state()
 
-    # ------------------------------------------------------------------ kinematics
     def forward_kinematics(self, q: np.ndarray, condition: int | None = None) -> np.ndarray:
         """State at joint positions ``q`` and zero velocity, on scratch data (the simulation is untouched)."""
         if condition is not None:
@@ -198,7 +194,6 @@ class MujocoTask(Task):
         mujoco.mj_fullM(m, d, M)
         return M
 
-    # ------------------------------------------------------------------ linearisation
     def linearize_step(self, u: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(Fx [dX, dX], Fu [dX, dU], x_next [dX])`` of one control step from the current state under
         ``u``: the next state is ``x_next + Fx dx + Fu du`` to first order (the site columns of ``Fx``
@@ -245,7 +240,6 @@ class MujocoTask(Task):
         Fx[:, np.concatenate([self.q_index, self.qdot_index])] = G @ A_tot
         return Fx, G @ B_tot, x_next
 
-    # ------------------------------------------------------------------ rendering
     def render(self, width: int = 640, height: int = 480, camera: str | int | None = None,
                trace: np.ndarray | None = None) -> np.ndarray:
         return self.physics.render(width, height, camera, markers=trace)

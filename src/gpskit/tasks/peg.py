@@ -74,7 +74,6 @@ class PegTask(MujocoTask):
         """The model to simulate: the XML's name (subclasses may build a variant of it)."""
         return self.xml
 
-    # -- geometry ------------------------------------------------------------------
     def hole_position(self, condition: int) -> np.ndarray:
         """World position (3-vector) of the centre of the hole's mouth for ``condition``."""
         c = self.check_condition(condition)
@@ -104,7 +103,6 @@ class PegTask(MujocoTask):
                 names += [f"{site}_{kind}{a}" for a in axes]
         return names
 
-    # -- plots -----------------------------------------------------------------------
     def trace_index(self) -> np.ndarray:
         """The tip's x and z (a side view in 3D)."""
         return self.tip_index[[0, -1]]
@@ -117,7 +115,6 @@ class PegTask(MujocoTask):
         right = [[x + w, -d]] + ([[x + w, -c]] if c > 0 else []) + [[x + w + c, 0], [x + 1.5, 0]]
         return [np.array(left + right)]
 
-    # -- cost and metric -------------------------------------------------------------
     def cost_for(self, condition: int):
         """The cost of ``condition`` (targets at its hole)."""
         from gpskit.costs import ActionCost, StateTargetCost, time_ramp

@@ -106,7 +106,6 @@ class Physics:
         self.warning_mark = self._warning_counts()
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
 
-    # ------------------------------------------------------------------ checks
     def _warning_counts(self) -> np.ndarray:
         return np.array(self.data.warning.number, dtype=np.int64)  # indexed by mjtWarning
 
@@ -130,7 +129,6 @@ class Physics:
             raise SimulationError(f"{self.name}: non-finite {', '.join(bad) or 'state'} during {what} "
                                   f"(condition {condition})")
 
-    # ------------------------------------------------------------------ stepping
     def forward(self) -> None:
         """Recompute the derived quantities (positions of bodies and sites, qacc) of the state."""
         mujoco.mj_forward(self.model, self.data)
@@ -149,7 +147,6 @@ class Physics:
         self.forward()
         self.check(what, condition)
 
-    # ------------------------------------------------------------------ state
     def get_state(self) -> np.ndarray:
         """The full integration state (``mjSTATE_INTEGRATION``: time, qpos, qvel, act, actuator
         history, warm start, controls, applied forces, mocap poses, equality flags, userdata,
@@ -169,7 +166,6 @@ class Physics:
         mujoco.mj_setState(self.model, self.data, state, STATE_SPEC)
         self.forward()
 
-    # ------------------------------------------------------------------ pictures
     def render(self, width: int, height: int, camera: str | int | None = None,
                markers: np.ndarray | None = None, marker_radius: float = 0.015,
                marker_rgba: tuple[float, float, float, float] = (1.0, 0.55, 0.0, 1.0)) -> np.ndarray:
