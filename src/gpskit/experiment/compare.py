@@ -282,13 +282,12 @@ def run_sweeps(spec: CompareSpec, report) -> tuple[dict[str, dict], list[dict]]:
         budget = spec.count("sweep_budget", m)
         names = [g[0] for g in grid]
         settings = [dict(zip(names, combo)) for combo in itertools.product(*[g[1] for g in grid])]
-        grids.append((m, settings))
+        seeds = [SWEEP_SEED0 + s for s in range(spec.count("sweep_seeds", m))]
+        grids.append((m, settings, seeds))
         for setting in settings:
             variant = m.with_overrides(setting)
-            for s in range(spec.count("sweep_seeds", m)):
-                seed = SWEEP_SEED0 + s
-                jobs.append(Job((variant.label, seed), spec.out / "sweep" / variant.slug / f"seed{seed}",
-                                run_config(spec, variant, seed, budget)))
+            jobs += [Job((variant.label, seed), spec.out / "sweep" / variant.slug / f"seed{seed}",
+                         run_config(spec, variant, seed, budget)) for seed in seeds]
     results: dict[tuple, tuple[list[dict], float, str]] = {}
 
     def finished(job, rows, wall, what):
@@ -301,13 +300,12 @@ def run_sweeps(spec: CompareSpec, report) -> tuple[dict[str, dict], list[dict]]:
     run_jobs(spec, jobs, finished)
     chosen: dict[str, dict] = {}
     rows_out: list[dict] = []
-    for m, settings in grids:
+    for m, settings, seeds in grids:
         scores = []
         for setting in settings:
             variant = m.with_overrides(setting)
             late, means = [], []
-            for s in range(spec.count("sweep_seeds", m)):
-                seed = SWEEP_SEED0 + s
+            for seed in seeds:
                 rows, wall, _ = results[(variant.label, seed)]
                 late.append(late_distance(rows))
                 means.append(float(np.mean([r["distance"] for r in rows])))
