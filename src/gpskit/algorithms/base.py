@@ -34,6 +34,16 @@ class StepCondition:
     solved_shrinks: int = 0
 
 
+@dataclass(eq=False)
+class Counters:
+    """What the states of GPS, MDGPS, the episodic baselines and PILCO start with: the iterations
+    finished, the real samples drawn and the run's seed."""
+
+    iteration: int
+    samples: int
+    seed: int
+
+
 class Algorithm(ABC):
     """An iterative algorithm over a task's conditions: the runner samples ``actors(state)`` (one
     per condition; ``extra_actors`` may ask for more rollouts, passed to ``iteration`` as ``extra``),
@@ -52,7 +62,7 @@ class Algorithm(ABC):
 
     @staticmethod
     def default_samples(config) -> int:
-        """Rollouts per condition per iteration when the run does not set them (PILCO's: the paper's 5)."""
+        """Rollouts per condition per iteration when the run does not set them (the paper's 5)."""
         return 5
 
     @abstractmethod

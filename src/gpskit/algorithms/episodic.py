@@ -11,7 +11,7 @@ import numpy as np
 
 from gpskit._checks import check_literal
 from gpskit._arrays import stored_as
-from gpskit.algorithms.base import ControllerAlgorithm
+from gpskit.algorithms.base import ControllerAlgorithm, Counters
 from gpskit.dynamics import GMMPrior
 from gpskit.sampling import SampleBatch
 from gpskit.types import LinearGaussianController
@@ -242,12 +242,9 @@ def batch_metrics(state, batches: list[SampleBatch], totals: list[np.ndarray], i
 
 
 @dataclass(eq=False)
-class EpisodicState:
+class EpisodicState(Counters):
     """State of an episodic baseline: the controllers to sample next and those that drew the last batch."""
 
-    iteration: int
-    samples: int
-    seed: int
     controllers: list[LinearGaussianController] = field(metadata=stored_as("cond{}/controller"))
     prev_controllers: list[LinearGaussianController | None] = field(default_factory=list,
                                                                     metadata=stored_as("cond{}/prev_controller"))

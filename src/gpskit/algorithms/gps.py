@@ -13,7 +13,7 @@ import numpy as np
 
 from gpskit._arrays import stored_as
 from gpskit._checks import check_ints, check_nonnegative, check_positive
-from gpskit.algorithms.base import StepCondition, inline
+from gpskit.algorithms.base import Counters, StepCondition, inline
 from gpskit.algorithms.policy_algorithm import (PolicyAlgorithm, PolicyAlgorithmConfig,  # noqa: F401
                                                 PolicyFitConfig, check_policy_for, policy_spec,
                                                 policy_trajectory_kl, policy_training_set, torch_seed,
@@ -86,12 +86,9 @@ class GPSCondition(StepCondition):
 
 
 @dataclass(eq=False)
-class GPSState:
+class GPSState(Counters):
     """Algorithm state; ``priors`` and ``policy`` are updated in place by :meth:`GPS.iteration`."""
 
-    iteration: int
-    samples: int
-    seed: int
     conditions: list[GPSCondition] = field(metadata=stored_as("cond{}"))
     policy: GaussianPolicy
     priors: list[GMMPrior | None] = field(default_factory=list, metadata=stored_as("prior{}"))

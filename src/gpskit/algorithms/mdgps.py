@@ -13,7 +13,7 @@ import numpy as np
 
 from gpskit._arrays import stored_as
 from gpskit._checks import check_ints, check_literal, check_positive
-from gpskit.algorithms.base import StepCondition, inline
+from gpskit.algorithms.base import Counters, StepCondition, inline
 from gpskit.algorithms.policy_algorithm import (PolicyAlgorithm, PolicyAlgorithmConfig, _States, torch_seed,
                                                 train_policy, with_extra)
 from gpskit.dynamics import GMMPrior
@@ -81,12 +81,9 @@ class MDGPSCondition(StepCondition):
 
 
 @dataclass(eq=False)
-class MDGPSState:
+class MDGPSState(Counters):
     """Algorithm state; ``priors``, ``policy_prior`` and ``policy`` are updated in place."""
 
-    iteration: int
-    samples: int
-    seed: int
     conditions: list[MDGPSCondition] = field(metadata=stored_as("cond{}"))
     policy: "GaussianPolicy"
     priors: list[GMMPrior | None] = field(default_factory=list, metadata=stored_as("prior{}"))

@@ -139,10 +139,7 @@ class BasketTask(MujocoTask):
     @property
     def cost(self):
         """The cost shared by all conditions; raises when the conditions' targets differ (use :meth:`cost_for`)."""
-        if not np.allclose(self.targets, self.targets[0]):
-            raise ValueError(f"{self.name}: the conditions have different targets, so no single cost fits "
-                             "them all; use task.cost_for(condition)")
-        return self.cost_for(0)
+        return self._shared_cost(self.targets, "targets")
 
     def _final_ball(self, X: np.ndarray, condition: int | None) -> tuple[np.ndarray, int]:
         X = np.asarray(X, dtype=float)

@@ -91,6 +91,13 @@ class MujocoTask(Task):
         """Observation for state ``x``; the state itself unless a subclass says otherwise."""
         return x.copy()
 
+    def _shared_cost(self, varies: np.ndarray, what: str):
+        """The cost of condition 0 as every condition's; refused where ``varies`` (one row per condition) differs."""
+        if not np.allclose(varies, varies[0]):
+            raise ValueError(f"{self.name}: the conditions have different {what}, so no single cost fits them all; "
+                             "use task.cost_for(condition)")
+        return self.cost_for(0)
+
     def _configure(self, condition: int) -> None:
         """Change the model for ``condition`` (called by :meth:`reset` before the state is set)."""
 

@@ -130,10 +130,7 @@ class PegTask(MujocoTask):
     @property
     def cost(self):
         """The cost shared by all conditions; raises where the holes differ (use :meth:`cost_for`)."""
-        if not np.allclose(self._hole_plane, self._hole_plane[0]):
-            raise ValueError(f"{self.name}: the conditions have different hole positions, so no single "
-                             "cost fits them all; use task.cost_for(condition)")
-        return self.cost_for(0)
+        return self._shared_cost(self._hole_plane, "hole positions")
 
     def distance(self, X: np.ndarray, condition: int | None = None) -> np.ndarray:
         """Distance from the peg tip to the bottom of the hole at the last step of X [..., T, dX]

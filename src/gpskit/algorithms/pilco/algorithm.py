@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from gpskit._arrays import stored_as
-from gpskit.algorithms.base import ControllerAlgorithm
+from gpskit.algorithms.base import ControllerAlgorithm, Counters
 from gpskit._checks import check_ints
 from gpskit.algorithms.episodic import batch_metrics, check_number
 from gpskit.sampling import SampleBatch
@@ -60,10 +60,7 @@ class PILCOConfig:
 
 
 @dataclass(eq=False)
-class PILCOState:
-    iteration: int
-    samples: int
-    seed: int
+class PILCOState(Counters):
     controllers: list[LinearGaussianController] = field(metadata=stored_as("cond{}/controller"))
     prev_controllers: list[LinearGaussianController | None] = field(metadata=stored_as("cond{}/prev_controller"))
     data_X: list[np.ndarray | None] = field(metadata=stored_as("cond{}/X"))     # per condition [n_rollouts, T, dX]
