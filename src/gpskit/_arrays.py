@@ -6,7 +6,7 @@ stored by its kind:
 * an object with ``to_arrays()``: that, loaded by its class's ``from_arrays`` (else as a dataclass);
 * an object with ``state_dict()``/``load_state_dict()`` (the mixture priors): its state dict;
 * a list: each element not None under ``pattern.format(i)`` (default ``NAME{}``; ``cond{}/controller``
-  files it in a per-condition dict); every list of one dataclass loads as long as the longest;
+  files it in a per-condition dict); every list of one dataclass loads as long as the longest, None where nothing was stored;
 * anything else as it is. None is not stored (a field with a default loads as its default).
 
 ``field(metadata=stored_as("cond{}"))`` gives a field another key than its name.

@@ -138,7 +138,8 @@ def _safe_rollout(task, actor, condition, seed, noisy, observe):
 class Sampler:
     """Draws N rollouts per condition, serially or in a process pool whose processes build the task
     once and use this process's thread count. A dead pool is replaced and the batch drawn again with
-    the same seeds, up to ``max_worker_failures`` times (then :class:`WorkersLostError`); unstable
+    the same seeds, up to ``max_worker_failures`` times in the sampler's life (then
+    :class:`WorkersLostError`); unstable
     rollouts are logged, listed in ``failed_seeds`` and replaced by fresh seeds, up to
     ``max_failures`` per batch (then :class:`SimulationError`)."""
 

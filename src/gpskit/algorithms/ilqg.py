@@ -1,7 +1,8 @@
 """iLQG with the true dynamics (Tassa, Erez & Todorov 2012), the reference line of the comparison
 (docs/comparison.md, "iLQG, the reference line"): each iteration linearises the simulator along the
 noiseless rollout (``task.linearize_step``), solves LQR on the cost's expansion and line-searches
-on the true cost with a Levenberg-Marquardt term ``½ μ |u − û_t|²``. The controller the runner
+on the true cost with a Levenberg-Marquardt term ``½ μ |u − û_t|²`` (Q_uu is often indefinite
+near the hole, from the peg cost's log term). The controller the runner
 samples keeps the LQR gains with a tiny covariance (``action_var``): the nominal trajectory."""
 
 from __future__ import annotations

@@ -123,8 +123,9 @@ def policy_trajectory_kl(policy: GaussianPolicy, controller: LinearGaussianContr
 
 def policy_training_set(batches, controllers, weights=None, limits=None):
     """The policy step's data, stacked over conditions: O [M, dO], teacher means U [M, dU], precisions
-    P [M, dU, dU] and weights w [M] (``weights``: one [T] array per condition, e.g. lambda, or None);
-    ``limits`` = (low, high) clips the teacher means to what the simulator would execute."""
+    P [M, dU, dU] and weights w [M], M = Σ_i N_i T (``weights``: one [T] array per condition, e.g. lambda,
+    or None); ``limits`` = (low, high) clips the teacher means to what the simulator would execute
+    (docs/gps.md, "The policy step", says why)."""
     from gpskit.policies import teacher_targets
 
     Os, Us, Ps, ws = [], [], [], []

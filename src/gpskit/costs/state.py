@@ -62,8 +62,9 @@ def _per_point(name: str, value, n: int, positive: bool = False) -> np.ndarray:
 
 class StateTargetCost(Cost):
     """``l_t = ramp_t · Σ_p (½ w_l2 d_p² + ½ w_log log(d_p² + alpha))``, d_p = |x[points[p]] − targets[p]|
-    (a target [dim], or [T, dim] moving with time; w_l2, w_log, alpha scalars or one per point).
-    The log term's exact Hessian is indefinite within about sqrt(alpha) of the target;
+    (a target [dim], or [T, dim] moving with time; w_l2, w_log, alpha scalars or one per point); no
+    dependence on u. The log term rewards getting very close (what gets a peg into a tight hole,
+    docs/algorithms.md, "Costs"); its exact Hessian is indefinite within about sqrt(alpha) of the target;
     ``gauss_newton=True`` drops its negative part, −w_log·2 r rᵀ/(d²+alpha)², leaving value and
     gradient as they are. ``dX``, if given, is checked against the indices and against X."""
 
@@ -176,7 +177,8 @@ class StateQuadraticCost(Cost):
 class DistanceCost(Cost):
     """``l_t = ramp_t · w · (sqrt(|r|² + smooth²) − smooth)`` with r = x[a] − x[b] or x[a] − target: the
     distance terms of gymnasium's MuJoCo rewards. ``smooth = 0`` is |r| itself with its exact
-    derivatives (at r = 0 the gradient 0 and the curvature of ``smooth = 1e-9``); ``smooth > 0``
+    derivatives (curvature unbounded as |r| → 0; at r = 0 the gradient 0 and the curvature of
+    ``smooth = 1e-9``); ``smooth > 0``
     rounds the cone's tip into a paraboloid of curvature w/smooth."""
 
     def __init__(self, a, b=None, target=None, weight=1.0, smooth=0.0, ramp=None, dX: int | None = None):

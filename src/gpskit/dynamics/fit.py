@@ -44,7 +44,8 @@ def fit_dynamics(X, U, prior: "DynamicsPrior | None" = None,
     step the empirical joint Gaussian (blended with ``prior.niw``'s normal-inverse-Wishart
     parameters when given, docs/algorithms.md) with ``regularization * I`` on the [x_t, u_t] block,
     conditioned on it. ``x0_mean``, ``x0_covar``: the mean and 1/N covariance (plus the ridge) of
-    X[:, 0]. Any N >= 1 works; below dX + dU only the ridge or the prior keeps the fit defined."""
+    X[:, 0], untouched by the prior. Any N >= 1 works; below dX + dU only the ridge or the prior keeps the
+    fit defined. ValueError on wrong shapes, T < 2, NaN/inf or a negative regularization."""
     X, U = check_samples(X, U)
     reg = check_float("regularization", regularization, 0.0, strict=False)
     N, T, dX = X.shape

@@ -161,7 +161,8 @@ class Task(ABC):
     def render(self, width: int = 640, height: int = 480, camera: str | int | None = None,
                trace: np.ndarray | None = None) -> np.ndarray:
         """An RGB image [height, width, 3] (uint8) of the current state (tasks with a simulator
-        view); ``trace``: world points [N, 3] drawn into the scene as small spheres."""
+        view); ``camera``: a camera of the model by name or index, None for the default free view;
+        ``trace``: world points [N, 3] drawn into the scene as small spheres."""
         raise ValueError(f"task {self.name!r} cannot render (it has no simulator view)")
 
     def end_effector_position(self) -> np.ndarray | None:

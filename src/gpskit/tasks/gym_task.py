@@ -14,7 +14,7 @@ from gpskit.tasks.base import SimulationError, Task
 # value that mujoco refuses into a RenderError.
 from gpskit.tasks.physics import Physics, mujoco
 
-#: What happens after the env says ``terminated`` (docs/gym.md, "Horizon and termination").
+#: What happens after the env says ``terminated`` (docs/gym.md, "Termination").
 TERMINATE = ("restart", "hold", "continue")
 
 

@@ -115,7 +115,8 @@ class Physics:
 
     def check(self, what: str, condition: int | None = None) -> None:
         """Raise :class:`SimulationError` if MuJoCo warned since :meth:`mark`, or if qpos, qvel or
-        qacc hold a NaN or inf; ``what`` and ``condition`` say where, in the message."""
+        qacc hold a NaN or inf; ``what`` and ``condition`` say where, in the message. A warning counts
+        as a failure because MuJoCo resets an unstable simulation silently and only counts it."""
         d = self.data
         new = np.flatnonzero(self._warning_counts() > self.warning_mark)
         if new.size:
