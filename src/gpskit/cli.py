@@ -9,17 +9,24 @@ import argparse
 import contextlib
 import dataclasses
 import functools
+import json
 import logging
 import sys
+import time
 import typing
 from pathlib import Path
 
 import numpy as np
 
 from gpskit._arrays import _put
-from gpskit.experiment.config import RunConfig, field_docs, flat_hints, from_dict, is_inline, recommended_settings
+from gpskit.algorithms import ALGORITHMS
+from gpskit.experiment.config import (GYM_PREFIX, GymConfig, RunConfig, field_docs, flat_hints, from_dict, is_gym_task,
+                                      is_inline, recommended_settings)
+from gpskit.experiment.methods import DEFAULT_ALGOS, parse_counts, parse_methods, parse_sweeps
 from gpskit.sampling import WorkersLostError
 from gpskit.tasks.base import Recommended, RenderError, SimulationError
+from gpskit.tasks.registry import TASKS, task_class
+from gpskit.threads import DEFAULT, ENV, set_threads, threads_from_env
 
 EXIT_USER_ERROR = 2
 
@@ -80,8 +87,6 @@ def add_run_options(parser, names, defaults: RunConfig | None = None, recommende
     """One option per field of RunConfig named in ``names`` (a nested section's fields as
     ``--section.field``, in a group of their own). ``recommended_for``: the task whose
     recommended settings (:attr:`gpskit.tasks.base.Task.recommended`) the defaults are."""
-    from gpskit.algorithms import ALGORITHMS
-
     hints, docs = typing.get_type_hints(RunConfig), field_docs(RunConfig)
     defaults = RunConfig() if defaults is None else defaults
     for f in dataclasses.fields(RunConfig):
@@ -120,8 +125,6 @@ def add_train_options(parser, task: str | None, algo: str, algo_given: bool) -> 
     named like a run option keeps its section's prefix, ``--gps.init-var``). The section-prefixed
     spelling (``--gps.kl-step``) is accepted too, unlisted; another algorithm's options are
     refused with a message that names their algorithm."""
-    from gpskit.algorithms import ALGORITHMS
-
     sections = {cls.config_field: name for name, cls in ALGORITHMS.items()}
     recommended = recommended_settings(task) if task else {}
     defaults = from_dict(RunConfig, {"task": task, **recommended}) if task else RunConfig()
@@ -160,9 +163,6 @@ def add_train_options(parser, task: str | None, algo: str, algo_given: bool) -> 
 
 def _is_task(word: str) -> bool:
     """Whether ``word`` names a task: a registered one, or gym:ENV_ID."""
-    from gpskit.experiment.config import GYM_PREFIX, is_gym_task
-    from gpskit.tasks.registry import TASKS
-
     return word in TASKS or (is_gym_task(word) and bool(word[len(GYM_PREFIX):].strip()))
 
 
@@ -186,8 +186,6 @@ def train_choice(argv: list[str]) -> tuple[str | None, str | None]:
 
 def _refuse_gym_options(args: argparse.Namespace) -> None:
     """--gym.* options on a task that is not gym:ENV_ID would be recorded and ignored: refuse them."""
-    from gpskit.experiment.config import is_gym_task
-
     given = sorted(k for k in vars(args) if k.startswith("gym."))
     if given and not is_gym_task(args.task):
         raise UserError(f"{_flag(given[0])}: an option of gym:ENV_ID tasks, and the task is {args.task}")
@@ -205,8 +203,6 @@ def _build_config(args: argparse.Namespace) -> RunConfig:
 
 def _common_options() -> argparse.ArgumentParser:
     """Options every command takes (a parent parser of each command's)."""
-    from gpskit.threads import DEFAULT, ENV
-
     c = argparse.ArgumentParser(add_help=False)
     c.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS,
                    help="no progress output (the same as gpskit --quiet COMMAND)")
@@ -219,8 +215,6 @@ def _common_options() -> argparse.ArgumentParser:
 
 def task_name(text: str) -> str:
     """A TASK argument: a task's name or gym:ENV_ID (argparse's type: a bad one is a one-line usage error)."""
-    from gpskit.tasks.registry import TASKS
-
     if _is_task(text):
         return text
     raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(sorted(TASKS))}, "
@@ -247,9 +241,6 @@ class _Parser(argparse.ArgumentParser):
 def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The command's parser; for ``train``, with the options of the algorithm that ``argv``
     chooses (``--algo``, else the task's recommendation)."""
-    from gpskit.algorithms import ALGORITHMS
-    from gpskit.tasks.registry import TASKS
-
     p = _Parser(prog="gpskit", description="Guided policy search under unknown dynamics.")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     # Every command takes the common options.
@@ -328,9 +319,6 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 def _add_compare_arguments(p) -> None:
     """The options of `gpskit compare` but the run options of COMPARE_FIELDS."""
-    from gpskit.experiment.methods import DEFAULT_ALGOS
-    from gpskit.tasks.registry import TASKS
-
     p.add_argument("task", type=task_name, metavar="TASK",
                    help=f"one of: {', '.join(sorted(TASKS))}, or gym:ENV_ID (with the --gym.* options)")
     p.add_argument("--algos", default=DEFAULT_ALGOS,
@@ -370,8 +358,6 @@ COMPARE_FIELDS = ("init", "init_var", "gym")
 
 def _compare_base_config(args) -> dict:
     """The RunConfig fields of COMPARE_FIELDS given as options (``--init``, ``--gym.seeds``, ...)."""
-    from gpskit.experiment.config import GymConfig
-
     given = {k: v for k, v in vars(args).items() if k.split(".")[0] in COMPARE_FIELDS}
     base = {k: v for k, v in given.items() if "." not in k}
     gym = {k.split(".", 1)[1]: v for k, v in given.items() if k.startswith("gym.")}
@@ -381,11 +367,7 @@ def _compare_base_config(args) -> dict:
 
 
 def _compare(args) -> int:
-    import json
-    import time
-
     from gpskit.experiment.compare import CompareSpec, run_compare
-    from gpskit.experiment.methods import parse_counts, parse_methods, parse_sweeps
     from gpskit.experiment.summary import summary_markdown
     from gpskit.plots import plot_comparison
     from gpskit.sampling_ray import ray_session
@@ -416,8 +398,6 @@ def _compare(args) -> int:
     if spec.task.startswith("gym:"):
         label, levels = "final distance", ()
     else:
-        from gpskit.tasks.registry import task_class
-
         cls = task_class(spec.task)
         label, levels = cls.distance_label, cls.distance_levels
     figure = plot_comparison(result["rows"], spec.out / "comparison.png",
@@ -452,8 +432,6 @@ def _ray_for(address: str | None, cfg) -> contextlib.AbstractContextManager:
 
 
 def _set_threads(args) -> None:
-    from gpskit.threads import set_threads, threads_from_env
-
     _check_at_least(args, 1, "threads")
     n = args.__dict__.pop("threads", None)
     set_threads(threads_from_env() if n is None else n)

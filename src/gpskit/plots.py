@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Sequence
 
@@ -27,8 +28,6 @@ def save_figure(fig, path: Path) -> Path:
     """Lay out, write (creating the folder) and close ``fig``; returns the path."""
     plt = _pyplot()
     fig.tight_layout()
-    import io
-
     from gpskit.experiment.storage import atomic_write_bytes
 
     path = Path(path)

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import socket
 
 from gpskit.sampling import MAX_WORKER_FAILURES, Sampler, _safe_rollout, split_seeds
 from gpskit.threads import apply_threads, chosen_threads
@@ -61,8 +63,6 @@ def ray_session(address: str | None = None, num_cpus: int | None = None, what: s
 def _check_reachable(address: str, what: str, timeout: float = 5.0) -> None:
     """Refuse at once a HOST:PORT (or ray://HOST:PORT) where nothing listens, which Ray itself
     would retry for minutes; other addresses (``auto``, ``local``) are left to Ray."""
-    import socket
-
     hostport = address[len("ray://"):] if address.startswith("ray://") else address
     host, sep, port = hostport.rpartition(":")
     if not sep or not port.isdigit():
@@ -85,8 +85,6 @@ class _RolloutWorker:
         return [_safe_rollout(self.task, actor, condition, s, noisy, observe) for s in seeds]
 
     def pid(self) -> int:
-        import os
-
         return os.getpid()
 
 

@@ -40,7 +40,6 @@ def _augment(X: np.ndarray, shift: np.ndarray) -> np.ndarray:
     return Xa
 
 
-# --------------------------------------------------------------------------- parameter checks
 def check_int(name: str, value, lo: int, hi: int | None = None) -> int:
     """Return ``value`` as an int in [lo, hi], else raise ``ValueError`` naming ``name``."""
     ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
@@ -65,7 +64,6 @@ def check_float(name: str, value, lo: float, *, strict: bool) -> float:
     return value
 
 
-# --------------------------------------------------------------------------- the mixture
 class GaussianMixture:
     """Full-covariance Gaussian mixture fitted by weighted EM.
 
@@ -93,7 +91,6 @@ class GaussianMixture:
         self.lower_bound_ = -np.inf
         self._shift: np.ndarray | None = None
 
-    # ----------------------------------------------------------------- construction / state
     @classmethod
     def from_params(cls, weights, means, covars, *, shift=None, reg_covar: float = 1e-6,
                     seed: int = 0) -> "GaussianMixture":
@@ -159,7 +156,6 @@ class GaussianMixture:
     def dim(self) -> int:
         return 0 if self.means_ is None else self.means_.shape[1]
 
-    # ----------------------------------------------------------------- fitting
     def fit(self, points, weights=None, n_components: int = 1, max_iter: int = 100,
             tol: float = 1e-3, warm_start: bool = True) -> "GaussianMixture":
         """Fit K = ``n_components`` components by weighted EM to ``points`` [n, D], of which at
@@ -212,7 +208,6 @@ class GaussianMixture:
             prev = ll
         return self
 
-    # ----------------------------------------------------------------- evaluation
     def log_likelihood(self, points) -> np.ndarray:
         """log p(x) under the mixture for points [n, D]; returns [n]."""
         return self._e_step(self._augmented(points), None)[1]
@@ -248,7 +243,6 @@ class GaussianMixture:
         sigma[:, ju, iu] = sigma[:, iu, ju]                         # exactly symmetric
         return (mu[0], sigma[0]) if single else (mu, sigma)
 
-    # ----------------------------------------------------------------- internals
     def _require_fitted(self) -> None:
         if not self.fitted:
             raise RuntimeError("GaussianMixture: not fitted yet; call fit() or from_params() first")

@@ -134,13 +134,11 @@ class GMMPrior(MixturePrior):
         self._dims = (0, 0)                    # (dX, dU)
         self._gmm: GaussianMixture | None = None
 
-    # ----------------------------------------------------------------- properties
     @property
     def gmm(self) -> GaussianMixture | None:
         """The fitted mixture (``None`` before the first update)."""
         return self._gmm
 
-    # ----------------------------------------------------------------- update / niw
     def update(self, X, U) -> "GMMPrior":
         """Add trajectories X [N, T, dX], U [N, T, dU] to the buffer and refit the mixture.
 
@@ -170,7 +168,6 @@ class GMMPrior(MixturePrior):
                              f"(dX={self._dims[0]}, dU={self._dims[1]}), got {list(Z.shape)}")
         return self._niw(Z)
 
-    # ----------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
         """Configuration, buffer and mixture as plain arrays and scalars (``np.savez``-able)."""
         return self._mixture_state(dX=self._dims[0], dU=self._dims[1])

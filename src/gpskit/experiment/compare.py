@@ -17,10 +17,16 @@ from pathlib import Path
 
 import numpy as np
 
-from gpskit.experiment.config import RunConfig, from_dict, relevant_config, to_dict, with_earlier_settings
+from gpskit.experiment.config import RunConfig, from_dict, is_gym_task, relevant_config, to_dict, with_earlier_settings
 from gpskit.experiment.methods import CompareError, Method, section_class
-from gpskit.experiment.storage import read_csv, read_json, write_csv, write_json
+from gpskit.experiment.runner import CHECKPOINT, CONFIG, Run
+from gpskit.experiment.storage import load_npz, read_csv, read_json, write_csv, write_json
 from gpskit.experiment.summary import summarize, summary_markdown
+from gpskit.sampling import WorkersLostError
+from gpskit.sampling_ray import lost_worker_errors, require_ray
+from gpskit.tasks.base import SimulationError
+from gpskit.tasks.registry import make_task
+from gpskit.threads import apply_threads, chosen_threads
 
 log = logging.getLogger(__name__)
 
@@ -78,8 +84,6 @@ _NCOND: dict[str, int] = {}
 
 
 def _n_conditions(spec: CompareSpec) -> int:
-    from gpskit.experiment.config import is_gym_task
-
     if is_gym_task(spec.task):     # the conditions are the reset seeds of the gym section
         from gpskit.tasks.gym_rewards import parse_seeds
 
@@ -87,8 +91,6 @@ def _n_conditions(spec: CompareSpec) -> int:
         return len(parse_seeds(gym.seeds)) if gym is not None else 1
     task = spec.task
     if task not in _NCOND:
-        from gpskit.tasks.registry import make_task
-
         t = make_task(task)
         _NCOND[task] = t.n_conditions
         t.close()
@@ -122,8 +124,6 @@ def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
 
 def _check_held(path: Path, cfg: RunConfig) -> None:
     """Refuse a run directory that holds a run with other deciding settings than ``cfg``."""
-    from gpskit.experiment.runner import CONFIG
-
     # Through RunConfig, so that fields added since the run was written count as the values
     # that reproduce it (their defaults, or the earlier settings of with_earlier_settings).
     held = to_dict(from_dict(RunConfig, with_earlier_settings(read_json(path / CONFIG))))
@@ -135,8 +135,6 @@ def _check_held(path: Path, cfg: RunConfig) -> None:
 
 def _held_run(path: Path, cfg: RunConfig, rerun: bool):
     """The run in ``path`` unless there is none or it is to be rerun; refuses one with other settings."""
-    from gpskit.experiment.runner import CHECKPOINT, Run
-
     if rerun or not (path / CHECKPOINT).exists():
         return None
     _check_held(path, cfg)
@@ -151,8 +149,6 @@ def finished_rows(path: Path, cfg: RunConfig, rerun: bool) -> list[dict] | None:
 
 def train_one(path: Path, cfg: RunConfig, rerun: bool) -> tuple[list[dict], float, str]:
     """Train (or skip, or continue) one run; returns its rows, wall time and what was done."""
-    from gpskit.experiment.runner import Run
-
     t0 = time.perf_counter()
     run = _held_run(path, cfg, rerun)
     if run is None:
@@ -165,8 +161,6 @@ def train_one(path: Path, cfg: RunConfig, rerun: bool) -> tuple[list[dict], floa
 def _train(run, cfg: RunConfig, t0: float, what: str) -> tuple[list[dict], float, str]:
     """Train ``run`` to ``cfg.iterations``; a run whose algorithm or simulation breaks down
     keeps the iterations it finished and is reported as failed (the comparison goes on)."""
-    from gpskit.tasks.base import SimulationError
-
     try:
         rows = run.train(iterations=cfg.iterations, progress=False)
     except (ArithmeticError, SimulationError, np.linalg.LinAlgError) as err:
@@ -211,9 +205,6 @@ def run_jobs(spec: CompareSpec, jobs: list[Job], done) -> None:
 def _train_task(path: str, cfg: RunConfig, threads):
     """The body of a run's Ray task: train it, continuing from its checkpoint when the task is a
     retry of one whose worker died; bad input comes back as a message, not an exception."""
-    from gpskit.sampling import WorkersLostError
-    from gpskit.threads import apply_threads
-
     apply_threads(threads)
     try:
         return "ok", train_one(Path(path), cfg, rerun=False)
@@ -224,11 +215,6 @@ def _train_task(path: str, cfg: RunConfig, threads):
 def _run_on_ray(spec: CompareSpec, jobs: list[Job], done) -> None:
     """Each unfinished job as a Ray task that declares its CPUs (the run's sampling workers) and is
     started again, up to ``spec.ray_retries`` times, when its worker or node dies."""
-    from gpskit.experiment.runner import CHECKPOINT, Run
-    from gpskit.experiment.storage import load_npz
-    from gpskit.sampling_ray import lost_worker_errors, require_ray
-    from gpskit.threads import chosen_threads
-
     ray = require_ray("--ray")
     remote = ray.remote(_train_task)
     threads = chosen_threads()

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import hashlib
 import inspect
+import json
 import typing
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Literal
 
 from gpskit._checks import check_ints, check_literal, check_nonnegative, check_positive
+from gpskit.algorithms import ALGORITHMS
 from gpskit.algorithms.gps import GPSConfig
 from gpskit.algorithms.lqr_flm import LQRFLMConfig
 from gpskit.algorithms.mdgps import MDGPSConfig
@@ -19,6 +22,7 @@ from gpskit.algorithms.ilqg import ILQGConfig
 from gpskit.algorithms.pilco import PILCOConfig
 from gpskit.algorithms.reps import REPSConfig, REPSSyntheticConfig
 from gpskit.algorithms.rwr import RWRConfig
+from gpskit.tasks.registry import TASKS, task_class
 
 
 #: Seeds are below this, so that every seed a run derives (seed + condition, ...) fits an int64.
@@ -114,9 +118,6 @@ class RunConfig:
     """The gymnasium environment of a gym:ENV_ID task (--gym.seeds, --gym.kwargs, ...)."""
 
     def __post_init__(self):
-        from gpskit.algorithms import ALGORITHMS
-        from gpskit.tasks.registry import TASKS
-
         if is_gym_task(self.task):
             if not self.task[len(GYM_PREFIX):].strip():
                 raise ValueError("task: expected gym:ENV_ID with a gymnasium id, e.g. gym:Reacher-v5")
@@ -138,16 +139,12 @@ class RunConfig:
     @property
     def algo_config(self):
         """The settings of the chosen algorithm (the RunConfig field its class names)."""
-        from gpskit.algorithms import ALGORITHMS
-
         return getattr(self, ALGORITHMS[self.algo].config_field)
 
     @property
     def samples_per_iteration(self) -> int:
         if self.samples:
             return self.samples
-        from gpskit.algorithms import ALGORITHMS
-
         return ALGORITHMS[self.algo].default_samples(self.algo_config)
 
 
@@ -156,8 +153,6 @@ def recommended_settings(task: str) -> dict:
     iterations, samples) as RunConfig fields; none for a gym:ENV_ID task (RunConfig's defaults)."""
     if is_gym_task(task):
         return {}
-    from gpskit.tasks.registry import task_class
-
     return dataclasses.asdict(task_class(task).recommended)
 
 
@@ -213,8 +208,6 @@ def to_dict(cfg) -> dict:
 def config_file_dict(cfg) -> dict:
     """What config.json holds of a RunConfig: :func:`to_dict` without the sections of the
     algorithms the run does not use (a file that has them, as earlier ones do, still loads)."""
-    from gpskit.algorithms import ALGORITHMS
-
     others = {a.config_field for a in ALGORITHMS.values()} - {ALGORITHMS[cfg.algo].config_field}
     return {k: v for k, v in to_dict(cfg).items() if k not in others}
 
@@ -291,8 +284,6 @@ def relevant_config(config: dict, algo: str) -> dict:
     """The parts of a run config (as in config.json) that decide its result: the top-level
     fields but ``iterations``, the run's own algorithm section (other algorithms' sections
     may change freely) and, for a gym:ENV_ID task, its ``gym`` section."""
-    from gpskit.algorithms import ALGORITHMS
-
     section = ALGORITHMS[algo].config_field
     own = {section, "gym"} if is_gym_task(config.get("task")) else {section}
     return {k: v for k, v in config.items()
@@ -302,8 +293,5 @@ def relevant_config(config: dict, algo: str) -> dict:
 def config_digest(config: dict) -> str:
     """SHA-256 of :func:`relevant_config`: what a checkpoint records of the config it was
     trained with, so that a later edit that would change the run is noticed."""
-    import hashlib
-    import json
-
     text = json.dumps(relevant_config(config, str(config.get("algo"))), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gpskit.algorithms.policy_algorithm import PolicyAlgorithm
 from gpskit.experiment.policy_eval import INSERTED, HeldOutRollouts, evaluate_policy
 from gpskit.experiment.runner import Run, sample_seeds
 from gpskit.experiment.storage import check_writable, write_json
@@ -84,8 +85,6 @@ def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None
     previous = run.algo.previous_actors(run.state)
     if previous is not None:
         result["last_sampled"] = _evaluate(sampler, previous, samples, seed)
-    from gpskit.algorithms.policy_algorithm import PolicyAlgorithm
-
     held_out = None
     if policy is not None or holes is not None or isinstance(run.algo, PolicyAlgorithm):
         section, held_out = evaluate_policy(run, samples, seed, holes=holes, policy_path=policy)

@@ -15,6 +15,7 @@ import dataclasses
 import typing
 from dataclasses import dataclass
 
+from gpskit.algorithms import ALGORITHMS
 from gpskit.experiment.config import RunConfig, flat_hints, from_dict
 
 #: Samples per iteration of each algorithm in the paper's comparison (None: the algorithm's default).
@@ -31,8 +32,6 @@ class CompareError(ValueError):
 
 
 def algorithms():
-    from gpskit.algorithms import ALGORITHMS
-
     return ALGORITHMS
 
 

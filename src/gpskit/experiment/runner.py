@@ -13,15 +13,19 @@ from typing import Callable
 
 import numpy as np
 
+from gpskit.algorithms import ALGORITHMS
 from gpskit.algorithms.base import Algorithm
-from gpskit.experiment.config import RunConfig, config_digest, config_file_dict, from_dict, to_dict, with_earlier_settings
+from gpskit.experiment.config import (GYM_PREFIX, RunConfig, config_digest, config_file_dict, from_dict, is_gym_task,
+                                      to_dict, with_earlier_settings)
 from gpskit.experiment.storage import (RunDirError, csv_text, inside, load_npz, read_csv, read_json,
                                        remove_orphan_temporaries, require_run_dir, save_npz, write_csv,
                                        write_json)
 from gpskit.sampling import SampleBatch, Sampler, WorkersLostError
 from gpskit.threads import chosen_threads
 from gpskit.tasks.base import Task
+from gpskit.tasks.registry import make_task
 from gpskit.trajopt import init_lqr, init_pd
+from gpskit.types import LinearGaussianController
 
 log = logging.getLogger(__name__)
 
@@ -65,8 +69,6 @@ class RunLock:
 
 def make_task_factory(cfg: RunConfig) -> Callable[[], Task]:
     """A picklable factory of the run's task (the sampling workers build their own from it)."""
-    from gpskit.experiment.config import GYM_PREFIX, is_gym_task
-
     if is_gym_task(cfg.task):
         from gpskit.tasks.gym_rewards import make_gym_task, parse_kwargs, parse_seeds
 
@@ -74,14 +76,10 @@ def make_task_factory(cfg: RunConfig) -> Callable[[], Task]:
         return functools.partial(make_gym_task, cfg.task[len(GYM_PREFIX):], seeds=parse_seeds(g.seeds),
                                  env_kwargs=parse_kwargs(g.kwargs), steps=g.steps, smooth=g.smooth,
                                  terminate=g.terminate)
-    from gpskit.tasks.registry import make_task
-
     return functools.partial(make_task, cfg.task)
 
 
 def make_algorithm(cfg: RunConfig, task: Task) -> Algorithm:
-    from gpskit.algorithms import ALGORITHMS
-
     return ALGORITHMS[cfg.algo](cfg.algo_config, task)
 
 
@@ -103,8 +101,6 @@ def initial_controllers(cfg: RunConfig, task: Task):
 
 def zero_controller(T: int, dU: int, dX: int, var: float):
     """Zero-mean Gaussian actions with covariance ``var`` · I, no feedback: needs no joint layout."""
-    from gpskit.types import LinearGaussianController
-
     return LinearGaussianController(np.zeros((T, dU, dX)), np.zeros((T, dU)),
                                     np.tile(float(var) * np.eye(dU), (T, 1, 1)))
 

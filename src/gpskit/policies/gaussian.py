@@ -5,7 +5,9 @@ safetensors with a JSON :class:`PolicySpec` in the header, or as numpy arrays; n
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -22,8 +24,6 @@ MAX_PARAMETERS = 50_000_000
 
 def _digest(tensors: dict[str, torch.Tensor]) -> str:
     """SHA-256 over the tensors' names, dtypes, shapes and bytes, in name order."""
-    import hashlib
-
     h = hashlib.sha256()
     for name in sorted(tensors):
         t = tensors[name].detach().contiguous().cpu()
@@ -325,8 +325,6 @@ class GaussianPolicy(nn.Module):
             raise PolicyError(f"{path}: gpskit policy format version {meta.get('version')!r}, this gpskit "
                               f"reads versions 1 and {POLICY_VERSION}")
         if meta.get("version") == "1":
-            import logging
-
             logging.getLogger(__name__).warning("%s: a version-1 policy file has no checksum; its weights "
                                                 "cannot be checked", path)
         elif meta.get("sha256") != _digest(tensors):

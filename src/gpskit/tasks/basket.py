@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import mujoco
 import numpy as np
 
 from gpskit.tasks.base import Recommended
@@ -71,7 +72,6 @@ class BasketTask(MujocoTask):
         """qpos with the ball at ``ball`` (x, z), the hand pointing straight down with the grip
         point at the ball and the fingers at ``opening``, by inverse kinematics on ``model``
         (raises if none is found to 1e-6)."""
-        import mujoco
         from scipy.optimize import least_squares
 
         ball = np.asarray(ball, dtype=float)

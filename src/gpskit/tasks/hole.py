@@ -6,10 +6,12 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import mujoco
 import numpy as np
 
 from gpskit.tasks.base import Recommended
 from gpskit.tasks.peg import HOLE_DEPTH, HOLE_HALF_WIDTH, Peg2D, Peg3D, PegTask
+from gpskit.tasks.physics import load_spec
 
 
 class _HoleMixin:
@@ -121,10 +123,6 @@ def bevelled_model(xml: str, chamfer: float):
     ``chamfer``: the surface boxes next to the hole are cut back, and per wall one box fills the wall
     below the bevel and one turned 45 degrees makes the slope (copying the surface's collision
     settings and material)."""
-    import mujoco
-
-    from gpskit.tasks.physics import load_spec
-
     spec = load_spec(xml)
     w, c, d = HOLE_HALF_WIDTH, float(chamfer), HOLE_DEPTH
     r = c / np.sqrt(2.0)                       # half side of the 45-degree box

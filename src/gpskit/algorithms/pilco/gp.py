@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from gpskit.algorithms.pilco.algorithm import GPHyper, PILCOConfig, transitions
+from gpskit.costs import CostSum, StateQuadraticCost, StateTargetCost
 from gpskit.types import LinearGaussianController
 
 DT = torch.float64
@@ -430,8 +431,6 @@ class SaturatingCost:
 def saturating_cost_for(cost, width: float, action_weight: float = 0.0, T: int | None = None) -> SaturatingCost:
     """The saturating cost on the targets of a task's cost: every point of every StateTargetCost
     and every StateQuadraticCost in it, with the ramp of (the last of) those costs."""
-    from gpskit.costs import CostSum, StateQuadraticCost, StateTargetCost
-
     terms = cost.costs if isinstance(cost, CostSum) else [cost]
     index, targets, Ws, ramp = [], [], [], None
     w2 = float(width) ** 2
