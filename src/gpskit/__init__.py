@@ -2,8 +2,7 @@
 importable from here; tasks, algorithms and the runner live in their subpackages."""
 
 from gpskit.dynamics import GMMPrior, fit_dynamics
-from gpskit.trajopt import (forward_pass, kl_augmented_cost, kl_constrained_update, lqr_backward,
-                            trajectory_kl)
+from gpskit.trajopt import forward_pass, kl_augmented_cost, kl_constrained_update, lqr_backward, trajectory_kl
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
 __version__ = "0.1.0"

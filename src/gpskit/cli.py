@@ -405,8 +405,7 @@ def _compare(args) -> int:
     print(summary_markdown(result["summary"]))
     if result["chosen"]:
         print("chosen by the sweeps: " + json.dumps(result["chosen"]))
-    print(f"wrote {result['csv']}, {spec.out / 'summary.md'} and {figure} "
-          f"({time.perf_counter() - t0:.0f} s)")
+    print(f"wrote {result['csv']}, {spec.out / 'summary.md'} and {figure} ({time.perf_counter() - t0:.0f} s)")
     return 0
 
 
@@ -449,8 +448,7 @@ def main(argv: list[str] | None = None) -> int:
         _set_threads(args)
         return _dispatch(args)
     except KeyboardInterrupt:
-        print("gpskit: interrupted; `gpskit resume RUN` continues from the last finished iteration",
-              file=sys.stderr)
+        print("gpskit: interrupted; `gpskit resume RUN` continues from the last finished iteration", file=sys.stderr)
         return 130
     except np.linalg.LinAlgError as err:
         # Numerical trouble the math layer did not turn into a failed step: not the user's

@@ -83,8 +83,7 @@ def plot_traces(task, traces: Sequence[tuple[str, np.ndarray]], path: Path, titl
     plt = _pyplot()
     idx = task.trace_index()
     obj = task.object_trace_index()    # a manipulated object (the ball), drawn dashed in the same colour
-    fig, axes = plt.subplots(1, len(traces), figsize=(3.2 * len(traces), 3.4), squeeze=False,
-                             sharex=True, sharey=True)
+    fig, axes = plt.subplots(1, len(traces), figsize=(3.2 * len(traces), 3.4), squeeze=False, sharex=True, sharey=True)
     for ax, (label, X) in zip(axes[0], traces):
         for line in task.outline():
             ax.plot(line[:, 0], line[:, 1], color="0.3", lw=1.5)

@@ -106,8 +106,7 @@ class RaySampler(Sampler):
     def _start(self) -> None:
         ray = self._ray
         if not ray.is_initialized():
-            ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
-                     logging_level=logging.WARNING)
+            ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
             self._started_ray = True
         cpus = ray.cluster_resources().get("CPU", 0)
         if cpus < self.workers:

@@ -72,8 +72,7 @@ def render_run(path: Path, out: Path | None = None, condition: int = 0, noisy: b
         raise ValueError(f"--width/--height: expected at least 16 pixels, got {width}x{height}")
     run = Run.load(path)
     actor = run.algo.actors(run.state)[run.task.check_condition(condition)]
-    frames = render_frames(run.task, actor, condition, noisy=noisy, width=width, height=height,
-                           trace=trace)
+    frames = render_frames(run.task, actor, condition, noisy=noisy, width=width, height=height, trace=trace)
     default = "filmstrip.png" if filmstrip_frames else "final.gif"
     out = Path(out) if out is not None else Path(path) / "plots" / default
     out.parent.mkdir(parents=True, exist_ok=True)

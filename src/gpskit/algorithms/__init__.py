@@ -12,8 +12,7 @@ from gpskit.algorithms.pilco import PILCO, PILCOConfig
 from gpskit.algorithms.ilqg import ILQG, ILQGConfig
 
 ALGORITHMS: dict[str, type[Algorithm]] = {"lqr-flm": LQRFLM, "gps": GPS, "mdgps": MDGPS}
-ALGORITHMS.update({"reps": REPS, "reps-synthetic": REPSSynthetic, "rwr": RWR, "cem": CEM,
-                   "pilco": PILCO, "ilqg": ILQG})
+ALGORITHMS.update({"reps": REPS, "reps-synthetic": REPSSynthetic, "rwr": RWR, "cem": CEM, "pilco": PILCO, "ilqg": ILQG})
 
 __all__ = ["ALGORITHMS", "Algorithm", "LQRFLM", "LQRFLMConfig", "LQRFLMState", "GPS", "GPSConfig", "MDGPS",
            "MDGPSConfig", "REPS", "REPSConfig", "REPSSynthetic", "REPSSyntheticConfig", "RWR", "RWRConfig", "CEM",

@@ -81,8 +81,7 @@ class Algorithm(ABC):
         return None
 
     @abstractmethod
-    def iteration(self, state, batches: list[SampleBatch],
-                  extra: list[SampleBatch] | None = None) -> tuple[Any, dict]:
+    def iteration(self, state, batches: list[SampleBatch], extra: list[SampleBatch] | None = None) -> tuple[Any, dict]:
         """The next state and a metrics row from one batch per condition and, when
         ``extra_actors`` asked for them, the extra rollouts (None otherwise)."""
 

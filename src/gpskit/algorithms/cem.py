@@ -8,8 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gpskit.algorithms.episodic import (EpisodicAlgorithm, EpisodicConfig, cem_weights, check_number,
-                                        kl_to_uniform)
+from gpskit.algorithms.episodic import EpisodicAlgorithm, EpisodicConfig, cem_weights, check_number, kl_to_uniform
 from gpskit.types import LinearGaussianController
 
 
@@ -45,5 +44,4 @@ class CEM(EpisodicAlgorithm):
         extra = self.config.extra_noise * self.config.noise_decay ** state.iteration
         if extra <= 0:
             return controller
-        return LinearGaussianController(controller.K, controller.k,
-                                        controller.covar + extra * np.eye(controller.dU))
+        return LinearGaussianController(controller.K, controller.k, controller.covar + extra * np.eye(controller.dU))

@@ -266,8 +266,7 @@ class EpisodicAlgorithm(ControllerAlgorithm):
     def init_state(self, initial_controllers, seed):
         if not initial_controllers:
             raise ValueError("controllers: need one initial controller per condition, got none")
-        return EpisodicState(0, 0, int(seed), list(initial_controllers),
-                             [None] * len(initial_controllers))
+        return EpisodicState(0, 0, int(seed), list(initial_controllers), [None] * len(initial_controllers))
 
     def weights(self, costs: np.ndarray) -> tuple[np.ndarray, dict]:
         """Normalised weights [B, N] from costs [B, N] (B = 1 episodic, T per step) and diagnostics (scalars)."""

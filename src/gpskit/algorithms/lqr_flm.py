@@ -115,8 +115,7 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
         result = trajectory_step(step, dyn, qc, cs.controller, step_mult, cs.eta, limits=limits, shrink=solved)
     except EtaSearchError as err:
         # Keep the controller (a zero step) and shrink the next step; the next batch refits.
-        log.warning("condition %d: %s; keeping the current controller and narrowing the step",
-                    batch.condition, err)
+        log.warning("condition %d: %s; keeping the current controller and narrowing the step", batch.condition, err)
         result, failed = KLUpdate(cs.controller, cs.eta, 0.0, err.kl_bound, False, 0, 0, str(err)), True
         step_mult = max(step.min_step_mult, 0.1 * step_mult)
         solved = False
@@ -185,8 +184,7 @@ def iteration(config: LQRFLMConfig, state: LQRFLMState, batches: list[SampleBatc
         "update_failed": int(sum(i["update_failed"] for i in infos)),
         "fallbacks": int(sum(i["fallback"] for i in infos)),
     }
-    new_state = replace(state, iteration=state.iteration + 1, samples=state.samples + n,
-                        conditions=new_conditions)
+    new_state = replace(state, iteration=state.iteration + 1, samples=state.samples + n, conditions=new_conditions)
     return new_state, metrics
 
 

@@ -106,8 +106,7 @@ def torch_seed(seed: int, *keys: int) -> int:
     return int(np.random.SeedSequence([int(seed), *map(int, keys)]).generate_state(1, dtype=np.uint64)[0] >> 1)
 
 
-def policy_trajectory_kl(policy: GaussianPolicy, controller: LinearGaussianController, X, O,
-                         limits=None) -> np.ndarray:
+def policy_trajectory_kl(policy: GaussianPolicy, controller: LinearGaussianController, X, O, limits=None) -> np.ndarray:
     """D_t = mean over samples of KL(pi(u|o_it) ‖ p(u|x_it)) for X [N, T, dX], O [N, T, dO]; returns [T].
     ``limits`` = (low, high) clips the controller's means first, as the policy's targets are."""
     mu = policy.mean(O)                                          # [N, T, dU]

@@ -114,5 +114,4 @@ class REPSSynthetic(REPS):
             # A fitted model can be unstable under the controller: drop diverged rollouts.
             ok = np.all(np.isfinite(sc), axis=1)
             Xs, Us, sc = Xs[ok], Us[ok], sc[ok]
-        return (np.concatenate([batch.X, Xs]), np.concatenate([batch.U, Us]),
-                np.concatenate([step_costs, sc]))
+        return (np.concatenate([batch.X, Xs]), np.concatenate([batch.U, Us]), np.concatenate([step_costs, sc]))

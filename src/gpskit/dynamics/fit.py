@@ -38,8 +38,7 @@ def transition_points(X: np.ndarray, U: np.ndarray) -> np.ndarray:
     return Z
 
 
-def fit_dynamics(X, U, prior: "DynamicsPrior | None" = None,
-                 regularization: float = 1e-6) -> LinearGaussianDynamics:
+def fit_dynamics(X, U, prior: "DynamicsPrior | None" = None, regularization: float = 1e-6) -> LinearGaussianDynamics:
     """Fit ``x_{t+1} ~ N(Fm_t [x_t; u_t] + fv_t, covar_t)`` to samples X [N, T, dX], U [N, T, dU]: per
     step the empirical joint Gaussian (blended with ``prior.niw``'s normal-inverse-Wishart
     parameters when given, docs/algorithms.md) with ``regularization * I`` on the [x_t, u_t] block,

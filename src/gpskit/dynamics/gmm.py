@@ -128,8 +128,7 @@ class GaussianMixture:
     @classmethod
     def from_state_dict(cls, d) -> "GaussianMixture":
         """Inverse of :meth:`state_dict`; evaluates bit-for-bit like the saved mixture."""
-        gmm = cls(reg_covar=float(d["reg_covar"]), seed=int(d["seed"]),
-                  kmeans_iterations=int(d["kmeans_iterations"]))
+        gmm = cls(reg_covar=float(d["reg_covar"]), seed=int(d["seed"]), kmeans_iterations=int(d["kmeans_iterations"]))
         weights = as_array("weights", d["weights"], 1)
         means = as_array("means", d["means"], 2)
         covars = as_array("covars", d["covars"], 3)
@@ -361,8 +360,7 @@ class GaussianMixture:
         resp /= total
         return resp, np.log(total[:, 0]) + top[:, 0]
 
-    def _m_step(self, Xa: np.ndarray, resp: np.ndarray, w: np.ndarray, shift: np.ndarray,
-                buf: np.ndarray) -> None:
+    def _m_step(self, Xa: np.ndarray, resp: np.ndarray, w: np.ndarray, shift: np.ndarray, buf: np.ndarray) -> None:
         """Weighted M-step from responsibilities [n, K] and point weights [n].
 
         Uses G_k = Σ_i w_i r_ik [x_i; 1][x_i; 1]ᵀ, which holds n_k, the first and the second

@@ -122,8 +122,7 @@ class RunConfig:
             if not self.task[len(GYM_PREFIX):].strip():
                 raise ValueError("task: expected gym:ENV_ID with a gymnasium id, e.g. gym:Reacher-v5")
         elif self.task not in TASKS:
-            raise ValueError(f"task: unknown task {self.task!r}; allowed: {', '.join(sorted(TASKS))}, "
-                             "or gym:ENV_ID")
+            raise ValueError(f"task: unknown task {self.task!r}; allowed: {', '.join(sorted(TASKS))}, or gym:ENV_ID")
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo: unknown algorithm {self.algo!r}; allowed: {', '.join(sorted(ALGORITHMS))}")
         check_literal(self, "init")
@@ -286,8 +285,7 @@ def relevant_config(config: dict, algo: str) -> dict:
     may change freely) and, for a gym:ENV_ID task, its ``gym`` section."""
     section = ALGORITHMS[algo].config_field
     own = {section, "gym"} if is_gym_task(config.get("task")) else {section}
-    return {k: v for k, v in config.items()
-            if k != "iterations" and (not isinstance(v, dict) or k in own)}
+    return {k: v for k, v in config.items() if k != "iterations" and (not isinstance(v, dict) or k in own)}
 
 
 def config_digest(config: dict) -> str:

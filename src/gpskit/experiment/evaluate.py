@@ -73,8 +73,7 @@ def evaluate(path: Path, samples: int = 10, seed: int = 12345, holes: int | None
         raise ValueError(f"{path}: the run has no finished iteration to evaluate")
     check_writable(Path(path) / "eval.json")     # before the rollouts, not after them
     sampler = Sampler(lambda: run.task)
-    result = {"run": str(path), "iterations": run.iteration, "training_samples": run.rows[-1]["samples"],
-              "seed": seed}
+    result = {"run": str(path), "iterations": run.iteration, "training_samples": run.rows[-1]["samples"], "seed": seed}
     result.update(_evaluate(sampler, run.algo.actors(run.state), samples, seed))
     if all("successes" in c for c in result["conditions"]):
         result["success_test"] = "task"             # the task's own test (Task.success)

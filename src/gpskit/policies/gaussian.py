@@ -212,8 +212,7 @@ class GaussianPolicy(nn.Module):
         for u in range(self.dU):
             (g,) = torch.autograd.grad(out[:, u].sum(), flat, retain_graph=u < self.dU - 1)
             jac[:, u] = g
-        return (out.detach().numpy().reshape(shape + (self.dU,)),
-                jac.numpy().reshape(shape + (self.dU, self.dO)))
+        return (out.detach().numpy().reshape(shape + (self.dU,)), jac.numpy().reshape(shape + (self.dU, self.dO)))
 
     def log_prob(self, O, U) -> np.ndarray:
         """log pi(u|o) for O [..., dO], U [..., dU]; returns [...]."""

@@ -46,8 +46,7 @@ TIP, OBJECT, GOAL = [14, 15, 16], [17, 18, 19], [20, 21, 22]
 
 
 def _pusher(env, T: int, smooth: float):
-    near = DistanceCost(OBJECT, b=TIP, weight=_weight(env, "_reward_near_weight"), smooth=smooth,
-                        ramp=_after(T), dX=23)
+    near = DistanceCost(OBJECT, b=TIP, weight=_weight(env, "_reward_near_weight"), smooth=smooth, ramp=_after(T), dX=23)
     dist = DistanceCost(OBJECT, b=GOAL, weight=_weight(env, "_reward_dist_weight"), smooth=smooth,
                         ramp=_after(T), dX=23)
     ctrl = ActionCost(2.0 * _weight(env, "_reward_control_weight"), ramp=_before(T))

@@ -169,8 +169,7 @@ class GymTask(Task):
             raise SimulationError(f"{self.name}: {what} gave an observation of shape {list(np.shape(obs))}, "
                                   f"expected [{self.dO}]")
         if not np.all(np.isfinite(o)):
-            raise SimulationError(f"{self.name}: non-finite observation after {what} "
-                                  f"(condition {self._condition})")
+            raise SimulationError(f"{self.name}: non-finite observation after {what} (condition {self._condition})")
         return o
 
     def reset(self, condition: int) -> tuple[np.ndarray, np.ndarray]:

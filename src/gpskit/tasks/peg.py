@@ -174,8 +174,7 @@ class Peg2D(PegTask):
 
     def __init__(self, q0: Sequence[float] | Sequence[Sequence[float]] = DEFAULT_Q0,
                  hole_x: float | Sequence[float] = 1.0, T: int = 100):
-        super().__init__(q0=q0, hole_plane=np.reshape(np.asarray(hole_x, dtype=float), (-1, 1)),
-                         axes=(0, 2), T=T)
+        super().__init__(q0=q0, hole_plane=np.reshape(np.asarray(hole_x, dtype=float), (-1, 1)), axes=(0, 2), T=T)
 
     def _inserted_seed(self, condition: int) -> np.ndarray:
         return np.array([0.03, 1.29, 0.25])
@@ -194,8 +193,7 @@ class Peg3D(PegTask):
 
     def __init__(self, q0: Sequence[float] | Sequence[Sequence[float]] = DEFAULT_Q0,
                  hole_xy: Sequence[float] | Sequence[Sequence[float]] = (1.2, 0.0), T: int = 100):
-        super().__init__(q0=q0, hole_plane=np.reshape(np.asarray(hole_xy, dtype=float), (-1, 2)),
-                         axes=(0, 1, 2), T=T)
+        super().__init__(q0=q0, hole_plane=np.reshape(np.asarray(hole_xy, dtype=float), (-1, 2)), axes=(0, 1, 2), T=T)
 
     def _inserted_seed(self, condition: int) -> np.ndarray:
         # Straight-down insertion in the vertical plane through the hole.

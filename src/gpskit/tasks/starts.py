@@ -26,6 +26,5 @@ class Peg3DStarts(Peg3D):
     STARTS = ((0.35, -0.8, 0.5, 1.4, 0.0, 0.6, 0.0), (0.65, -0.8, 0.5, 1.4, 0.0, 0.6, 0.0),
               (0.5, -0.65, 0.5, 1.4, 0.0, 0.6, 0.0), (0.5, -0.95, 0.5, 1.4, 0.0, 0.6, 0.0))
 
-    def __init__(self, q0: Sequence[Sequence[float]] = STARTS, hole_xy: Sequence[float] = (1.2, 0.0),
-                 T: int = 100):
+    def __init__(self, q0: Sequence[Sequence[float]] = STARTS, hole_xy: Sequence[float] = (1.2, 0.0), T: int = 100):
         super().__init__(q0=q0, hole_xy=hole_xy, T=T)

@@ -15,8 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gpskit.trajopt.kl import expected_kl_per_step, neg_log_prob_quadratic
-from gpskit.trajopt.lqr import (_check_pair, backward_sweep, homogeneous_cost, homogeneous_dynamics,
-                                state_marginals)
+from gpskit.trajopt.lqr import _check_pair, backward_sweep, homogeneous_cost, homogeneous_dynamics, state_marginals
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
 log = logging.getLogger(__name__)
@@ -184,8 +183,7 @@ def _eta_search(dynamics, prev, kl_bound, cost_at, covar_scale, eta0, tolerance,
                    f"{evaluations} evaluations; using eta={np.exp(chosen):.4g} with KL {kl:.4g} (below the bound)")
         log.warning(message)
     controller = LinearGaussianController._unchecked(K, k, S)
-    return KLUpdate(controller, float(np.exp(chosen)), kl, float(kl_bound), converged, not_pd,
-                    evaluations, message)
+    return KLUpdate(controller, float(np.exp(chosen)), kl, float(kl_bound), converged, not_pd, evaluations, message)
 
 
 def search_log_eta(kl_at, kl_bound: float, *, eta0: float, tolerance: float, eta_min: float,

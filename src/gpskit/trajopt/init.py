@@ -62,8 +62,7 @@ def init_lqr(x0: np.ndarray, q_index, qdot_index, T: int, dt: float, init_var: f
     B[qdot_index, np.arange(dU)] = dt
     Fm = np.tile(np.concatenate([A, B], axis=1), (T - 1, 1, 1))
     fv = np.zeros((T - 1, dX))
-    dyn = LinearGaussianDynamics(Fm, fv, np.tile(1e-6 * np.eye(dX), (T - 1, 1, 1)), x0,
-                                 x0_var * np.eye(dX))
+    dyn = LinearGaussianDynamics(Fm, fv, np.tile(1e-6 * np.eye(dX), (T - 1, 1, 1)), x0, x0_var * np.eye(dX))
     W = np.zeros(dX + dU)
     W[q_index] = stiffness
     W[qdot_index] = damping

@@ -17,8 +17,7 @@ from gpskit.types import LinearGaussianController, LinearGaussianDynamics, Quadr
 log = logging.getLogger(__name__)
 
 
-def expected_cost(controller: LinearGaussianController, dynamics: LinearGaussianDynamics,
-                  cost: QuadraticCost) -> float:
+def expected_cost(controller: LinearGaussianController, dynamics: LinearGaussianDynamics, cost: QuadraticCost) -> float:
     """Σ_t E[l_t(z_t)] with z_t from the forward pass (the Laplace estimate of the cost)."""
     mu, sigma = forward_pass(controller, dynamics)
     return float(cost.expected(mu, sigma).sum())
