@@ -12,14 +12,18 @@ from typing import Sequence
 import numpy as np
 
 
-def as_array(name: str, value, ndim: int | None = None) -> np.ndarray:
-    """Convert to a float64 array, refusing NaN/inf and a wrong number of dimensions."""
+def as_array(name: str, value, ndim: int | None = None, shape: Sequence[int | None] | None = None) -> np.ndarray:
+    """Convert to a float64 array, refusing a wrong number of dimensions, NaN/inf and, given
+    ``shape``, a shape :func:`check_shape` refuses (in that order)."""
     arr = np.asarray(value, dtype=np.float64)
+    ndim = len(shape) if shape is not None else ndim
     if ndim is not None and arr.ndim != ndim:
         raise ValueError(f"{name}: expected a {ndim}-d array, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise ValueError(f"{name}: contains NaN or inf (first at index {tuple(int(i) for i in bad)})")
+    if shape is not None:
+        check_shape(name, arr, shape)
     return arr
 
 

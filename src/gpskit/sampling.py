@@ -139,9 +139,8 @@ class Sampler:
     """Draws N rollouts per condition, serially or in a process pool whose processes build the task
     once and use this process's thread count. A dead pool is replaced and the batch drawn again with
     the same seeds, up to ``max_worker_failures`` times in the sampler's life (then
-    :class:`WorkersLostError`); unstable
-    rollouts are logged, listed in ``failed_seeds`` and replaced by fresh seeds, up to
-    ``max_failures`` per batch (then :class:`SimulationError`)."""
+    :class:`WorkersLostError`); unstable rollouts are logged, listed in ``failed_seeds`` and
+    replaced by fresh seeds, up to ``max_failures`` per batch (then :class:`SimulationError`)."""
 
     def __init__(self, task_factory: Callable[[], Task], workers: int = 1, max_failures: int = 5,
                  max_worker_failures: int = MAX_WORKER_FAILURES):

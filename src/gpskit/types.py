@@ -43,10 +43,8 @@ class LinearGaussianController(_Arrays):
     def __post_init__(self):
         K = as_array("K", self.K, 3)
         T, dU, dX = K.shape
-        k = as_array("k", self.k, 2)
-        check_shape("k", k, (T, dU))
-        covar = as_array("covar", self.covar, 3)
-        check_shape("covar", covar, (T, dU, dU))
+        k = as_array("k", self.k, shape=(T, dU))
+        covar = as_array("covar", self.covar, shape=(T, dU, dU))
         check_pd("covar", covar)
         self._store(K, k, 0.5 * (covar + np.swapaxes(covar, 1, 2)))
 
@@ -131,15 +129,11 @@ class LinearGaussianDynamics(_Arrays):
         Tm1, dX, dXU = Fm.shape
         if dXU <= dX:
             raise ValueError(f"Fm: expected shape [T-1, dX, dX+dU] with dU >= 1, got {list(Fm.shape)}")
-        fv = as_array("fv", self.fv, 2)
-        check_shape("fv", fv, (Tm1, dX))
-        covar = as_array("covar", self.covar, 3)
-        check_shape("covar", covar, (Tm1, dX, dX))
+        fv = as_array("fv", self.fv, shape=(Tm1, dX))
+        covar = as_array("covar", self.covar, shape=(Tm1, dX, dX))
         check_pd("covar", covar, semi=True)
-        x0_mean = as_array("x0_mean", self.x0_mean, 1)
-        check_shape("x0_mean", x0_mean, (dX,))
-        x0_covar = as_array("x0_covar", self.x0_covar, 2)
-        check_shape("x0_covar", x0_covar, (dX, dX))
+        x0_mean = as_array("x0_mean", self.x0_mean, shape=(dX,))
+        x0_covar = as_array("x0_covar", self.x0_covar, shape=(dX, dX))
         check_pd("x0_covar", x0_covar, semi=True)
         self._store(Fm, fv, 0.5 * (covar + np.swapaxes(covar, 1, 2)), x0_mean, 0.5 * (x0_covar + x0_covar.T))
 
@@ -171,8 +165,7 @@ class QuadraticCost(_Arrays):
         if dZ != dZ2:
             raise ValueError(f"Cm: expected shape [T, dX+dU, dX+dU], got {list(Cm.shape)}")
         check_symmetric("Cm", Cm)
-        cv = as_array("cv", self.cv, 2)
-        check_shape("cv", cv, (T, dZ))
+        cv = as_array("cv", self.cv, shape=(T, dZ))
         cc = np.zeros(T) if self.cc is None else as_array("cc", self.cc, 1)
         check_shape("cc", cc, (T,))
         self._store(0.5 * (Cm + np.swapaxes(Cm, 1, 2)), cv, cc)

@@ -178,8 +178,7 @@ class DistanceCost(Cost):
     """``l_t = ramp_t · w · (sqrt(|r|² + smooth²) − smooth)`` with r = x[a] − x[b] or x[a] − target: the
     distance terms of gymnasium's MuJoCo rewards. ``smooth = 0`` is |r| itself with its exact
     derivatives (curvature unbounded as |r| → 0; at r = 0 the gradient 0 and the curvature of
-    ``smooth = 1e-9``); ``smooth > 0``
-    rounds the cone's tip into a paraboloid of curvature w/smooth."""
+    ``smooth = 1e-9``); ``smooth > 0`` rounds the cone's tip into a paraboloid of curvature w/smooth."""
 
     def __init__(self, a, b=None, target=None, weight=1.0, smooth=0.0, ramp=None, dX: int | None = None):
         if dX is not None and (isinstance(dX, bool) or not isinstance(dX, (int, np.integer)) or dX < 1):

@@ -18,9 +18,8 @@ if TYPE_CHECKING:
 def check_samples(X, U) -> tuple[np.ndarray, np.ndarray]:
     """Validate sample arrays X [N, T, dX] and U [N, T, dU] (T >= 2); return them as float64."""
     X = as_array("X", X, 3)
-    U = as_array("U", U, 3)
     N, T, dX = X.shape
-    check_shape("U", U, (N, T, None))
+    U = as_array("U", U, shape=(N, T, None))
     if N < 1 or T < 2 or dX < 1 or U.shape[2] < 1:
         raise ValueError(f"X, U: need N >= 1 samples, T >= 2 steps, dX >= 1 and dU >= 1; "
                          f"got X {list(X.shape)}, U {list(U.shape)}")

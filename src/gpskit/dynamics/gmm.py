@@ -102,11 +102,9 @@ class GaussianMixture:
         gmm = cls(reg_covar=reg_covar, seed=seed)
         weights = as_array("weights", weights, 1)
         K = weights.shape[0]
-        means = as_array("means", means, 2)
-        check_shape("means", means, (K, None))
+        means = as_array("means", means, shape=(K, None))
         D = means.shape[1]
-        covars = as_array("covars", covars, 3)
-        check_shape("covars", covars, (K, D, D))
+        covars = as_array("covars", covars, shape=(K, D, D))
         check_pd("covars", covars)
         if K < 1 or np.any(weights < 0) or abs(weights.sum() - 1.0) > 1e-8:
             raise ValueError(f"weights: expected K >= 1 non-negative weights summing to 1, got {weights}")
@@ -173,8 +171,7 @@ class GaussianMixture:
         if weights is None:
             w = np.ones(n)
         else:
-            w = as_array("weights", weights, 1)
-            check_shape("weights", w, (n,))
+            w = as_array("weights", weights, shape=(n,))
             if np.any(w < 0):
                 raise ValueError(f"weights: must be non-negative, got minimum {w.min():.3g}")
         n_pos = int(np.count_nonzero(w > 0))
@@ -248,9 +245,7 @@ class GaussianMixture:
 
     def _augmented(self, points) -> np.ndarray:
         self._require_fitted()
-        X = as_array("points", points, 2)
-        check_shape("points", X, (None, self.dim))
-        return _augment(X, self._shift)
+        return _augment(as_array("points", points, shape=(None, self.dim)), self._shift)
 
     def _set_params(self, weights, means, covars, shift) -> None:
         """Store parameters and precompute what the E-step needs (one Cholesky per component)."""
