@@ -7,6 +7,5 @@ from gpskit.types import LinearGaussianController, LinearGaussianDynamics, Quadr
 
 __version__ = "0.1.0"
 
-__all__ = ["LinearGaussianController", "LinearGaussianDynamics", "QuadraticCost", "lqr_backward",
-           "kl_augmented_cost", "forward_pass", "trajectory_kl", "kl_constrained_update",
-           "fit_dynamics", "GMMPrior", "__version__"]
+__all__ = ["LinearGaussianController", "LinearGaussianDynamics", "QuadraticCost", "lqr_backward", "kl_augmented_cost",
+           "forward_pass", "trajectory_kl", "kl_constrained_update", "fit_dynamics", "GMMPrior", "__version__"]

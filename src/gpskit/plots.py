@@ -8,6 +8,8 @@ from typing import Sequence
 
 import numpy as np
 
+from gpskit._files import atomic_write_bytes
+
 
 def _pyplot():
     import matplotlib
@@ -28,8 +30,6 @@ def save_figure(fig, path: Path) -> Path:
     """Lay out, write (creating the folder) and close ``fig``; returns the path."""
     plt = _pyplot()
     fig.tight_layout()
-    from gpskit.experiment.storage import atomic_write_bytes
-
     path = Path(path)
     buf = io.BytesIO()
     fig.savefig(buf, dpi=120, format=path.suffix.lstrip(".") or "png")

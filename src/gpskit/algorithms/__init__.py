@@ -4,7 +4,6 @@ from gpskit.algorithms.base import Algorithm
 from gpskit.algorithms.lqr_flm import LQRFLM, LQRFLMConfig, LQRFLMState
 from gpskit.algorithms.gps import GPS, GPSConfig
 from gpskit.algorithms.mdgps import MDGPS, MDGPSConfig
-
 from gpskit.algorithms.reps import REPS, REPSConfig, REPSSynthetic, REPSSyntheticConfig
 from gpskit.algorithms.rwr import RWR, RWRConfig
 from gpskit.algorithms.cem import CEM, CEMConfig

@@ -112,9 +112,7 @@ class ControllerAlgorithm(Algorithm):
         return list(state.controllers)
 
     def previous_actors(self, state):
-        if any(c is None for c in state.prev_controllers):
-            return None
-        return list(state.prev_controllers)
+        return None if any(c is None for c in state.prev_controllers) else list(state.prev_controllers)
 
     def check_batches(self, state, batches: list[SampleBatch], extra=None) -> None:
         self.check_no_extra(extra)

@@ -80,11 +80,9 @@ def init_state(config: LQRFLMConfig, controllers: list[LinearGaussianController]
     """Start from one initial controller per condition."""
     if not controllers:
         raise ValueError("controllers: need one initial controller per condition, got none")
-    return LQRFLMState(
-        iteration=0, samples=0,
-        conditions=[ConditionState(c, eta=config.step.init_eta) for c in controllers],
-        priors=[config.dynamics.make_prior(seed + i) for i in range(len(controllers))],
-    )
+    return LQRFLMState(iteration=0, samples=0,
+                       conditions=[ConditionState(c, eta=config.step.init_eta) for c in controllers],
+                       priors=[config.dynamics.make_prior(seed + i) for i in range(len(controllers))])
 
 
 def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatch, cost: Cost,

@@ -94,9 +94,7 @@ class REPSSynthetic(REPS):
         return state
 
     def _make_prior(self, seed):
-        if self.config.dynamics_prior == "none":
-            return None
-        return GMMPrior(seed=seed)
+        return None if self.config.dynamics_prior == "none" else GMMPrior(seed=seed)
 
     def refit_data(self, state: EpisodicState, condition: int, batch, step_costs):
         cfg = self.config

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from gpskit.algorithms.episodic import EpisodicAlgorithm, EpisodicConfig, check_number, rwr_weights
+from gpskit.algorithms.episodic import EpisodicAlgorithm, EpisodicConfig, check_number, kl_to_uniform, rwr_weights
 
 
 @dataclass(frozen=True)
@@ -27,7 +27,5 @@ class RWR(EpisodicAlgorithm):
     config_field = "rwr"
 
     def weights(self, costs):
-        from gpskit.algorithms.episodic import kl_to_uniform
-
         w = rwr_weights(costs, self.config.temperature)
         return w, {"kl": float(kl_to_uniform(w).mean())}

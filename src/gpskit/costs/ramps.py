@@ -90,9 +90,8 @@ def _check_xu(X, U, dX: int | None = None, dU: int | None = None) -> tuple[np.nd
     if dU is not None and U.shape[-1] != dU:
         raise ValueError(f"U: expected last axis dU={dU}, got shape {list(U.shape)}")
     if X.shape[:-1] != U.shape[:-1]:
-        raise ValueError(
-            f"X, U: leading axes [..., T] differ: X has shape {list(X.shape)}, U has shape {list(U.shape)}"
-        )
+        raise ValueError(f"X, U: leading axes [..., T] differ: X has shape {list(X.shape)}, U has shape "
+                         f"{list(U.shape)}")
     return X, U
 
 

@@ -278,9 +278,7 @@ class QuadraticObsCost(Cost):
         return f"QuadraticObsCost(dX={self.dX}, dU={self.dU}, R shape={list(self.R.shape)})"
 
     def _R(self, dU: int) -> np.ndarray:
-        if self.R.ndim == 2:
-            return self.R
-        return np.diag(np.broadcast_to(self.R, (dU,)))
+        return self.R if self.R.ndim == 2 else np.diag(np.broadcast_to(self.R, (dU,)))
 
     def evaluate(self, X, U) -> np.ndarray:
         X, U = _check_xu(X, U, dX=self.dX, dU=self.dU)

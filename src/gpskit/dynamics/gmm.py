@@ -253,9 +253,8 @@ class GaussianMixture:
         try:
             L = np.linalg.cholesky(covars)
         except np.linalg.LinAlgError:
-            raise np.linalg.LinAlgError(
-                "GaussianMixture: a component covariance is not positive definite; "
-                "increase reg_covar") from None
+            raise np.linalg.LinAlgError("GaussianMixture: a component covariance is not positive definite; "
+                                        "increase reg_covar") from None
         # P_k = L_k^{-T} (upper triangular): (x - mu_k) P_k has identity covariance. The E-step
         # multiplies [x - shift, 1] by Pa = [[P_1 .. P_K], [-b_1 .. -b_K]], b_k = (mu_k - shift) P_k.
         Pa = np.empty((D + 1, K, D))

@@ -149,9 +149,8 @@ class GMMPrior(MixturePrior):
         pts = transition_points(X, U).transpose(1, 0, 2)           # [N, T-1, D]
         dims = (X.shape[2], U.shape[2])
         if self.n_trajectories and (dims != self._dims or pts.shape[1] != self._buffer.shape[1]):
-            raise ValueError(
-                f"X, U: expected T={self._buffer.shape[1] + 1}, dX={self._dims[0]}, dU={self._dims[1]} "
-                f"as in earlier updates, got T={X.shape[1]}, dX={dims[0]}, dU={dims[1]}")
+            raise ValueError(f"X, U: expected T={self._buffer.shape[1] + 1}, dX={self._dims[0]}, dU={self._dims[1]} "
+                             f"as in earlier updates, got T={X.shape[1]}, dX={dims[0]}, dU={dims[1]}")
         self._add_and_refit(pts)
         self._dims = dims
         return self

@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import logging
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -354,10 +355,7 @@ def run_compare(spec: CompareSpec, report=print) -> dict:
 
     run_jobs(spec, jobs, finished)
     rows, runs = write_tables()
-    failed: dict[str, int] = {}
-    for r in runs:
-        if r["status"].startswith("failed"):
-            failed[r["algo"]] = failed.get(r["algo"], 0) + 1
+    failed = Counter(r["algo"] for r in runs if r["status"].startswith("failed"))
     summary = summarize(rows, {m.label: fm for m, fm in final_methods}, failed)
     write_csv(spec.out / "summary.csv", summary)
     (spec.out / "summary.md").write_text(summary_markdown(summary) + "\n")
@@ -366,9 +364,7 @@ def run_compare(spec: CompareSpec, report=print) -> dict:
 
 def _read_runs_csv(path: Path) -> dict:
     """{(algo, seed): row} of a runs.csv written by an earlier call (empty when there is none)."""
-    if not path.exists():
-        return {}
-    return {(str(r["algo"]), int(r["seed"])): r for r in read_csv(path)}
+    return {(str(r["algo"]), int(r["seed"])): r for r in read_csv(path)} if path.exists() else {}
 
 
 def _merge_runs_csv(path: Path, runs: list[dict], old: dict) -> None:

@@ -142,17 +142,13 @@ class RunConfig:
 
     @property
     def samples_per_iteration(self) -> int:
-        if self.samples:
-            return self.samples
-        return ALGORITHMS[self.algo].default_samples(self.algo_config)
+        return self.samples or ALGORITHMS[self.algo].default_samples(self.algo_config)
 
 
 def recommended_settings(task: str) -> dict:
     """The run settings ``task`` recommends (:attr:`gpskit.tasks.base.Task.recommended`: algo,
     iterations, samples) as RunConfig fields; none for a gym:ENV_ID task (RunConfig's defaults)."""
-    if is_gym_task(task):
-        return {}
-    return dataclasses.asdict(task_class(task).recommended)
+    return {} if is_gym_task(task) else dataclasses.asdict(task_class(task).recommended)
 
 
 @lru_cache(maxsize=None)

@@ -18,8 +18,7 @@ from gpskit.algorithms.base import Algorithm
 from gpskit.experiment.config import (GYM_PREFIX, RunConfig, config_digest, config_file_dict, from_dict, is_gym_task,
                                       to_dict, with_earlier_settings)
 from gpskit.experiment.storage import (RunDirError, csv_text, inside, load_npz, read_csv, read_json,
-                                       remove_orphan_temporaries, require_run_dir, save_npz, write_csv,
-                                       write_json)
+                                       remove_orphan_temporaries, require_run_dir, save_npz, write_csv, write_json)
 from gpskit.sampling import SampleBatch, Sampler, WorkersLostError
 from gpskit.threads import chosen_threads
 from gpskit.tasks.base import Task

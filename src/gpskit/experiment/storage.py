@@ -130,19 +130,17 @@ def read_csv(path: Path) -> list[dict]:
             rows = list(csv.DictReader(f))
     except (UnicodeDecodeError, csv.Error) as err:
         raise RunDirError(f"{path}: not a readable CSV file ({err})") from None
-    out = []
-    for r in rows:
-        conv = {}
-        for k, v in r.items():
-            try:
-                conv[k] = int(v)
-            except (TypeError, ValueError):
-                try:
-                    conv[k] = float(v)
-                except (TypeError, ValueError):
-                    conv[k] = v
-        out.append(conv)
-    return out
+    return [{k: _parsed(v) for k, v in r.items()} for r in rows]
+
+
+def _parsed(text):
+    """A CSV field as an int, else a float, else the text as it is."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except (TypeError, ValueError):
+            pass
+    return text
 
 
 def remove_orphan_temporaries(directory: Path) -> list[Path]:

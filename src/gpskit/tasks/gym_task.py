@@ -113,9 +113,7 @@ class GymTask(Task):
         # Save each condition's start: the observation and the full integration state.
         self._obs0, self._phys0 = [], []
         for s in self.seeds:
-            obs, _ = env.reset(seed=s)
-            obs = self._as_obs(obs, f"reset(seed={s})")
-            self._obs0.append(obs)
+            self._obs0.append(self._as_obs(env.reset(seed=s)[0], f"reset(seed={s})"))
             self._phys0.append(self.get_physics_state())
         for a in self._obs0 + self._phys0:
             a.setflags(write=False)
@@ -178,10 +176,9 @@ class GymTask(Task):
         obs, _ = self.env.reset(seed=s)
         obs = np.array(obs, dtype=np.float64).reshape(-1)
         if not np.array_equal(obs, self._obs0[condition]):
-            raise RuntimeError(
-                f"{self.name}: reset(seed={s}) gave an observation that differs from the one at "
-                f"construction (largest difference {np.max(np.abs(obs - self._obs0[condition])):.3g}); the "
-                "env's reset is not reproducible from its seed, so condition starts cannot be exact")
+            raise RuntimeError(f"{self.name}: reset(seed={s}) gave an observation that differs from the one at "
+                               f"construction (largest difference {np.max(np.abs(obs - self._obs0[condition])):.3g}); "
+                               "the env's reset is not reproducible from its seed, so condition starts cannot be exact")
         self.physics.set_state(self._phys0[condition])
         self._begin_episode(condition)
         x = self._obs0[condition].copy()

@@ -149,9 +149,8 @@ class PegTask(MujocoTask):
     def inserted_pose(self, condition: int = 0) -> np.ndarray:
         """Joint positions with the peg fully inserted, by inverse kinematics (raises if none is found to 1e-6)."""
         c = self.check_condition(condition)
-        q, err = self.inverse_kinematics(
-            {self.tip_site: self.targets[c, 0], self.point_site: self.targets[c, 1]},
-            self._inserted_seed(c))
+        q, err = self.inverse_kinematics({self.tip_site: self.targets[c, 0], self.point_site: self.targets[c, 1]},
+                                         self._inserted_seed(c))
         if err > 1e-6:
             raise RuntimeError(f"{self.name}: no inserted pose found for condition {c} (site error {err:.2g})")
         return q

@@ -21,9 +21,8 @@ class NotPositiveDefiniteError(ArithmeticError):
     """Q_uu was not positive definite at step ``t`` (smallest eigenvalue ``min_eig``)."""
 
     def __init__(self, t: int, min_eig: float):
-        super().__init__(
-            f"Q_uu is not positive definite at time step {t} (smallest eigenvalue {min_eig:.3g}); "
-            "the cost is not convex in u there. Add action cost or raise eta.")
+        super().__init__(f"Q_uu is not positive definite at time step {t} (smallest eigenvalue {min_eig:.3g}); "
+                         "the cost is not convex in u there. Add action cost or raise eta.")
         self.t = t
         self.min_eig = min_eig
 
@@ -31,9 +30,8 @@ class NotPositiveDefiniteError(ArithmeticError):
 def _check_pair(dynamics: LinearGaussianDynamics, cost: QuadraticCost) -> None:
     dZ = dynamics.dX + dynamics.dU
     if cost.Cm.shape[0] != dynamics.T or cost.Cm.shape[1] != dZ:
-        raise ValueError(
-            f"cost: expected Cm of shape [T={dynamics.T}, {dZ}, {dZ}] to match the dynamics, "
-            f"got {list(cost.Cm.shape)}")
+        raise ValueError(f"cost: expected Cm of shape [T={dynamics.T}, {dZ}, {dZ}] to match the dynamics, "
+                         f"got {list(cost.Cm.shape)}")
 
 
 def homogeneous_dynamics(Fm: np.ndarray, fv: np.ndarray) -> np.ndarray:
@@ -283,8 +281,7 @@ def forward_pass(controller: LinearGaussianController, dynamics: LinearGaussianD
     Returns mu [T, dX+dU] and sigma [T, dX+dU, dX+dU].
     """
     if (controller.T, controller.dX, controller.dU) != (dynamics.T, dynamics.dX, dynamics.dU):
-        raise ValueError(
-            f"controller: shape (T, dX, dU) = {(controller.T, controller.dX, controller.dU)} does not "
-            f"match dynamics {(dynamics.T, dynamics.dX, dynamics.dU)}")
+        raise ValueError(f"controller: shape (T, dX, dU) = {(controller.T, controller.dX, controller.dU)} does not "
+                         f"match dynamics {(dynamics.T, dynamics.dX, dynamics.dU)}")
     return forward_sweep(controller.K, controller.k, controller.covar, dynamics.Fm, dynamics.fv,
                          dynamics.covar, dynamics.x0_mean, dynamics.x0_covar)

@@ -485,9 +485,7 @@ def propagate(gp: GPPosterior, K: torch.Tensor, k: torch.Tensor, Su: torch.Tenso
         m = m + Md
         S = S + Sd + Cx + Cx.T
         S = 0.5 * (S + S.T)
-    if return_path:
-        return total, torch.stack(means), torch.stack(covs)
-    return total
+    return (total, torch.stack(means), torch.stack(covs)) if return_path else total
 
 
 def optimise_policy(gp: GPPosterior, controller: LinearGaussianController, x0_mean: np.ndarray,
