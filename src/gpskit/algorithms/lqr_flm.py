@@ -167,21 +167,14 @@ def iteration(config: LQRFLMConfig, state: LQRFLMState, batches: list[SampleBatc
         new_conditions.append(new)
         infos.append(info)
     n = sum(b.N for b in batches)
-    total_cost = np.concatenate(sums)
-    metrics = {
-        "iteration": state.iteration,
-        "samples": state.samples + n,
-        "distance": float(np.mean(np.concatenate([b.distance for b in batches]))),
-        "cost": float(total_cost.mean()),
-        "kl": float(np.mean([i["kl"] for i in infos])),
-        "kl_bound": float(np.mean([i["kl_bound"] for i in infos])),
-        "eta": float(np.mean([i["eta"] for i in infos])),
-        "step_mult": float(np.mean([i["step_mult"] for i in infos])),
-        "not_pd": int(sum(i["not_pd"] for i in infos)),
-        "kl_converged": bool(all(i["kl_converged"] for i in infos)),
-        "update_failed": int(sum(i["update_failed"] for i in infos)),
-        "fallbacks": int(sum(i["fallback"] for i in infos)),
-    }
+    metrics = {"iteration": state.iteration, "samples": state.samples + n,
+               "distance": float(np.mean(np.concatenate([b.distance for b in batches]))),
+               "cost": float(np.concatenate(sums).mean()),
+               **{key: float(np.mean([i[key] for i in infos])) for key in ("kl", "kl_bound", "eta", "step_mult")},
+               "not_pd": int(sum(i["not_pd"] for i in infos)),
+               "kl_converged": bool(all(i["kl_converged"] for i in infos)),
+               "update_failed": int(sum(i["update_failed"] for i in infos)),
+               "fallbacks": int(sum(i["fallback"] for i in infos))}
     new_state = replace(state, iteration=state.iteration + 1, samples=state.samples + n, conditions=new_conditions)
     return new_state, metrics
 

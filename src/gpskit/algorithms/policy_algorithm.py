@@ -302,9 +302,7 @@ class PolicyAlgorithm(Algorithm):
             row["samples"] += sum(e.N for e in extra)
             row["policy_distance"] = float(np.mean(np.concatenate([e.distance for e in extra])))
         row.update({
-            "kl": float(np.mean([u.kl for u in updates])),
-            "kl_bound": float(np.mean([u.kl_bound for u in updates])),
-            "eta": float(np.mean([u.eta for u in updates])),
+            **{key: float(np.mean([getattr(u, key) for u in updates])) for key in ("kl", "kl_bound", "eta")},
             "step_mult": float(np.mean([c.step_mult for c in conditions])),
             "not_pd": int(sum(u.not_pd for u in updates)),
             "kl_converged": bool(all(u.converged for u in updates)),

@@ -266,13 +266,8 @@ class QuadraticObsCost(Cost):
             raise ValueError(f"R: expected a scalar, [dU] or [dU, dU], got shape {list(R.shape)}")
         self.R = R
 
-    @property
-    def Q(self) -> np.ndarray:
-        return self._state.Q
-
-    @property
-    def target(self) -> np.ndarray:
-        return self._state.target
+    Q = property(lambda self: self._state.Q)
+    target = property(lambda self: self._state.target)
 
     def __repr__(self) -> str:
         return f"QuadraticObsCost(dX={self.dX}, dU={self.dU}, R shape={list(self.R.shape)})"

@@ -31,10 +31,6 @@ class CompareError(ValueError):
     """Bad input to `gpskit compare` (reported in one line, exit status 2)."""
 
 
-def algorithms():
-    return ALGORITHMS
-
-
 def section_class(section: str):
     hints = typing.get_type_hints(RunConfig)
     if section not in hints or not dataclasses.is_dataclass(hints[section]):
@@ -93,17 +89,14 @@ class Method:
 
     @property
     def section(self) -> str:
-        return algorithms()[self.algo].config_field
+        return ALGORITHMS[self.algo].config_field
 
     def with_overrides(self, extra: dict) -> "Method":
-        d = dict(self.overrides)
-        d.update(extra)
-        return Method(self.algo, self.samples, tuple(sorted(d.items())))
+        return Method(self.algo, self.samples, tuple(sorted({**dict(self.overrides), **extra}.items())))
 
 
 def parse_methods(spec: str) -> list[Method]:
     """``ALGO[@N][:FIELD=VALUE...]`` entries separated by commas."""
-    algos = algorithms()
     if not spec or not spec.strip():
         raise CompareError("--algos: expected at least one algorithm")
     out: list[Method] = []
@@ -118,9 +111,9 @@ def parse_methods(spec: str) -> list[Method]:
         if "@" in head:
             head, _, samples_txt = head.partition("@")
         name = head.strip()
-        if name not in algos:
-            raise CompareError(f"--algos: unknown algorithm {name!r}; allowed: {', '.join(sorted(algos))}")
-        cls = section_class(algos[name].config_field)
+        if name not in ALGORITHMS:
+            raise CompareError(f"--algos: unknown algorithm {name!r}; allowed: {', '.join(sorted(ALGORITHMS))}")
+        cls = section_class(ALGORITHMS[name].config_field)
         overrides = {}
         for kv in filter(None, rest.split(":")):
             if "=" not in kv:
@@ -140,7 +133,7 @@ def parse_methods(spec: str) -> list[Method]:
             counts = PAPER_SAMPLES.get(name, (None,))
         for n in counts:
             if n is None:
-                n = algos[name].default_samples(from_dict(cls, dict(ov)))
+                n = ALGORITHMS[name].default_samples(from_dict(cls, dict(ov)))
             m = Method(name, int(n), ov)
             if m not in out:
                 out.append(m)
@@ -176,8 +169,8 @@ def parse_counts(option: str, specs: list[str] | None) -> dict:
     for spec in specs or []:
         algo, _, value = str(spec).rpartition("=")
         algo = algo.strip()
-        if algo and algo not in algorithms():
-            raise CompareError(f"{option} {spec}: unknown algorithm {algo!r}; allowed: {', '.join(sorted(algorithms()))}")
+        if algo and algo not in ALGORITHMS:
+            raise CompareError(f"{option} {spec}: unknown algorithm {algo!r}; allowed: {', '.join(sorted(ALGORITHMS))}")
         try:
             n = int(value)
         except ValueError:

@@ -126,10 +126,7 @@ class BasketTask(MujocoTask):
             reach = StateQuadraticCost(10.0 * D.T @ D, np.zeros(self.dX), ramp=early)
             place = StateTargetCost([self.ball_index], [self.targets[c]], w_l2=10.0, w_log=1.0, alpha=1e-5,
                                     ramp=time_ramp("quadratic", self.T, final_weight=10.0), dX=self.dX)
-            total = ActionCost(np.full(self.dU, 1e-3)) + reach + place
-            for term in self._extra_cost_terms(c):
-                total = total + term
-            self._costs[c] = total
+            self._costs[c] = sum(self._extra_cost_terms(c), ActionCost(np.full(self.dU, 1e-3)) + reach + place)
         return self._costs[c]
 
     def _extra_cost_terms(self, condition: int) -> list:
@@ -194,13 +191,10 @@ class BasketIn(BasketTask):
 
     def _starts(self, model, basket_x):
         if self.start == "gripper":
-            q = self.grasp_pose(model, self.BALL_START)
-            q_ball = q
+            q_ball = self.grasp_pose(model, self.BALL_START)
         else:
             # The gripper open, 0.1 above the ball, which rests on the table.
-            x = self.BALL_START[0]
-            q = self.grasp_pose(model, (x, BALL_RADIUS + 0.1), opening=0.08)
-            q_ball = q.copy()
+            q_ball = self.grasp_pose(model, (self.BALL_START[0], BALL_RADIUS + 0.1), opening=0.08)
             q_ball[model.joint("ball_z").qposadr[0]] = BALL_RADIUS
         return np.tile(q_ball, (len(basket_x), 1))
 

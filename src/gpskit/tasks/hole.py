@@ -132,11 +132,9 @@ def bevelled_model(xml: str, chamfer: float):
     if xml == "peg2d.xml":
         template = spec.geom("floor_left")
         depth_y = float(template.size[1])
-        sides = [("left", -1, "floor_left"), ("right", 1, "floor_right")]
-        for side, sgn, name in sides:
-            _cut_back(spec.geom(name), 0, sgn, c)
         boxes = []
-        for side, sgn, _ in sides:
+        for side, sgn, name in (("left", -1, "floor_left"), ("right", 1, "floor_right")):
+            _cut_back(spec.geom(name), 0, sgn, c)
             boxes.append((f"wall_{side}", [c / 2, depth_y, (d - c) / 2], [sgn * (w + c / 2), 0, -(d + c) / 2], None))
             boxes.append((f"bevel_{side}", [r, depth_y, r], [sgn * (w + c), 0, -c], about_y))
     elif xml == "peg3d.xml":

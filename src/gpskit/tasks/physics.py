@@ -44,10 +44,9 @@ def _check_gl_backend() -> None:
     cls = getattr(gl_context, "GLContext", None)
     headless = not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
     if platform.system() == "Linux" and headless and cls is not None and cls.__module__.startswith("mujoco.glfw"):
-        raise RuntimeError(
-            "rendering: MuJoCo picked its GLFW backend but there is no display; set MUJOCO_GL=egl "
-            "(or osmesa) before mujoco is first imported (gpskit sets it only if mujoco is imported "
-            "after gpskit.tasks.physics)")
+        raise RuntimeError("rendering: MuJoCo picked its GLFW backend but there is no display; set MUJOCO_GL=egl "
+                           "(or osmesa) before mujoco is first imported (gpskit sets it only if mujoco is imported "
+                           "after gpskit.tasks.physics)")
 
 
 def make_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
@@ -175,10 +174,9 @@ class Physics:
         points [N, 3] drawn as small spheres (e.g. a trace of the end effector); they cast no
         shadow and do not reflect, so the image changes only where they are seen."""
         key = (int(width), int(height))
-        r = self._renderers.get(key)
-        if r is None:
-            r = make_renderer(self.model, key[0], key[1])
-            self._renderers[key] = r
+        if key not in self._renderers:
+            self._renderers[key] = make_renderer(self.model, key[0], key[1])
+        r = self._renderers[key]
         r.update_scene(self.data, camera=-1 if camera is None else camera)
         if markers is not None:
             _add_spheres(r.scene, np.asarray(markers, dtype=float).reshape(-1, 3), marker_radius, marker_rgba)
