@@ -5,6 +5,7 @@ sets them (``--threads``, else ``GPSKIT_THREADS``, else 1); importing gpskit set
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 
@@ -54,10 +55,8 @@ def set_threads(n: int) -> None:
     if torch is not None:
         torch.set_num_threads(n)
         if torch.get_num_interop_threads() != n:
-            try:
+            with contextlib.suppress(RuntimeError):
                 torch.set_num_interop_threads(n)
-            except RuntimeError:
-                pass
     _chosen = n
 
 

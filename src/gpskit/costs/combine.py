@@ -43,21 +43,19 @@ class CostSum(Cost):
             return NotImplemented
         return CostSum(self.costs + [other], np.append(self.weights, 1.0))
 
-    def evaluate(self, X, U) -> np.ndarray:
+    def _sum(self, part: Callable, scale: Callable):
+        """Σ_i weights_i · part(costs_i) in cost order, ``scale(value, w)`` applied where w != 1."""
         total = None
         for w, c in zip(self.weights, self.costs):
-            l = c.evaluate(X, U)
-            l = l if w == 1.0 else w * l
-            total = l if total is None else total + l
+            v = part(c) if w == 1.0 else scale(part(c), w)
+            total = v if total is None else total + v
         return total
 
+    def evaluate(self, X, U) -> np.ndarray:
+        return self._sum(lambda c: c.evaluate(X, U), lambda l, w: w * l)
+
     def derivatives(self, X, U) -> CostDerivatives:
-        total = None
-        for w, c in zip(self.weights, self.costs):
-            d = c.derivatives(X, U)
-            d = d if w == 1.0 else d.scale(w)
-            total = d if total is None else total + d
-        return total
+        return self._sum(lambda c: c.derivatives(X, U), lambda d, w: d.scale(w))
 
 
 def _takes_time(fn: Callable) -> bool:
@@ -165,11 +163,5 @@ class FunctionCost(Cost):
             raise ValueError("fn: its derivatives contain NaN or inf")
         g = g.reshape(lead + (dX + dU,))
         H = H.reshape(lead + (dX + dU, dX + dU))
-        return CostDerivatives(
-            l=l.reshape(lead),
-            lx=np.ascontiguousarray(g[..., :dX]),
-            lu=np.ascontiguousarray(g[..., dX:]),
-            lxx=np.ascontiguousarray(H[..., :dX, :dX]),
-            luu=np.ascontiguousarray(H[..., dX:, dX:]),
-            lux=np.ascontiguousarray(H[..., dX:, :dX]),
-        )
+        parts = (g[..., :dX], g[..., dX:], H[..., :dX, :dX], H[..., dX:, dX:], H[..., dX:, :dX])  # lx, lu, lxx, luu, lux
+        return CostDerivatives(l.reshape(lead), *(np.ascontiguousarray(p) for p in parts))

@@ -33,7 +33,6 @@ def time_ramp(kind: str, T: int, final_weight: float = 1.0) -> np.ndarray:
     return ramp
 
 
-# ----------------------------------------------------------------------------------------------
 # Shared validation (private to gpskit.costs)
 
 
@@ -97,11 +96,5 @@ def _check_xu(X, U, dX: int | None = None, dU: int | None = None) -> tuple[np.nd
 
 def _zeros_derivs(lead: tuple[int, ...], dX: int, dU: int) -> dict[str, np.ndarray]:
     """Zero arrays for every field of CostDerivatives with leading axes ``lead`` (= [..., T])."""
-    return {
-        "l": np.zeros(lead),
-        "lx": np.zeros(lead + (dX,)),
-        "lu": np.zeros(lead + (dU,)),
-        "lxx": np.zeros(lead + (dX, dX)),
-        "luu": np.zeros(lead + (dU, dU)),
-        "lux": np.zeros(lead + (dU, dX)),
-    }
+    shapes = {"l": (), "lx": (dX,), "lu": (dU,), "lxx": (dX, dX), "luu": (dU, dU), "lux": (dU, dX)}
+    return {name: np.zeros(lead + shape) for name, shape in shapes.items()}

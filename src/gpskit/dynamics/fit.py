@@ -69,9 +69,8 @@ def fit_dynamics(X, U, prior: "DynamicsPrior | None" = None, regularization: flo
         sigma += d[:, :, None] * d[:, None, :]
         sigma /= (N + n0)[:, None, None]
     Fm, fv, covar = condition(mu, sigma, dXU, reg)
-    x0 = X[:, 0]
-    x0_mean = x0.mean(axis=0)
-    d0 = x0 - x0_mean
+    x0_mean = X[:, 0].mean(axis=0)
+    d0 = X[:, 0] - x0_mean
     x0_covar = d0.T @ d0 / N + reg * np.eye(dX)
     return LinearGaussianDynamics._unchecked(Fm, fv, covar, x0_mean, 0.5 * (x0_covar + x0_covar.T))
 

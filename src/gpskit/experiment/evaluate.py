@@ -37,12 +37,9 @@ def _evaluate(sampler, actors, samples, seed):
         ok_noiseless = np.array([p["success_noiseless"] for p in per_condition])
     else:
         ok_noisy, ok_noiseless = noisy < INSERTED, noiseless < INSERTED
-    out = {
-        "mean_distance": float(noisy.mean()), "mean_distance_noiseless": float(noiseless.mean()),
-        "success_rate": float(ok_noisy.mean()),
-        "success_rate_noiseless": float(ok_noiseless.mean()),
-        "conditions": per_condition,
-    }
+    out = {"mean_distance": float(noisy.mean()), "mean_distance_noiseless": float(noiseless.mean()),
+           "success_rate": float(ok_noisy.mean()), "success_rate_noiseless": float(ok_noiseless.mean()),
+           "conditions": per_condition}
     if all("returns" in p for p in per_condition):   # tasks with an env reward (gym:ENV_ID)
         ret_noiseless = np.array([p["return_noiseless"] for p in per_condition])
         ret = np.concatenate([p["returns"] for p in per_condition])

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from gpskit.algorithms.policy_algorithm import PolicyAlgorithm
+from gpskit.experiment.runner import Run, sample_seeds
 from gpskit.sampling import Sampler
 
 #: The final distance below which a policy's rollout counts as inserted (the peg and hole tasks'
@@ -18,7 +20,6 @@ POLICY_FILE = "policy.safetensors"
 
 def run_policy(run, policy_path: Path | None = None):
     """The policy to evaluate: from ``policy_path`` (checked against the task), or the run's own."""
-    from gpskit.algorithms.policy_algorithm import PolicyAlgorithm
     from gpskit.policies import GaussianPolicy, check_layout
 
     if policy_path is not None:
@@ -46,8 +47,6 @@ def _mean_rollouts(task, policy, sampler: Sampler | None = None):
 
 def _rollouts(task, policy, samples: int, seed: int):
     """Per condition one noiseless rollout and ``samples`` noisy ones (observations only)."""
-    from gpskit.experiment.runner import sample_seeds
-
     sampler = Sampler(lambda: task)
     mean_X, mean_d = _mean_rollouts(task, policy, sampler)
     noisy_X, noisy_d = [], []
@@ -115,8 +114,6 @@ def select_run(paths) -> dict:
     """Rank runs of one task by one noiseless rollout of their policy per training condition (no
     held-out holes; :func:`selection_key`); returns the ranking, best first, with the rule and the
     training and selection samples spent (docs/gps.md, "Choosing among seeds")."""
-    from gpskit.experiment.runner import Run
-
     paths = [Path(p) for p in paths]
     if not paths:
         raise ValueError("select: expected at least one run directory")

@@ -3,6 +3,7 @@ as JSON in ``__meta__``), JSON and CSV, each written to a temporary file and ren
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -136,10 +137,8 @@ def read_csv(path: Path) -> list[dict]:
 def _parsed(text):
     """A CSV field as an int, else a float, else the text as it is."""
     for kind in (int, float):
-        try:
+        with contextlib.suppress(TypeError, ValueError):
             return kind(text)
-        except (TypeError, ValueError):
-            pass
     return text
 
 

@@ -61,10 +61,7 @@ def fit_policy(policy: GaussianPolicy, O, U, P, w=None, *, epochs: int = 100, ba
     # Scale the loss to O(1) by the mean precision so that Adam's step size means the same thing
     # whatever the teachers' noise level (this does not change the minimiser).
     scale = float(np.mean(w * np.trace(P, axis1=1, axis2=2)) / policy.dU)
-    tO = torch.from_numpy(O)
-    tU = torch.from_numpy(U)
-    tP = torch.from_numpy(P / scale)
-    tw = torch.from_numpy(w)
+    tO, tU, tP, tw = (torch.from_numpy(a) for a in (O, U, P / scale, w))
     before = weighted_loss(policy, O, U, P, w)
     gen = torch.Generator().manual_seed(int(seed) % (2**63))
     opt = _Adam(list(policy.net.parameters()), lr=lr, weight_decay=weight_decay)
@@ -115,8 +112,7 @@ def perturbed_states(X, index, copies: int, scale: float, rng: np.random.Generat
         raise ValueError(f"X: expected shape [N, T, dX], got {list(X.shape)}")
     if isinstance(copies, bool) or not isinstance(copies, (int, np.integer)) or copies < 0:
         raise ValueError(f"copies: expected an integer >= 0, got {copies!r}")
-    if isinstance(scale, bool) or not isinstance(scale, (int, float, np.number)) or not (np.isfinite(scale)
-                                                                                        and scale > 0):
+    if isinstance(scale, bool) or not isinstance(scale, (int, float, np.number)) or not np.isfinite(scale) or scale <= 0:
         raise ValueError(f"scale: expected a positive number, got {scale!r}")
     mask = np.zeros(X.shape[-1])
     mask[np.asarray(index, dtype=int)] = 1.0

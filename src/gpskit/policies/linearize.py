@@ -97,9 +97,7 @@ def fit_policy_linearization(X, U, policy_covar, prior: PolicyPrior | None = Non
     dU = U.shape[2]
     if U.shape[:2] != (N, T):
         raise ValueError(f"U: expected shape [{N}, {T}, dU], got {list(U.shape)}")
-    policy_covar = as_array("policy_covar", policy_covar, 2)
-    if policy_covar.shape != (dU, dU):
-        raise ValueError(f"policy_covar: expected shape [{dU}, {dU}], got {list(policy_covar.shape)}")
+    policy_covar = as_array("policy_covar", policy_covar, shape=(dU, dU))
     Z = np.concatenate([X, U], axis=2).transpose(1, 0, 2)         # [T, N, D]
     mu_emp = Z.mean(axis=1)
     diff = Z - mu_emp[:, None]

@@ -54,9 +54,7 @@ class KLUpdate:
     message: str = ""
 
     def __iter__(self):
-        yield self.controller
-        yield self.eta
-        yield self.kl
+        yield from (self.controller, self.eta, self.kl)
 
 
 def kl_constrained_update(dynamics: LinearGaussianDynamics, cost: QuadraticCost,
@@ -168,14 +166,12 @@ def _eta_search(dynamics, prev, kl_bound, cost_at, covar_scale, eta0, tolerance,
         results[log_eta] = (K, k, S, kl)
         return kl
 
-    chosen, converged, evaluations = search_log_eta(
-        kl_at, kl_bound, eta0=eta0, tolerance=tolerance, eta_min=eta_min, eta_max=eta_max,
-        max_evaluations=max_evaluations)
+    chosen, converged, evaluations = search_log_eta(kl_at, kl_bound, eta0=eta0, tolerance=tolerance, eta_min=eta_min,
+                                                    eta_max=eta_max, max_evaluations=max_evaluations)
     if chosen is None:
-        raise EtaSearchError(
-            f"eta search failed: no eta in [{eta_min:.3g}, {eta_max:.3g}] gave a positive-definite "
-            f"Q_uu with KL below {hi_kl:.4g} after {evaluations} evaluations ({not_pd} not PD)",
-            float(kl_bound), not_pd, evaluations)
+        raise EtaSearchError(f"eta search failed: no eta in [{eta_min:.3g}, {eta_max:.3g}] gave a positive-definite "
+                             f"Q_uu with KL below {hi_kl:.4g} after {evaluations} evaluations ({not_pd} not PD)",
+                             float(kl_bound), not_pd, evaluations)
     K, k, S, kl = results[chosen]
     message = ""
     if not converged:

@@ -3,6 +3,7 @@ the expected saturating cost and the policy optimisation. See :mod:`gpskit.algor
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
@@ -129,10 +130,8 @@ def fit_hyperparameters(Zn: np.ndarray, Yn: np.ndarray, init: GPHyper | None = N
         loss.backward()
         return loss
 
-    try:
+    with contextlib.suppress(torch.linalg.LinAlgError):  # keep the last parameters the line search accepted
         opt.step(closure)
-    except torch.linalg.LinAlgError:
-        pass  # keep the last parameters the line search accepted
     with torch.no_grad():
         try:
             nle = float(-log_evidence(Zt, Yt, *params) / n)
@@ -518,10 +517,9 @@ def optimise_policy(gp: GPPosterior, controller: LinearGaussianController, x0_me
             best[:] = [v, K.detach().numpy().copy(), k.detach().numpy().copy()]
         return loss
 
-    try:
+    # Keep the best parameters evaluated so far.
+    with contextlib.suppress(FloatingPointError, torch.linalg.LinAlgError, RuntimeError):
         opt.step(closure)
-    except (FloatingPointError, torch.linalg.LinAlgError, RuntimeError):
-        pass  # keep the best parameters evaluated so far
     if not first:                                                       # the first propagation raised
         with torch.no_grad():
             first.append(float(propagate(gp, K, k, Su, m0, S0, cost)))
