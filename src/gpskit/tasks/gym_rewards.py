@@ -14,16 +14,12 @@ from gpskit.costs import ActionCost, Cost, DistanceCost, StateQuadraticCost
 
 def _after(T: int) -> np.ndarray:
     """Weights of a reward's state terms: on x_1 … x_{T-1}."""
-    r = np.ones(T)
-    r[0] = 0.0
-    return r
+    return np.r_[0.0, np.ones(T - 1)]
 
 
 def _before(T: int) -> np.ndarray:
     """Weights of a reward's action term: on u_0 … u_{T-2} (the last action is not applied)."""
-    r = np.ones(T)
-    r[-1] = 0.0
-    return r
+    return np.r_[np.ones(T - 1), 0.0]
 
 
 def _weight(env, name: str) -> float:
@@ -147,13 +143,10 @@ def make_gym_task(env_id: str, seeds: Sequence[int] = (0,), env_kwargs: Mapping[
         raise ValueError(f"gym.kwargs: {env_id} does not take {dict(env_kwargs or {})}: "
                          f"{str(err).splitlines()[0]}") from None
     try:
-        if steps:
-            T = int(steps) + 1
-        else:
-            limit = getattr(env.spec, "max_episode_steps", None)
-            if limit is None:
-                raise ValueError(f"gym.steps: {env_id} has no max_episode_steps; give the steps per episode")
-            T = int(limit) + 1
+        limit = steps or getattr(env.spec, "max_episode_steps", None)
+        if limit is None:
+            raise ValueError(f"gym.steps: {env_id} has no max_episode_steps; give the steps per episode")
+        T = int(limit) + 1
         _check_reward_weights(env, env_id)
         cost, metric, _ = reward_cost(env, T, smooth)
         task = GymTask(env, cost, seeds=seeds, T=T, metric=metric, name=f"gym:{env_id}", terminate=terminate)
