@@ -91,6 +91,13 @@ def _passes_by_cholesky(mats: np.ndarray, semi: bool) -> bool:
     return True
 
 
+def check_integer(name: str, value, lo: int) -> int:
+    """``value`` as an int if it is an integer (a bool is not) of at least ``lo``, else a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+        raise ValueError(f"{name}: expected an integer >= {lo}, got {value!r}")
+    return int(value)
+
+
 # Checks of config dataclass fields: each names the field.
 
 def check_positive(obj, names) -> None:
@@ -126,9 +133,7 @@ def check_bools(obj, names) -> None:
 def check_ints(obj, names_lo) -> None:
     """Refuse fields that are not integers at least their bound: ``names_lo`` = ((name, lo), ...)."""
     for name, lo in names_lo:
-        v = getattr(obj, name)
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-            raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
+        check_integer(name, getattr(obj, name), lo)
 
 
 def check_literal(obj, name: str, prefix: str = "") -> None:

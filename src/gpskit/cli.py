@@ -40,7 +40,7 @@ def _check_at_least(args, lo: int, *names: str) -> None:
     for name in names:
         value = getattr(args, name, None)
         if value is not None and value < lo:
-            raise UserError(f"--{name.replace('_', '-')}: expected an integer >= {lo}, got {value}")
+            raise UserError(f"{_flag(name)}: expected an integer >= {lo}, got {value}")
 
 
 def _leaves(cls, defaults=None, prefix: str = ""):
@@ -378,23 +378,21 @@ def _compare(args) -> int:
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise UserError(f"--out: {args.out} exists and is not a directory; choose another --out")
     on_ray = args.ray is not None or args.ray_address is not None
-    counts = {name: parse_counts("--" + name.replace("_", "-"), getattr(args, name))
-              for name in ("seeds", "budget", "sweep_seeds", "sweep_budget")}
-    counts["seeds"].setdefault("", 3)
-    counts["budget"].setdefault("", 400)
-    counts["sweep_seeds"].setdefault("", 2)
+    # The default of each count is its "" entry unless a plain N is given; ALGO=N entries come beside it.
+    counts = {name: {**({"": default} if default else {}), **parse_counts(_flag(name), getattr(args, name))}
+              for name, default in (("seeds", 3), ("budget", 400), ("sweep_seeds", 2), ("sweep_budget", None))}
     methods = parse_methods(args.algos)
     _refuse_gym_options(args)
-    base = _compare_base_config(args)
+    out = args.out or Path("compare") / args.task.replace(":", "-")
     spec = CompareSpec(task=args.task, methods=methods, seeds=counts["seeds"], budget=counts["budget"],
-                       base=base, out=args.out or Path("compare") / args.task.replace(":", "-"), sweeps=parse_sweeps(args.sweep, methods),
+                       base=_compare_base_config(args), out=out, sweeps=parse_sweeps(args.sweep, methods),
                        sweep_seeds=counts["sweep_seeds"], sweep_budget=counts["sweep_budget"],
                        ilqg_iterations=args.ilqg_iterations, rerun=args.rerun, workers=args.workers,
                        ray=on_ray, ray_retries=args.ray_retries)
     t0 = time.perf_counter()
     with ray_session(args.ray_address or args.ray or None, what="--ray") if on_ray else contextlib.nullcontext():
         result = run_compare(spec)
-    if spec.task.startswith("gym:"):
+    if is_gym_task(spec.task):
         label, levels = "final distance", ()
     else:
         cls = task_class(spec.task)
@@ -465,6 +463,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _dispatch(args) -> int:
     from gpskit.experiment import runner
+    from gpskit.experiment.storage import write_json
     progress = None if not args.quiet else False
     if args.command == "train":
         out, overwrite, address, _, _ = (args.__dict__.pop(k) for k in ("out", "overwrite", "ray_address",
@@ -495,7 +494,6 @@ def _dispatch(args) -> int:
         return 0
     if args.command == "eval":
         from gpskit.experiment.evaluate import evaluate
-        from gpskit.experiment.storage import write_json
         from gpskit.plots import draw_evaluation
         _check_at_least(args, 1, "samples", "holes")
         _check_at_least(args, 0, "seed")
@@ -524,7 +522,6 @@ def _dispatch(args) -> int:
         return 0
     if args.command == "select":
         from gpskit.experiment.policy_eval import select_run
-        from gpskit.experiment.storage import write_json
         result = select_run(args.runs)
         for rank, r in enumerate(result["runs"], 1):
             print(f"{rank}. {r['run']}: policy inserts on {r['inserted']}/{r['conditions']} training conditions, "

@@ -7,7 +7,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from gpskit._checks import as_array
+from gpskit._checks import as_array, check_integer
 from gpskit.costs.base import Cost, CostDerivatives
 from gpskit.costs.ramps import _check_nonneg, _check_xu, _zeros_derivs
 
@@ -88,12 +88,8 @@ class FunctionCost(Cost):
     def __init__(self, fn: Callable, dX: int, dU: int):
         if not callable(fn):
             raise ValueError(f"fn: expected a callable fn(x, u) or fn(x, u, t), got {type(fn).__name__}")
-        for name, v in (("dX", dX), ("dU", dU)):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+        self.dX, self.dU = check_integer("dX", dX, 1), check_integer("dU", dU, 1)
         self.fn = fn
-        self.dX = int(dX)
-        self.dU = int(dU)
         self.takes_time = _takes_time(fn)
 
     def __repr__(self) -> str:

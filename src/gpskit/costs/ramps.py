@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gpskit._checks import as_array
+from gpskit._checks import as_array, check_integer
 
 RAMP_KINDS = ("constant", "linear", "quadratic", "final_only")
 
@@ -15,10 +15,8 @@ def time_ramp(kind: str, T: int, final_weight: float = 1.0) -> np.ndarray:
     ``"final_only"`` 0 but 1 at the last step; the last step multiplied by ``final_weight``."""
     if not isinstance(kind, str) or kind not in RAMP_KINDS:
         raise ValueError(f"kind: unknown ramp kind {kind!r}; allowed: {', '.join(RAMP_KINDS)}")
-    if isinstance(T, bool) or not isinstance(T, (int, np.integer)) or T < 1:
-        raise ValueError(f"T: expected an integer >= 1, got {T!r}")
+    T = check_integer("T", T, 1)
     final_weight = _check_scalar("final_weight", final_weight, allow_zero=True)
-    T = int(T)
     frac = np.arange(1, T + 1, dtype=np.float64) / T
     if kind == "constant":
         ramp = np.ones(T)

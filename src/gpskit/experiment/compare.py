@@ -257,9 +257,8 @@ def _run_on_ray(spec: CompareSpec, jobs: list[Job], done) -> None:
 
 def run_sweeps(spec: CompareSpec, report) -> tuple[dict[str, dict], list[dict]]:
     """Run the sweeps; returns {method label: chosen overrides} and the sweep rows."""
-    earlier = {}
-    if (spec.out / "sweep.csv").exists():
-        earlier = {(str(r.get("variant")), int(r["seed"])): r for r in read_csv(spec.out / "sweep.csv")}
+    sweep_csv = spec.out / "sweep.csv"
+    earlier = {(str(r.get("variant")), int(r["seed"])): r for r in read_csv(sweep_csv)} if sweep_csv.exists() else {}
     jobs, grids = [], []
     for m in spec.methods:
         grid = spec.sweeps.get(m.section)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from gpskit._checks import check_integer
 from gpskit.policies.gaussian import DTYPE, GaussianPolicy, PolicyError
 
 
@@ -110,8 +111,7 @@ def perturbed_states(X, index, copies: int, scale: float, rng: np.random.Generat
     X = np.asarray(X, dtype=np.float64)
     if X.ndim != 3:
         raise ValueError(f"X: expected shape [N, T, dX], got {list(X.shape)}")
-    if isinstance(copies, bool) or not isinstance(copies, (int, np.integer)) or copies < 0:
-        raise ValueError(f"copies: expected an integer >= 0, got {copies!r}")
+    check_integer("copies", copies, 0)
     if isinstance(scale, bool) or not isinstance(scale, (int, float, np.number)) or not np.isfinite(scale) or scale <= 0:
         raise ValueError(f"scale: expected a positive number, got {scale!r}")
     mask = np.zeros(X.shape[-1])

@@ -106,11 +106,9 @@ class BasketTask(MujocoTask):
         self.model.body_pos[self._basket_bid] = (self.basket_x(condition), 0.0, 0.0)
 
     def describe(self) -> dict:
-        out = super().describe()
-        out.update(basket_x=self._basket_x.tolist(), targets=np.asarray(self.targets).tolist(),
-                   ball_radius=float(self.model.geom("ball").size[0]),
-                   rim=float(RIM), inner_half_width=float(INNER_HALF_WIDTH))
-        return out
+        return {**super().describe(), "basket_x": self._basket_x.tolist(), "targets": np.asarray(self.targets).tolist(),
+                "ball_radius": float(self.model.geom("ball").size[0]), "rim": float(RIM),
+                "inner_half_width": float(INNER_HALF_WIDTH)}
 
     def cost_for(self, condition: int):
         """Action cost, grip point to ball early, ball to this condition's target late."""

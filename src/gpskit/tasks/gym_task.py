@@ -8,6 +8,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from gpskit._checks import check_integer
 from gpskit.costs import Cost, FunctionCost
 from gpskit.tasks.base import SimulationError, Task
 # mujoco through the physics module: it sets MUJOCO_GL=egl unless the user chose, and turns a
@@ -93,9 +94,7 @@ class GymTask(Task):
                 raise ValueError(f"T: {env_name} has no max_episode_steps; pass the horizon T (states "
                                  "per episode) yourself")
             T = int(T) + 1      # max_episode_steps actions applied: one gymnasium episode
-        if isinstance(T, bool) or not isinstance(T, (int, np.integer)) or T < 2:
-            raise ValueError(f"T: expected an integer >= 2, got {T!r}")
-        self.T = int(T)
+        self.T = check_integer("T", T, 2)
 
         if isinstance(seeds, (int, np.integer)):
             seeds = [seeds]
@@ -244,10 +243,8 @@ class GymTask(Task):
 
     def describe(self) -> dict:
         """The task record plus the env's id, ``gymnasium.make`` keywords, reset seeds and termination rule."""
-        out = super().describe()
-        out.update(env=_env_name(self.env), env_kwargs=self.env_kwargs, seeds=list(self.seeds),
-                   terminate=self.terminate, dO=int(self.dO))
-        return out
+        return {**super().describe(), "env": _env_name(self.env), "env_kwargs": self.env_kwargs,
+                "seeds": list(self.seeds), "terminate": self.terminate, "dO": int(self.dO)}
 
     def find_joints(self, joints: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Observation indices (q_index, qdot_index) of hinge or slide joints (default: those the
