@@ -80,10 +80,7 @@ def _passes_by_cholesky(mats: np.ndarray, semi: bool) -> bool:
     if mats.shape[-1] == 0 or not np.all(np.isfinite(mats)):
         return False
     diag = np.diagonal(mats, axis1=-2, axis2=-1)
-    if semi:
-        shift = 0.5 * (1e-10 * np.abs(diag).max(axis=-1) + 1e-14)
-    else:
-        shift = -2e-14 * np.abs(diag.sum(axis=-1))
+    shift = 0.5 * (1e-10 * np.abs(diag).max(axis=-1) + 1e-14) if semi else -2e-14 * np.abs(diag.sum(axis=-1))
     try:
         np.linalg.cholesky(mats + shift[:, None, None] * np.eye(mats.shape[-1]))
     except np.linalg.LinAlgError:

@@ -469,8 +469,7 @@ def _dispatch(args) -> int:
         out, overwrite, address, _, _ = (args.__dict__.pop(k) for k in ("out", "overwrite", "ray_address",
                                                                         "command", "quiet"))
         cfg = _build_config(args)
-        if out is None:
-            out = Path("runs") / f"{cfg.task.replace(':', '-')}-{cfg.algo}-seed{cfg.seed}"
+        out = out or Path("runs") / f"{cfg.task.replace(':', '-')}-{cfg.algo}-seed{cfg.seed}"
         with _ray_for(address, cfg):
             run = runner.Run.create(out, cfg, overwrite=overwrite)
             rows = run.train(progress=progress)

@@ -236,9 +236,7 @@ def batch_metrics(state, batches: list[SampleBatch], totals: list[np.ndarray], i
     row = {"iteration": state.iteration, "samples": state.samples + sum(b.N for b in batches),
            "distance": float(np.mean(np.concatenate([b.distance for b in batches]))),
            "cost": float(np.concatenate(totals).mean())}
-    for key in infos[0]:
-        row[key] = float(np.mean([i[key] for i in infos]))
-    return row
+    return {**row, **{key: float(np.mean([i[key] for i in infos])) for key in infos[0]}}
 
 
 @dataclass(eq=False)

@@ -182,16 +182,13 @@ class ILQG(ControllerAlgorithm):
         n = sum(b.N for b in batches)
         used = sum(i["rollouts"] for i in infos)
         costs = [self.task.cost_for(b.condition).evaluate(b.X, b.U).sum(axis=1) for b in batches]
-        metrics = {
-            "iteration": state.iteration, "samples": state.samples + n,
-            "distance": float(np.mean([i["distance"] for i in infos])),
-            "cost": float(np.mean([i["cost_before"] for i in infos])),
-            "distance_sampled": float(np.mean(np.concatenate([b.distance for b in batches]))),
-            "cost_sampled": float(np.concatenate(costs).mean()),
-            "rollouts": state.rollouts + used + n,
-            "mu": float(np.mean(mus)), "alpha": float(np.mean([i["alpha"] for i in infos])),
-            "not_pd": int(sum(i["not_pd"] for i in infos)),
-        }
+        metrics = {"iteration": state.iteration, "samples": state.samples + n,
+                   "distance": float(np.mean([i["distance"] for i in infos])),
+                   "cost": float(np.mean([i["cost_before"] for i in infos])),
+                   "distance_sampled": float(np.mean(np.concatenate([b.distance for b in batches]))),
+                   "cost_sampled": float(np.concatenate(costs).mean()), "rollouts": state.rollouts + used + n,
+                   "mu": float(np.mean(mus)), "alpha": float(np.mean([i["alpha"] for i in infos])),
+                   "not_pd": int(sum(i["not_pd"] for i in infos))}
         return replace(state, iteration=state.iteration + 1, samples=state.samples + n,
                        rollouts=state.rollouts + used + n, controllers=new, mu=mus,
                        prev_controllers=list(state.controllers)), metrics

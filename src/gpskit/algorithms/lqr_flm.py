@@ -97,9 +97,8 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
         if totals is None:
             totals = cost.evaluate(batch.X, batch.U).sum(axis=1)
         error = float(np.std(totals, ddof=1) / np.sqrt(len(totals))) if len(totals) > 1 else 0.0
-        keep, best = judge_batch(cs.best, cs.controller, float(np.mean(totals)), cs.step_mult, cs.eta,
-                                 cs.resampled, config.fallback_tolerance, error if np.isfinite(error) else 0.0,
-                                 config.fallback_noise)
+        keep, best = judge_batch(cs.best, cs.controller, float(np.mean(totals)), cs.step_mult, cs.eta, cs.resampled,
+                                 config.fallback_tolerance, error if np.isfinite(error) else 0.0, config.fallback_noise)
         if not keep:
             return fall_back(config, cs, best, batch.condition)
     dyn = fit_dynamics(batch.X, batch.U, prior=prior, regularization=config.dynamics.regularization)
@@ -120,9 +119,8 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
     # Without the adaptation the multiplier is 1: a narrowing (a failed search here, a fallback)
     # applies to the one step that follows it, not to every later one.
     stored = step_mult if step.adaptive_step or failed else 1.0
-    new = ConditionState(controller=result.controller, step_mult=stored, eta=result.eta,
-                         prev_controller=cs.controller, prev_dynamics=dyn, prev_cost=qc, best=best,
-                         solved_shrinks=cs.solved_shrinks + int(solved))
+    new = ConditionState(controller=result.controller, step_mult=stored, eta=result.eta, prev_controller=cs.controller,
+                         prev_dynamics=dyn, prev_cost=qc, best=best, solved_shrinks=cs.solved_shrinks + int(solved))
     info = {"kl": result.kl, "kl_bound": result.kl_bound, "eta": result.eta, "step_mult": step_mult,
             "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed, "fallback": False,
             "solved": solved}

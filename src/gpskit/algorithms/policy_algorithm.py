@@ -290,8 +290,7 @@ class PolicyAlgorithm(Algorithm):
         n = sum(b.N for b in batches)
         total = np.concatenate([c.evaluate(b.X, b.U).sum(axis=1) for b, c in zip(batches, costs)])
         row = {"iteration": state.iteration, "samples": state.samples + n,
-               "distance": float(np.mean(np.concatenate([b.distance for b in batches]))),
-               "cost": float(total.mean())}
+               "distance": float(np.mean(np.concatenate([b.distance for b in batches]))), "cost": float(total.mean())}
         if extra is not None:  # the extra rollouts count as samples
             row["samples"] += sum(e.N for e in extra)
             row["policy_distance"] = float(np.mean(np.concatenate([e.distance for e in extra])))

@@ -116,11 +116,9 @@ class GaussianMixture:
     def state_dict(self) -> dict:
         """Parameters and diagnostics as plain arrays and scalars (``np.savez``-able)."""
         self._require_fitted()
-        return {"reg_covar": self.reg_covar, "seed": self.seed,
-                "kmeans_iterations": self.kmeans_iterations,
-                "weights": self.weights_.copy(), "means": self.means_.copy(),
-                "covars": self.covars_.copy(), "shift": self._shift.copy(),
-                "n_iter": self.n_iter_, "converged": self.converged_,
+        return {"reg_covar": self.reg_covar, "seed": self.seed, "kmeans_iterations": self.kmeans_iterations,
+                "weights": self.weights_.copy(), "means": self.means_.copy(), "covars": self.covars_.copy(),
+                "shift": self._shift.copy(), "n_iter": self.n_iter_, "converged": self.converged_,
                 "lower_bound": self.lower_bound_}
 
     @classmethod

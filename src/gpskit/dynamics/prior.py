@@ -54,11 +54,9 @@ class MixturePrior:
         self.seed = check_int("seed", seed, 0)
 
     def _config(self) -> dict:
-        return {"max_clusters": self.max_clusters,
-                "min_points_per_cluster": self.min_points_per_cluster,
-                "max_trajectories": self.max_trajectories, "strength": self.strength,
-                "em_iterations": self.em_iterations, "em_tol": self.em_tol,
-                "reg_covar": self.reg_covar, "seed": self.seed}
+        names = ("max_clusters", "min_points_per_cluster", "max_trajectories", "strength", "em_iterations", "em_tol",
+                 "reg_covar", "seed")
+        return {name: getattr(self, name) for name in names}
 
     @property
     def n_trajectories(self) -> int:

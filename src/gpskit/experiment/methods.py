@@ -19,10 +19,9 @@ from gpskit.algorithms import ALGORITHMS
 from gpskit.experiment.config import RunConfig, flat_hints, from_dict
 
 #: Samples per iteration of each algorithm in the paper's comparison (None: the algorithm's default).
-PAPER_SAMPLES: dict[str, tuple[int | None, ...]] = {
-    "lqr-flm": (None,), "reps": (20, 100), "rwr": (20, 100), "cem": (20, 100),
-    "reps-synthetic": (20,), "pilco": (5,), "ilqg": (1,),
-}
+PAPER_SAMPLES: dict[str, tuple[int | None, ...]] = {"lqr-flm": (None,), "reps": (20, 100), "rwr": (20, 100),
+                                                    "cem": (20, 100), "reps-synthetic": (20,), "pilco": (5,),
+                                                    "ilqg": (1,)}
 #: The methods compared when --algos is not given.
 DEFAULT_ALGOS = "lqr-flm,lqr-flm:prior=none,reps,reps-synthetic,rwr,cem,pilco,ilqg"
 

@@ -74,8 +74,7 @@ def selection_key(success_rate: float, mean_distance: float) -> tuple:
 
 def _summary(mean_d, noisy_d) -> dict:
     return {"success_rate": float((mean_d < INSERTED).mean()), "mean_distance": float(mean_d.mean()),
-            "success_rate_noisy": float((noisy_d < INSERTED).mean()),
-            "mean_distance_noisy": float(noisy_d.mean()),
+            "success_rate_noisy": float((noisy_d < INSERTED).mean()), "mean_distance_noisy": float(noisy_d.mean()),
             "distances": [float(d) for d in mean_d], "distances_noisy": noisy_d.tolist()}
 
 

@@ -316,8 +316,7 @@ class Run:
                     if returns:     # the env's own return, beside the task's distance
                         row["return"] = float(np.mean(np.concatenate(returns)))
                     row["failed_rollouts"] = sum(len(b.failed_seeds) for b in batches + (extra or []))
-                    row["time_sampling"] = round(t1 - t0, 4)
-                    row["time_update"] = round(t2 - t1, 4)
+                    row.update(time_sampling=round(t1 - t0, 4), time_update=round(t2 - t1, 4))
                     self._save_iteration(it, batches, row, extra)
                     bar.update(row)
         except WorkersLostError as err:
@@ -344,13 +343,9 @@ class Run:
 
     def _save_iteration(self, it: int, batches: list[SampleBatch], row: dict,
                         extra: list[SampleBatch] | None = None) -> None:
-        def arrays(b):
-            out = {"X": b.X, "U": b.U, "distance": b.distance, "seeds": b.seeds}
-            if b.success is not None:
-                out["success"] = b.success
-            if b.returns is not None:
-                out["return"] = b.returns
-            return out
+        def arrays(b):      # save_npz drops the None entries (no success test, no env return)
+            return {"X": b.X, "U": b.U, "distance": b.distance, "seeds": b.seeds, "success": b.success,
+                    "return": b.returns}
 
         content = {f"cond{b.condition}": arrays(b) for b in batches}
         content.update({f"extra{b.condition}": arrays(b) for b in extra or []})

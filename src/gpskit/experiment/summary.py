@@ -49,11 +49,9 @@ def summarize(rows: list[dict], methods: dict, failed: dict | None = None) -> li
     out = []
     for algo, (samples, dist) in curves(rows).items():
         final = final_distances(dist)
-        row = {"algo": algo, "seeds": dist.shape[0], "samples": int(samples[-1]),
-               "final_mean": float(final.mean()), "final_std": float(final.std()),
-               "final_min": float(final.min()), "final_max": float(final.max()),
-               "inserted_final": int(np.sum(final < 0.1)),
-               "ended_early": int(failed.get(algo, 0))}
+        row = {"algo": algo, "seeds": dist.shape[0], "samples": int(samples[-1]), "final_mean": float(final.mean()),
+               "final_std": float(final.std()), "final_min": float(final.min()), "final_max": float(final.max()),
+               "inserted_final": int(np.sum(final < 0.1)), "ended_early": int(failed.get(algo, 0))}
         for thr in THRESHOLDS:
             first, n = samples_to(samples, dist, thr)
             row[f"samples_to_{thr}"] = "" if first is None else first

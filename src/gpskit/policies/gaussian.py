@@ -250,9 +250,7 @@ class GaussianPolicy(nn.Module):
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Weights, normalisation and covariance as numpy arrays, plus ``spec`` (a JSON string)."""
-        out = {k: v.numpy() for k, v in self.tensors().items()}
-        out["spec"] = np.array(self.spec.to_json())
-        return out
+        return {**{k: v.numpy() for k, v in self.tensors().items()}, "spec": np.array(self.spec.to_json())}
 
     @classmethod
     def from_tensors(cls, spec: PolicySpec, tensors: dict[str, torch.Tensor], where: str) -> "GaussianPolicy":

@@ -20,10 +20,7 @@ TERMINATE = ("restart", "hold", "continue")
 
 
 def _env_name(env) -> str:
-    spec = getattr(env, "spec", None)
-    if spec is not None and getattr(spec, "id", None):
-        return spec.id
-    return type(env.unwrapped).__name__
+    return getattr(getattr(env, "spec", None), "id", None) or type(env.unwrapped).__name__
 
 
 def _make_env(env_or_id, env_kwargs):
@@ -88,17 +85,14 @@ class GymTask(Task):
         self.dt = float(getattr(base, "dt", self.model.opt.timestep))
 
         if T is None:
-            spec = getattr(env, "spec", None)
-            T = getattr(spec, "max_episode_steps", None) if spec is not None else None
+            T = getattr(getattr(env, "spec", None), "max_episode_steps", None)
             if T is None:
                 raise ValueError(f"T: {env_name} has no max_episode_steps; pass the horizon T (states "
                                  "per episode) yourself")
             T = int(T) + 1      # max_episode_steps actions applied: one gymnasium episode
         self.T = check_integer("T", T, 2)
 
-        if isinstance(seeds, (int, np.integer)):
-            seeds = [seeds]
-        seeds = list(seeds)
+        seeds = [seeds] if isinstance(seeds, (int, np.integer)) else list(seeds)
         if not seeds:
             raise ValueError("seeds: expected at least one reset seed (one per condition)")
         for s in seeds:

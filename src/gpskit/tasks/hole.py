@@ -92,8 +92,7 @@ class _HoleMixin:
         """K hole positions drawn uniformly from the region, [K, n_hole]."""
         if not isinstance(K, (int, np.integer)) or K < 1:
             raise ValueError(f"K: expected an integer >= 1, got {K!r}")
-        rng = np.random.default_rng(rng)
-        return self._sample_offsets(int(K), rng) + np.asarray(self.NOMINAL)
+        return self._sample_offsets(int(K), np.random.default_rng(rng)) + np.asarray(self.NOMINAL)
 
     def in_region(self, holes) -> np.ndarray:
         """Whether each hole position [K, n_hole] lies in the region (boundary included)."""
@@ -155,9 +154,8 @@ def bevelled_model(xml: str, chamfer: float):
     else:
         raise ValueError(f"xml: no bevel for {xml!r}; expected 'peg2d.xml' or 'peg3d.xml'")
     for name, size, pos, quat in boxes:
-        g = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=size, pos=pos,
-                          contype=template.contype, conaffinity=template.conaffinity,
-                          friction=template.friction, material=template.material)
+        g = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=size, pos=pos, contype=template.contype,
+                          conaffinity=template.conaffinity, friction=template.friction, material=template.material)
         if quat is not None:
             g.quat = quat
     return spec.compile()
@@ -222,9 +220,8 @@ class Hole3D(_HoleMixin, Peg3D):
     RADIUS = 0.1
     TRAIN_HOLES = ((1.15, -0.05), (1.15, 0.05), (1.25, -0.05), (1.25, 0.05))
 
-    def __init__(self, holes: Sequence[Sequence[float]] | None = None,
-                 q0: Sequence[float] = Peg3D.DEFAULT_Q0, T: int = 100, friction: float = _HoleMixin.FRICTION,
-                 chamfer: float = _HoleMixin.CHAMFER):
+    def __init__(self, holes: Sequence[Sequence[float]] | None = None, q0: Sequence[float] = Peg3D.DEFAULT_Q0,
+                 T: int = 100, friction: float = _HoleMixin.FRICTION, chamfer: float = _HoleMixin.CHAMFER):
         holes = _check_holes(self.TRAIN_HOLES if holes is None else holes, 2, self.name)
         self._chamfer = _check_number("chamfer", chamfer, 0.0, MAX_CHAMFER)
         super().__init__(q0=q0, hole_xy=holes, T=T)

@@ -76,10 +76,8 @@ class PegTask(MujocoTask):
 
     def hole_position(self, condition: int) -> np.ndarray:
         """World position (3-vector) of the centre of the hole's mouth for ``condition``."""
-        c = self.check_condition(condition)
         pos = np.zeros(3)
-        plane_axes = self.axes[:-1]
-        pos[plane_axes] = self._hole_plane[c]
+        pos[self.axes[:-1]] = self._hole_plane[self.check_condition(condition)]
         return pos
 
     def hole_bottom(self, condition: int) -> np.ndarray:
@@ -95,13 +93,9 @@ class PegTask(MujocoTask):
     def observation_names(self) -> list[str]:
         """``q0 ... qdot0 ... tip_x, tip_z, point_x, point_z, tip_vx, ...`` (x, y, z in 3D): the
         peg task's state, which the hole tasks observe without the hole."""
-        nq, nv = len(self.q_index), len(self.qdot_index)
         axes = ["xyz"[a] for a in self.axes]
-        names = [f"q{i}" for i in range(nq)] + [f"qdot{i}" for i in range(nv)]
-        for kind in ("", "v"):
-            for site in ("tip", "point"):
-                names += [f"{site}_{kind}{a}" for a in axes]
-        return names
+        names = [f"q{i}" for i in range(len(self.q_index))] + [f"qdot{i}" for i in range(len(self.qdot_index))]
+        return names + [f"{site}_{kind}{a}" for kind in ("", "v") for site in ("tip", "point") for a in axes]
 
     def trace_index(self) -> np.ndarray:
         """The tip's x and z (a side view in 3D)."""
