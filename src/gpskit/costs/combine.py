@@ -155,5 +155,5 @@ class FunctionCost(Cost):
             raise ValueError("fn: its derivatives contain NaN or inf")
         g = g.reshape(lead + (dX + dU,))
         H = H.reshape(lead + (dX + dU, dX + dU))
-        parts = (g[..., :dX], g[..., dX:], H[..., :dX, :dX], H[..., dX:, dX:], H[..., dX:, :dX])  # lx, lu, lxx, luu, lux
+        parts = (g[..., :dX], g[..., dX:], H[..., :dX, :dX], H[..., dX:, dX:], H[..., dX:, :dX])  # lx lu lxx luu lux
         return CostDerivatives(l.reshape(lead), *(np.ascontiguousarray(p) for p in parts))

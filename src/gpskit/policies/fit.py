@@ -112,7 +112,7 @@ def perturbed_states(X, index, copies: int, scale: float, rng: np.random.Generat
     if X.ndim != 3:
         raise ValueError(f"X: expected shape [N, T, dX], got {list(X.shape)}")
     check_integer("copies", copies, 0)
-    if isinstance(scale, bool) or not isinstance(scale, (int, float, np.number)) or not np.isfinite(scale) or scale <= 0:
+    if isinstance(scale, bool) or not isinstance(scale, (int, float, np.number)) or not 0 < scale < np.inf:
         raise ValueError(f"scale: expected a positive number, got {scale!r}")
     mask = np.zeros(X.shape[-1])
     mask[np.asarray(index, dtype=int)] = 1.0
