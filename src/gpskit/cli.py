@@ -371,6 +371,7 @@ def _compare(args) -> int:
     from gpskit.experiment.summary import summary_markdown
     from gpskit.plots import plot_comparison
     from gpskit.sampling_ray import ray_session
+
     _check_at_least(args, 1, "ilqg_iterations", "workers")
     _check_at_least(args, 0, "ray_retries")
     if args.ray is not None and args.ray_address is not None and args.ray and args.ray != args.ray_address:
@@ -420,6 +421,7 @@ def _ray_for(address: str | None, cfg) -> contextlib.AbstractContextManager:
             raise UserError("--ray-address: the run samples on this machine; add --sampler ray to sample on Ray")
         return contextlib.nullcontext()
     from gpskit.sampling_ray import ray_session, require_ray
+
     if address is None:
         require_ray("--sampler ray")
         return contextlib.nullcontext()
@@ -464,6 +466,7 @@ def main(argv: list[str] | None = None) -> int:
 def _dispatch(args) -> int:
     from gpskit.experiment import runner
     from gpskit.experiment.storage import write_json
+
     progress = None if not args.quiet else False
     if args.command == "train":
         out, overwrite, address, _, _ = (args.__dict__.pop(k) for k in ("out", "overwrite", "ray_address",
@@ -494,6 +497,7 @@ def _dispatch(args) -> int:
     if args.command == "eval":
         from gpskit.experiment.evaluate import evaluate
         from gpskit.plots import draw_evaluation
+
         _check_at_least(args, 1, "samples", "holes")
         _check_at_least(args, 0, "seed")
         ev = evaluate(args.run, samples=args.samples, seed=args.seed, holes=args.holes, policy=args.policy)
@@ -521,6 +525,7 @@ def _dispatch(args) -> int:
         return 0
     if args.command == "select":
         from gpskit.experiment.policy_eval import select_run
+
         result = select_run(args.runs)
         for rank, r in enumerate(result["runs"], 1):
             print(f"{rank}. {r['run']}: policy inserts on {r['inserted']}/{r['conditions']} training conditions, "
@@ -533,6 +538,7 @@ def _dispatch(args) -> int:
         return 0
     if args.command == "plot":
         from gpskit.plots import plot_runs
+
         for path in plot_runs(args.runs, args.out):
             print(f"wrote {path}")
         return 0
@@ -540,6 +546,7 @@ def _dispatch(args) -> int:
         return _compare(args)
     if args.command == "video":
         from gpskit.video import render_run
+
         _check_at_least(args, 1, "filmstrip")
         path = render_run(args.run, args.out, condition=args.condition, noisy=args.noisy, width=args.width,
                           height=args.height, stride=args.stride, filmstrip_frames=args.filmstrip or 0,

@@ -13,8 +13,10 @@ from gpskit._files import atomic_write_bytes
 
 def _pyplot():
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
@@ -189,6 +191,7 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
     """`gpskit plot`: one distance figure over all runs, and each run's trace figure."""
     from gpskit.experiment.runner import Run
     from gpskit.experiment.storage import RunDirError, inside, load_npz, read_csv, require_run_dir
+
     if out is not None:
         check_figure_path(out)
     loaded = []
@@ -239,6 +242,7 @@ def plot_comparison(rows: list[dict], path: Path, title: str = "", ylabel: str =
     """Per method the mean (line) and min-max over seeds (band) of distance against real samples,
     iLQG as a horizontal line at its final distance, and a line per ``levels`` (value, meaning)."""
     from gpskit.experiment.summary import curves, final_distances, seed_mean
+
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(9.5, 4.8))
     xmax = 1

@@ -49,6 +49,7 @@ def set_threads(n: int) -> None:
     for var in ENV_VARS:
         os.environ[var] = str(n)
     from threadpoolctl import threadpool_limits
+
     threadpool_limits(limits=n)
     torch = sys.modules.get("torch")
     if torch is not None:

@@ -65,6 +65,7 @@ def render_run(path: Path, out: Path | None = None, condition: int = 0, noisy: b
     import imageio.v2 as imageio
 
     from gpskit.experiment.runner import Run
+
     if stride < 1:
         raise ValueError(f"--stride: expected at least 1, got {stride}")
     if width < 16 or height < 16:

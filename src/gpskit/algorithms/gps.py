@@ -107,6 +107,7 @@ class GPS(PolicyAlgorithm):
 
     def iteration(self, state: GPSState, batches: list[SampleBatch], extra: list[SampleBatch] | None = None):
         from gpskit.policies import linearize_policy
+
         cfg, policy = self.config, state.policy
         costs, dyns, qcs = self.fit_models(state, batches, extra)
         mults = [cfg.step.solved_step_mult(adapt_step_mult(cfg.step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost),

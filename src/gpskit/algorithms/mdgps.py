@@ -66,6 +66,7 @@ class MDGPSConfig(PolicyAlgorithmConfig):
         if self.linearization != "gmm":
             return None
         from gpskit.policies import PolicyPrior
+
         return PolicyPrior(max_clusters=self.policy_prior_max_clusters,
                            min_points_per_cluster=self.policy_prior_min_points,
                            max_trajectories=self.policy_prior_max_trajectories,
@@ -109,6 +110,7 @@ class MDGPS(PolicyAlgorithm):
     def linearize(self, state: MDGPSState, batches) -> list[LinearGaussianController]:
         """The policy's linear-Gaussian approximation around each condition's samples."""
         from gpskit.policies import fit_policy_linearization, linearize_policy
+
         policy = state.policy
         if self.config.linearization == "jacobian":
             return [linearize_policy(policy, b.X, b.O, self.obs_index) for b in batches]
@@ -120,6 +122,7 @@ class MDGPS(PolicyAlgorithm):
 
     def _augment(self, pts: _States, rng: np.random.Generator) -> _States:
         from gpskit.policies import perturbed_states
+
         if pts.X.shape[0] < 2 and not self._warned_one_rollout:
             self._warned_one_rollout = True
             log.warning("augment: a condition has one rollout, so its states have no spread to perturb by; "
@@ -167,6 +170,7 @@ class MDGPS(PolicyAlgorithm):
 
     def _load_policy_prior(self, arrays) -> "PolicyPrior":
         from gpskit.policies import PolicyPrior
+
         return PolicyPrior().load_state_dict(arrays)
 
 

@@ -83,6 +83,7 @@ class PolicyAlgorithmConfig:
 # ----------------------------------------------------------------------------- the policy
 def policy_spec(cfg: PolicyFitConfig, task) -> "PolicySpec":
     from gpskit.policies import PolicySpec
+
     return PolicySpec(dO=task.dO, dU=task.dU, hidden_layers=cfg.hidden_layers, hidden_units=cfg.hidden_units,
                       activation=cfg.activation, obs_names=tuple(task.observation_names), task=task.name)
 
@@ -90,6 +91,7 @@ def policy_spec(cfg: PolicyFitConfig, task) -> "PolicySpec":
 def check_policy_for(policy: GaussianPolicy, cfg: PolicyFitConfig, task) -> None:
     """Refuse a policy whose architecture, observation layout or task does not fit ``cfg``/``task``."""
     from gpskit.policies import check_layout
+
     spec = policy.spec
     check_layout(spec, task.observation_names, task.name)
     want = policy_spec(cfg, task)
@@ -124,6 +126,7 @@ def policy_training_set(batches, controllers, weights=None, limits=None):
     or None); ``limits`` = (low, high) clips the teacher means to what the simulator would execute
     (docs/gps.md, "The policy step", says why)."""
     from gpskit.policies import teacher_targets
+
     Os, Us, Ps, ws = [], [], [], []
     for i, (b, c) in enumerate(zip(batches, controllers)):
         m, P = teacher_targets(c.K, c.k, c.covar, b.X)
@@ -139,6 +142,7 @@ def policy_training_set(batches, controllers, weights=None, limits=None):
 
 def train_policy(cfg: PolicyFitConfig, policy: GaussianPolicy, batches, controllers, weights, seed: int, limits=None):
     from gpskit.policies import fit_policy
+
     O, U, P, w = policy_training_set(batches, controllers, weights, limits)
     return fit_policy(policy, O, U, P, w, epochs=cfg.epochs, batch_size=cfg.batch_size, lr=cfg.lr,
                       weight_decay=cfg.weight_decay, seed=seed)
@@ -206,6 +210,7 @@ class PolicyAlgorithm(Algorithm):
 
     def new_policy(self, seed: int) -> GaussianPolicy:
         from gpskit.policies import GaussianPolicy
+
         cfg = self.config.policy
         return GaussianPolicy(policy_spec(cfg, self.task), seed=seed, init_var=cfg.init_var)
 
@@ -218,6 +223,7 @@ class PolicyAlgorithm(Algorithm):
 
     def _load_policy(self, arrays) -> GaussianPolicy:
         from gpskit.policies import GaussianPolicy
+
         policy = GaussianPolicy.from_arrays(arrays)
         check_policy_for(policy, self.config.policy, self.task)
         return policy

@@ -51,6 +51,7 @@ class Cost(ABC):
         if not isinstance(other, Cost):
             return NotImplemented
         from gpskit.costs.combine import CostSum
+
         return CostSum([self, other])
 
 

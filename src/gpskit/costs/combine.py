@@ -63,6 +63,7 @@ def _takes_time(fn: Callable) -> bool:
     target = fn
     if callable(getattr(fn, "forward", None)):
         import torch
+
         if isinstance(fn, torch.nn.Module):
             # Its __call__ takes (*args, **kwargs); the real signature is forward's.
             target = fn.forward
@@ -97,6 +98,7 @@ class FunctionCost(Cost):
 
     def _inputs(self, X, U):
         import torch
+
         X, U = _check_xu(X, U, dX=self.dX, dU=self.dU)
         lead = X.shape[:-1]
         T = X.shape[-2]
@@ -110,6 +112,7 @@ class FunctionCost(Cost):
 
     def _value(self, x, u, t) -> np.ndarray:
         import torch
+
         with torch.no_grad():
             out = self._call(x, u, t)
         if not isinstance(out, torch.Tensor):
@@ -130,6 +133,7 @@ class FunctionCost(Cost):
     def derivatives(self, X, U) -> CostDerivatives:
         import torch
         from torch.func import jacrev, vmap
+
         lead, x, u, t = self._inputs(X, U)
         dX, dU = self.dX, self.dU
         if x.shape[0] == 0:

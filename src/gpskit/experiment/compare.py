@@ -87,6 +87,7 @@ _NCOND: dict[str, int] = {}
 def _n_conditions(spec: CompareSpec) -> int:
     if is_gym_task(spec.task):     # the conditions are the reset seeds of the gym section
         from gpskit.tasks.gym_rewards import parse_seeds
+
         gym = spec.base.get("gym")
         return len(parse_seeds(gym.seeds)) if gym is not None else 1
     task = spec.task

@@ -56,6 +56,7 @@ class GymConfig:
 
     def __post_init__(self):
         from gpskit.tasks.gym_rewards import parse_kwargs, parse_seeds
+
         parse_seeds(self.seeds)
         parse_kwargs(self.kwargs)
         check_literal(self, "terminate", prefix="gym.")

@@ -21,6 +21,7 @@ POLICY_FILE = "policy.safetensors"
 def run_policy(run, policy_path: Path | None = None):
     """The policy to evaluate: from ``policy_path`` (checked against the task), or the run's own."""
     from gpskit.policies import GaussianPolicy, check_layout
+
     if policy_path is not None:
         policy = GaussianPolicy.load(policy_path)
         try:

@@ -48,6 +48,7 @@ class RunLock:
 
     def acquire(self) -> None:
         import fcntl
+
         if self._fd is not None:
             return
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
@@ -69,6 +70,7 @@ def make_task_factory(cfg: RunConfig) -> Callable[[], Task]:
     """A picklable factory of the run's task (the sampling workers build their own from it)."""
     if is_gym_task(cfg.task):
         from gpskit.tasks.gym_rewards import make_gym_task, parse_kwargs, parse_seeds
+
         g = cfg.gym
         return functools.partial(make_gym_task, cfg.task[len(GYM_PREFIX):], seeds=parse_seeds(g.seeds),
                                  env_kwargs=parse_kwargs(g.kwargs), steps=g.steps, smooth=g.smooth,
@@ -105,6 +107,7 @@ def zero_controller(T: int, dU: int, dX: int, var: float):
 def make_sampler(cfg: RunConfig) -> Sampler:
     if cfg.sampler == "ray":
         from gpskit.sampling_ray import RaySampler
+
         return RaySampler(make_task_factory(cfg), workers=cfg.workers)
     return Sampler(make_task_factory(cfg), workers=cfg.workers)
 
@@ -401,6 +404,7 @@ class _Progress:
     def __enter__(self):
         if self.show:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
             self._progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                                       TimeElapsedColumn(), TextColumn("{task.fields[info]}"))
             self._progress.start()

@@ -281,6 +281,7 @@ class GaussianPolicy(nn.Module):
     def save(self, path: str | Path) -> Path:
         """Write a safetensors file (atomically: a temporary file renamed over ``path``)."""
         from safetensors.torch import save as st_save
+
         path = Path(path)
         tensors = self.tensors()
         data = st_save(tensors, metadata={"format": POLICY_FORMAT, "version": str(POLICY_VERSION),
@@ -292,6 +293,7 @@ class GaussianPolicy(nn.Module):
     def load(cls, path: str | Path) -> "GaussianPolicy":
         """Read a file written by :meth:`save`; :class:`PolicyError` for anything else."""
         from safetensors import SafetensorError, safe_open
+
         path = Path(path)
         if not path.is_file():
             raise PolicyError(f"{path}: policy file not found")

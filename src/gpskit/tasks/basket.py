@@ -73,6 +73,7 @@ class BasketTask(MujocoTask):
         point at the ball and the fingers at ``opening``, by inverse kinematics on ``model``
         (raises if none is found to 1e-6)."""
         from scipy.optimize import least_squares
+
         ball = np.asarray(ball, dtype=float)
         d = mujoco.MjData(model)
         grip, wrist = model.site("grip").id, model.site("wrist").id
@@ -113,6 +114,7 @@ class BasketTask(MujocoTask):
     def cost_for(self, condition: int):
         """Action cost, grip point to ball early, ball to this condition's target late."""
         from gpskit.costs import ActionCost, StateQuadraticCost, StateTargetCost, time_ramp
+
         c = self.check_condition(condition)
         if c not in self._costs:
             D = np.zeros((2, self.dX))
@@ -258,6 +260,7 @@ class ViaPointMixin:
 
     def _extra_cost_terms(self, condition):
         from gpskit.costs import StateTargetCost
+
         return [StateTargetCost([self.ball_index], [self.via_point(condition)], w_l2=self.VIA_WEIGHT, w_log=0.0,
                                 ramp=self.via_ramp(), dX=self.dX)]
 

@@ -134,6 +134,7 @@ def make_gym_task(env_id: str, seeds: Sequence[int] = (0,), env_kwargs: Mapping[
     import gymnasium as gym
 
     from gpskit.tasks.gym_task import GymTask
+
     try:
         env = gym.make(env_id, **dict(env_kwargs or {}))
     except gym.error.Error as err:

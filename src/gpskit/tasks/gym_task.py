@@ -25,6 +25,7 @@ def _env_name(env) -> str:
 
 def _make_env(env_or_id, env_kwargs):
     import gymnasium as gym
+
     if isinstance(env_or_id, str):
         try:
             return gym.make(env_or_id, **(env_kwargs or {}))
@@ -40,6 +41,7 @@ def _make_env(env_or_id, env_kwargs):
 
 def _box_size(space, what: str, env_name: str) -> int:
     from gymnasium import spaces
+
     if not isinstance(space, spaces.Box) or len(space.shape) != 1:
         raise ValueError(f"env_or_id: {env_name} has a {type(space).__name__} {what} space "
                          f"{space}; GymTask needs a 1-d Box")

@@ -162,6 +162,7 @@ class MujocoTask(Task):
         the task's coordinates), by least squares from ``q_init``, first with a pull ``reg`` towards
         it (to choose among redundant solutions), then without."""
         from scipy.optimize import least_squares
+
         m = self.model
         d = mujoco.MjData(m)
         ids, tgts, dims = [], [], []

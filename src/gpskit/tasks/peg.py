@@ -112,6 +112,7 @@ class PegTask(MujocoTask):
     def cost_for(self, condition: int):
         """The cost of ``condition`` (targets at its hole)."""
         from gpskit.costs import ActionCost, StateTargetCost, time_ramp
+
         c = self.check_condition(condition)
         if c not in self._costs:
             ramp = time_ramp("constant", self.T, final_weight=10.0)

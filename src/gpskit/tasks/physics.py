@@ -40,6 +40,7 @@ def _check_gl_backend() -> None:
     import platform
 
     from mujoco.rendering.classic import gl_context
+
     cls = getattr(gl_context, "GLContext", None)
     headless = not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
     if platform.system() == "Linux" and headless and cls is not None and cls.__module__.startswith("mujoco.glfw"):

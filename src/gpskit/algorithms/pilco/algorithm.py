@@ -97,6 +97,7 @@ class PILCO(ControllerAlgorithm):
     def iteration(self, state: PILCOState, batches: list[SampleBatch], extra=None):
         self.check_batches(state, batches, extra)
         from gpskit.algorithms.pilco.gp import fit_model, optimise_policy, saturating_cost_for
+
         cfg = self.config
         new, hypers, dX_list, dU_list, infos, totals = [], [], [], [], [], []
         for c, (ctrl, batch) in enumerate(zip(state.controllers, batches)):
