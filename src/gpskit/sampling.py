@@ -13,7 +13,6 @@ import numpy as np
 
 from gpskit.tasks.base import SimulationError, Task
 from gpskit.threads import apply_threads, chosen_threads
-from gpskit.types import _size
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +47,9 @@ class SampleBatch:
     success: np.ndarray | None = None
     returns: np.ndarray | None = None
 
-    N = _size("X", 0)
+    @property
+    def N(self) -> int:
+        return self.X.shape[0]
 
     @property
     def solved(self) -> bool:

@@ -31,11 +31,6 @@ class _Arrays:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def _size(array: str, axis: int, plus: int = 0) -> property:
-    """A read-only size (``T``, ``dX``, ``dU``): the extent of the field ``array`` along ``axis``, plus ``plus``."""
-    return property(lambda self: getattr(self, array).shape[axis] + plus)
-
-
 @dataclass(frozen=True, eq=False)
 class LinearGaussianController(_Arrays):
     """Time-varying linear-Gaussian controller ``u_t ~ N(K_t x_t + k_t, covar_t)``: K [T, dU, dX],
@@ -53,9 +48,17 @@ class LinearGaussianController(_Arrays):
         check_pd("covar", covar)
         self._store(K, k, 0.5 * (covar + np.swapaxes(covar, 1, 2)))
 
-    T = _size("K", 0)
-    dU = _size("K", 1)
-    dX = _size("K", 2)
+    @property
+    def T(self) -> int:
+        return self.K.shape[0]
+
+    @property
+    def dU(self) -> int:
+        return self.K.shape[1]
+
+    @property
+    def dX(self) -> int:
+        return self.K.shape[2]
 
     @cached_property
     def chol(self) -> np.ndarray:
@@ -134,8 +137,13 @@ class LinearGaussianDynamics(_Arrays):
         check_pd("x0_covar", x0_covar, semi=True)
         self._store(Fm, fv, 0.5 * (covar + np.swapaxes(covar, 1, 2)), x0_mean, 0.5 * (x0_covar + x0_covar.T))
 
-    T = _size("Fm", 0, plus=1)
-    dX = _size("Fm", 1)
+    @property
+    def T(self) -> int:
+        return self.Fm.shape[0] + 1
+
+    @property
+    def dX(self) -> int:
+        return self.Fm.shape[1]
 
     @property
     def dU(self) -> int:
@@ -162,7 +170,9 @@ class QuadraticCost(_Arrays):
         check_shape("cc", cc, (T,))
         self._store(0.5 * (Cm + np.swapaxes(Cm, 1, 2)), cv, cc)
 
-    T = _size("Cm", 0)
+    @property
+    def T(self) -> int:
+        return self.Cm.shape[0]
 
     def evaluate(self, Z: np.ndarray) -> np.ndarray:
         """Cost of z-trajectories Z [..., T, dZ]; returns [..., T]."""

@@ -266,8 +266,13 @@ class QuadraticObsCost(Cost):
             raise ValueError(f"R: expected a scalar, [dU] or [dU, dU], got shape {list(R.shape)}")
         self.R = R
 
-    Q = property(lambda self: self._state.Q)
-    target = property(lambda self: self._state.target)
+    @property
+    def Q(self) -> np.ndarray:
+        return self._state.Q
+
+    @property
+    def target(self) -> np.ndarray:
+        return self._state.target
 
     def __repr__(self) -> str:
         return f"QuadraticObsCost(dX={self.dX}, dU={self.dU}, R shape={list(self.R.shape)})"

@@ -136,8 +136,13 @@ class GaussianPolicy(nn.Module):
         self.register_buffer("normalized", torch.zeros((), dtype=torch.bool))
         self._cache: dict[str, np.ndarray] | None = None
 
-    dO = property(lambda self: self.spec.dO)
-    dU = property(lambda self: self.spec.dU)
+    @property
+    def dO(self) -> int:
+        return self.spec.dO
+
+    @property
+    def dU(self) -> int:
+        return self.spec.dU
 
     @property
     def is_normalized(self) -> bool:
@@ -162,10 +167,18 @@ class GaussianPolicy(nn.Module):
         """The action covariance, [dU, dU] (a copy)."""
         return self._numpy()["covar"].copy()
 
-    # The Cholesky factor, precision and log-determinant of the covariance (cached until :meth:`changed`).
-    chol = property(lambda self: self._numpy()["chol"])
-    inv_covar = property(lambda self: self._numpy()["inv_covar"])
-    logdet_covar = property(lambda self: self._numpy()["logdet"])
+    @property
+    def chol(self) -> np.ndarray:
+        """The covariance's Cholesky factor, [dU, dU] (cached until :meth:`changed`)."""
+        return self._numpy()["chol"]
+
+    @property
+    def inv_covar(self) -> np.ndarray:
+        return self._numpy()["inv_covar"]
+
+    @property
+    def logdet_covar(self) -> float:
+        return self._numpy()["logdet"]
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Mean action for observations [..., dO] (a tensor); returns [..., dU]."""
