@@ -20,7 +20,7 @@ import numbers
 import numpy as np
 from scipy.linalg import lapack
 
-from gpskit._checks import as_array, check_pd, check_shape
+from gpskit._checks import as_array, check_integer, check_pd, check_shape
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _TINY = 10.0 * np.finfo(np.float64).eps
@@ -38,18 +38,6 @@ def _augment(X: np.ndarray, shift: np.ndarray) -> np.ndarray:
     np.subtract(X, shift, out=Xa[:, :-1])
     Xa[:, -1] = 1.0
     return Xa
-
-
-def check_int(name: str, value, lo: int, hi: int | None = None) -> int:
-    """Return ``value`` as an int in [lo, hi], else raise ``ValueError`` naming ``name``."""
-    ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
-    if ok:
-        value = int(value)
-        ok = value >= lo and (hi is None or value <= hi)
-    if not ok:
-        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
-        raise ValueError(f"{name}: expected an integer {rng}, got {value!r}")
-    return value
 
 
 def check_float(name: str, value, lo: float, *, strict: bool) -> float:
@@ -81,8 +69,8 @@ class GaussianMixture:
 
     def __init__(self, reg_covar: float = 1e-6, seed: int = 0, kmeans_iterations: int = 20):
         self.reg_covar = check_float("reg_covar", reg_covar, 0.0, strict=True)
-        self.seed = check_int("seed", seed, 0)
-        self.kmeans_iterations = check_int("kmeans_iterations", kmeans_iterations, 0)
+        self.seed = check_integer("seed", seed, 0)
+        self.kmeans_iterations = check_integer("kmeans_iterations", kmeans_iterations, 0)
         self.weights_: np.ndarray | None = None
         self.means_: np.ndarray | None = None
         self.covars_: np.ndarray | None = None
@@ -163,8 +151,8 @@ class GaussianMixture:
         """
         X = as_array("points", points, 2)
         n, D = X.shape
-        K = check_int("n_components", n_components, 1)
-        max_iter = check_int("max_iter", max_iter, 1)
+        K = check_integer("n_components", n_components, 1)
+        max_iter = check_integer("max_iter", max_iter, 1)
         tol = check_float("tol", tol, 0.0, strict=False)
         if weights is None:
             w = np.ones(n)

@@ -13,9 +13,9 @@ from typing import Literal, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from gpskit._checks import as_array, check_ints, check_literal, check_positive
+from gpskit._checks import as_array, check_integer, check_ints, check_literal, check_positive
 from gpskit.dynamics.fit import check_samples, transition_points
-from gpskit.dynamics.gmm import GaussianMixture, check_float, check_int
+from gpskit.dynamics.gmm import GaussianMixture, check_float
 
 _STATE_VERSION = 1
 
@@ -44,14 +44,14 @@ class MixturePrior:
 
     def _configure(self, *, max_clusters, min_points_per_cluster, max_trajectories, strength,
                    em_iterations, em_tol, reg_covar, seed) -> None:
-        self.max_clusters = check_int("max_clusters", max_clusters, 1)
-        self.min_points_per_cluster = check_int("min_points_per_cluster", min_points_per_cluster, 1)
-        self.max_trajectories = check_int("max_trajectories", max_trajectories, 1)
+        self.max_clusters = check_integer("max_clusters", max_clusters, 1)
+        self.min_points_per_cluster = check_integer("min_points_per_cluster", min_points_per_cluster, 1)
+        self.max_trajectories = check_integer("max_trajectories", max_trajectories, 1)
         self.strength = check_float("strength", strength, 0.0, strict=True)
-        self.em_iterations = check_int("em_iterations", em_iterations, 1)
+        self.em_iterations = check_integer("em_iterations", em_iterations, 1)
         self.em_tol = check_float("em_tol", em_tol, 0.0, strict=False)
         self.reg_covar = check_float("reg_covar", reg_covar, 0.0, strict=True)
-        self.seed = check_int("seed", seed, 0)
+        self.seed = check_integer("seed", seed, 0)
 
     def _config(self) -> dict:
         names = ("max_clusters", "min_points_per_cluster", "max_trajectories", "strength", "em_iterations", "em_tol",
