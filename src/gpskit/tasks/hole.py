@@ -9,6 +9,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
+from gpskit._checks import check_integer
 from gpskit.tasks.base import Recommended
 from gpskit.tasks.peg import HOLE_DEPTH, HOLE_HALF_WIDTH, Peg2D, Peg3D, PegTask
 from gpskit.tasks.physics import load_spec
@@ -90,9 +91,8 @@ class _HoleMixin:
 
     def sample_holes(self, K: int, rng: np.random.Generator | int | None = None) -> np.ndarray:
         """K hole positions drawn uniformly from the region, [K, n_hole]."""
-        if not isinstance(K, (int, np.integer)) or K < 1:
-            raise ValueError(f"K: expected an integer >= 1, got {K!r}")
-        return self._sample_offsets(int(K), np.random.default_rng(rng)) + np.asarray(self.NOMINAL)
+        K = check_integer("K", K, 1)
+        return self._sample_offsets(K, np.random.default_rng(rng)) + np.asarray(self.NOMINAL)
 
     def in_region(self, holes) -> np.ndarray:
         """Whether each hole position [K, n_hole] lies in the region (boundary included)."""

@@ -9,6 +9,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from gpskit._checks import check_integer
 from gpskit.tasks.base import Task
 from gpskit.tasks.physics import Physics, check_sane, load_asset, mujoco
 
@@ -25,12 +26,8 @@ class MujocoTask(Task):
                  axes: Sequence[int], qpos0: Sequence[Sequence[float]],
                  qvel0: Sequence[Sequence[float]] | None = None, name: str | None = None):
         m = load_asset(model) if isinstance(model, str) else model
-        if int(T) < 2:
-            raise ValueError(f"T: expected an integer >= 2, got {T!r}")
-        if int(substeps) < 1:
-            raise ValueError(f"substeps: expected an integer >= 1, got {substeps!r}")
-        self.T = int(T)
-        self.substeps = int(substeps)
+        self.T = check_integer("T", T, 2)
+        self.substeps = check_integer("substeps", substeps, 1)
         self.dt = self.substeps * float(m.opt.timestep)
         self.name = name or getattr(self, "name", m.names.split(b"\0", 1)[0].decode() or "mujoco")
         self.physics = Physics(m, name=self.name)
