@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Literal
 
-from gpskit._checks import check_ints, check_literal, check_nonnegative, check_positive
+from gpskit._checks import check_integer, check_ints, check_literal, check_nonnegative, check_positive
 from gpskit.algorithms import ALGORITHMS
 from gpskit.algorithms.gps import GPSConfig
 from gpskit.algorithms.lqr_flm import LQRFLMConfig
@@ -60,8 +60,7 @@ class GymConfig:
         parse_seeds(self.seeds)
         parse_kwargs(self.kwargs)
         check_literal(self, "terminate", prefix="gym.")
-        if not isinstance(self.steps, int) or isinstance(self.steps, bool) or self.steps < 0:
-            raise ValueError(f"gym.steps: expected an integer >= 0, got {self.steps!r}")
+        check_integer("gym.steps", self.steps, 0)
         if isinstance(self.smooth, bool) or not isinstance(self.smooth, (int, float)) \
                 or not 0 <= self.smooth < float("inf"):
             raise ValueError(f"gym.smooth: expected a finite number >= 0, got {self.smooth!r}")
