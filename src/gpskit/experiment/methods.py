@@ -11,6 +11,7 @@ samples 20, iLQG 1). A sweep is ``SECTION.FIELD=V1,V2,...`` (``reps.epsilon=0.5,
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import typing
 from dataclasses import dataclass
@@ -56,16 +57,12 @@ def parse_value(where: str, cls, name: str, text: str):
             return False
         raise CompareError(f"{where}: {text!r} is not a boolean (true/false)")
     if hint in (int, float):
-        try:
+        with contextlib.suppress(ValueError):
             return hint(text)
-        except ValueError:
-            try:
-                v = float(text)
-            except ValueError:
-                v = None
-            if hint is int and v is not None and v.is_integer():
-                return int(v)
-            raise CompareError(f"{where}: {text!r} is not {'an integer' if hint is int else 'a number'}") from None
+        with contextlib.suppress(ValueError):
+            if hint is int and float(text).is_integer():     # 1e3, 100.0
+                return int(float(text))
+        raise CompareError(f"{where}: {text!r} is not {'an integer' if hint is int else 'a number'}")
     return text
 
 
