@@ -13,7 +13,7 @@ from typing import Literal, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from gpskit._checks import as_array, check_integer, check_ints, check_literal, check_positive
+from gpskit._checks import as_array, check_integer, check_ints, check_literal, check_nonnegative, check_positive
 from gpskit.dynamics.fit import check_samples, transition_points
 from gpskit.dynamics.gmm import GaussianMixture, check_float
 
@@ -199,8 +199,7 @@ class DynamicsConfig:
     """Strength of the normal-inverse-Wishart dynamics prior."""
 
     def __post_init__(self):
-        if isinstance(self.regularization, bool) or not self.regularization >= 0:
-            raise ValueError(f"regularization: expected a non-negative number, got {self.regularization!r}")
+        check_nonnegative(self, ("regularization",))
         check_literal(self, "prior")
         check_ints(self, (("prior_max_clusters", 1), ("prior_min_points", 1), ("prior_max_trajectories", 1)))
         check_positive(self, ("prior_strength",))
