@@ -24,7 +24,7 @@ from gpskit.experiment.config import (GYM_PREFIX, GymConfig, RunConfig, field_do
                                       is_inline, recommended_settings)
 from gpskit.experiment.methods import DEFAULT_ALGOS, parse_counts, parse_methods, parse_sweeps
 from gpskit.sampling import WorkersLostError
-from gpskit.tasks.base import Recommended, RenderError, SimulationError
+from gpskit.tasks.base import Recommended, RenderError, SimulationError, Task
 from gpskit.tasks.registry import TASKS, task_class
 from gpskit.threads import DEFAULT, ENV, set_threads, threads_from_env
 
@@ -393,13 +393,10 @@ def _compare(args) -> int:
     t0 = time.perf_counter()
     with ray_session(args.ray_address or args.ray or None, what="--ray") if on_ray else contextlib.nullcontext():
         result = run_compare(spec)
-    if is_gym_task(spec.task):
-        label, levels = "final distance", ()
-    else:
-        cls = task_class(spec.task)
-        label, levels = cls.distance_label, cls.distance_levels
+    cls = Task if is_gym_task(spec.task) else task_class(spec.task)     # a GymTask keeps Task's label and levels
     figure = plot_comparison(result["rows"], spec.out / "comparison.png",
-                             title=f"{spec.task}: distance against real samples", ylabel=label, levels=levels)
+                             title=f"{spec.task}: distance against real samples", ylabel=cls.distance_label,
+                             levels=cls.distance_levels)
     print(summary_markdown(result["summary"]))
     if result["chosen"]:
         print("chosen by the sweeps: " + json.dumps(result["chosen"]))
