@@ -117,12 +117,11 @@ def plot_policy_holes(task, mean_X: np.ndarray, noisy_X: Sequence[np.ndarray], d
     rows = -(-len(picks) // cols)
     per = 2 if top else 1
     fig, axes = plt.subplots(per * rows, cols, figsize=(3.0 * cols, (5.6 if top else 3.0) * rows), squeeze=False)
-    for ax in axes.ravel():
-        ax.set_visible(False)
+    for (r, col), ax in np.ndenumerate(axes):        # the panels of hole j are in row per * (j // cols)
+        ax.set_visible((r // per) * cols + col < len(picks))
     for j, c in enumerate(picks):
         r0, col = per * (j // cols), j % cols
         ax = axes[r0, col]
-        ax.set_visible(True)
         for line in task.outline(int(c)):
             ax.plot(line[:, 0], line[:, 1], color="0.3", lw=1.2)
         for x in noisy_X[c]:
@@ -138,7 +137,6 @@ def plot_policy_holes(task, mean_X: np.ndarray, noisy_X: Sequence[np.ndarray], d
         ax.tick_params(labelsize=7)
         if top:
             ax = axes[r0 + 1, col]
-            ax.set_visible(True)
             tip = np.asarray(task.tip_index)
             w = 0.06
             ax.plot(holes[c, 0] + np.array([-w, w, w, -w, -w]), holes[c, 1] + np.array([-w, -w, w, w, -w]),
