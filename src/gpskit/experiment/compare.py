@@ -258,8 +258,7 @@ def _run_on_ray(spec: CompareSpec, jobs: list[Job], done) -> None:
 
 def run_sweeps(spec: CompareSpec, report) -> tuple[dict[str, dict], list[dict]]:
     """Run the sweeps; returns {method label: chosen overrides} and the sweep rows."""
-    sweep_csv = spec.out / "sweep.csv"
-    earlier = {(str(r.get("variant")), int(r["seed"])): r for r in read_csv(sweep_csv)} if sweep_csv.exists() else {}
+    earlier = _earlier_rows(spec.out / "sweep.csv", "variant")
     jobs, grids = [], []
     for m in spec.methods:
         grid = spec.sweeps.get(m.section)
@@ -319,15 +318,13 @@ def run_compare(spec: CompareSpec, report=print) -> dict:
     if sweep_rows:
         write_csv(spec.out / "sweep.csv", sweep_rows)
         write_json(spec.out / "chosen.json", chosen)
-    final_methods, jobs = [], []
+    final, jobs = {}, []           # {method label: the method with the sweeps' choice}
     for m in spec.methods:
-        fm = m.with_overrides(chosen.get(m.label, {}))
-        final_methods.append((m, fm))
+        fm = final[m.label] = m.with_overrides(chosen.get(m.label, {}))
         for seed in range(spec.count("seeds", m)):
             jobs.append(Job((m.label, seed), spec.out / "runs" / fm.slug / f"seed{seed}",
                             run_config(spec, fm, seed, spec.count("budget", m))))
-    labels = {m.label: fm.label for m, fm in final_methods}
-    earlier_runs = _read_runs_csv(spec.out / "runs.csv")
+    earlier_runs = _earlier_rows(spec.out / "runs.csv", "algo")
     results: dict[tuple, tuple[list[dict], float, str]] = {}
 
     def write_tables():
@@ -348,22 +345,22 @@ def run_compare(spec: CompareSpec, report=print) -> dict:
     def finished(job, run_rows, wall, what):
         label, seed = job.key
         results[job.key] = (run_rows, wall, what)
-        report(f"{labels[label]} seed {seed}: {run_rows[-1]['samples']} samples, final distance "
+        report(f"{final[label].label} seed {seed}: {run_rows[-1]['samples']} samples, final distance "
                f"{_final(run_rows):.3f} ({what}, {wall:.0f} s)")
         write_tables()
 
     run_jobs(spec, jobs, finished)
     rows, runs = write_tables()
     failed = Counter(r["algo"] for r in runs if r["status"].startswith("failed"))
-    summary = summarize(rows, {m.label: fm for m, fm in final_methods}, failed)
+    summary = summarize(rows, final, failed)
     write_csv(spec.out / "summary.csv", summary)
     (spec.out / "summary.md").write_text(summary_markdown(summary) + "\n")
     return {"csv": spec.out / "comparison.csv", "rows": rows, "summary": summary, "chosen": chosen}
 
 
-def _read_runs_csv(path: Path) -> dict:
-    """{(algo, seed): row} of a runs.csv written by an earlier call (empty when there is none)."""
-    return {(str(r["algo"]), int(r["seed"])): r for r in read_csv(path)} if path.exists() else {}
+def _earlier_rows(path: Path, name: str) -> dict:
+    """{(row[name], seed): row} of a runs.csv or sweep.csv an earlier call wrote (empty when there is none)."""
+    return {(str(r.get(name)), int(r["seed"])): r for r in read_csv(path)} if path.exists() else {}
 
 
 def _merge_runs_csv(path: Path, runs: list[dict], old: dict) -> None:
