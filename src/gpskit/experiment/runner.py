@@ -14,6 +14,7 @@ from typing import Callable
 import numpy as np
 
 from gpskit.algorithms import ALGORITHMS
+from gpskit.algorithms.base import Algorithm
 from gpskit.experiment.config import (GYM_PREFIX, RunConfig, config_digest, config_file_dict, from_dict, is_gym_task,
                                       to_dict, with_earlier_settings)
 from gpskit.experiment.storage import (RunDirError, csv_text, inside, load_npz, read_csv, read_json,
@@ -75,6 +76,10 @@ def make_task_factory(cfg: RunConfig) -> Callable[[], Task]:
                                  env_kwargs=parse_kwargs(g.kwargs), steps=g.steps, smooth=g.smooth,
                                  terminate=g.terminate)
     return functools.partial(make_task, cfg.task)
+
+
+def make_algorithm(cfg: RunConfig, task: Task) -> Algorithm:
+    return ALGORITHMS[cfg.algo](cfg.algo_config, task)
 
 
 def initial_controllers(cfg: RunConfig, task: Task):
@@ -153,7 +158,7 @@ class Run:
         #: Digest of the deciding settings as config.json holds them (see _check_ties).
         self.config_sha256 = config_digest(to_dict(cfg)) if config_sha256 is None else config_sha256
         self.task = make_task_factory(cfg)()
-        self.algo = ALGORITHMS[cfg.algo](cfg.algo_config, self.task)
+        self.algo = make_algorithm(cfg, self.task)
         self.rows: list[dict] = []
         self.state = None
         self.lock = RunLock(self.path)
