@@ -20,7 +20,7 @@ import numbers
 import numpy as np
 from scipy.linalg import lapack
 
-from gpskit._checks import as_array, check_integer, check_pd, check_shape
+from gpskit._checks import as_array, check_integer, check_pd
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _TINY = 10.0 * np.finfo(np.float64).eps
@@ -96,8 +96,7 @@ class GaussianMixture:
         check_pd("covars", covars)
         if K < 1 or np.any(weights < 0) or abs(weights.sum() - 1.0) > 1e-8:
             raise ValueError(f"weights: expected K >= 1 non-negative weights summing to 1, got {weights}")
-        shift = weights @ means if shift is None else as_array("shift", shift, 1)
-        check_shape("shift", shift, (D,))
+        shift = weights @ means if shift is None else as_array("shift", shift, shape=(D,))
         gmm._set_params(weights, means, 0.5 * (covars + np.swapaxes(covars, 1, 2)), shift)
         return gmm
 
@@ -113,14 +112,11 @@ class GaussianMixture:
     def from_state_dict(cls, d) -> "GaussianMixture":
         """Inverse of :meth:`state_dict`; evaluates bit-for-bit like the saved mixture."""
         gmm = cls(reg_covar=float(d["reg_covar"]), seed=int(d["seed"]), kmeans_iterations=int(d["kmeans_iterations"]))
-        weights = as_array("weights", d["weights"], 1)
         means = as_array("means", d["means"], 2)
-        covars = as_array("covars", d["covars"], 3)
-        shift = as_array("shift", d["shift"], 1)
         K, D = means.shape
-        check_shape("weights", weights, (K,))
-        check_shape("covars", covars, (K, D, D))
-        check_shape("shift", shift, (D,))
+        weights = as_array("weights", d["weights"], shape=(K,))
+        covars = as_array("covars", d["covars"], shape=(K, D, D))
+        shift = as_array("shift", d["shift"], shape=(D,))
         gmm._set_params(weights.copy(), means.copy(), covars.copy(), shift.copy())
         gmm.n_iter_ = int(d["n_iter"])
         gmm.converged_ = bool(d["converged"])
