@@ -9,7 +9,7 @@ from functools import cached_property
 
 import numpy as np
 
-from gpskit._checks import as_array, check_pd, check_shape, check_symmetric
+from gpskit._checks import as_array, check_pd, check_symmetric
 
 
 class _Arrays:
@@ -166,8 +166,7 @@ class QuadraticCost(_Arrays):
             raise ValueError(f"Cm: expected shape [T, dX+dU, dX+dU], got {list(Cm.shape)}")
         check_symmetric("Cm", Cm)
         cv = as_array("cv", self.cv, shape=(T, dZ))
-        cc = np.zeros(T) if self.cc is None else as_array("cc", self.cc, 1)
-        check_shape("cc", cc, (T,))
+        cc = np.zeros(T) if self.cc is None else as_array("cc", self.cc, shape=(T,))
         self._store(0.5 * (Cm + np.swapaxes(Cm, 1, 2)), cv, cc)
 
     @property
