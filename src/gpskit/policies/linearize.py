@@ -57,9 +57,7 @@ class PolicyPrior(MixturePrior):
 
     def update(self, X, U) -> "PolicyPrior":
         X = as_array("X", X, 3)
-        U = as_array("U", U, 3)
-        if U.shape[:2] != X.shape[:2]:
-            raise ValueError(f"U: expected shape [{X.shape[0]}, {X.shape[1]}, dU], got {list(U.shape)}")
+        U = as_array("U", U, shape=X.shape[:2] + (None,))
         pts = np.concatenate([X, U], axis=2)
         if self.n_trajectories and pts.shape[1:] != self._buffer.shape[1:]:
             raise ValueError(f"X, U: expected [*, {self._buffer.shape[1]}, D={self._buffer.shape[2]}] as in "
@@ -92,11 +90,9 @@ def fit_policy_linearization(X, U, policy_covar, prior: PolicyPrior | None = Non
     actions U [N, T, dU], as :func:`gpskit.dynamics.fit_dynamics` fits dynamics. The fit's residual
     is the error of a linear mean, not policy noise, and is left out (docs/gps.md, "MDGPS")."""
     X = as_array("X", X, 3)
-    U = as_array("U", U, 3)
     N, T, dX = X.shape
+    U = as_array("U", U, shape=(N, T, None))
     dU = U.shape[2]
-    if U.shape[:2] != (N, T):
-        raise ValueError(f"U: expected shape [{N}, {T}, dU], got {list(U.shape)}")
     policy_covar = as_array("policy_covar", policy_covar, shape=(dU, dU))
     Z = np.concatenate([X, U], axis=2).transpose(1, 0, 2)         # [T, N, D]
     mu_emp = Z.mean(axis=1)
