@@ -190,8 +190,7 @@ def posterior(Zn: np.ndarray, Yn: np.ndarray, hyp: GPHyper, std: Standardizer, i
         return GPPosterior(Zt, beta, iK, le, lf, ln, std)
     idx = np.sort(rng.choice(n, size=inducing, replace=False))
     Zu = Zt[idx]
-    M = inducing
-    jitter = 1e-6 * torch.exp(2 * lf)[:, None, None] * torch.eye(M, dtype=DT)
+    jitter = 1e-6 * torch.exp(2 * lf)[:, None, None] * torch.eye(inducing, dtype=DT)
     Kzz = se_kernel(Zu, Zu, le, lf) + jitter
     Kzx = se_kernel(Zu, Zt, le, lf)                                        # [E, M, n]
     A = Kzz + (Kzx @ Kzx.transpose(1, 2)) / sn2[:, None, None]
