@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -451,3 +454,15 @@ def test_process_pool_sampling_matches_serial():
     np.testing.assert_array_equal(serial.X, parallel.X)
     np.testing.assert_array_equal(serial.distance, parallel.distance)
     assert serial.failed_seeds == ()
+
+
+@pytest.mark.parametrize("name", sorted(n for n in TASKS if n != "pointmass"))    # pointmass: numpy, no MuJoCo
+def test_task_module_loaded_first_leaves_mujoco_headless(name):
+    """Whichever task module a process loads first, gpskit's MUJOCO_GL default is set before MuJoCo
+    is imported (task modules get mujoco through gpskit.tasks.physics), so a headless machine renders."""
+    module = TASKS[name].split(":")[0]
+    code = f"import importlib; importlib.import_module({module!r}); import mujoco; print(mujoco.GLContext.__module__)"
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "mujoco.egl"

@@ -7,12 +7,11 @@ from __future__ import annotations
 
 from typing import Sequence
 
-import mujoco
 import numpy as np
 
 from gpskit.tasks.base import Recommended
 from gpskit.tasks.mujoco_task import MujocoTask
-from gpskit.tasks.physics import load_asset
+from gpskit.tasks.physics import load_asset, mujoco
 
 BALL_RADIUS = 0.04
 #: Top of the basket's floor above the table, half the inner width, top of the walls.

@@ -6,13 +6,12 @@ from __future__ import annotations
 
 from typing import Sequence
 
-import mujoco
 import numpy as np
 
 from gpskit._checks import check_integer
 from gpskit.tasks.base import Recommended
 from gpskit.tasks.peg import HOLE_DEPTH, HOLE_HALF_WIDTH, Peg2D, Peg3D, PegTask
-from gpskit.tasks.physics import load_spec
+from gpskit.tasks.physics import load_spec, mujoco
 
 
 class _HoleMixin:
