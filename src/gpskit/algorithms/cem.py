@@ -25,9 +25,8 @@ class CEMConfig(EpisodicConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        check_number(self, "elite_fraction", lo=0.0, hi=1.0, strict=True)
+        check_number(self, "elite_fraction", "noise_decay", lo=0.0, hi=1.0, strict=True)
         check_number(self, "extra_noise", lo=0.0)
-        check_number(self, "noise_decay", lo=0.0, hi=1.0, strict=True)
 
 
 class CEM(EpisodicAlgorithm):

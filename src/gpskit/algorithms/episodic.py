@@ -213,19 +213,19 @@ class EpisodicConfig:
     def __post_init__(self):
         check_literal(self, "weighting")
         check_number(self, "prior_strength", lo=0.0)
-        check_number(self, "state_ridge", lo=0.0, strict=True)
-        check_number(self, "min_var", lo=0.0, strict=True)
+        check_number(self, "state_ridge", "min_var", lo=0.0, strict=True)
 
 
-def check_number(cfg, name: str, lo: float | None = None, hi: float | None = None, strict: bool = False) -> None:
-    """Refuse a non-numeric or out-of-range field by name."""
-    v = getattr(cfg, name)
-    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
-        raise ValueError(f"{name}: expected a finite number, got {v!r}")
-    if lo is not None and (v <= lo if strict else v < lo):
-        raise ValueError(f"{name}: expected a number {'>' if strict else '>='} {lo}, got {v!r}")
-    if hi is not None and v > hi:
-        raise ValueError(f"{name}: expected a number <= {hi}, got {v!r}")
+def check_number(cfg, *names: str, lo: float | None = None, hi: float | None = None, strict: bool = False) -> None:
+    """Refuse non-numeric or out-of-range fields by name (``strict``: above ``lo``, not at it)."""
+    for name in names:
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+            raise ValueError(f"{name}: expected a finite number, got {v!r}")
+        if lo is not None and (v <= lo if strict else v < lo):
+            raise ValueError(f"{name}: expected a number {'>' if strict else '>='} {lo}, got {v!r}")
+        if hi is not None and v > hi:
+            raise ValueError(f"{name}: expected a number <= {hi}, got {v!r}")
 
 
 # ---------------------------------------------------------------------------------- algorithm

@@ -43,13 +43,10 @@ class ILQGConfig:
     """Action variance of the controller the runner samples (tiny: the nominal trajectory)."""
 
     def __post_init__(self):
-        for name in ("mu_init", "mu_min"):
-            check_number(self, name, lo=0.0)
-        check_number(self, "mu_max", lo=0.0, strict=True)
+        check_number(self, "mu_init", "mu_min", lo=0.0)
+        check_number(self, "mu_max", "fd_eps", "action_var", lo=0.0, strict=True)
         check_number(self, "mu_factor", lo=1.0, strict=True)
         check_ints(self, (("line_search", 1),))
-        check_number(self, "fd_eps", lo=0.0, strict=True)
-        check_number(self, "action_var", lo=0.0, strict=True)
         if self.mu_min > self.mu_max:
             raise ValueError(f"mu_min: must not exceed mu_max ({self.mu_max}), got {self.mu_min}")
 

@@ -55,8 +55,7 @@ class PILCOConfig:
         check_ints(self, (("inducing", 1), ("max_data", 1), ("hyp_points", 2), ("hyp_iterations", 0),
                           ("policy_iterations", 1)))
         check_number(self, "cost_width", lo=0.0, strict=True)
-        check_number(self, "action_weight", lo=0.0)
-        check_number(self, "action_var", lo=0.0)
+        check_number(self, "action_weight", "action_var", lo=0.0)
 
 
 @dataclass(eq=False)
