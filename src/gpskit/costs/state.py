@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-from gpskit._checks import as_array, check_pd, check_shape
+from gpskit._checks import as_array, check_pd
 from gpskit.costs.base import Cost, CostDerivatives
 from gpskit.costs.ramps import _check_nonneg, _check_ramp, _check_xu, _ramped, _zeros_derivs
 
@@ -143,14 +143,7 @@ class StateQuadraticCost(Cost):
         check_pd("Q", Q, semi=True)
         self.Q = 0.5 * (Q + Q.T)
         self.dX = Q.shape[0]
-        tgt = as_array("target", target)
-        if tgt.ndim == 1:
-            check_shape("target", tgt, (self.dX,))
-        elif tgt.ndim == 2:
-            check_shape("target", tgt, (None, self.dX))
-        else:
-            raise ValueError(f"target: expected shape [{self.dX}] or [T, {self.dX}], got {list(tgt.shape)}")
-        self.target = tgt
+        self.target = _check_target("target", target, self.dX)
         self.ramp = _check_ramp(ramp)
 
     def __repr__(self) -> str:
