@@ -7,9 +7,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from gpskit._checks import as_array, check_integer
+from gpskit._checks import check_integer
 from gpskit.costs.base import Cost, CostDerivatives
-from gpskit.costs.ramps import _check_nonneg, _check_xu, _zeros_derivs
+from gpskit.costs.ramps import _check_xu, _per_item, _zeros_derivs
 
 
 class CostSum(Cost):
@@ -23,17 +23,8 @@ class CostSum(Cost):
         for i, c in enumerate(costs):
             if not isinstance(c, Cost):
                 raise ValueError(f"costs[{i}]: expected a gpskit.costs.Cost, got {type(c).__name__}")
-        if weights is None:
-            w = np.ones(len(costs))
-        else:
-            w = as_array("weights", weights)
-            if w.ndim == 0:
-                w = np.full(len(costs), float(w))
-            if w.shape != (len(costs),):
-                raise ValueError(f"weights: expected one weight per cost ({len(costs)}), got shape {list(w.shape)}")
-            _check_nonneg("weights", w)
         self.costs = costs
-        self.weights = w
+        self.weights = np.ones(len(costs)) if weights is None else _per_item("weights", weights, len(costs), "cost")
 
     def __repr__(self) -> str:
         return f"CostSum({self.costs!r}, weights={self.weights.tolist()})"

@@ -53,6 +53,19 @@ def _check_nonneg(name: str, arr: np.ndarray) -> None:
         raise ValueError(f"{name}: must be >= 0, got {arr[i] if arr.ndim else float(arr):.6g}{where}")
 
 
+def _per_item(name: str, value, n: int, item: str = "point", positive: bool = False) -> np.ndarray:
+    """A scalar or one value per ``item`` (``n`` of them), finite and >= 0 (> 0 with ``positive``)."""
+    arr = as_array(name, value)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ValueError(f"{name}: expected a scalar or one value per {item} ({n}), got shape {list(arr.shape)}")
+    _check_nonneg(name, arr)
+    if positive and np.any(arr == 0):
+        raise ValueError(f"{name}: must be > 0, got {arr.tolist()}")
+    return arr
+
+
 def _check_ramp(ramp) -> np.ndarray | None:
     """Validate a constructor's ``ramp`` argument: None or a non-negative finite vector [T]."""
     if ramp is None:

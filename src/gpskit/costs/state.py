@@ -9,7 +9,7 @@ import numpy as np
 
 from gpskit._checks import as_array, check_pd
 from gpskit.costs.base import Cost, CostDerivatives
-from gpskit.costs.ramps import _check_nonneg, _check_ramp, _check_xu, _ramped, _zeros_derivs
+from gpskit.costs.ramps import _check_ramp, _check_xu, _per_item, _ramped, _zeros_derivs
 
 
 def _check_target(name: str, target, dim: int) -> np.ndarray:
@@ -47,19 +47,6 @@ def _check_index(name: str, idx, dX: int | None) -> np.ndarray:
     return arr.astype(np.intp)
 
 
-def _per_point(name: str, value, n: int, positive: bool = False) -> np.ndarray:
-    """A scalar or one value per point, finite and >= 0 (> 0 with ``positive``)."""
-    arr = as_array(name, value)
-    if arr.ndim == 0:
-        arr = np.full(n, float(arr))
-    if arr.shape != (n,):
-        raise ValueError(f"{name}: expected a scalar or one value per point ({n}), got shape {list(arr.shape)}")
-    _check_nonneg(name, arr)
-    if positive and np.any(arr == 0):
-        raise ValueError(f"{name}: must be > 0, got {arr.tolist()}")
-    return arr
-
-
 class StateTargetCost(Cost):
     """``l_t = ramp_t · Σ_p (½ w_l2 d_p² + ½ w_log log(d_p² + alpha))``, d_p = |x[points[p]] − targets[p]|
     (a target [dim], or [T, dim] moving with time; w_l2, w_log, alpha scalars or one per point); no
@@ -82,9 +69,9 @@ class StateTargetCost(Cost):
         self.targets = [_check_target(f"targets[{p}]", tgt, idx.shape[0])
                         for p, (idx, tgt) in enumerate(zip(self.points, targets))]
         n = len(self.points)
-        self.w_l2 = _per_point("w_l2", w_l2, n)
-        self.w_log = _per_point("w_log", w_log, n)
-        self.alpha = _per_point("alpha", alpha, n, positive=True)
+        self.w_l2 = _per_item("w_l2", w_l2, n)
+        self.w_log = _per_item("w_log", w_log, n)
+        self.alpha = _per_item("alpha", alpha, n, positive=True)
         self.ramp = _check_ramp(ramp)
         self.dX = None if dX is None else int(dX)
         self.gauss_newton = bool(gauss_newton)
@@ -183,8 +170,8 @@ class DistanceCost(Cost):
         if self.b is not None and self.b.shape != self.a.shape:
             raise ValueError(f"b: expected {self.a.shape[0]} indices like a, got {self.b.tolist()}")
         self.target = None if target is None else _check_target("target", target, self.a.shape[0])
-        self.weight = _per_point("weight", weight, 1)[0]
-        self.smooth = _per_point("smooth", smooth, 1)[0]
+        self.weight = _per_item("weight", weight, 1)[0]
+        self.smooth = _per_item("smooth", smooth, 1)[0]
         self.ramp = _check_ramp(ramp)
         self.dX = None if dX is None else int(dX)
         self._max_index = int(max(self.a.max(), -1 if self.b is None else self.b.max()))
