@@ -11,6 +11,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from gpskit._checks import check_integer
 from gpskit.tasks.base import SimulationError, Task
 from gpskit.threads import apply_threads, chosen_threads
 
@@ -144,14 +145,10 @@ class Sampler:
 
     def __init__(self, task_factory: Callable[[], Task], workers: int = 1, max_failures: int = 5,
                  max_worker_failures: int = MAX_WORKER_FAILURES):
-        if workers < 1:
-            raise ValueError(f"workers: expected an integer >= 1, got {workers}")
-        if max_worker_failures < 0:
-            raise ValueError(f"max_worker_failures: expected an integer >= 0, got {max_worker_failures}")
         self.task_factory = task_factory
-        self.workers = workers
+        self.workers = check_integer("workers", workers, 1)
         self.max_failures = max_failures
-        self.max_worker_failures = max_worker_failures
+        self.max_worker_failures = check_integer("max_worker_failures", max_worker_failures, 0)
         #: Workers that died during this sampler's life (each replaced, its rollouts redrawn).
         self.worker_failures = 0
         self._task: Task | None = None
