@@ -9,7 +9,7 @@ from typing import Literal
 
 import numpy as np
 
-from gpskit._checks import check_literal
+from gpskit._checks import as_array, check_literal
 from gpskit._arrays import stored_as
 from gpskit.algorithms.base import ControllerAlgorithm, Counters
 from gpskit.dynamics import GMMPrior
@@ -21,11 +21,9 @@ Weighting = Literal["episodic", "per-step"]
 
 # ---------------------------------------------------------------------------------- weights
 def _check_costs(costs) -> np.ndarray:
-    c = np.asarray(costs, dtype=np.float64)
+    c = as_array("costs", costs)
     if c.ndim < 1 or c.shape[-1] < 1:
         raise ValueError(f"costs: expected an array [..., N] with N >= 1, got shape {list(c.shape)}")
-    if not np.all(np.isfinite(c)):
-        raise ValueError("costs: contain NaN or inf")
     return c
 
 

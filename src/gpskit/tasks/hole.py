@@ -8,7 +8,7 @@ from typing import Sequence
 
 import numpy as np
 
-from gpskit._checks import check_integer
+from gpskit._checks import as_array, check_integer
 from gpskit.tasks.base import Recommended
 from gpskit.tasks.peg import HOLE_DEPTH, HOLE_HALF_WIDTH, Peg2D, Peg3D, PegTask
 from gpskit.tasks.physics import load_spec, mujoco
@@ -170,13 +170,11 @@ def _check_number(name: str, value, low: float, high: float, low_open: bool = Fa
 
 
 def _check_holes(holes, n_hole: int, name: str) -> np.ndarray:
-    holes = np.asarray(holes, dtype=float)
+    holes = as_array("holes", holes)
     if holes.ndim == 1 and n_hole == 1:
         holes = holes[:, None]
     if holes.ndim != 2 or holes.shape[1] != n_hole or len(holes) < 1:
         raise ValueError(f"holes: expected shape [n, {n_hole}] for {name}, got {list(holes.shape)}")
-    if not np.all(np.isfinite(holes)):
-        raise ValueError("holes: contain NaN or inf")
     return holes
 
 

@@ -9,7 +9,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from gpskit._checks import check_integer
+from gpskit._checks import as_array, check_integer
 from gpskit.tasks.base import Task
 from gpskit.tasks.physics import Physics, check_sane, load_asset, mujoco
 
@@ -39,14 +39,12 @@ class MujocoTask(Task):
         if self.axes.ndim != 1 or not np.all((self.axes >= 0) & (self.axes <= 2)):
             raise ValueError(f"axes: expected a sequence of 0, 1, 2, got {list(axes)!r}")
 
-        qpos0 = np.atleast_2d(np.asarray(qpos0, dtype=float))
+        qpos0 = np.atleast_2d(as_array("qpos0", qpos0))
         if qpos0.shape[1] != m.nq or len(qpos0) < 1:
             raise ValueError(f"qpos0: expected shape [n_conditions, {m.nq}], got {list(qpos0.shape)}")
-        qvel0 = np.zeros((len(qpos0), m.nv)) if qvel0 is None else np.atleast_2d(np.asarray(qvel0, dtype=float))
+        qvel0 = np.zeros((len(qpos0), m.nv)) if qvel0 is None else np.atleast_2d(as_array("qvel0", qvel0))
         if qvel0.shape != (len(qpos0), m.nv):
             raise ValueError(f"qvel0: expected shape [{len(qpos0)}, {m.nv}], got {list(qvel0.shape)}")
-        if not (np.all(np.isfinite(qpos0)) and np.all(np.isfinite(qvel0))):
-            raise ValueError("qpos0, qvel0: contain NaN or inf")
         self._qpos0, self._qvel0 = qpos0, qvel0
         self.n_conditions = len(qpos0)
 

@@ -8,6 +8,7 @@ from typing import Sequence
 
 import numpy as np
 
+from gpskit._checks import as_array
 from gpskit.tasks.base import Recommended
 from gpskit.tasks.mujoco_task import MujocoTask
 
@@ -51,9 +52,7 @@ class PegTask(MujocoTask):
     def __init__(self, *, q0: np.ndarray, hole_plane: np.ndarray, axes: Sequence[int], T: int,
                  substeps: int = 5, name: str | None = None):
         q0 = np.atleast_2d(np.asarray(q0, dtype=float))
-        hole_plane = np.asarray(hole_plane, dtype=float).reshape(-1, len(axes) - 1)
-        if not np.all(np.isfinite(hole_plane)):
-            raise ValueError("hole position: contains NaN or inf")
+        hole_plane = as_array("hole position", hole_plane).reshape(-1, len(axes) - 1)
         q0, hole_plane = _broadcast_conditions("q0", q0, "hole position", hole_plane)
         self._hole_plane = hole_plane
         super().__init__(self._model(), T=T, substeps=substeps, sites=(self.tip_site, self.point_site),
