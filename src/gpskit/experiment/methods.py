@@ -92,11 +92,9 @@ class Method:
 
 
 def parse_methods(spec: str) -> list[Method]:
-    """``ALGO[@N][:FIELD=VALUE...]`` entries separated by commas."""
-    if not spec or not spec.strip():
-        raise CompareError("--algos: expected at least one algorithm")
+    """``ALGO[@N][:FIELD=VALUE...]`` entries separated by commas (empty ones skipped)."""
     out: list[Method] = []
-    for item in spec.split(","):
+    for item in (spec or "").split(","):
         item = item.strip()
         if not item:
             continue
