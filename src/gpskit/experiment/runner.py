@@ -282,6 +282,7 @@ class Run:
         total = self.cfg.iterations if iterations is None else iterations
         n = self.cfg.samples_per_iteration
         self.lock.acquire()     # creates RUN/.lock: an unwritable run directory fails here, before any rollout
+        sampler = None
         try:
             inside(self.path, self.path / "samples" / "x").parent.mkdir(exist_ok=True)
             for tmp in remove_orphan_temporaries(self.path):
@@ -294,11 +295,7 @@ class Run:
                             self.threads_then, f" (give --threads {self.threads_then} to continue it exactly)"
                             if isinstance(self.threads_then, int) else "")
             sampler = make_sampler(self.cfg)
-        except BaseException:
-            self.lock.release()
-            raise
-        show = sys.stderr.isatty() if progress is None else progress
-        try:
+            show = sys.stderr.isatty() if progress is None else progress
             with _Progress(show, total, self.iteration, self.cfg) as bar:
                 while self.iteration < total:
                     it = self.iteration
@@ -327,7 +324,8 @@ class Run:
                      f"{self.path}` continues from it") if self.iteration else "no iteration had finished"
             raise WorkersLostError(f"{err}; stopped ({where})") from None
         finally:
-            sampler.close()
+            if sampler is not None:
+                sampler.close()
             self.lock.release()
         return self.rows
 
