@@ -56,9 +56,8 @@ class MDGPSConfig(PolicyAlgorithmConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        check_ints(self, (("augment", 0),))
         check_literal(self, "linearization")
-        check_ints(self, (("policy_prior_max_clusters", 1), ("policy_prior_min_points", 1),
+        check_ints(self, (("augment", 0), ("policy_prior_max_clusters", 1), ("policy_prior_min_points", 1),
                           ("policy_prior_max_trajectories", 1)))
         check_positive(self, ("policy_prior_strength", "augment_scale"))
 
