@@ -123,18 +123,14 @@ def task_differences(then: dict, now: dict, tol: float = 1e-9) -> list[str]:
     """The entries in which two task records (``Task.describe()``) differ, as readable lines."""
     out = []
     for key in sorted(set(then) | set(now)):
-        if key not in then or key not in now:
-            def show(record):
-                return repr(record[key]) if key in record else "absent"
-            out.append(f"{key}: {show(then)} in the run, {show(now)} now")
+        both = key in then and key in now
+        if both and (then[key] == now[key] or _numbers_close(then[key], now[key], tol)):
             continue
-        a, b = then[key], now[key]
-        if a == b or _numbers_close(a, b, tol):
-            continue
-        if key == "x0":
+        if both and key == "x0":
             out.append("x0: the initial states differ (start pose or hole positions)")
-        else:
-            out.append(f"{key}: {a!r} in the run, {b!r} now")
+            continue
+        a, b = (repr(record[key]) if key in record else "absent" for record in (then, now))
+        out.append(f"{key}: {a} in the run, {b} now")
     return out
 
 
