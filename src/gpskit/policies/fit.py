@@ -55,8 +55,7 @@ def fit_policy(policy: GaussianPolicy, O, U, P, w=None, *, epochs: int = 100, ba
     Adam starts afresh on every call, so checkpoints need no optimiser state."""
     O, U, P, w = _check(policy, O, U, P, w)
     for name, v, lo in (("epochs", epochs, 0), ("batch_size", batch_size, 1)):
-        if not isinstance(v, (int, np.integer)) or v < lo:
-            raise PolicyError(f"{name}: expected an integer >= {lo}, got {v!r}")
+        check_integer(name, v, lo)
     policy.set_normalization(O, U)
     M = O.shape[0]
     # Scale the loss to O(1) by the mean precision so that Adam's step size means the same thing
