@@ -135,16 +135,9 @@ class BasketTask(MujocoTask):
         """The cost shared by all conditions; raises when the conditions' targets differ (use :meth:`cost_for`)."""
         return self._shared_cost(self.targets, "targets")
 
-    def _final_ball(self, X: np.ndarray, condition: int | None) -> tuple[np.ndarray, int]:
-        X = np.asarray(X, dtype=float)
-        if X.ndim < 2 or X.shape[-1] != self.dX:
-            raise ValueError(f"X: expected shape [..., T, {self.dX}], got {list(X.shape)}")
-        c = (self._condition or 0) if condition is None else self.check_condition(condition)
-        return X[..., -1, self.ball_index], c
-
     def distance(self, X: np.ndarray, condition: int | None = None) -> np.ndarray:
         """The ball's distance to the target at the last step of X [..., T, dX] (default: the last reset's)."""
-        ball, c = self._final_ball(X, condition)
+        ball, c = self._final_points(X, self.ball_index, condition)
         return np.linalg.norm(ball - self.targets[c], axis=-1)
 
     def ball_inside(self, ball: np.ndarray, condition: int) -> np.ndarray:
@@ -203,7 +196,7 @@ class BasketIn(BasketTask):
 
     def success(self, X: np.ndarray, condition: int | None = None) -> np.ndarray:
         """Whether the ball lies inside the basket at the last step of X [..., T, dX]."""
-        ball, c = self._final_ball(X, condition)
+        ball, c = self._final_points(X, self.ball_index, condition)
         return self.ball_inside(ball, c)
 
 
@@ -227,7 +220,7 @@ class BasketOut(BasketTask):
 
     def success(self, X: np.ndarray, condition: int | None = None) -> np.ndarray:
         """Whether the ball lies within ``SUCCESS_RADIUS`` of the target at the last step."""
-        ball, c = self._final_ball(X, condition)
+        ball, c = self._final_points(X, self.ball_index, condition)
         return np.linalg.norm(ball - self.targets[c], axis=-1) < SUCCESS_RADIUS
 
 

@@ -93,6 +93,15 @@ class MujocoTask(Task):
                              "use task.cost_for(condition)")
         return self.cost_for(0)
 
+    def _final_points(self, X: np.ndarray, index, condition: int | None) -> tuple[np.ndarray, int]:
+        """``X[..., -1, index]`` of state trajectories X [..., T, dX], and ``condition`` (default:
+        the one of the last :meth:`reset`), for metrics and success tests."""
+        X = np.asarray(X, dtype=float)
+        if X.ndim < 2 or X.shape[-1] != self.dX:
+            raise ValueError(f"X: expected shape [..., T, {self.dX}], got {list(X.shape)}")
+        c = (self._condition or 0) if condition is None else self.check_condition(condition)
+        return X[..., -1, index], c
+
     def _configure(self, condition: int) -> None:
         """Change the model for ``condition`` (called by :meth:`reset` before the state is set)."""
 

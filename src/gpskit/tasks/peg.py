@@ -129,11 +129,8 @@ class PegTask(MujocoTask):
         """Distance from the peg tip to the bottom of the hole at the last step of X [..., T, dX]
         (0 fully inserted; above 0.5 with the tip outside the hole). ``condition`` defaults to
         the one of the last :meth:`reset` (they only differ when the hole moves)."""
-        X = np.asarray(X, dtype=float)
-        if X.ndim < 2 or X.shape[-1] != self.dX:
-            raise ValueError(f"X: expected shape [..., T, {self.dX}], got {list(X.shape)}")
-        c = (self._condition or 0) if condition is None else self.check_condition(condition)
-        return np.linalg.norm(X[..., -1, self.tip_index] - self.targets[c, 0], axis=-1)
+        tip, c = self._final_points(X, self.tip_index, condition)
+        return np.linalg.norm(tip - self.targets[c, 0], axis=-1)
 
     def success(self, X: np.ndarray, condition: int | None = None) -> np.ndarray:
         """Whether the peg is inserted at the last step of X [..., T, dX] (final distance < ``inserted_distance``)."""
