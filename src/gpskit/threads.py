@@ -9,6 +9,8 @@ import contextlib
 import os
 import sys
 
+from gpskit._checks import check_integer
+
 #: The environment variable the command reads when ``--threads`` is not given.
 ENV = "GPSKIT_THREADS"
 #: The command's count when neither ``--threads`` nor ``GPSKIT_THREADS`` is given.
@@ -21,13 +23,6 @@ ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_
 _chosen: int | None = None
 
 
-def check_threads(n, name: str = "threads") -> int:
-    """``n`` as an int >= 1; a ValueError naming ``name`` otherwise."""
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"{name}: expected an integer >= 1, got {n!r}")
-    return n
-
-
 def threads_from_env(default: int = DEFAULT) -> int:
     """The count ``GPSKIT_THREADS`` asks for, ``default`` when it is unset or empty."""
     text = os.environ.get(ENV, "").strip()
@@ -37,7 +32,7 @@ def threads_from_env(default: int = DEFAULT) -> int:
         n = int(text)
     except ValueError:
         raise ValueError(f"{ENV}: expected an integer >= 1, got {text!r}") from None
-    return check_threads(n, ENV)
+    return check_integer(ENV, n, 1)
 
 
 def set_threads(n: int) -> None:
@@ -45,7 +40,7 @@ def set_threads(n: int) -> None:
     those loaded (threadpoolctl, torch's pools; torch's inter-op count only before its first use)
     and, through the environment, those loaded later and child processes."""
     global _chosen
-    n = check_threads(n)
+    n = check_integer("threads", n, 1)
     for var in ENV_VARS:
         os.environ[var] = str(n)
     from threadpoolctl import threadpool_limits
