@@ -58,7 +58,7 @@ def load_gpskit(src: str | None) -> types.SimpleNamespace:
     """The modules this benchmark drives, from the gpskit on sys.path (``src`` None) or from the
     source tree ``src``, loaded under its own module objects so both can run in one process."""
     names = ("gpskit.algorithms.lqr_flm", "gpskit.dynamics", "gpskit.dynamics.prior", "gpskit.trajopt",
-             "gpskit.trajopt.lqr", "gpskit.costs", "gpskit.types", "gpskit.sampling")
+             "gpskit.trajopt.lqr", "gpskit.trajopt.step", "gpskit.costs", "gpskit.types", "gpskit.sampling")
     import importlib
 
     if src is None:
@@ -196,19 +196,23 @@ class Split:
     @contextlib.contextmanager
     def installed(self, cost):
         m = self.gp.lqr_flm
-        saved_mod = {n: getattr(m, n) for n in ("fit_dynamics", "quadratic_expansion", "trajectory_step")}
+        # The iteration calls the expansion directly in older trees, through the step's
+        # ``expand`` (trajopt.step) in newer ones.
+        expansion = m if hasattr(m, "quadratic_expansion") else self.gp.step
+        targets = [(m, "fit_dynamics", "dynamics fit"), (expansion, "quadratic_expansion", "cost"),
+                   (m, "trajectory_step", "eta search")]
+        saved_mod = [(mod, n, getattr(mod, n)) for mod, n, _ in targets]
         saved_update = m.GMMPrior.update
         saved_eval = cost.evaluate
-        m.fit_dynamics = self._wrap("dynamics fit", saved_mod["fit_dynamics"])
-        m.quadratic_expansion = self._wrap("cost", saved_mod["quadratic_expansion"])
-        m.trajectory_step = self._wrap("eta search", saved_mod["trajectory_step"])
+        for (mod, n, part), (_, _, f) in zip(targets, saved_mod):
+            setattr(mod, n, self._wrap(part, f))
         m.GMMPrior.update = self._wrap("mixture", saved_update)
         cost.evaluate = self._wrap("cost", saved_eval)
         try:
             yield self
         finally:
-            for n, f in saved_mod.items():
-                setattr(m, n, f)
+            for mod, n, f in saved_mod:
+                setattr(mod, n, f)
             m.GMMPrior.update = saved_update
             del cost.evaluate
 

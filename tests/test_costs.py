@@ -476,3 +476,28 @@ def test_cost_derivatives_add_and_types():
     assert isinstance(d, CostDerivatives)
     s = d + d
     np.testing.assert_allclose(s.lu, 2 * d.lu)
+
+
+def test_gauss_newton_derivatives_of_a_sum_and_of_costs_without_a_gauss_newton_form():
+    """A sum takes each term's Gauss-Newton derivatives; a cost without a Gauss-Newton form (the
+    action cost, a quadratic state cost) gives its exact ones; value and gradient never change."""
+    rng = np.random.default_rng(7)
+    target = target_cost(rng)
+    X, U = near_target_states(rng, target)
+    action = ActionCost(np.full(DU, 0.1))
+    total = CostSum([action, target], weights=[2.0, 0.5])
+    gn_target = StateTargetCost(target.points, target.targets, target.w_l2, target.w_log, target.alpha,
+                                gauss_newton=True)
+    d, ref = total.gauss_newton_derivatives(X, U), action.derivatives(X, U).scale(2.0) + gn_target.derivatives(X, U).scale(0.5)
+    exact = total.derivatives(X, U)
+    for name in ("l", "lx", "lu", "lxx", "luu", "lux"):
+        np.testing.assert_allclose(getattr(d, name), getattr(ref, name), rtol=1e-12, atol=1e-12)
+    for name in ("l", "lx", "lu"):
+        np.testing.assert_array_equal(getattr(d, name), getattr(exact, name))
+    assert not np.allclose(d.lxx, exact.lxx)
+    for cost in (action, StateQuadraticCost(np.eye(DX), np.zeros(DX))):
+        for a, b in zip(vars(cost.gauss_newton_derivatives(X, U)).values(), vars(cost.derivatives(X, U)).values()):
+            np.testing.assert_array_equal(a, b)
+    # The expansion with the flag uses them.
+    qg, qe = quadratic_expansion(total, X, U, gauss_newton=True), quadratic_expansion(total, X, U)
+    assert np.linalg.eigvalsh(qg.Cm).min() > -1e-9 and not np.allclose(qg.Cm, qe.Cm)

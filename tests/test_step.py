@@ -29,7 +29,8 @@ DATA = Path(__file__).parent / "data"
     ({"max_step_mult": True}, "max_step_mult"), ({"min_step_mult": 3.0, "max_step_mult": 2.0}, "min_step_mult"),
     ({"kl_tolerance": 1.0}, "kl_tolerance"), ({"init_eta": 0}, "init_eta"), ({"adaptive_step": 1}, "adaptive_step"),
     ({"action_limits": "yes"}, "action_limits"), ({"exploration_decay": 0.0}, "exploration_decay"),
-    ({"exploration_decay": 1.5}, "exploration_decay"), ({"actual_improvement": "paper"}, "actual_improvement")])
+    ({"exploration_decay": 1.5}, "exploration_decay"), ({"actual_improvement": "paper"}, "actual_improvement"),
+    ({"cost_hessian": "gn"}, "cost_hessian")])
 def test_step_config_names_the_bad_field(kw, field):
     with pytest.raises(ValueError, match=f"^{field}: ") as err:
         TrajectoryStepConfig(**kw)
@@ -188,6 +189,9 @@ def test_a_run_directory_from_before_the_stable_step_keeps_its_settings():
     assert old.lqr_flm.fallback_noise == 0.0 and LQRFLMConfig().fallback_noise == 2.0
     new = from_dict(RunConfig, {})
     assert new.lqr_flm.step.exploration_decay == 0.97 and new.lqr_flm.fallback is True
+    # The Gauss-Newton Hessian is LQR-FLM's default; runs written before it had the exact one.
+    assert old.lqr_flm.step.cost_hessian == "exact" and new.lqr_flm.step.cost_hessian == "gauss-newton"
+    assert new.gps.step.cost_hessian == new.mdgps.step.cost_hessian == "exact"
     # What a config.json says is kept.
     data["lqr_flm"].update(exploration_decay=0.5, fallback=True)
     kept = from_dict(RunConfig, with_earlier_settings(data))
@@ -374,3 +378,79 @@ def test_new_model_improvement_ignores_a_shift_of_the_new_models_estimates():
     # Across the models a rise of the level by 10 improvements reads as a step that made things worse.
     assert adapt_step_mult(paper, 1.0, (dyn, cost), (dyn, _shifted(cost, 10.0 * predicted / T)),
                            before, after) == pytest.approx(0.1)
+
+
+def _peg_like_problem():
+    """The lq toy's double integrator with the peg tasks' cost on its position (l2 + log, alpha
+    1e-5, x10 at the last step, action weight 1e-3) towards (0.15, 0), expanded around noisy
+    rollouts of the toy's own LQR controller, which end near the origin: 0.05-0.3 from the
+    target, where the log term's curvature is negative."""
+    from lq_toy import LinearToy
+
+    from gpskit.costs import ActionCost, StateTargetCost, time_ramp
+    from gpskit.trajopt import lqr_backward
+
+    toy = LinearToy(T=20)
+    cost = ActionCost(np.full(2, 1e-3)) + StateTargetCost(
+        [[0, 1]], [np.array([0.15, 0.0])], w_l2=10.0, w_log=1.0, alpha=1e-5,
+        ramp=time_ramp("constant", toy.T, final_weight=10.0))
+    rng = np.random.default_rng(0)
+    ctrl = lqr_backward(toy.exact_dynamics(), toy.exact_cost())
+    ctrl = replace(ctrl, covar=np.tile(0.01 * np.eye(2), (toy.T, 1, 1)))
+    X = np.empty((5, toy.T, 4))
+    U = np.empty((5, toy.T, 2))
+    for i in range(5):
+        x = toy.start + np.r_[0.1 * rng.normal(size=2), 0.0, 0.0]
+        for t in range(toy.T):
+            X[i, t] = x
+            U[i, t] = ctrl.K[t] @ x + ctrl.k[t] + 0.1 * rng.normal(size=2)
+            x = toy.A @ x + toy.B @ U[i, t]
+    final = np.linalg.norm(X[:, -1, :2] - [0.15, 0.0], axis=1)
+    assert np.all((0.05 < final) & (final < 0.3)), final
+    return toy, cost, X, U, ctrl
+
+
+def test_the_gauss_newton_step_has_a_solution_where_the_exact_hessian_has_none():
+    """The exact expansion of the peg cost around rollouts 0.1-0.2 from the target is indefinite,
+    so maximum-entropy LQR without the KL term (the widest step) has no solution; the
+    Gauss-Newton expansion of the same cost (the same values and gradients at the samples,
+    tests/test_costs.py) has one, and the KL-constrained step meets its bound with it."""
+    from gpskit.trajopt import NotPositiveDefiniteError, lqr_backward
+
+    toy, cost, X, U, ctrl = _peg_like_problem()
+    exact = TrajectoryStepConfig(cost_hessian="exact").expand(cost, X, U)
+    gn_step = TrajectoryStepConfig(cost_hessian="gauss-newton")
+    gn = gn_step.expand(cost, X, U)
+    assert np.linalg.eigvalsh(exact.Cm).min() < -1.0
+    assert np.linalg.eigvalsh(gn.Cm).min() > -1e-9
+    dyn = toy.exact_dynamics()
+    with pytest.raises(NotPositiveDefiniteError):
+        lqr_backward(dyn, exact)
+    lqr_backward(dyn, gn)
+    result = trajectory_step(gn_step, dyn, gn, ctrl, 1.0, 1.0)
+    assert result.converged and abs(result.kl - result.kl_bound) <= 0.1 * result.kl_bound
+
+
+def test_every_trajectory_step_expands_the_cost_with_the_chosen_hessian(tmp_path):
+    """LQR-FLM, GPS and MDGPS all expand through TrajectoryStepConfig.expand: with
+    --cost-hessian gauss-newton each asks the task's cost for its Gauss-Newton derivatives."""
+    from gpskit.costs import StateTargetCost
+
+    calls = []
+    original = StateTargetCost.gauss_newton_derivatives
+
+    def counted(self, X, U):
+        calls.append(X.shape)
+        return original(self, X, U)
+
+    for algo, extra in (("lqr-flm", []), ("gps", ["--gps.epochs", "1"]), ("mdgps", ["--mdgps.epochs", "1"])):
+        calls.clear()
+        flag = "--cost-hessian" if algo == "lqr-flm" else f"--{algo}.cost-hessian"
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(StateTargetCost, "gauss_newton_derivatives", counted)
+            argv = ["--quiet", "train", "pointmass", "--algo", algo, "--iterations", "1", "--samples", "2",
+                    "--out", str(tmp_path / algo), flag, "gauss-newton", *extra]
+            assert main(argv) == 0
+        assert calls, algo
+        cfg = json.loads((tmp_path / algo / "config.json").read_text())
+        assert cfg[algo.replace("-", "_")]["cost_hessian"] == "gauss-newton"

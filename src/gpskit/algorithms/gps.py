@@ -33,9 +33,10 @@ class GPSConfig(PolicyAlgorithmConfig):
     """Settings of guided policy search (trajectory step as LQR-FLM, plus the policy and the dual)."""
 
     step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(exploration_decay=1.0, solved_shrink=1.0,
-                                                                     solved_max_step_mult=1e6))
+                                                                     solved_max_step_mult=1e6, cost_hessian="exact"))
     """The trajectory step (its KL bound to the previous controller; no exploration decay and no
-    solved rule: on the hole tasks they cost the policy its held-out holes, see docs/algorithms.md)."""
+    solved rule: on the hole tasks they cost the policy its held-out holes, see docs/algorithms.md;
+    the cost's exact Hessian, with which the hole tasks' policies were measured)."""
     init_lambda: float = 1.0
     """Initial Lagrange multiplier lambda_t of every condition and step (chosen on hole2d)."""
     lambda_step: float = 2.0

@@ -19,7 +19,7 @@ import numpy as np
 from gpskit._checks import check_bools, check_fraction, check_nonnegative
 from gpskit._arrays import stored_as
 from gpskit.algorithms.base import Algorithm, StepCondition, inline
-from gpskit.costs import Cost, quadratic_expansion
+from gpskit.costs import Cost
 from gpskit.dynamics import DynamicsConfig, GMMPrior, fit_dynamics
 from gpskit.sampling import SampleBatch
 from gpskit.trajopt import (BestController, EtaSearchError, KLUpdate, TrajectoryStepConfig, adapt_step_mult,
@@ -102,7 +102,7 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
         if not keep:
             return fall_back(config, cs, best, batch.condition)
     dyn = fit_dynamics(batch.X, batch.U, prior=prior, regularization=config.dynamics.regularization)
-    qc = quadratic_expansion(cost, batch.X, batch.U)
+    qc = step.expand(cost, batch.X, batch.U)
     step_mult = adapt_step_mult(step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost), (dyn, qc),
                                 cs.prev_controller, cs.controller)
     step_mult = step.solved_step_mult(step_mult, batch.solved)

@@ -32,10 +32,11 @@ class MDGPSConfig(PolicyAlgorithmConfig):
     """Settings of mirror-descent GPS (C-step as LQR-FLM but against the linearised policy)."""
 
     step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(max_step_mult=2.0, exploration_decay=1.0,
-                                                                     solved_shrink=1.0))
+                                                                     solved_shrink=1.0, cost_hessian="exact"))
     """The C-step (its KL bound to the linearised policy; max_step_mult 2: larger C-steps let
     the controllers go where the policy has no data; no exploration decay and no solved shrink:
-    on hole2d they cost the policy its held-out holes, while the solved step bound helps it; see
+    on hole2d they cost the policy its held-out holes, while the solved step bound helps it; the
+    cost's exact Hessian, with which the hole tasks' policies were measured; see
     docs/algorithms.md)."""
     linearization: Literal["gmm", "jacobian"] = "gmm"
     """Policy linearisation: regression on the samples with a GMM prior, or the policy's Jacobians."""

@@ -11,7 +11,6 @@ import numpy as np
 
 from gpskit._checks import check_ints, check_literal, check_nonnegative, check_positive
 from gpskit.algorithms.base import Algorithm, inline
-from gpskit.costs import quadratic_expansion
 from gpskit.dynamics import DynamicsConfig, fit_dynamics
 from gpskit.sampling import SampleBatch
 from gpskit.trajopt import TrajectoryStepConfig
@@ -278,7 +277,7 @@ class PolicyAlgorithm(Algorithm):
         for b, e, prior, cost in zip(batches, extra or [None] * len(batches), state.priors, costs):
             update_prior(prior, b, e)
             dyns.append(fit_dynamics(b.X, b.U, prior=prior, regularization=self.config.dynamics.regularization))
-            qcs.append(quadratic_expansion(cost, b.X, b.U))
+            qcs.append(self.config.step.expand(cost, b.X, b.U))
         return costs, dyns, qcs
 
     def catch_up(self, state, batches) -> None:

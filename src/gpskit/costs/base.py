@@ -47,6 +47,12 @@ class Cost(ABC):
         """Per-step cost [..., T]. Subclasses may override with a cheaper path."""
         return self.derivatives(X, U).l
 
+    def gauss_newton_derivatives(self, X: np.ndarray, U: np.ndarray) -> CostDerivatives:
+        """Value and gradient of :meth:`derivatives` with a positive semi-definite Gauss-Newton
+        Hessian where the exact one is indefinite; costs without such a form (or whose Hessian
+        is semi-definite already) return their exact derivatives."""
+        return self.derivatives(X, U)
+
     def __add__(self, other: "Cost") -> "Cost":
         if not isinstance(other, Cost):
             return NotImplemented
@@ -55,17 +61,18 @@ class Cost(ABC):
         return CostSum([self, other])
 
 
-def quadratic_expansion(cost: Cost, X: np.ndarray, U: np.ndarray) -> QuadraticCost:
+def quadratic_expansion(cost: Cost, X: np.ndarray, U: np.ndarray, gauss_newton: bool = False) -> QuadraticCost:
     """Second-order expansion of ``cost`` around samples X [N, T, dX], U [N, T, dU] (or one
     trajectory): the mean of the per-sample expansions in absolute coordinates,
-    l(z) ≈ ½ zᵀ H z + zᵀ (g − H z₀) + l₀ − gᵀz₀ + ½ z₀ᵀ H z₀."""
+    l(z) ≈ ½ zᵀ H z + zᵀ (g − H z₀) + l₀ − gᵀz₀ + ½ z₀ᵀ H z₀; H is the cost's Gauss-Newton
+    Hessian with ``gauss_newton`` (:meth:`Cost.gauss_newton_derivatives`)."""
     X = as_array("X", X)
     U = as_array("U", U)
     if X.ndim == 2:
         X, U = X[None], U[None]
     if X.ndim != 3 or U.ndim != 3 or X.shape[:2] != U.shape[:2]:
         raise ValueError(f"X, U: expected shapes [N, T, dX] and [N, T, dU], got {list(X.shape)} and {list(U.shape)}")
-    d = cost.derivatives(X, U)
+    d = cost.gauss_newton_derivatives(X, U) if gauss_newton else cost.derivatives(X, U)
     dX = X.shape[-1]
     Z = np.concatenate([X, U], axis=-1)
     N, T, dZ = Z.shape

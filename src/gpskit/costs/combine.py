@@ -48,6 +48,9 @@ class CostSum(Cost):
     def derivatives(self, X, U) -> CostDerivatives:
         return self._sum(lambda c: c.derivatives(X, U), lambda d, w: d.scale(w))
 
+    def gauss_newton_derivatives(self, X, U) -> CostDerivatives:
+        return self._sum(lambda c: c.gauss_newton_derivatives(X, U), lambda d, w: d.scale(w))
+
 
 def _takes_time(fn: Callable) -> bool:
     """True if ``fn`` can be called as fn(x, u, t), False if only as fn(x, u)."""

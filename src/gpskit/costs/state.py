@@ -51,9 +51,12 @@ class StateTargetCost(Cost):
     """``l_t = ramp_t · Σ_p (½ w_l2 d_p² + ½ w_log log(d_p² + alpha))``, d_p = |x[points[p]] − targets[p]|
     (a target [dim], or [T, dim] moving with time; w_l2, w_log, alpha scalars or one per point); no
     dependence on u. The log term rewards getting very close (what gets a peg into a tight hole,
-    docs/algorithms.md, "Costs"); its exact Hessian is indefinite within about sqrt(alpha) of the target;
-    ``gauss_newton=True`` drops its negative part, −w_log·2 r rᵀ/(d²+alpha)², leaving value and
-    gradient as they are. ``dX``, if given, is checked against the indices and against X."""
+    docs/algorithms.md, "Costs"); its curvature along r is w_log (alpha − d²)/(d² + alpha)², about
+    −w_log/d² beyond sqrt(alpha), so a point's exact Hessian is indefinite from there out to about
+    d = sqrt(w_log/w_l2) (0.32 on the peg tasks). The Gauss-Newton Hessian
+    (:meth:`gauss_newton_derivatives`, or every expansion with ``gauss_newton=True``) drops the
+    negative part, −w_log·2 r rᵀ/(d² + alpha)², and keeps value and gradient. ``dX``, if given,
+    is checked against the indices and against X."""
 
     def __init__(self, points: Sequence, targets: Sequence, w_l2=1.0, w_log=1.0, alpha=1e-5,
                  ramp=None, dX: int | None = None, gauss_newton: bool = False):
@@ -102,6 +105,12 @@ class StateTargetCost(Cost):
         return _ramped(l, self.ramp, X.shape[-2])
 
     def derivatives(self, X, U) -> CostDerivatives:
+        return self._derivatives(X, U, self.gauss_newton)
+
+    def gauss_newton_derivatives(self, X, U) -> CostDerivatives:
+        return self._derivatives(X, U, True)
+
+    def _derivatives(self, X, U, gauss_newton: bool) -> CostDerivatives:
         X, U = self._check(X, U)
         d = _zeros_derivs(X.shape[:-1], X.shape[-1], U.shape[-1])
         l, lx, lxx = d["l"], d["lx"], d["lxx"]
@@ -113,7 +122,7 @@ class StateTargetCost(Cost):
             coef = wl2 + wlog / s                                   # [..., T]
             lx[..., idx] += coef[..., None] * r
             H = coef[..., None, None] * np.eye(idx.shape[0])
-            if not self.gauss_newton:
+            if not gauss_newton:
                 H = H - (2.0 * wlog / s**2)[..., None, None] * (r[..., :, None] * r[..., None, :])
             lxx[..., idx[:, None], idx[None, :]] += H
         return _ramped(CostDerivatives(**d), self.ramp, X.shape[-2])

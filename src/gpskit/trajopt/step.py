@@ -10,6 +10,7 @@ from typing import Literal
 import numpy as np
 
 from gpskit._checks import check_bools, check_fraction, check_ints, check_literal, check_positive
+from gpskit.costs import Cost, quadratic_expansion
 from gpskit.trajopt.dual import KLUpdate, kl_constrained_update, policy_constrained_update
 from gpskit.trajopt.lqr import forward_pass
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
@@ -44,6 +45,11 @@ class TrajectoryStepConfig:
     action_limits: bool = False
     """Control-limited step: the backward pass keeps the mean action at the nominal states
     inside the task's action limits (clamped actions get no feedback gain)."""
+    cost_hessian: Literal["exact", "gauss-newton"] = "gauss-newton"
+    """The Hessian of the cost's expansion that the step optimises: the cost's exact one, or its
+    Gauss-Newton (positive semi-definite) approximation, which keeps value and gradient but not
+    the negative curvature of the peg cost's log term near the target (docs/algorithms.md,
+    "The cost's curvature"; GPS's and MDGPS's default: exact)."""
     exploration_decay: float = 0.97
     """Factor on the covariance of every stepped controller (1: none), so the exploration noise
     falls geometrically over the iterations."""
@@ -78,11 +84,16 @@ class TrajectoryStepConfig:
         check_ints(self, (("solved_max_shrinks", 0),))
         check_bools(self, ("adaptive_step", "action_limits"))
         check_literal(self, "actual_improvement")
+        check_literal(self, "cost_hessian")
         if self.min_step_mult > self.max_step_mult:
             raise ValueError(f"min_step_mult: must not exceed max_step_mult ({self.max_step_mult}), "
                              f"got {self.min_step_mult}")
         if isinstance(self.kl_tolerance, bool) or not 0 < self.kl_tolerance < 1:
             raise ValueError(f"kl_tolerance: expected a number in (0, 1), got {self.kl_tolerance!r}")
+
+    def expand(self, cost: Cost, X: np.ndarray, U: np.ndarray) -> QuadraticCost:
+        """The quadratic expansion of ``cost`` around the samples X, U with the chosen Hessian."""
+        return quadratic_expansion(cost, X, U, gauss_newton=self.cost_hessian == "gauss-newton")
 
     def bound(self, T: int, step_mult: float) -> float:
         """The KL bound of a step over T time steps."""
