@@ -133,6 +133,17 @@ def test_a_run_is_refused_on_a_task_that_changed_since_it_was_created(tmp_path, 
     assert "predates task records" in caplog.text
 
 
+@pytest.mark.parametrize("text", ["null", "5", '"x"', "[1]"])
+def test_a_task_record_that_is_not_an_object_is_refused_by_name(tmp_path, capsys, text):
+    d = tmp_path / "r"
+    Run.create(d, RunConfig(task="pointmass", iterations=1)).train(progress=False)
+    (d / "task.json").write_text(text)
+    for command in (["resume", str(d), "--iterations", "2"], ["eval", str(d)], ["plot", str(d)]):
+        assert main(["--quiet", *command]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err == f"gpskit: error: {d / 'task.json'}: expected a JSON object (a task record), got {text}"
+
+
 def test_cli_user_errors_are_one_line(capsys):
     with pytest.raises(SystemExit) as e:
         main(["train", "pegXd"])

@@ -259,11 +259,7 @@ class Run:
             log.warning("%s: no %s (the run predates task records), so it cannot be checked that "
                         "the task is the one it was trained on", self.path, TASK)
             return
-        try:
-            then = read_json(self.path / TASK)
-        except ValueError as err:
-            raise RunDirError(f"{self.path / TASK}: not a task record ({err})") from None
-        diffs = task_differences(then, self.task.describe())
+        diffs = task_differences(read_json(self.path / TASK, "a task record"), self.task.describe())
         if diffs:
             raise RunDirError(f"{self.path}: the run was trained on another {self.cfg.task} than the one "
                               f"gpskit builds now ({'; '.join(diffs)}); train a new run")

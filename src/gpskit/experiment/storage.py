@@ -37,14 +37,18 @@ def require_run_dir(path: Path) -> None:
         raise RunDirError(f"{path}: " + ("is a file, not a run directory" if path.exists() else "run directory not found"))
 
 
-def read_json(path: Path) -> Any:
+def read_json(path: Path, what: str | None = None) -> Any:
+    """The file's JSON value; given ``what``, refused unless it is an object (``what`` names it)."""
     path = Path(path)
     if not path.is_file():
         raise RunDirError(f"{path}: file not found")
     try:
-        return json.loads(path.read_text())
+        value = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise RunDirError(f"{path}: not valid JSON ({err})") from None
+    if what and not isinstance(value, dict):
+        raise RunDirError(f"{path}: expected a JSON object ({what}), got {json.dumps(value)[:40]}")
+    return value
 
 
 def flatten(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
