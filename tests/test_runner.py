@@ -144,6 +144,19 @@ def test_a_task_record_that_is_not_an_object_is_refused_by_name(tmp_path, capsys
         assert err == f"gpskit: error: {d / 'task.json'}: expected a JSON object (a task record), got {text}"
 
 
+@pytest.mark.parametrize("text, says", [("{}", "task: missing"), ('{"task": "pointmass"}', "algo: missing"),
+                                        ("[1]", "expected a JSON object (a run config), got [1]"),
+                                        ("null", "expected a JSON object (a run config), got null")])
+def test_a_config_without_task_or_algo_or_not_an_object_is_refused_by_name(tmp_path, capsys, text, says):
+    d = tmp_path / "r"
+    Run.create(d, RunConfig(task="pointmass", iterations=1)).train(progress=False)
+    (d / "config.json").write_text(text)
+    for command in (["resume", str(d), "--iterations", "2"], ["eval", str(d)]):
+        assert main(["--quiet", *command]) == 2
+        assert capsys.readouterr().err.strip() == f"gpskit: error: {d / 'config.json'}: {says}" + \
+            (" (a run config names its task and algo)" if "missing" in says else "")
+
+
 def test_cli_user_errors_are_one_line(capsys):
     with pytest.raises(SystemExit) as e:
         main(["train", "pegXd"])

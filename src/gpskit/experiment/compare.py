@@ -127,7 +127,7 @@ def _check_held(path: Path, cfg: RunConfig) -> None:
     """Refuse a run directory that holds a run with other deciding settings than ``cfg``."""
     # Through RunConfig, so that fields added since the run was written count as the values
     # that reproduce it (their defaults, or the earlier settings of with_earlier_settings).
-    held = to_dict(from_dict(RunConfig, with_earlier_settings(read_json(path / CONFIG))))
+    held = to_dict(from_dict(RunConfig, with_earlier_settings(read_json(path / CONFIG, "a run config"))))
     diff = _differences(relevant_config(held, cfg.algo), relevant_config(to_dict(cfg), cfg.algo))
     if diff:
         raise CompareError(f"{path}: holds a run with other settings ({'; '.join(diff[:3])}); "

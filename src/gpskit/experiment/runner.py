@@ -188,12 +188,14 @@ class Run:
         path = Path(path)
         require_run_dir(path)
         try:
-            data = read_json(path / CONFIG)
+            data = read_json(path / CONFIG, "a run config")
             try:
                 earlier = with_earlier_settings(data)
             except ValueError as err:
                 raise RunDirError(f"{path / CONFIG}: {err}") from None
             cfg = from_dict(RunConfig, earlier)
+            if missing := [k for k in ("task", "algo") if k not in data]:   # always written; the digest needs algo
+                raise RunDirError(f"{path / CONFIG}: {missing[0]}: missing (a run config names its task and algo)")
         except (TypeError, ValueError) as err:
             if isinstance(err, RunDirError):
                 raise
