@@ -242,12 +242,22 @@ def test_train_resume_and_eval_a_gym_task(tmp_path, capsys):
      "gym.kwargs: reward_control_weight of Reacher-v5 must be a finite number, got 'abc'"),
     (["gym:Reacher-v5", "--init", "zero", "--gym.kwargs", '{"reward_dist_weight": -1e400}'],
      "gym.kwargs: reward_dist_weight of Reacher-v5 must be a finite number, got -inf"),
+    (["gym:Reacher-v5", "--init", "zero", "--gym.kwargs", '{"frame_skip": 0}'],
+     "gym.kwargs: Reacher-v5 does not take {'frame_skip': 0}: ZeroDivisionError"),
+    (["gym:Reacher-v5", "--init", "zero", "--gym.kwargs", '{"frame_skip": 2.5}'],
+     "gym.kwargs: frame_skip of Reacher-v5: expected an integer >= 1, got 2.5"),
+    (["gym:Reacher-v5", "--init", "zero", "--gym.kwargs", '{"frame_skip": -1}'],
+     "gym.kwargs: frame_skip of Reacher-v5: expected an integer >= 1, got -1"),
+    (["gym:Reacher-v5", "--init", "zero", "--gym.kwargs", '{"render_mode": "human"}'],
+     "gym.kwargs: render_mode 'human': expected null or \"rgb_array\""),
+    (["gym:Reacher-v5", "--init", "zero", "--gym.kwargs", '{"xml_file": "/nonexist.xml"}'],
+     "gym.kwargs: Reacher-v5 does not take {'xml_file': '/nonexist.xml'}: OSError: File /nonexist.xml does not"),
 ])
 def test_bad_gym_input_is_one_line_naming_the_option(tmp_path, capsys, argv, message):
     assert main(["--quiet", "train", *argv, "--iterations", "1", "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err
-    assert not (tmp_path / "r" / "checkpoint.npz").exists()
+    assert not (tmp_path / "r").exists()
 
 
 def test_gym_settings_decide_the_run_digest():

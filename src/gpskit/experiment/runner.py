@@ -171,13 +171,14 @@ class Run:
         if held and not overwrite:
             raise RunDirError(f"{path}: already holds a run; use `gpskit resume {path}`, --overwrite or another --out")
         run = cls(path, cfg)
+        init = initial_controllers(cfg, run.task)    # refused settings leave no directory behind
         path.mkdir(parents=True, exist_ok=True)
         run.lock.acquire()
         if overwrite:
             _remove_run_files(path)
         write_json(path / CONFIG, config_file_dict(cfg))
         write_json(path / TASK, run.task.describe())
-        run.state = run.algo.init_state(initial_controllers(cfg, run.task), cfg.seed)
+        run.state = run.algo.init_state(init, cfg.seed)
         return run
 
     @classmethod

@@ -9,6 +9,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from gpskit._checks import check_integer
 from gpskit.costs import ActionCost, Cost, DistanceCost, StateQuadraticCost
 
 
@@ -135,14 +136,18 @@ def make_gym_task(env_id: str, seeds: Sequence[int] = (0,), env_kwargs: Mapping[
 
     from gpskit.tasks.gym_task import GymTask
 
+    kw = dict(env_kwargs or {})
+    if kw.get("render_mode") not in (None, "rgb_array"):    # gpskit renders itself; "human" needs a display
+        raise ValueError(f"gym.kwargs: render_mode {kw['render_mode']!r}: expected null or \"rgb_array\"")
     try:
-        env = gym.make(env_id, **dict(env_kwargs or {}))
+        env = gym.make(env_id, **kw)
     except gym.error.Error as err:
         raise ValueError(f"task: gymnasium cannot make {env_id!r}: {str(err).splitlines()[0]}") from None
-    except TypeError as err:
-        raise ValueError(f"gym.kwargs: {env_id} does not take {dict(env_kwargs or {})}: "
-                         f"{str(err).splitlines()[0]}") from None
+    except Exception as err:    # what the env's constructor raises on a keyword or its value
+        raise ValueError(f"gym.kwargs: {env_id} does not take {kw}: {type(err).__name__}: "
+                         f"{(str(err).splitlines() or [''])[0]}") from None
     try:
+        check_integer(f"gym.kwargs: frame_skip of {env_id}", getattr(env.unwrapped, "frame_skip", 1), 1)
         limit = steps or getattr(env.spec, "max_episode_steps", None)
         if limit is None:
             raise ValueError(f"gym.steps: {env_id} has no max_episode_steps; give the steps per episode")
