@@ -184,6 +184,8 @@ def test_usage_errors_are_one_line_without_the_usage(capsys, tmp_path):
                           (["train", "peg2d", "--iterations", "abc"], "invalid int value: 'abc'"),
                           (["train", "pointmass", "--bogus"], "gpskit train: error: unrecognized arguments: --bogus"),
                           (["train", "gym:"], "invalid choice: 'gym:'"),
+                          (["train", "pointmass", "--out", ""], "argument --out: expected a path, got ''"),
+                          (["train", "pointmass", "--out", " "], "argument --out: expected a path, got ' '"),
                           (["train", "gym:", "--help"], "invalid choice: 'gym:'")):
         with pytest.raises(SystemExit) as e:
             main(argv)

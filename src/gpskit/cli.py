@@ -221,6 +221,13 @@ def task_name(text: str) -> str:
                                      "or gym:ENV_ID, e.g. gym:Reacher-v5)")
 
 
+def _path(text: str) -> Path:
+    """A path argument; an empty one would mean the current directory."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"expected a path, got {text!r}")
+    return Path(text)
+
+
 class _Parser(argparse.ArgumentParser):
     """A parser whose usage errors are one line (the error and where to look), not the usage."""
 
@@ -258,25 +265,25 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     t.add_argument("task", type=task_name, metavar="TASK",
                    help=f"one of: {', '.join(sorted(TASKS))}, or gym:ENV_ID for a gymnasium MuJoCo environment "
                         "(e.g. gym:Reacher-v5; see the --gym.* options)")
-    t.add_argument("--out", type=Path, default=None,
+    t.add_argument("--out", type=_path, default=None,
                    help="run directory (default: runs/TASK-ALGO-seedS, with gym-ENV_ID for gym:ENV_ID)")
     t.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
     add_train_options(t, task, chosen, algo in ALGORITHMS)
     _add_ray_address(t)
 
     r = command("resume", help="continue a run from its last checkpoint")
-    r.add_argument("run", type=Path, metavar="RUN")
+    r.add_argument("run", type=_path, metavar="RUN")
     r.add_argument("--iterations", type=int, default=None, help="total iterations (default: the run's)")
     _add_ray_address(r)
 
     e = command("eval", help="evaluate a run's final controllers; writes RUN/eval.json")
-    e.add_argument("run", type=Path, metavar="RUN")
+    e.add_argument("run", type=_path, metavar="RUN")
     e.add_argument("--samples", type=int, default=10, help="noisy rollouts per condition (default: 10)")
     e.add_argument("--seed", type=int, default=12345, help="seed of the evaluation noise (default: 12345)")
     e.add_argument("--holes", type=int, default=None, metavar="K",
                    help="also run the policy on K hole positions drawn uniformly from the task's region "
                         "(hole2d, hole3d); draws RUN/plots/policy_holes.png")
-    e.add_argument("--policy", type=Path, default=None, metavar="FILE",
+    e.add_argument("--policy", type=_path, default=None, metavar="FILE",
                    help="evaluate this policy file (.safetensors) on the run's task instead of the run's policy")
 
     s = command("select", help="rank runs (seeds) by their policy on their own training conditions",
@@ -284,17 +291,17 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                             "runs: most conditions inserted (final distance < 0.1), then the lowest mean "
                             "distance. Held-out holes are not used. Prints the ranking; --out writes it "
                             "as JSON.")
-    s.add_argument("runs", type=Path, nargs="+", metavar="RUN")
-    s.add_argument("--out", type=Path, default=None, help="write the ranking to this JSON file")
+    s.add_argument("runs", type=_path, nargs="+", metavar="RUN")
+    s.add_argument("--out", type=_path, default=None, help="write the ranking to this JSON file")
 
     pl = command("plot", help="draw distance against samples and peg-tip traces")
-    pl.add_argument("runs", type=Path, nargs="+", metavar="RUN")
-    pl.add_argument("--out", type=Path, default=None,
+    pl.add_argument("runs", type=_path, nargs="+", metavar="RUN")
+    pl.add_argument("--out", type=_path, default=None,
                     help="figure file for the distance plot (default: RUN/plots/distance.png of the first run)")
 
     v = command("video", help="render the final controller (MUJOCO_GL=egl by default)")
-    v.add_argument("run", type=Path, metavar="RUN")
-    v.add_argument("--out", type=Path, default=None, help="output .gif or .mp4 (default: RUN/plots/final.gif)")
+    v.add_argument("run", type=_path, metavar="RUN")
+    v.add_argument("--out", type=_path, default=None, help="output .gif or .mp4 (default: RUN/plots/final.gif)")
     v.add_argument("--condition", type=int, default=0, help="condition to render")
     v.add_argument("--noisy", action="store_true", help="sample the controller's noise (seed 0)")
     v.add_argument("--width", type=int, default=640, help="frame width in pixels (default: 640)")
@@ -329,7 +336,7 @@ def _add_compare_arguments(p) -> None:
                    help="seeds per method, 0..K-1; ALGO=K for one algorithm's methods (repeatable; default: 3)")
     p.add_argument("--budget", action="append", metavar="[ALGO=]N",
                    help="real samples per run; ALGO=N for one algorithm's (repeatable; default: 400)")
-    p.add_argument("--out", type=Path, default=None, help="output directory (default: compare/TASK)")
+    p.add_argument("--out", type=_path, default=None, help="output directory (default: compare/TASK)")
     p.add_argument("--sweep", action="append", default=[], metavar="SECTION.FIELD=V1,V2,...",
                    help="hyperparameter values to try for a baseline, e.g. reps.epsilon=0.5,1,2 "
                         "(repeatable; the value with the lowest mean distance over the last quarter of the "
