@@ -176,6 +176,16 @@ def test_cli_user_errors_are_one_line(capsys):
     assert "kl_step: expected a positive number" in capsys.readouterr().err
 
 
+def test_train_refuses_an_out_inside_a_run_directory(tmp_path, capsys):
+    d = tmp_path / "q5"
+    Run.create(d, RunConfig(task="pointmass", iterations=1)).train(progress=False)
+    for out in (d / "samples", d / "samples" / "new"):
+        assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(out)]) == 2
+        assert capsys.readouterr().err.strip() == (f"gpskit: error: {out}: inside the run directory {d}; "
+                                                   "choose an --out outside it")
+    assert not (d / "samples" / "new").exists() and not (d / "samples" / "checkpoint.npz").exists()
+
+
 def test_usage_errors_are_one_line_without_the_usage(capsys, tmp_path):
     """A bad choice or a malformed option gives one line and where to look, not the usage block;
     options placed after the command work as before it; an empty gym id is a usage error."""

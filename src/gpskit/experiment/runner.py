@@ -167,6 +167,9 @@ class Run:
         path = Path(path)
         if path.exists() and not path.is_dir():
             raise RunDirError(f"{path}: exists and is not a directory; choose another --out")
+        enclosing = next((p for p in path.absolute().parents if (p / CONFIG).is_file()), None)
+        if enclosing is not None:
+            raise RunDirError(f"{path}: inside the run directory {enclosing}; choose an --out outside it")
         held = (path / CHECKPOINT).exists() or (path / METRICS).exists()
         if held and not overwrite:
             raise RunDirError(f"{path}: already holds a run; use `gpskit resume {path}`, --overwrite or another --out")
