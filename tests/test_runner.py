@@ -57,6 +57,16 @@ def test_resume_continues_exactly(tmp_path):
     np.testing.assert_array_equal(a["state"]["cond0"]["controller"]["K"], b["state"]["cond0"]["controller"]["K"])
 
 
+def test_resume_records_a_new_iteration_target_in_the_config(tmp_path, capsys):
+    d = tmp_path / "r"
+    Run.create(d, RunConfig(task="pointmass", iterations=2)).train(progress=False)
+    assert main(["--quiet", "resume", str(d), "--iterations", "3"]) == 0
+    assert json.loads((d / "config.json").read_text())["iterations"] == 3
+    capsys.readouterr()
+    assert main(["--quiet", "resume", str(d)]) == 0
+    assert capsys.readouterr().out.strip() == f"{d}: already finished 3 iterations"
+
+
 @pytest.mark.parametrize("task, extra", [("peg2d", []), ("hole2d", ["--algo", "mdgps"])])
 def test_resume_is_exact_on_mujoco_tasks(tmp_path, task, extra):
     """Train 2 iterations and resume to 5 against 5 uninterrupted: identical metrics, on a MuJoCo

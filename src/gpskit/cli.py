@@ -273,7 +273,8 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
     r = command("resume", help="continue a run from its last checkpoint")
     r.add_argument("run", type=_path, metavar="RUN")
-    r.add_argument("--iterations", type=int, default=None, help="total iterations (default: the run's)")
+    r.add_argument("--iterations", type=int, default=None, help="total iterations; a larger one is recorded in "
+                   "config.json (default: the run's)")
     _add_ray_address(r)
 
     e = command("eval", help="evaluate a run's final controllers; writes RUN/eval.json")

@@ -286,6 +286,8 @@ class Run:
             for tmp in remove_orphan_temporaries(self.path):
                 log.info("removed %s, left by an interrupted write", tmp)
             self.complete_metrics()
+            if total > self.cfg.iterations:     # config.json says what the run trains to (resume --iterations)
+                write_json(self.path / CONFIG, {**read_json(self.path / CONFIG, "a run config"), "iterations": total})
             now = _thread_record()
             if self.rows and self.threads_then is not None and now != self.threads_then:
                 log.warning("%s: continuing with threads = %s a run written with threads = %s; its later "
