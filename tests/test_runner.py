@@ -504,13 +504,14 @@ def test_overwrite_leaves_nothing_of_the_old_run_and_files_follow_the_umask(tmp_
     assert main(["--quiet", "eval", str(d), "--samples", "2"]) == 0
     assert main(["--quiet", "plot", str(d)]) == 0
     (d / "notes.txt").write_text("mine")
+    (d / "plots" / "mine.png").write_text("mine")
     old = os.umask(0o022)
     try:
         assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d), "--overwrite"]) == 0
     finally:
         os.umask(old)
     assert sorted(p.name for p in (d / "samples").iterdir()) == ["iter_0000.npz"]
-    assert not (d / "eval.json").exists() and not list((d / "plots").glob("*.png"))
+    assert not (d / "eval.json").exists() and [p.name for p in (d / "plots").glob("*.png")] == ["mine.png"]
     assert (d / "notes.txt").read_text() == "mine"          # not the run's: kept
     assert len(read_csv(d / "metrics.csv")) == 1
     import stat

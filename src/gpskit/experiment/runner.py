@@ -35,7 +35,8 @@ METRICS = "metrics.csv"
 LOCK = ".lock"
 #: What a run writes into its directory; ``--overwrite`` removes these and nothing else.
 RUN_FILES = (CHECKPOINT, CONFIG, TASK, METRICS, "eval.json")
-RUN_GLOBS = ("samples/iter_*.npz", "plots/*.png", "plots/final.gif", "plots/final.mp4")
+RUN_GLOBS = ("samples/iter_*.npz", "plots/distance.png", "plots/success.png", "plots/traces.png",
+             "plots/policy_holes.png", "plots/filmstrip.png", "plots/final.gif", "plots/final.mp4")
 
 
 class RunLock:
