@@ -103,6 +103,24 @@ def test_resume_after_kill_matches_uninterrupted(tmp_path):
     assert strip(read_csv(killed / "metrics.csv")) == strip(read_csv(ref / "metrics.csv"))
 
 
+def test_a_checkpoint_with_arrays_of_other_shapes_or_another_iteration_count_is_refused(tmp_path, capsys):
+    from gpskit.experiment.storage import save_npz
+
+    d = tmp_path / "r"
+    Run.create(d, RunConfig(task="pointmass", iterations=2)).train(progress=False)
+    arrays, meta = load_npz((d / "checkpoint.npz").rename(tmp_path / "good.npz"))
+    K = arrays["state"]["cond0"]["controller"]["K"]
+    for edit, says in ((lambda s: s["cond0"]["controller"].update(K=K[:, :, :2]),
+                        f"state/cond0/controller/K: shape {[*K.shape[:2], 2]}, expected {list(K.shape)}"),
+                       (lambda s: s.update(iteration=np.array(-4)), "state/iteration is -4, but it has 2 rows")):
+        state = load_npz(tmp_path / "good.npz")[0]["state"]
+        edit(state)
+        save_npz(d / "checkpoint.npz", {"state": state}, meta=meta)
+        for command in (["resume", str(d), "--iterations", "3"], ["eval", str(d)]):
+            assert main(["--quiet", *command]) == 2
+            assert capsys.readouterr().err.startswith(f"gpskit: error: {d / 'checkpoint.npz'}: {says}")
+
+
 def test_corrupt_or_missing_run_directories(tmp_path, capsys):
     assert main(["--quiet", "resume", str(tmp_path / "nope")]) == 2
     assert "run directory not found" in capsys.readouterr().err

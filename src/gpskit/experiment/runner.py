@@ -17,7 +17,7 @@ from gpskit.algorithms import ALGORITHMS
 from gpskit.algorithms.base import Algorithm
 from gpskit.experiment.config import (GYM_PREFIX, RunConfig, config_digest, config_file_dict, from_dict, is_gym_task,
                                       to_dict, with_earlier_settings)
-from gpskit.experiment.storage import (RunDirError, csv_text, inside, load_npz, read_csv, read_json,
+from gpskit.experiment.storage import (RunDirError, csv_text, flatten, inside, load_npz, read_csv, read_json,
                                        remove_orphan_temporaries, require_run_dir, save_npz, write_csv, write_json)
 from gpskit.sampling import SampleBatch, Sampler, WorkersLostError
 from gpskit.threads import chosen_threads
@@ -209,14 +209,22 @@ class Run:
         # written (at their defaults) do not count as an edit.
         run = cls(path, cfg, config_digest(data))
         run._check_task()
+        run.state = run.algo.init_state(initial_controllers(cfg, run.task), cfg.seed)
         if (path / CHECKPOINT).exists():
             arrays, meta = load_npz(path / CHECKPOINT)
+            fresh = {k: list(v.shape) for k, v in flatten(run.algo.state_arrays(run.state)).items() if v.size}
             try:
                 run.state = run.algo.load_state(arrays["state"])
             except (KeyError, ValueError, TypeError) as err:
                 raise RunDirError(f"{path / CHECKPOINT}: checkpoint does not match the run's config "
                                   f"({type(err).__name__}: {err})") from None
             run.rows = meta.get("rows", [])
+            for key, a in flatten(arrays["state"]).items():    # a new state's shapes (empty arrays grow with data)
+                if fresh.get(key, list(a.shape)) != list(a.shape):
+                    raise RunDirError(f"{path / CHECKPOINT}: state/{key}: shape {list(a.shape)}, expected {fresh[key]}")
+            if run.state.iteration != len(run.rows):
+                raise RunDirError(f"{path / CHECKPOINT}: state/iteration is {run.state.iteration}, but it has "
+                                  f"{len(run.rows)} rows")
             run.threads_then = meta.get("threads")
             run._check_ties(meta, repair)
         else:
@@ -228,7 +236,6 @@ class Run:
                 raise RunDirError(f"{path / CHECKPOINT}: missing, but the run has {done} rows in {METRICS} "
                                   f"and {len(later) + 1} iterations of samples; refusing to start it again over "
                                   "them (train with --overwrite to discard them)")
-            run.state = run.algo.init_state(initial_controllers(cfg, run.task), cfg.seed)
         return run
 
     def _check_ties(self, meta: dict, repair: bool = False) -> None:
