@@ -93,3 +93,22 @@ def test_trace_changes_the_frame_only_near_its_projected_path():
     for p in uv:  # every point of the path is drawn
         c, r = int(p[0]), int(p[1])
         assert changed[r - 1:r + 2, c - 1:c + 2].any()
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")     # imageio's plugins, probed for an .mp4 writer
+def test_a_size_beyond_the_framebuffer_and_mp4_without_ffmpeg_are_one_line_each(tmp_path, capsys):
+    import importlib.util
+
+    from gpskit.cli import main
+
+    d = tmp_path / "run"
+    assert main(["--quiet", "train", "peg2d", "--iterations", "1", "--samples", "1", "--out", str(d)]) == 0
+    capsys.readouterr()
+    assert main(["--quiet", "video", str(d), "--width", "5000", "--out", str(tmp_path / "v.gif")]) == 2
+    assert capsys.readouterr().err == ("gpskit: error: rendering: Image width 5000 > framebuffer width 1280; choose "
+                                       "a smaller width or height\n")
+    if importlib.util.find_spec("imageio_ffmpeg") is None:
+        assert main(["--quiet", "video", str(d), "--width", "32", "--height", "32", "--out",
+                     str(tmp_path / "v.mp4")]) == 2
+        assert capsys.readouterr().err == ("gpskit: error: --out: writing .mp4 needs imageio's ffmpeg backend: pip "
+                                           "install \"imageio[ffmpeg]\"; .gif works without it\n")

@@ -302,7 +302,8 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
     v = command("video", help="render the final controller (MUJOCO_GL=egl by default)")
     v.add_argument("run", type=_path, metavar="RUN")
-    v.add_argument("--out", type=_path, default=None, help="output .gif or .mp4 (default: RUN/plots/final.gif)")
+    v.add_argument("--out", type=_path, default=None, help="output .gif, or .mp4 with imageio's ffmpeg backend "
+                   "(pip install \"imageio[ffmpeg]\") (default: RUN/plots/final.gif)")
     v.add_argument("--condition", type=int, default=0, help="condition to render")
     v.add_argument("--noisy", action="store_true", help="sample the controller's noise (seed 0)")
     v.add_argument("--width", type=int, default=640, help="frame width in pixels (default: 640)")

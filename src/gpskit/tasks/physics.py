@@ -56,6 +56,8 @@ def make_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Rend
     try:
         _check_gl_backend()
         return mujoco.Renderer(model, height=height, width=width)
+    except ValueError as err:   # mujoco's refusal of a size beyond the model's offscreen framebuffer
+        raise RenderError(f"rendering: {str(err).strip().split('.')[0]}; choose a smaller width or height") from None
     except Exception as err:  # the GL backends raise RuntimeError, ImportError, OpenGL.error...
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise RenderError(f"rendering: no usable OpenGL with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
