@@ -96,8 +96,8 @@ def test_without_ray_the_ray_options_say_how_to_install_it(tmp_path, monkeypatch
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["train", "pointmass", "--ray-address", "auto"], "--ray-address: the run samples on this machine; add "
-                                                      "--sampler ray"),
+    (["train", "pointmass", "--ray-address", "auto"], "--ray-address: the run samples on this machine; train "
+                                                      "with --sampler ray to sample on Ray"),
     (["compare", "pointmass", "--ray-retries", "-1"], "--ray-retries: expected an integer >= 0, got -1"),
     (["compare", "pointmass", "--algos", "reps@10", "--budget", "10", "--ray", "127.0.0.1:1"],
      "--ray: nothing answers at '127.0.0.1:1'"),
@@ -112,6 +112,14 @@ def test_bad_ray_options_are_one_line_errors(tmp_path, monkeypatch, capsys, argv
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "runs").exists()
+
+
+def test_resume_with_a_ray_address_on_a_local_run_points_at_training_not_at_an_option_it_lacks(tmp_path, capsys):
+    d = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d)]) == 0
+    assert main(["--quiet", "resume", str(d), "--iterations", "2", "--ray-address", "auto"]) == 2
+    err = capsys.readouterr().err
+    assert "; train with --sampler ray to sample on Ray" in err and "add --sampler" not in err
 
 
 # ------------------------------------------------------------------------------ sampling

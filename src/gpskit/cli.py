@@ -424,7 +424,7 @@ def _ray_for(address: str | None, cfg) -> contextlib.AbstractContextManager:
     before the run starts, a Ray sampler without Ray installed and an address without one."""
     if cfg.sampler != "ray":
         if address is not None:
-            raise UserError("--ray-address: the run samples on this machine; add --sampler ray to sample on Ray")
+            raise UserError("--ray-address: the run samples on this machine; train with --sampler ray to sample on Ray")
         return contextlib.nullcontext()
     from gpskit.sampling_ray import ray_session, require_ray
 
