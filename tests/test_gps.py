@@ -508,6 +508,12 @@ def test_cli_select_ranks_runs_by_their_policy_on_the_training_conditions(tmp_pa
     assert "select compares runs of one task" in capsys.readouterr().err
 
 
+def test_cli_select_refuses_a_run_given_twice(tmp_path, capsys):
+    again = tmp_path / "x" / ".." / "r"
+    assert main(["--quiet", "select", str(tmp_path / "r"), str(again)]) == 2
+    assert capsys.readouterr().err == f"gpskit: error: {again}: given twice; select counts each run once\n"
+
+
 @pytest.mark.parametrize("algo", ["gps", "mdgps"])
 def test_gps_and_mdgps_take_the_solved_step_of_lqr_flm(algo):
     """The trajectory step's solved rule acts in GPS's trajectory step and MDGPS's C-step as in

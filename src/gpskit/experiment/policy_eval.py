@@ -116,6 +116,8 @@ def select_run(paths) -> dict:
     paths = [Path(p) for p in paths]
     if not paths:
         raise ValueError("select: expected at least one run directory")
+    if twice := [p for i, p in enumerate(paths) if p.resolve() in {q.resolve() for q in paths[:i]}]:
+        raise ValueError(f"{twice[0]}: given twice; select counts each run once")
     rows, task_name, n_conditions = [], None, None
     for path in paths:
         run = Run.load(path)
