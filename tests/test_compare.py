@@ -151,6 +151,8 @@ def test_samples_to_threshold_uses_the_seed_mean():
     (["--seeds", "0"], "--seeds: expected an integer >= 1"),
     (["--algos", "reps", "--budget", "foo=3"], "--budget foo=3: unknown algorithm 'foo'"),
     (["--algos", "ilqg"], "cannot linearise"),
+    (["--algos", "reps", "--seeds", "cem=1"], "--seeds cem=1: no method in --algos uses 'cem'"),
+    (["--algos", "reps", "--sweep-budget", "cem=40"], "--sweep-budget cem=40: no method in --algos uses 'cem'"),
 ])
 def test_compare_bad_input_is_one_line_exit_2(tmp_path, capsys, args, message):
     code = main(["--quiet", "compare", "pointmass", "--out", str(tmp_path / "bad")] + args)

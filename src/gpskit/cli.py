@@ -389,9 +389,9 @@ def _compare(args) -> int:
         raise UserError(f"--out: {args.out} exists and is not a directory; choose another --out")
     on_ray = args.ray is not None or args.ray_address is not None
     # The default of each count is its "" entry unless a plain N is given; ALGO=N entries come beside it.
-    counts = {name: {**({"": default} if default else {}), **parse_counts(_flag(name), getattr(args, name))}
-              for name, default in (("seeds", 3), ("budget", 400), ("sweep_seeds", 2), ("sweep_budget", None))}
     methods = parse_methods(args.algos)
+    counts = {name: {**({"": default} if default else {}), **parse_counts(_flag(name), getattr(args, name), methods)}
+              for name, default in (("seeds", 3), ("budget", 400), ("sweep_seeds", 2), ("sweep_budget", None))}
     _refuse_gym_options(args)
     out = args.out or Path("compare") / args.task.replace(":", "-")
     spec = CompareSpec(task=args.task, methods=methods, seeds=counts["seeds"], budget=counts["budget"],

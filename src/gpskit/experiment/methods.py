@@ -157,14 +157,16 @@ def parse_sweeps(specs: list[str], methods: list[Method]) -> dict[str, list[tupl
     return out
 
 
-def parse_counts(option: str, specs: list[str] | None) -> dict:
-    """``N`` or ``ALGO=N`` entries (an option given several times) -> {"" or algo: N}."""
+def parse_counts(option: str, specs: list[str] | None, methods: list[Method] = ()) -> dict:
+    """``N`` or ``ALGO=N`` entries (an option given several times) -> {"" or algo: N}, refusing unused ALGOs."""
     out = {}
     for spec in specs or []:
         algo, _, value = str(spec).rpartition("=")
         algo = algo.strip()
         if algo and algo not in ALGORITHMS:
             raise CompareError(f"{option} {spec}: unknown algorithm {algo!r}; allowed: {', '.join(sorted(ALGORITHMS))}")
+        if algo and methods and algo not in {m.algo for m in methods}:
+            raise CompareError(f"{option} {spec}: no method in --algos uses {algo!r}")
         try:
             n = int(value)
         except ValueError:
