@@ -153,6 +153,8 @@ def test_samples_to_threshold_uses_the_seed_mean():
     (["--algos", "ilqg"], "cannot linearise"),
     (["--algos", "reps", "--seeds", "cem=1"], "--seeds cem=1: no method in --algos uses 'cem'"),
     (["--algos", "reps", "--sweep-budget", "cem=40"], "--sweep-budget cem=40: no method in --algos uses 'cem'"),
+    (["--algos", "lqr-flm@2,,cem@2"], "--algos lqr-flm@2,,cem@2: an empty entry (two commas in a row, or one at"),
+    (["--algos", "reps,"], "--algos reps,: an empty entry"),
 ])
 def test_compare_bad_input_is_one_line_exit_2(tmp_path, capsys, args, message):
     code = main(["--quiet", "compare", "pointmass", "--out", str(tmp_path / "bad")] + args)

@@ -92,12 +92,12 @@ class Method:
 
 
 def parse_methods(spec: str) -> list[Method]:
-    """``ALGO[@N][:FIELD=VALUE...]`` entries separated by commas (empty ones skipped)."""
+    """``ALGO[@N][:FIELD=VALUE...]`` entries separated by commas (an empty entry is refused)."""
     out: list[Method] = []
-    for item in (spec or "").split(","):
+    for item in (spec.split(",") if (spec or "").strip() else []):
         item = item.strip()
         if not item:
-            continue
+            raise CompareError(f"--algos {spec}: an empty entry (two commas in a row, or one at an end)")
         head, _, rest = item.partition(":")
         samples_txt = None
         if "@" in rest:
