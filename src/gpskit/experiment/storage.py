@@ -55,13 +55,10 @@ def flatten(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
     """{'a': {'b': arr}} -> {'a/b': arr}; None values are dropped."""
     out: dict[str, np.ndarray] = {}
     for key, value in tree.items():
-        name = f"{prefix}{key}"
-        if value is None:
-            continue
         if isinstance(value, dict):
-            out.update(flatten(value, name + "/"))
-        else:
-            out[name] = np.asarray(value)
+            out.update(flatten(value, f"{prefix}{key}/"))
+        elif value is not None:
+            out[f"{prefix}{key}"] = np.asarray(value)
     return out
 
 
