@@ -190,12 +190,10 @@ def to_dict(cfg) -> dict:
     out = {}
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(v):
-            if is_inline(f):
-                out.update(to_dict(v))
-                continue
-            v = to_dict(v)
-        out[f.name] = v
+        if is_inline(f):
+            out.update(to_dict(v))
+        else:
+            out[f.name] = to_dict(v) if dataclasses.is_dataclass(v) else v
     return out
 
 
