@@ -192,19 +192,17 @@ class Run:
         metrics rows (``gpskit resume`` then rewrites it from the checkpoint)."""
         path = Path(path)
         require_run_dir(path)
+        data = read_json(path / CONFIG, "a run config")
         try:
-            data = read_json(path / CONFIG, "a run config")
-            try:
-                earlier = with_earlier_settings(data)
-            except ValueError as err:
-                raise RunDirError(f"{path / CONFIG}: {err}") from None
+            earlier = with_earlier_settings(data)
+        except ValueError as err:
+            raise RunDirError(f"{path / CONFIG}: {err}") from None
+        try:
             cfg = from_dict(RunConfig, earlier)
-            if missing := [k for k in ("task", "algo") if k not in data]:   # always written; the digest needs algo
-                raise RunDirError(f"{path / CONFIG}: {missing[0]}: missing (a run config names its task and algo)")
         except (TypeError, ValueError) as err:
-            if isinstance(err, RunDirError):
-                raise
             raise RunDirError(f"{path / CONFIG}: not a gpskit run config ({err})") from None
+        if missing := [k for k in ("task", "algo") if k not in data]:   # always written; the digest needs algo
+            raise RunDirError(f"{path / CONFIG}: {missing[0]}: missing (a run config names its task and algo)")
         # The file's own digest, not the config's: fields added to the config since the run was
         # written (at their defaults) do not count as an edit.
         run = cls(path, cfg, config_digest(data))
