@@ -381,13 +381,9 @@ def with_success(row: dict, batches: list[SampleBatch]) -> dict:
     if not batches or any(b.success is None for b in batches):
         return row
     share = float(np.mean(np.concatenate([b.success for b in batches])))
-    out = {}
-    for key, value in row.items():
-        out[key] = value
-        if key == "distance":
-            out["success"] = share
-    out.setdefault("success", share)
-    return out
+    keys = list(row)
+    at = keys.index("distance") + 1 if "distance" in row else len(keys)
+    return {**{k: row[k] for k in keys[:at]}, "success": share, **{k: row[k] for k in keys[at:]}}
 
 
 def _remove_run_files(path: Path) -> None:
