@@ -172,10 +172,6 @@ def _train(run, cfg: RunConfig, t0: float, what: str) -> tuple[list[dict], float
     return rows, time.perf_counter() - t0, what
 
 
-def _final(rows: list[dict]) -> float:
-    return float(rows[-1]["distance"])
-
-
 def late_distance(rows: list[dict]) -> float:
     """Mean distance of the last quarter of the iterations (at least the last one): the sweeps'
     score, the final performance with less of one iteration's noise."""
@@ -279,7 +275,7 @@ def run_sweeps(spec: CompareSpec, report) -> tuple[dict[str, dict], list[dict]]:
         if what == "skipped" and job.key in earlier:
             wall = float(earlier[job.key]["wall_s"])
         results[job.key] = (rows, wall, what)
-        report(f"sweep {job.key[0]} seed {job.key[1]}: final distance {_final(rows):.3f}, last quarter "
+        report(f"sweep {job.key[0]} seed {job.key[1]}: final distance {rows[-1]['distance']:.3f}, last quarter "
                f"{late_distance(rows):.3f} ({what}, {wall:.0f} s)")
 
     run_jobs(spec, jobs, finished)
@@ -296,7 +292,7 @@ def run_sweeps(spec: CompareSpec, report) -> tuple[dict[str, dict], list[dict]]:
                 means.append(float(np.mean([r["distance"] for r in rows])))
                 rows_out.append({"method": m.label, "variant": variant.label,
                                  **{f"{m.section}.{k}": v for k, v in setting.items()},
-                                 "seed": seed, "samples": rows[-1]["samples"], "final_distance": _final(rows),
+                                 "seed": seed, "samples": rows[-1]["samples"], "final_distance": rows[-1]["distance"],
                                  "last_quarter_distance": late[-1], "mean_distance": means[-1],
                                  "wall_s": round(wall, 1)})
             scores.append((float(np.mean(late)), float(np.mean(means)), setting))
@@ -346,7 +342,7 @@ def run_compare(spec: CompareSpec, report=print) -> dict:
         label, seed = job.key
         results[job.key] = (run_rows, wall, what)
         report(f"{final[label].label} seed {seed}: {run_rows[-1]['samples']} samples, final distance "
-               f"{_final(run_rows):.3f} ({what}, {wall:.0f} s)")
+               f"{run_rows[-1]['distance']:.3f} ({what}, {wall:.0f} s)")
         write_tables()
 
     run_jobs(spec, jobs, finished)
