@@ -6,6 +6,7 @@ it got. Nothing here clips or repairs input.
 
 from __future__ import annotations
 
+import numbers
 import typing
 from typing import Sequence
 
@@ -93,6 +94,18 @@ def check_integer(name: str, value, lo: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
         raise ValueError(f"{name}: expected an integer >= {lo}, got {value!r}")
     return int(value)
+
+
+def check_float(name: str, value, lo: float, *, strict: bool) -> float:
+    """Return ``value`` as a finite float > lo (strict) or >= lo, else raise ``ValueError``."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if ok:
+        value = float(value)
+        ok = np.isfinite(value) and (value > lo if strict else value >= lo)
+    if not ok:
+        rel = ">" if strict else ">="
+        raise ValueError(f"{name}: expected a finite number {rel} {lo}, got {value!r}")
+    return value
 
 
 # Checks of config dataclass fields: each names the field.

@@ -7,8 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gpskit._checks import as_array, check_shape
-from gpskit.dynamics.gmm import check_float
+from gpskit._checks import as_array, check_float, check_shape
 from gpskit.types import LinearGaussianDynamics
 
 if TYPE_CHECKING:

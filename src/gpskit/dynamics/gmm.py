@@ -15,12 +15,10 @@ added to every covariance's diagonal as in scikit-learn) for data of moderate sc
 
 from __future__ import annotations
 
-import numbers
-
 import numpy as np
 from scipy.linalg import lapack
 
-from gpskit._checks import as_array, check_integer, check_pd
+from gpskit._checks import as_array, check_float, check_integer, check_pd
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _TINY = 10.0 * np.finfo(np.float64).eps
@@ -38,18 +36,6 @@ def _augment(X: np.ndarray, shift: np.ndarray) -> np.ndarray:
     np.subtract(X, shift, out=Xa[:, :-1])
     Xa[:, -1] = 1.0
     return Xa
-
-
-def check_float(name: str, value, lo: float, *, strict: bool) -> float:
-    """Return ``value`` as a finite float > lo (strict) or >= lo, else raise ``ValueError``."""
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
-    if ok:
-        value = float(value)
-        ok = np.isfinite(value) and (value > lo if strict else value >= lo)
-    if not ok:
-        rel = ">" if strict else ">="
-        raise ValueError(f"{name}: expected a finite number {rel} {lo}, got {value!r}")
-    return value
 
 
 class GaussianMixture:

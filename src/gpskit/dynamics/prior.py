@@ -13,9 +13,10 @@ from typing import Literal, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
-from gpskit._checks import as_array, check_integer, check_ints, check_literal, check_nonnegative, check_positive
+from gpskit._checks import (as_array, check_float, check_integer, check_ints, check_literal, check_nonnegative,
+                            check_positive)
 from gpskit.dynamics.fit import check_samples, transition_points
-from gpskit.dynamics.gmm import GaussianMixture, check_float
+from gpskit.dynamics.gmm import GaussianMixture
 
 _STATE_VERSION = 1
 
