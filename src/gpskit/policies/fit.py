@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from gpskit._checks import check_integer
+from gpskit._checks import check_float, check_integer
 from gpskit.policies.gaussian import DTYPE, GaussianPolicy, PolicyError
 
 
@@ -111,8 +111,7 @@ def perturbed_states(X, index, copies: int, scale: float, rng: np.random.Generat
     if X.ndim != 3:
         raise ValueError(f"X: expected shape [N, T, dX], got {list(X.shape)}")
     check_integer("copies", copies, 0)
-    if isinstance(scale, bool) or not isinstance(scale, (int, float, np.number)) or not 0 < scale < np.inf:
-        raise ValueError(f"scale: expected a positive number, got {scale!r}")
+    check_float("scale", scale, 0.0, strict=True)
     mask = np.zeros(X.shape[-1])
     mask[np.asarray(index, dtype=int)] = 1.0
     spread = X.std(axis=0) * mask * scale                      # [T, dX]
