@@ -77,16 +77,13 @@ class PolicySpec:
         return sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:]))
 
     def to_json(self) -> str:
-        d = asdict(self)
-        d["obs_names"] = list(self.obs_names)
-        return json.dumps(d, sort_keys=True)
+        return json.dumps(asdict(self), sort_keys=True)     # obs_names, a tuple, as a JSON list
 
     @classmethod
     def from_json(cls, text: str) -> "PolicySpec":
         try:
-            d = json.loads(text)
-            return cls(**{k: (tuple(v) if k == "obs_names" else v) for k, v in d.items()})
-        except (json.JSONDecodeError, TypeError, AttributeError) as err:
+            return cls(**json.loads(text))      # __post_init__ makes obs_names a tuple
+        except (json.JSONDecodeError, TypeError) as err:
             raise PolicyError(f"policy spec: not a valid gpskit policy spec ({err})") from None
 
 
