@@ -89,10 +89,8 @@ class BasketTask(MujocoTask):
             raise RuntimeError(f"basket: no arm pose puts the grip point at {ball.tolist()} (site error {err:.2g})")
         qpos = np.zeros(model.nq)
         qpos[:3] = sol.x
-        qpos[model.joint("finger_r").qposadr[0]] = opening
-        qpos[model.joint("finger_l").qposadr[0]] = opening
-        qpos[model.joint("ball_x").qposadr[0]] = ball[0]
-        qpos[model.joint("ball_z").qposadr[0]] = ball[1]
+        for joint, value in (("finger_r", opening), ("finger_l", opening), ("ball_x", ball[0]), ("ball_z", ball[1])):
+            qpos[model.joint(joint).qposadr[0]] = value
         return qpos
 
     def basket_x(self, condition: int) -> float:
