@@ -127,10 +127,10 @@ def bevelled_model(xml: str, chamfer: float):
     about_y = [np.cos(np.pi / 8), 0.0, np.sin(np.pi / 8), 0.0]
     about_x = [np.cos(np.pi / 8), np.sin(np.pi / 8), 0.0, 0.0]
     body = spec.body(PegTask.hole_body)
+    boxes = []
     if xml == "peg2d.xml":
         template = spec.geom("floor_left")
         depth_y = float(template.size[1])
-        boxes = []
         for side, sgn, name in (("left", -1, "floor_left"), ("right", 1, "floor_right")):
             _cut_back(spec.geom(name), 0, sgn, c)
             boxes.append((f"wall_{side}", [c / 2, depth_y, (d - c) / 2], [sgn * (w + c / 2), 0, -(d + c) / 2], None))
@@ -144,7 +144,6 @@ def bevelled_model(xml: str, chamfer: float):
             g = spec.geom(name)
             _cut_back(g, 1, sgn, c)
             g.size = [e, g.size[1], g.size[2]]     # and as wide as the bevelled mouth in x
-        boxes = []
         for side, sgn in (("p", 1), ("n", -1)):
             boxes.append((f"wall_{side}x", [c / 2, e, (d - c) / 2], [sgn * (w + c / 2), 0, -(d + c) / 2], None))
             boxes.append((f"wall_{side}y", [w, c / 2, (d - c) / 2], [0, sgn * (w + c / 2), -(d + c) / 2], None))
