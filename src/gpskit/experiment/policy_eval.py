@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gpskit._checks import check_integer
 from gpskit.algorithms.policy_algorithm import PolicyAlgorithm
 from gpskit.experiment.runner import Run, sample_seeds
 from gpskit.sampling import Sampler
@@ -94,8 +95,7 @@ def evaluate_policy(run, samples: int = 10, seed: int = 12345, holes: int | None
         task = run.task
         if task.holes is None:
             raise ValueError(f"--holes: task {task.name!r} has no hole region to draw from (use hole2d or hole3d)")
-        if not isinstance(holes, int) or holes < 1:
-            raise ValueError(f"--holes: expected an integer >= 1, got {holes!r}")
+        holes = check_integer("--holes", holes, 1)
         positions = task.sample_holes(holes, np.random.default_rng(seed))
         held_out = task.with_holes(positions)
         try:
