@@ -178,12 +178,9 @@ def with_extra(batches, extra):
 
 def update_prior(prior, batch, extra=None) -> None:
     """Add a condition's rollouts (and its extra rollouts, if any) to its dynamics prior."""
-    if prior is None:
-        return
-    if extra is None:
-        prior.update(batch.X, batch.U)
-    else:
-        prior.update(np.concatenate([batch.X, extra.X]), np.concatenate([batch.U, extra.U]))
+    if prior is not None:
+        rollouts = [batch] if extra is None else [batch, extra]
+        prior.update(np.concatenate([r.X for r in rollouts]), np.concatenate([r.U for r in rollouts]))
 
 
 # ----------------------------------------------------------------------------- the base
