@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from gpskit._checks import check_float
 from gpskit.trajopt.lqr import lqr_backward
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
 
@@ -13,11 +14,6 @@ def _check_indices(name, idx, dX, dU):
     if idx.shape != (dU,) or idx.min(initial=0) < 0 or idx.max(initial=0) >= dX:
         raise ValueError(f"{name}: expected {dU} state indices in [0, {dX - 1}], got {idx.tolist()}")
     return idx
-
-
-def _check_positive(name, value):
-    if not np.isfinite(value) or value <= 0:
-        raise ValueError(f"{name}: expected a finite positive number, got {value!r}")
 
 
 def _joints(x0, q_index, qdot_index):
@@ -34,9 +30,8 @@ def init_pd(x0: np.ndarray, q_index, qdot_index, T: int, kp: float = 2.0, kd: fl
     x0, q_index, qdot_index = _joints(x0, q_index, qdot_index)
     dX, dU = x0.shape[0], q_index.shape[0]
     for n, v in (("kp", kp), ("init_var", init_var)):
-        _check_positive(n, v)
-    if kd < 0:
-        raise ValueError(f"kd: expected a non-negative number, got {kd!r}")
+        check_float(n, v, 0.0, strict=True)
+    check_float("kd", kd, 0.0, strict=False)
     K = np.zeros((T, dU, dX))
     K[:, np.arange(dU), q_index] = -kp
     K[:, np.arange(dU), qdot_index] -= kd
@@ -54,7 +49,7 @@ def init_lqr(x0: np.ndarray, q_index, qdot_index, T: int, dt: float, init_var: f
     dX, dU = x0.shape[0], q_index.shape[0]
     for n, v in (("dt", dt), ("init_var", init_var), ("stiffness", stiffness),
                  ("damping", damping), ("action_weight", action_weight), ("x0_var", x0_var)):
-        _check_positive(n, v)
+        check_float(n, v, 0.0, strict=True)
     A = np.eye(dX)
     A[q_index, qdot_index] = dt
     B = np.zeros((dX, dU))
