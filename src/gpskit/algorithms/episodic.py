@@ -9,7 +9,7 @@ from typing import Literal
 
 import numpy as np
 
-from gpskit._checks import as_array, check_literal
+from gpskit._checks import as_array, check_float, check_literal
 from gpskit._arrays import stored_as
 from gpskit.algorithms.base import ControllerAlgorithm, Counters
 from gpskit.dynamics import GMMPrior
@@ -67,8 +67,7 @@ def reps_weights(costs, epsilon: float, iterations: int = 100) -> REPSWeights:
     exceeds ε. Where no η meets the bound the smallest, 1e-8 times the cost range, is used; equal
     costs give uniform weights (η = inf)."""
     c = _check_costs(costs)
-    if not (np.isfinite(epsilon) and epsilon > 0):
-        raise ValueError(f"epsilon: expected a positive number, got {epsilon!r}")
+    check_float("epsilon", epsilon, 0.0, strict=True)
     c = c - c.min(axis=-1, keepdims=True)
     span = c.max(axis=-1)
     flat = span <= 0
@@ -99,8 +98,7 @@ def rwr_weights(costs, temperature: float) -> np.ndarray:
     """Reward-weighted regression weights ``w_i ∝ exp(−(c_i − min c) / (τ (max c − min c)))`` along
     the last axis: the best sample weighs ``exp(1/τ)`` times the worst; equal costs give uniform weights."""
     c = _check_costs(costs)
-    if not (np.isfinite(temperature) and temperature > 0):
-        raise ValueError(f"temperature: expected a positive number, got {temperature!r}")
+    check_float("temperature", temperature, 0.0, strict=True)
     c = c - c.min(axis=-1, keepdims=True)
     span = c.max(axis=-1, keepdims=True)
     e = np.exp(-c / (temperature * np.where(span > 0, span, 1.0)))
