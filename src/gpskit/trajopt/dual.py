@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gpskit._checks import check_float
 from gpskit.trajopt.kl import expected_kl_per_step, neg_log_prob_quadratic
 from gpskit.trajopt.lqr import _check_pair, backward_sweep, homogeneous_cost, homogeneous_dynamics, state_marginals
 from gpskit.types import LinearGaussianController, LinearGaussianDynamics, QuadraticCost
@@ -120,14 +121,12 @@ def _eta_search(dynamics, prev, kl_bound, cost_at, covar_scale, eta0, tolerance,
     """The eta search of both updates: ``cost_at(eta, C_prev)`` is the homogeneous cost of the
     backward pass for eta, ``covar_scale(eta)`` (or None) the factor on its covariance."""
     _check_controller("prev_controller", prev, dynamics)
-    if not np.isfinite(kl_bound) or kl_bound <= 0:
-        raise ValueError(f"kl_bound: expected a finite positive number, got {kl_bound!r}")
+    check_float("kl_bound", kl_bound, 0.0, strict=True)
     if not 0 < tolerance < 1:
         raise ValueError(f"tolerance: expected a number in (0, 1), got {tolerance!r}")
     if not 0 < eta_min < eta_max:
         raise ValueError(f"eta_min, eta_max: expected 0 < eta_min < eta_max, got {eta_min!r}, {eta_max!r}")
-    if not np.isfinite(eta0) or eta0 <= 0:
-        raise ValueError(f"eta0: expected a finite positive number, got {eta0!r}")
+    check_float("eta0", eta0, 0.0, strict=True)
 
     dX, dU = dynamics.dX, dynamics.dU
     F = homogeneous_dynamics(dynamics.Fm, dynamics.fv)
