@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from gpskit._checks import check_float, check_integer
 from gpskit.costs import ActionCost, StateTargetCost, time_ramp
 from gpskit.tasks.base import SimulationError, Task
 
@@ -18,10 +19,8 @@ class PointMass(Task):
 
     def __init__(self, T: int = 40, dt: float = 0.05, starts=((1.0, -0.8),), target=(0.0, 0.0),
                  drag: float = 0.5, bumps: float = 1.0, substeps: int = 4, action_limit: float = 10.0):
-        if T < 2:
-            raise ValueError(f"T: expected an integer >= 2, got {T!r}")
-        if dt <= 0:
-            raise ValueError(f"dt: expected a positive number, got {dt!r}")
+        check_integer("T", T, 2)
+        check_float("dt", dt, 0.0, strict=True)
         self.starts = np.atleast_2d(np.asarray(starts, dtype=float))
         if self.starts.shape[1] != 2:
             raise ValueError(f"starts: expected positions of 2 coordinates, got shape {self.starts.shape}")
