@@ -144,9 +144,7 @@ def parse_sweeps(specs: list[str], methods: list[Method]) -> dict[str, list[tupl
         if "=" not in spec or "." not in spec.split("=", 1)[0]:
             raise CompareError(f"--sweep {spec}: expected SECTION.FIELD=V1,V2,... (e.g. reps.epsilon=0.5,1,2)")
         key, values = spec.split("=", 1)
-        section, name = key.strip().split(".", 1)
-        section = section.replace("-", "_")
-        name = name.replace("-", "_")
+        section, name = key.strip().replace("-", "_").split(".", 1)
         cls = section_class(section)
         if section not in sections:
             raise CompareError(f"--sweep {spec}: no method in --algos uses the {section!r} settings")
