@@ -47,21 +47,20 @@ class CompareSpec:
     sweeps: dict = field(default_factory=dict)
     sweep_seeds: dict = field(default_factory=lambda: {"": 2})    # default: 2
     sweep_budget: dict = field(default_factory=dict)              # default: the budget
-
-    def count(self, what: str, method: Method) -> int:
-        """``seeds``, ``budget``, ``sweep_seeds`` or ``sweep_budget`` of ``method``'s algorithm."""
-        d = getattr(self, what)
-        if method.algo in d:
-            return d[method.algo]
-        if "" in d:
-            return d[""]
-        return self.count(what.replace("sweep_", ""), method)
     ilqg_iterations: int = 30
     rerun: bool = False
     workers: int = 1
     base: dict = field(default_factory=dict)     # extra RunConfig fields (init, init_var, ...)
     ray: bool = False                            # runs as Ray tasks (on the Ray the caller started)
     ray_retries: int = 3                         # times a run's Ray task is started again after it died
+
+    def count(self, what: str, method: Method) -> int:
+        """``seeds``, ``budget``, ``sweep_seeds`` or ``sweep_budget`` of ``method``'s algorithm."""
+        d = getattr(self, what)
+        for key in (method.algo, ""):       # the algorithm's own count, else the one for all
+            if key in d:
+                return d[key]
+        return self.count(what.replace("sweep_", ""), method)
 
 
 def run_config(spec: CompareSpec, method: Method, seed: int, budget: int) -> RunConfig:
