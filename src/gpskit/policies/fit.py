@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from gpskit._checks import check_float, check_integer
+from gpskit._checks import as_array, check_float, check_integer
 from gpskit.policies.gaussian import DTYPE, GaussianPolicy, PolicyError
 
 
@@ -107,9 +107,7 @@ def perturbed_states(X, index, copies: int, scale: float, rng: np.random.Generat
     """X [N, T, dX] followed by ``copies`` perturbed copies of it, [(1 + copies) N, T, dX]: only the
     entries ``index`` move (the observed ones: those the policy cannot see must not move the teacher's
     label), each by ``scale`` times its spread over the rollouts at that step (docs/gps.md, ``augment``)."""
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim != 3:
-        raise ValueError(f"X: expected shape [N, T, dX], got {list(X.shape)}")
+    X = as_array("X", X, 3)
     check_integer("copies", copies, 0)
     check_float("scale", scale, 0.0, strict=True)
     mask = np.zeros(X.shape[-1])
