@@ -45,11 +45,9 @@ def ray_session(address: str | None = None, num_cpus: int | None = None, what: s
         return
     if address:
         _check_reachable(address, what)
+    where = dict(address=address) if address else dict(num_cpus=num_cpus, include_dashboard=False)
     try:
-        if address:
-            ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
-        else:
-            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+        ray.init(**where, log_to_driver=False, logging_level=logging.WARNING)
     except (ConnectionError, RuntimeError, ValueError) as err:
         msg = " ".join(str(err).split())[:200]
         raise ValueError(f"{what}: could not {'connect to Ray at ' + repr(address) if address else 'start a local Ray'} "
