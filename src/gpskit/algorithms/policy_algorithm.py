@@ -233,11 +233,10 @@ class PolicyAlgorithm(Algorithm):
 
     def previous_actors(self, state):
         """The local controllers that drew the last batch (None if the policy drew it)."""
-        if any(cs.prev_controller is None for cs in state.conditions):
+        prev = [cs.prev_controller for cs in state.conditions]
+        if any(c is None for c in prev) or (self.config.sample_policy and state.iteration > 1):
             return None
-        if self.config.sample_policy and state.iteration > 1:
-            return None
-        return [cs.prev_controller for cs in state.conditions]
+        return prev
 
     def extra_actors(self, state):
         """The policy, ``policy_samples`` rollouts per condition, once it has been fitted."""
