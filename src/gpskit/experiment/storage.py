@@ -114,10 +114,7 @@ def csv_text(rows: Iterable[dict]) -> str:
     rows = list(rows)
     buf = io.StringIO()
     if rows:
-        fields = list(rows[0].keys())
-        for r in rows[1:]:
-            fields += [k for k in r if k not in fields]
-        writer = csv.DictWriter(buf, fieldnames=fields)
+        writer = csv.DictWriter(buf, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
         writer.writeheader()
         writer.writerows(rows)
     return buf.getvalue()
