@@ -143,11 +143,9 @@ def _parsed(text):
 def remove_orphan_temporaries(directory: Path) -> list[Path]:
     """Delete the temporary files of atomic writes that a kill interrupted (``.NAME.*.tmp``)
     in ``directory`` and its subdirectories; returns what was removed."""
-    removed = []
-    for tmp in Path(directory).rglob(".*.tmp"):
-        if tmp.is_file() and not tmp.is_symlink():
-            tmp.unlink()
-            removed.append(tmp)
+    removed = [tmp for tmp in Path(directory).rglob(".*.tmp") if tmp.is_file() and not tmp.is_symlink()]
+    for tmp in removed:
+        tmp.unlink()
     return removed
 
 
