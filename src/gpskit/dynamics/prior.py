@@ -139,11 +139,8 @@ class GMMPrior(MixturePrior):
         return self._gmm
 
     def update(self, X, U) -> "GMMPrior":
-        """Add trajectories X [N, T, dX], U [N, T, dU] to the buffer and refit the mixture.
-
-        T, dX and dU must match earlier updates. K is recomputed from the buffer size; the fit is
-        warm-started from the previous one when K is unchanged.
-        """
+        """Add trajectories X [N, T, dX], U [N, T, dU] (T, dX and dU those of earlier updates) to
+        the buffer and refit the mixture (:meth:`_add_and_refit`: K and the warm start)."""
         X, U = check_samples(X, U)
         pts = transition_points(X, U).transpose(1, 0, 2)           # [N, T-1, D]
         dims = (X.shape[2], U.shape[2])
