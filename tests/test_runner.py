@@ -212,6 +212,10 @@ def test_train_refuses_an_out_inside_a_run_directory(tmp_path, capsys):
         assert capsys.readouterr().err.strip() == (f"gpskit: error: {out}: inside the run directory {d}; "
                                                    "choose an --out outside it")
     assert not (d / "samples" / "new").exists() and not (d / "samples" / "checkpoint.npz").exists()
+    # A folder with a config.json of its own (a user's project) is not a run directory.
+    (tmp_path / "project").mkdir()
+    (tmp_path / "project" / "config.json").write_text("{}")
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(tmp_path / "project" / "r")]) == 0
 
 
 def test_usage_errors_are_one_line_without_the_usage(capsys, tmp_path):

@@ -168,7 +168,7 @@ class Run:
         path = Path(path)
         if path.exists() and not path.is_dir():
             raise RunDirError(f"{path}: exists and is not a directory; choose another --out")
-        enclosing = next((p for p in path.absolute().parents if (p / CONFIG).is_file()), None)
+        enclosing = next((p for p in path.absolute().parents if (p / CONFIG).is_file() and (p / TASK).is_file()), None)
         if enclosing is not None:
             raise RunDirError(f"{path}: inside the run directory {enclosing}; choose an --out outside it")
         held = (path / CHECKPOINT).exists() or (path / METRICS).exists()
