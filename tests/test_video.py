@@ -112,3 +112,15 @@ def test_a_size_beyond_the_framebuffer_and_mp4_without_ffmpeg_are_one_line_each(
                      str(tmp_path / "v.mp4")]) == 2
         assert capsys.readouterr().err == ("gpskit: error: --out: writing .mp4 needs imageio's ffmpeg backend: pip "
                                            "install \"imageio[ffmpeg]\"; .gif works without it\n")
+    # A write that fails on the file itself says so, not that a backend is missing.
+    import imageio.v2
+
+    def unwritable(path, *a, **kw):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(imageio.v2, "mimsave", unwritable)
+        assert main(["--quiet", "video", str(d), "--width", "32", "--height", "32", "--out",
+                     str(tmp_path / "v.mp4")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"gpskit: error: --out: cannot write {tmp_path / 'v.mp4'}: ") and "Permission denied" in err

@@ -88,6 +88,8 @@ def render_run(path: Path, out: Path | None = None, condition: int = 0, noisy: b
     else:
         try:
             imageio.mimsave(out, list(frames), fps=fps)
+        except OSError as err:   # the file itself (permissions, disk), not the backend
+            raise ValueError(f"--out: cannot write {out}: {err}") from None
         except Exception:  # imageio raises plain exceptions for missing backends
             raise ValueError(f"--out: writing {out.suffix} needs imageio's ffmpeg backend: pip install "
                              "\"imageio[ffmpeg]\"; .gif works without it") from None
