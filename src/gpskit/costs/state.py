@@ -54,9 +54,9 @@ class StateTargetCost(Cost):
     docs/algorithms.md, "Costs"); its curvature along r is w_log (alpha − d²)/(d² + alpha)², about
     −w_log/d² beyond sqrt(alpha), so a point's exact Hessian is indefinite from there out to about
     d = sqrt(w_log/w_l2) (0.32 on the peg tasks). The Gauss-Newton Hessian
-    (:meth:`gauss_newton_derivatives`, or every expansion with ``gauss_newton=True``) drops the
-    negative part, −w_log·2 r rᵀ/(d² + alpha)², and keeps value and gradient. ``dX``, if given,
-    is checked against the indices and against X."""
+    (:meth:`gauss_newton_derivatives`; with ``gauss_newton=True`` also :meth:`derivatives`) drops
+    the negative part, −w_log·2 r rᵀ/(d² + alpha)², and keeps value and gradient. ``dX``, if
+    given, is checked against the indices and against X."""
 
     def __init__(self, points: Sequence, targets: Sequence, w_l2=1.0, w_log=1.0, alpha=1e-5,
                  ramp=None, dX: int | None = None, gauss_newton: bool = False):
