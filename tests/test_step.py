@@ -30,7 +30,8 @@ DATA = Path(__file__).parent / "data"
     ({"kl_tolerance": 1.0}, "kl_tolerance"), ({"init_eta": 0}, "init_eta"), ({"adaptive_step": 1}, "adaptive_step"),
     ({"action_limits": "yes"}, "action_limits"), ({"exploration_decay": 0.0}, "exploration_decay"),
     ({"exploration_decay": 1.5}, "exploration_decay"), ({"actual_improvement": "paper"}, "actual_improvement"),
-    ({"cost_hessian": "gn"}, "cost_hessian")])
+    ({"cost_hessian": "gn"}, "cost_hessian"), ({"solved_share": 0.0}, "solved_share"),
+    ({"solved_share": 1.5}, "solved_share")])
 def test_step_config_names_the_bad_field(kw, field):
     with pytest.raises(ValueError, match=f"^{field}: ") as err:
         TrajectoryStepConfig(**kw)
@@ -153,7 +154,8 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
     assert d["gps"]["kl_step"] == 0.3 and d["gps"]["epochs"] == 7 and "step" not in d["gps"]
     assert d["mdgps"]["prior"] == "none" and d["mdgps"]["max_step_mult"] == 2.0
     assert d["mdgps"]["exploration_decay"] == to_dict(GPSConfig())["exploration_decay"] == 1.0
-    assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig()), **to_dict(DynamicsConfig()), "fallback": True,
+    assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig(min_step_mult=0.1, solved_share=0.6)),
+                            **to_dict(DynamicsConfig()), "fallback": True,
                             "fallback_tolerance": 0.1, "fallback_shrink": 0.2, "fallback_noise": 2.0}
     assert d["lqr_flm"]["solved_shrink"] == 0.3 and d["lqr_flm"]["solved_max_shrinks"] == 10
     assert from_dict(RunConfig, d) == cfg
@@ -172,7 +174,9 @@ def test_a_config_json_without_the_newer_fields_loads():
     cfg = from_dict(RunConfig, data)
     assert cfg.algo == "gps" and cfg.gps.step == GPSConfig().step and cfg.gps.step.exploration_decay == 1.0
     assert cfg.mdgps.step == MDGPSConfig().step and cfg.mdgps.step.max_step_mult == 2.0
-    assert cfg.lqr_flm == LQRFLMConfig() and cfg.gps.dynamics == DynamicsConfig()
+    assert data["lqr_flm"]["min_step_mult"] == 0.01     # the default of then, written out
+    stored_floor = replace(LQRFLMConfig(), step=replace(LQRFLMConfig().step, min_step_mult=0.01))
+    assert cfg.lqr_flm == stored_floor and cfg.gps.dynamics == DynamicsConfig()
     for section in ("lqr_flm", "gps", "mdgps"):
         assert {k: v for k, v in to_dict(cfg)[section].items() if k in data[section]} == data[section]
 
@@ -205,6 +209,7 @@ def test_a_run_directory_from_before_the_solved_rule_keeps_its_settings():
 
     data = json.loads((DATA / "old_config.json").read_text())
     old = from_dict(RunConfig, with_earlier_settings(data)).lqr_flm
+    assert old.step.solved_share == 1.0 and LQRFLMConfig().step.solved_share == 0.6
     assert old.step.solved_shrink == 1.0 and LQRFLMConfig().step.solved_shrink == 0.3
     # MDGPS (whose default has the step bound but no shrink) and GPS (neither) had no rule.
     old_md = from_dict(RunConfig, with_earlier_settings(data)).mdgps.step
@@ -216,9 +221,9 @@ def test_a_run_directory_from_before_the_solved_rule_keeps_its_settings():
     # with the rule off, and a floor above the bound is the bound.
     data["gps"].update(max_step_mult=20.0, min_step_mult=12.0)
     wide = from_dict(RunConfig, with_earlier_settings(data)).gps.step
-    assert wide.solved_step_mult(19.0, True) == 19.0 and wide.solved_shrink == 1.0
+    assert wide.solved_step_mult(19.0, 1.0) == 19.0 and wide.solved_shrink == 1.0
     floor = replace(MDGPSConfig().step, min_step_mult=1.5)
-    assert floor.solved_step_mult(1.8, True) == 1.5 and floor.solved_step_mult(1.8, False) == 1.8
+    assert floor.solved_step_mult(1.8, 1.0) == 1.5 and floor.solved_step_mult(1.8, 0.8) == 1.8
     data.update(algo="lqr-flm", task="peg2d")
     data["lqr_flm"].update(solved_shrink=0.3, solved_distance=0.1)
     morning = from_dict(RunConfig, with_earlier_settings(data)).lqr_flm
@@ -240,7 +245,7 @@ def test_a_run_directory_from_before_the_solved_rule_keeps_its_settings():
 
 @pytest.mark.parametrize("argv, check", [
     (["--kl-step", "0.3", "--max-step-mult", "4", "--action-limits", "--prior", "none"],
-     lambda c: c.lqr_flm.step == TrajectoryStepConfig(kl_step=0.3, max_step_mult=4.0, action_limits=True)
+     lambda c: c.lqr_flm.step == replace(LQRFLMConfig().step, kl_step=0.3, max_step_mult=4.0, action_limits=True)
      and c.lqr_flm.dynamics.prior == "none"),
     (["--algo", "gps", "--gps.kl-step", "0.1", "--gps.prior-strength", "2", "--gps.epochs", "3"],
      lambda c: c.gps.step.kl_step == 0.1 and c.gps.dynamics.prior_strength == 2.0 and c.gps.policy.epochs == 3),

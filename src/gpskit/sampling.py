@@ -57,6 +57,11 @@ class SampleBatch:
         """Every rollout succeeded by the task's success test (never for a task without one)."""
         return self.success is not None and bool(np.all(self.success))
 
+    @property
+    def success_share(self) -> float | None:
+        """The share of the rollouts that succeeded by the task's success test (None without one)."""
+        return None if self.success is None else float(np.mean(self.success))
+
     @classmethod
     def stack(cls, trajs: Sequence[Trajectory], failed_seeds: Sequence[int] = ()) -> "SampleBatch":
         if not trajs:

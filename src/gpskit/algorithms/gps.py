@@ -112,7 +112,7 @@ class GPS(PolicyAlgorithm):
         cfg, policy = self.config, state.policy
         costs, dyns, qcs = self.fit_models(state, batches, extra)
         mults = [cfg.step.solved_step_mult(adapt_step_mult(cfg.step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost),
-                                                           (dyn, qc), cs.prev_controller, cs.controller), b.solved)
+                                                           (dyn, qc), cs.prev_controller, cs.controller), b.success_share)
                  for cs, b, dyn, qc in zip(state.conditions, batches, dyns, qcs)]
         shrinks = [cfg.step.shrinks(b.solved, cs.solved_shrinks) for cs, b in zip(state.conditions, batches)]
         self.catch_up(state, batches)

@@ -33,8 +33,10 @@ log = logging.getLogger(__name__)
 class LQRFLMConfig:
     """Settings of LQR-FLM (defaults: the paper's setting as measured in the peg2d study)."""
 
-    step: TrajectoryStepConfig = inline(TrajectoryStepConfig)
-    """The KL-constrained step."""
+    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(min_step_mult=0.1, solved_share=0.6))
+    """The KL-constrained step (a step floor of 0.1, so that a stalled run still moves, and the
+    solved step bound from a batch with 3 of 5 rollouts in; docs/algorithms.md, "Explore less
+    once solved")."""
     dynamics: DynamicsConfig = inline(DynamicsConfig)
     """The dynamics fit and its prior."""
     fallback: bool = True
@@ -105,7 +107,7 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
     qc = step.expand(cost, batch.X, batch.U)
     step_mult = adapt_step_mult(step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost), (dyn, qc),
                                 cs.prev_controller, cs.controller)
-    step_mult = step.solved_step_mult(step_mult, batch.solved)
+    step_mult = step.solved_step_mult(step_mult, batch.success_share)
     solved = step.shrinks(batch.solved, cs.solved_shrinks)
     failed = False
     try:

@@ -140,7 +140,7 @@ class MDGPS(PolicyAlgorithm):
         for cs, b, dyn, qc, lin in zip(state.conditions, batches, dyns, qcs, lins):
             mult = cfg.step.solved_step_mult(adapt_step_mult(cfg.step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost),
                                                              (dyn, qc), cs.prev_policy_lin, cs.controller, measured=lin),
-                                             b.solved)
+                                             b.success_share)
             shrink = cfg.step.shrinks(b.solved, cs.solved_shrinks)
             try:
                 upd = trajectory_step(cfg.step, dyn, qc, lin, mult, cs.eta,

@@ -76,11 +76,17 @@ class TrajectoryStepConfig:
     every rollout succeeds there is little left to gain from a wider step, and near convergence
     the adaptation's predicted and actual improvements are both near zero, so their ratio can
     take the multiplier to its maximum and the next step out of the hole."""
+    solved_share: float = 1.0
+    """The share of a batch's rollouts that must succeed for ``solved_max_step_mult`` to bound
+    the next step (1: every rollout, a solved batch; the covariance shrink always needs every
+    rollout). Below 1 the bound also acts on a batch that is mostly in, where one wide step can
+    take the next batch out of the hole before the task was ever solved."""
 
     def __post_init__(self):
         check_positive(self, ("kl_step", "min_step_mult", "max_step_mult", "init_eta", "solved_max_step_mult"))
         check_fraction(self, "exploration_decay")
         check_fraction(self, "solved_shrink")
+        check_fraction(self, "solved_share")
         check_ints(self, (("solved_max_shrinks", 0),))
         check_bools(self, ("adaptive_step", "action_limits"))
         check_literal(self, "actual_improvement")
@@ -99,10 +105,13 @@ class TrajectoryStepConfig:
         """The KL bound of a step over T time steps."""
         return self.kl_step * T * step_mult
 
-    def solved_step_mult(self, step_mult: float, solved: bool) -> float:
-        """The step multiplier of a step from a batch that is ``solved`` (or not): at most
-        ``solved_max_step_mult``, and never below ``min_step_mult``."""
-        return min(step_mult, max(self.solved_max_step_mult, self.min_step_mult)) if solved else step_mult
+    def solved_step_mult(self, step_mult: float, share: float | None) -> float:
+        """The step multiplier of a step from a batch whose rollouts succeeded in the ``share``
+        given (None: the task has no success test): at most ``solved_max_step_mult`` when the
+        share is at least ``solved_share``, and never below ``min_step_mult``."""
+        if share is None or share < self.solved_share:
+            return step_mult
+        return min(step_mult, max(self.solved_max_step_mult, self.min_step_mult))
 
     def shrinks(self, solved: bool, shrinks: int) -> bool:
         """Whether a step from a batch that is ``solved`` shrinks the covariance, after
