@@ -662,5 +662,28 @@ def test_numerical_failure_is_reported_as_such_not_as_bad_input(tmp_path, monkey
     out = tmp_path / "run"
     rc = main(["--quiet", "train", "pointmass", "--algo", "lqr-flm", "--iterations", "3", "--out", str(out)])
     err = capsys.readouterr().err
-    assert rc == 2 and "numerical failure (Singular matrix)" in err and "resume" in err
+    assert rc == 2 and "numerical failure (Singular matrix)" in err and f"`gpskit resume {out}` retries" in err
     assert len(read_csv(out / "metrics.csv")) == 1
+
+
+def test_an_interrupt_names_the_command_that_continues(tmp_path, monkeypatch, capsys):
+    """Ctrl-C during train or resume names the run directory to resume (the default one too);
+    during compare, the same command; elsewhere, nothing to continue. Exit status 130."""
+    from gpskit.experiment import runner
+
+    def interrupted(self, *args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(runner.Run, "train", interrupted)
+    d = tmp_path / "my run"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "2", "--out", str(d)]) == 130
+    assert capsys.readouterr().err.strip() == (f"gpskit: interrupted; `gpskit resume '{d}'` continues from the "
+                                               "last finished iteration")
+    assert main(["--quiet", "resume", str(d), "--iterations", "3"]) == 130
+    assert f"`gpskit resume '{d}'`" in capsys.readouterr().err
+    assert main(["--quiet", "train", "pointmass", "--iterations", "2", "--seed", "4"]) == 130
+    assert "`gpskit resume runs/pointmass-lqr-flm-seed4`" in capsys.readouterr().err
+    monkeypatch.setattr(runner.Run, "load", interrupted)
+    assert main(["--quiet", "eval", str(d)]) == 130
+    assert capsys.readouterr().err.strip() == "gpskit: interrupted"

@@ -11,6 +11,7 @@ import dataclasses
 import functools
 import json
 import logging
+import shlex
 import sys
 import time
 import typing
@@ -448,17 +449,18 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     for noisy in ("matplotlib", "OpenGL", "PIL"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    command = args.command
     try:
         _set_threads(args)
         return _dispatch(args)
     except KeyboardInterrupt:
-        print("gpskit: interrupted; `gpskit resume RUN` continues from the last finished iteration", file=sys.stderr)
+        print(f"gpskit: interrupted{_how_to_continue(command, args)}", file=sys.stderr)
         return 130
     except np.linalg.LinAlgError as err:
         # Numerical trouble the math layer did not turn into a failed step: not the user's
         # input, so it says so; the run directory keeps its last finished iteration.
-        print(f"gpskit: error: numerical failure ({err}); the last finished iteration is kept, "
-              "`gpskit resume RUN` retries from it", file=sys.stderr)
+        print(f"gpskit: error: numerical failure ({err}){_how_to_continue(command, args, numerical=True)}",
+              file=sys.stderr)
         return EXIT_USER_ERROR
     except (UserError, ValueError, SimulationError, RenderError, OSError, WorkersLostError) as err:
         # ValueError covers bad config values and RunDirError (missing or corrupt run files),
@@ -467,6 +469,20 @@ def main(argv: list[str] | None = None) -> int:
         # traceback.
         print(f"gpskit: error: {err}", file=sys.stderr)
         return EXIT_USER_ERROR
+
+
+def _how_to_continue(command: str, args, numerical: bool = False) -> str:
+    """What continues a ``command`` that was interrupted (or stopped by a numerical failure): the
+    resume command of its run directory (once train has made it), the same compare (it skips the
+    finished runs), or nothing."""
+    run = getattr(args, "run", None)
+    if command in ("train", "resume") and run is not None:
+        resume = f"`gpskit resume {shlex.quote(str(run))}`"
+        return (f"; the last finished iteration is kept, {resume} retries from it" if numerical
+                else f"; {resume} continues from the last finished iteration")
+    if command == "compare" and not numerical:
+        return "; the same command again skips the runs that finished"
+    return ""
 
 
 def _dispatch(args) -> int:
@@ -481,6 +497,7 @@ def _dispatch(args) -> int:
         out = out or Path("runs") / f"{cfg.task.replace(':', '-')}-{cfg.algo}-seed{cfg.seed}"
         with _ray_for(address, cfg):
             run = runner.Run.create(out, cfg, overwrite=overwrite)
+            args.run = out
             rows = run.train(progress=progress)
         _report(run, rows)
         return 0
