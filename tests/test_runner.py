@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import gpskit
 from gpskit.cli import main
 from gpskit.experiment.config import RunConfig
 from gpskit.experiment.runner import Run, task_differences
@@ -331,6 +332,16 @@ def test_cli_help_documents_options(capsys):
     for text in ("--prior {gmm,none}", "Dynamics prior", "--samples", "5 with the GMM prior",
                  "--kl-step", "--seed", "--out", "--adaptive-step"):
         assert text in out
+    # Every command that takes run directories says what it does with them.
+    for command, says in (("resume", "from its last finished iteration"), ("eval", "RUN/eval.json"),
+                          ("plot", "RUN/plots/traces.png"), ("video", "filmstrip"), ("select", "rank")):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        out = " ".join(capsys.readouterr().out.split())
+        assert says in out and "RUN a run directory, as gpskit train writes it" in out
+    with pytest.raises(SystemExit, match="0"):
+        main(["--version"])
+    assert capsys.readouterr().out.strip() == f"gpskit {gpskit.__version__}"
 
 
 @pytest.mark.parametrize("argv, shown, hidden", [

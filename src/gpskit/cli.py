@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gpskit import __version__
 from gpskit._arrays import _put
 from gpskit.algorithms import ALGORITHMS
 from gpskit.experiment.config import (GYM_PREFIX, GymConfig, RunConfig, field_docs, flat_hints, from_dict, is_gym_task,
@@ -246,11 +247,15 @@ class _Parser(argparse.ArgumentParser):
         return ns
 
 
+RUN_HELP = "a run directory, as gpskit train writes it"
+
+
 def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The command's parser; for ``train``, with the options of the algorithm that ``argv``
     chooses (``--algo``, else the task's recommendation)."""
     p = _Parser(prog="gpskit", description="Guided policy search under unknown dynamics.")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--version", action="version", version=f"gpskit {__version__}")
     # Every command takes the common options.
     command = functools.partial(p.add_subparsers(dest="command", required=True, metavar="COMMAND").add_parser,
                                 parents=[_common_options()])
@@ -272,14 +277,21 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     add_train_options(t, task, chosen, algo in ALGORITHMS)
     _add_ray_address(t)
 
-    r = command("resume", help="continue a run from its last checkpoint")
-    r.add_argument("run", type=_path, metavar="RUN")
+    r = command("resume", help="continue a run from its last checkpoint",
+                description="Continue RUN from its last finished iteration up to --iterations, exactly as "
+                            "if it had not stopped (the same metrics to the bit); appends to metrics.csv "
+                            "and replaces checkpoint.npz after every iteration.")
+    r.add_argument("run", type=_path, metavar="RUN", help=RUN_HELP)
     r.add_argument("--iterations", type=int, default=None, help="total iterations; a larger one is recorded in "
                    "config.json (default: the run's)")
     _add_ray_address(r)
 
-    e = command("eval", help="evaluate a run's final controllers; writes RUN/eval.json")
-    e.add_argument("run", type=_path, metavar="RUN")
+    e = command("eval", help="evaluate a run's final controllers; writes RUN/eval.json",
+                description="Roll out RUN's final controllers (and its policy, where it has one) once "
+                            "without noise and --samples times with it, per condition; prints the "
+                            "distances (success, returns where the task has them) and writes them to "
+                            "RUN/eval.json.")
+    e.add_argument("run", type=_path, metavar="RUN", help=RUN_HELP)
     e.add_argument("--samples", type=int, default=10, help="noisy rollouts per condition (default: 10)")
     e.add_argument("--seed", type=int, default=12345, help="seed of the evaluation noise (default: 12345)")
     e.add_argument("--holes", type=int, default=None, metavar="K",
@@ -293,16 +305,22 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                             "runs: most conditions inserted (final distance < 0.1), then the lowest mean "
                             "distance. Held-out holes are not used. Prints the ranking; --out writes it "
                             "as JSON.")
-    s.add_argument("runs", type=_path, nargs="+", metavar="RUN")
+    s.add_argument("runs", type=_path, nargs="+", metavar="RUN", help=RUN_HELP)
     s.add_argument("--out", type=_path, default=None, help="write the ranking to this JSON file")
 
-    pl = command("plot", help="draw distance against samples and peg-tip traces")
-    pl.add_argument("runs", type=_path, nargs="+", metavar="RUN")
+    pl = command("plot", help="draw distance against samples and peg-tip traces",
+                 description="Draw the distance against real samples of one or more runs in one figure "
+                             "(and their success, where the task has a success test), and each run's "
+                             "end-effector traces over its iterations into RUN/plots/traces.png.")
+    pl.add_argument("runs", type=_path, nargs="+", metavar="RUN", help=RUN_HELP)
     pl.add_argument("--out", type=_path, default=None,
                     help="figure file for the distance plot (default: RUN/plots/distance.png of the first run)")
 
-    v = command("video", help="render the final controller (MUJOCO_GL=egl by default)")
-    v.add_argument("run", type=_path, metavar="RUN")
+    v = command("video", help="render the final controller (MUJOCO_GL=egl by default)",
+                description="Roll out RUN's final controller on one condition (its mean, or with "
+                            "--noisy its noise too) and render it through the task's camera as an "
+                            "animation, or as a filmstrip of a few frames.")
+    v.add_argument("run", type=_path, metavar="RUN", help=RUN_HELP)
     v.add_argument("--out", type=_path, default=None, help="output .gif, or .mp4 with imageio's ffmpeg backend "
                    "(pip install \"imageio[ffmpeg]\") (default: RUN/plots/final.gif)")
     v.add_argument("--condition", type=int, default=0, help="condition to render")
