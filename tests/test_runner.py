@@ -136,6 +136,22 @@ def test_corrupt_or_missing_run_directories(tmp_path, capsys):
     assert "unknown field(s) bogus" in capsys.readouterr().err
 
 
+def test_plot_of_an_emptied_metrics_file_says_that_resume_writes_it_back(tmp_path, capsys):
+    d = tmp_path / "r"
+    Run.create(d, RunConfig(task="pointmass", iterations=2)).train(progress=False)
+    rows = read_csv(d / "metrics.csv")
+    (d / "metrics.csv").write_text((d / "metrics.csv").read_text().splitlines()[0] + "\n")
+    assert main(["--quiet", "plot", str(d)]) == 2
+    assert capsys.readouterr().err.strip() == (f"gpskit: error: {d}: metrics.csv has no rows yet; "
+                                               f"`gpskit resume {d}` writes them back from checkpoint.npz")
+    assert main(["--quiet", "resume", str(d)]) == 0 and read_csv(d / "metrics.csv") == rows
+    assert main(["--quiet", "plot", str(d)]) == 0
+    (d / "checkpoint.npz").unlink()
+    (d / "metrics.csv").write_text("")
+    assert main(["--quiet", "plot", str(d)]) == 2
+    assert capsys.readouterr().err.strip().endswith("metrics.csv has no rows yet")
+
+
 def test_a_run_is_refused_on_a_task_that_changed_since_it_was_created(tmp_path, capsys, caplog):
     """task.json records the task a run trains on (Task.describe()); loading the run on a task
     that differs from it, as after a change of a task's defaults, is refused with the difference

@@ -197,7 +197,10 @@ def plot_runs(runs: Sequence[Path], out: Path | None = None) -> list[Path]:
         require_run_dir(r)
         rows = read_csv(Path(r) / "metrics.csv")
         if not rows:
-            raise RunDirError(f"{r}: metrics.csv has no rows yet")
+            # A checkpoint holds the rows too (metrics.csv emptied, or lost to a full disk).
+            hint = (f"; `gpskit resume {r}` writes them back from checkpoint.npz"
+                    if (Path(r) / "checkpoint.npz").is_file() else "")
+            raise RunDirError(f"{r}: metrics.csv has no rows yet{hint}")
         for i, row in enumerate(rows):
             for key in ("samples", "distance"):
                 v = row.get(key)
