@@ -35,8 +35,8 @@ class LQRFLMConfig:
 
     step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(min_step_mult=0.1, solved_share=0.6))
     """The KL-constrained step (a step floor of 0.1, so that a stalled run still moves, and the
-    solved step bound from a batch with 3 of 5 rollouts in; docs/algorithms.md, "Explore less
-    once solved")."""
+    solved step bound from a batch with 3 of 5 rollouts in; docs/algorithms.md, "The floor" and
+    "Explore less once solved")."""
     dynamics: DynamicsConfig = inline(DynamicsConfig)
     """The dynamics fit and its prior."""
     fallback: bool = True

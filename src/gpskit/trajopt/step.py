@@ -71,7 +71,8 @@ class TrajectoryStepConfig:
     enough to stop the misses that exploration causes, short of round-off, where the KL of every
     step is noise and the eta search fails."""
     solved_max_step_mult: float = 1.0
-    """The step multiplier after a solved batch is at most this (the nominal KL step at 1; below
+    """The step multiplier after a batch with at least ``solved_share`` of its rollouts succeeding
+    (at 1, a solved batch) is at most this (the nominal KL step at 1; below
     ``min_step_mult`` it acts as ``min_step_mult``, at ``max_step_mult`` or above it never binds): once
     every rollout succeeds there is little left to gain from a wider step, and near convergence
     the adaptation's predicted and actual improvements are both near zero, so their ratio can
