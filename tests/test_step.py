@@ -154,7 +154,7 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
     assert d["gps"]["kl_step"] == 0.3 and d["gps"]["epochs"] == 7 and "step" not in d["gps"]
     assert d["mdgps"]["prior"] == "none" and d["mdgps"]["max_step_mult"] == 2.0
     assert d["mdgps"]["exploration_decay"] == to_dict(GPSConfig())["exploration_decay"] == 1.0
-    assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig(min_step_mult=0.1, solved_share=0.6)),
+    assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig(min_step_mult=0.3, solved_share=0.6)),
                             **to_dict(DynamicsConfig()), "fallback": True,
                             "fallback_tolerance": 0.1, "fallback_shrink": 0.2, "fallback_noise": 2.0}
     assert d["lqr_flm"]["solved_shrink"] == 0.3 and d["lqr_flm"]["solved_max_shrinks"] == 10

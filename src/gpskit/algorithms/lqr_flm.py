@@ -33,8 +33,8 @@ log = logging.getLogger(__name__)
 class LQRFLMConfig:
     """Settings of LQR-FLM (defaults: the paper's setting as measured in the peg2d study)."""
 
-    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(min_step_mult=0.1, solved_share=0.6))
-    """The KL-constrained step (a step floor of 0.1, so that a stalled run still moves, and the
+    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(min_step_mult=0.3, solved_share=0.6))
+    """The KL-constrained step (a step floor of 0.3, so that a stalled run still moves, and the
     solved step bound from a batch with 3 of 5 rollouts in; docs/algorithms.md, "The floor" and
     "Explore less once solved")."""
     dynamics: DynamicsConfig = inline(DynamicsConfig)
