@@ -29,13 +29,13 @@ from pathlib import Path
 import numpy as np
 
 # Each env's settings, chosen on tuning reset seeds (docs/notes/2026-12-19-gym-balance-and-push.md).
-# Reacher (seeds 0-3): LQR-FLM's exploration decay and fallback shrink included (they were its
-# defaults then; its defaults since are tuned for 80-iteration peg runs, and 15 iterations want
-# the faster decay). InvertedPendulum (seeds 0-7): each fall restarts the condition, so that the
+# Reacher (seeds 0-3): LQR-FLM's exploration decay, fallback shrink and step floor included (they
+# were its defaults then; its defaults since are tuned for 80-iteration peg runs, and 15
+# iterations want the faster decay). InvertedPendulum (seeds 0-7): each fall restarts the condition, so that the
 # dynamics fitted at every step are those of the pendulum up.
 ENV_ARGS = {
     "Reacher-v5": ["--prior", "gmm", "--samples", "5", "--init-var", "0.1", "--iterations", "15",
-                   "--exploration-decay", "0.94", "--fallback-shrink", "0.5"],
+                   "--exploration-decay", "0.94", "--fallback-shrink", "0.5", "--min-step-mult", "0.01"],
     "InvertedPendulum-v5": ["--prior", "gmm", "--samples", "5", "--init-var", "0.1", "--iterations", "12",
                             "--gym.terminate", "restart"],
 }
