@@ -247,7 +247,10 @@ class _Parser(argparse.ArgumentParser):
         return ns
 
 
-RUN_HELP = "a run directory, as gpskit train writes it"
+def _add_runs(parser: argparse.ArgumentParser, many: bool = False) -> None:
+    """The RUN positional (one, or with ``many`` one or more as ``runs``) of the commands that read runs."""
+    parser.add_argument("runs" if many else "run", type=_path, nargs="+" if many else None, metavar="RUN",
+                        help="a run directory, as gpskit train writes it")
 
 
 def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
@@ -281,7 +284,7 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                 description="Continue RUN from its last finished iteration up to --iterations, exactly as "
                             "if it had not stopped (the same metrics to the bit); appends to metrics.csv "
                             "and replaces checkpoint.npz after every iteration.")
-    r.add_argument("run", type=_path, metavar="RUN", help=RUN_HELP)
+    _add_runs(r)
     r.add_argument("--iterations", type=int, default=None, help="total iterations; a larger one is recorded in "
                    "config.json (default: the run's)")
     _add_ray_address(r)
@@ -291,7 +294,7 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                             "without noise and --samples times with it, per condition; prints the "
                             "distances (success, returns where the task has them) and writes them to "
                             "RUN/eval.json.")
-    e.add_argument("run", type=_path, metavar="RUN", help=RUN_HELP)
+    _add_runs(e)
     e.add_argument("--samples", type=int, default=10, help="noisy rollouts per condition (default: 10)")
     e.add_argument("--seed", type=int, default=12345, help="seed of the evaluation noise (default: 12345)")
     e.add_argument("--holes", type=int, default=None, metavar="K",
@@ -305,14 +308,14 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                             "runs: most conditions inserted (final distance < 0.1), then the lowest mean "
                             "distance. Held-out holes are not used. Prints the ranking; --out writes it "
                             "as JSON.")
-    s.add_argument("runs", type=_path, nargs="+", metavar="RUN", help=RUN_HELP)
+    _add_runs(s, many=True)
     s.add_argument("--out", type=_path, default=None, help="write the ranking to this JSON file")
 
     pl = command("plot", help="draw distance against samples and peg-tip traces",
                  description="Draw the distance against real samples of one or more runs in one figure "
                              "(and their success, where the task has a success test), and each run's "
                              "end-effector traces over its iterations into RUN/plots/traces.png.")
-    pl.add_argument("runs", type=_path, nargs="+", metavar="RUN", help=RUN_HELP)
+    _add_runs(pl, many=True)
     pl.add_argument("--out", type=_path, default=None,
                     help="figure file for the distance plot (default: RUN/plots/distance.png of the first run)")
 
@@ -320,7 +323,7 @@ def _parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
                 description="Roll out RUN's final controller on one condition (its mean, or with "
                             "--noisy its noise too) and render it through the task's camera as an "
                             "animation, or as a filmstrip of a few frames.")
-    v.add_argument("run", type=_path, metavar="RUN", help=RUN_HELP)
+    _add_runs(v)
     v.add_argument("--out", type=_path, default=None, help="output .gif, or .mp4 with imageio's ffmpeg backend "
                    "(pip install \"imageio[ffmpeg]\") (default: RUN/plots/final.gif)")
     v.add_argument("--condition", type=int, default=0, help="condition to render")
