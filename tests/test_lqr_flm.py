@@ -255,8 +255,9 @@ def test_solved_steps_shrink_at_most_max_times_and_never_widen_the_step():
 
 def test_a_mostly_solved_batch_bounds_the_step_without_shrinking():
     """solved_share: with LQR-FLM's default (0.6) a batch with 3 of 5 rollouts in bounds the next
-    step multiplier at solved_max_step_mult and leaves the covariance to the step; 2 of 5, a task
-    without a success test, or solved_share 1 keep the adapted multiplier."""
+    step multiplier at solved_max_step_mult (0.15, below the floor of 0.3) and leaves the
+    covariance to the step; 2 of 5, a task without a success test, or solved_share 1 keep the
+    adapted multiplier."""
     task, state, _ = run_toy("gmm", 5, iterations=6)
     batch = Sampler(PointMass).sample(state.conditions[0].controller, 0, [51, 52, 53, 54, 55])
     three = replace(batch, success=np.array([True, False, True, True, False]))
@@ -270,12 +271,13 @@ def test_a_mostly_solved_batch_bounds_the_step_without_shrinking():
         return new.conditions[0], row
 
     capped, row = run(three)
-    assert row["step_mult"] == 1.0 and capped.solved_shrinks == 0
+    assert row["step_mult"] == 0.15 and capped.solved_shrinks == 0
+    assert row["kl_bound"] == pytest.approx(LQRFLMConfig().step.bound(task.T, 0.15))
     for b, step in ((two, {}), (batch, {}), (three, {"solved_share": 1.0})):
         _, wide = run(b, **step)
         assert wide["step_mult"] > 2.0
-    # The bounded step is the plain step at multiplier 1: no covariance shrink.
-    plain, _ = run(three, solved_share=1.0, max_step_mult=1.0)
+    # The bounded step is the plain step at multiplier 0.15: no covariance shrink.
+    plain, _ = run(three, solved_share=1.0, min_step_mult=0.15, max_step_mult=0.15)
     np.testing.assert_array_equal(capped.controller.K, plain.controller.K)
     np.testing.assert_array_equal(capped.controller.covar, plain.controller.covar)
 

@@ -31,7 +31,7 @@ DATA = Path(__file__).parent / "data"
     ({"action_limits": "yes"}, "action_limits"), ({"exploration_decay": 0.0}, "exploration_decay"),
     ({"exploration_decay": 1.5}, "exploration_decay"), ({"actual_improvement": "paper"}, "actual_improvement"),
     ({"cost_hessian": "gn"}, "cost_hessian"), ({"solved_share": 0.0}, "solved_share"),
-    ({"solved_share": 1.5}, "solved_share")])
+    ({"solved_share": 1.5}, "solved_share"), ({"solved_below_floor": "yes"}, "solved_below_floor")])
 def test_step_config_names_the_bad_field(kw, field):
     with pytest.raises(ValueError, match=f"^{field}: ") as err:
         TrajectoryStepConfig(**kw)
@@ -154,7 +154,8 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
     assert d["gps"]["kl_step"] == 0.3 and d["gps"]["epochs"] == 7 and "step" not in d["gps"]
     assert d["mdgps"]["prior"] == "none" and d["mdgps"]["max_step_mult"] == 2.0
     assert d["mdgps"]["exploration_decay"] == to_dict(GPSConfig())["exploration_decay"] == 1.0
-    assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig(min_step_mult=0.3, solved_share=0.6)),
+    assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig(min_step_mult=0.3, solved_share=0.6, solved_max_step_mult=0.15,
+                                                           solved_below_floor=True)),
                             **to_dict(DynamicsConfig()), "fallback": True,
                             "fallback_tolerance": 0.1, "fallback_shrink": 0.2, "fallback_noise": 2.0}
     assert d["lqr_flm"]["solved_shrink"] == 0.3 and d["lqr_flm"]["solved_max_shrinks"] == 10
@@ -202,6 +203,21 @@ def test_a_run_directory_from_before_the_stable_step_keeps_its_settings():
     assert kept.lqr_flm.step.exploration_decay == 0.5 and kept.lqr_flm.fallback is True
 
 
+def test_the_solved_bound_goes_below_the_floor_only_when_told():
+    """solved_step_mult: from a batch with at least solved_share in, the multiplier is at most
+    solved_max_step_mult, floored at min_step_mult unless solved_below_floor; a smaller share or
+    a task without a success test keeps the adapted multiplier."""
+    floored = TrajectoryStepConfig(min_step_mult=0.3, solved_share=0.6, solved_max_step_mult=0.15)
+    below = replace(floored, solved_below_floor=True)
+    assert floored.solved_step_mult(2.0, 0.6) == 0.3 and below.solved_step_mult(2.0, 0.6) == 0.15
+    assert below.solved_step_mult(2.0, 1.0) == 0.15 and below.solved_step_mult(0.1, 1.0) == 0.1
+    assert below.solved_step_mult(2.0, 0.4) == 2.0 and below.solved_step_mult(2.0, None) == 2.0
+    # LQR-FLM's default steps by 0.15 from a mostly-in batch; GPS and MDGPS keep the floor.
+    lqr = LQRFLMConfig().step
+    assert lqr.solved_below_floor and lqr.solved_step_mult(lqr.min_step_mult, 0.6) == 0.15
+    assert not GPSConfig().step.solved_below_floor and not MDGPSConfig().step.solved_below_floor
+
+
 def test_a_run_directory_from_before_the_solved_rule_keeps_its_settings():
     """Without solved_shrink the rule was off; with it but without the bounds it was unbounded;
     the removed solved_distance loads at the one value the pegs' success test reproduces."""
@@ -210,6 +226,12 @@ def test_a_run_directory_from_before_the_solved_rule_keeps_its_settings():
     data = json.loads((DATA / "old_config.json").read_text())
     old = from_dict(RunConfig, with_earlier_settings(data)).lqr_flm
     assert old.step.solved_share == 1.0 and LQRFLMConfig().step.solved_share == 0.6
+    assert not old.step.solved_below_floor
+    # A config.json from before solved_below_floor (its bound written as 1) keeps the bound at 1.
+    before = dict(data, lqr_flm={**data["lqr_flm"], "solved_max_step_mult": 1.0, "solved_share": 0.6,
+                                 "min_step_mult": 0.3})
+    kept = from_dict(RunConfig, with_earlier_settings(before)).lqr_flm.step
+    assert kept.solved_step_mult(5.0, 0.6) == 1.0 and LQRFLMConfig().step.solved_step_mult(5.0, 0.6) == 0.15
     assert old.step.solved_shrink == 1.0 and LQRFLMConfig().step.solved_shrink == 0.3
     # MDGPS (whose default has the step bound but no shrink) and GPS (neither) had no rule.
     old_md = from_dict(RunConfig, with_earlier_settings(data)).mdgps.step

@@ -33,10 +33,11 @@ log = logging.getLogger(__name__)
 class LQRFLMConfig:
     """Settings of LQR-FLM (defaults: the paper's setting as measured in the peg2d study)."""
 
-    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(min_step_mult=0.3, solved_share=0.6))
-    """The KL-constrained step (a step floor of 0.3, so that a stalled run still moves, and the
-    solved step bound from a batch with 3 of 5 rollouts in; docs/algorithms.md, "The floor" and
-    "Explore less once solved")."""
+    step: TrajectoryStepConfig = inline(lambda: TrajectoryStepConfig(
+        min_step_mult=0.3, solved_share=0.6, solved_max_step_mult=0.15, solved_below_floor=True))
+    """The KL-constrained step (a step floor of 0.3, so that a stalled run still moves, and from a
+    batch with 3 of 5 rollouts in steps of multiplier 0.15, below the floor; docs/algorithms.md,
+    "The floor", "Explore less once solved" and "Small steps once mostly in")."""
     dynamics: DynamicsConfig = inline(DynamicsConfig)
     """The dynamics fit and its prior."""
     fallback: bool = True

@@ -73,10 +73,15 @@ class TrajectoryStepConfig:
     solved_max_step_mult: float = 1.0
     """The step multiplier after a batch with at least ``solved_share`` of its rollouts succeeding
     (at 1, a solved batch) is at most this (the nominal KL step at 1; below
-    ``min_step_mult`` it acts as ``min_step_mult``, at ``max_step_mult`` or above it never binds): once
-    every rollout succeeds there is little left to gain from a wider step, and near convergence
-    the adaptation's predicted and actual improvements are both near zero, so their ratio can
-    take the multiplier to its maximum and the next step out of the hole."""
+    ``min_step_mult`` it acts as ``min_step_mult`` unless ``solved_below_floor``, at
+    ``max_step_mult`` or above it never binds): once every rollout succeeds there is little left
+    to gain from a wider step, and near convergence the adaptation's predicted and actual
+    improvements are both near zero, so their ratio can take the multiplier to its maximum and
+    the next step out of the hole."""
+    solved_below_floor: bool = False
+    """Let ``solved_max_step_mult`` bound the step below ``min_step_mult``: the floor keeps a run
+    that has not succeeded yet moving, while a run that mostly succeeds changes its controller
+    by small steps only (LQR-FLM's default; docs/algorithms.md, "Small steps once mostly in")."""
     solved_share: float = 1.0
     """The share of a batch's rollouts that must succeed for ``solved_max_step_mult`` to bound
     the next step (1: every rollout, a solved batch; the covariance shrink always needs every
@@ -89,7 +94,7 @@ class TrajectoryStepConfig:
         check_fraction(self, "solved_shrink")
         check_fraction(self, "solved_share")
         check_ints(self, (("solved_max_shrinks", 0),))
-        check_bools(self, ("adaptive_step", "action_limits"))
+        check_bools(self, ("adaptive_step", "action_limits", "solved_below_floor"))
         check_literal(self, "actual_improvement")
         check_literal(self, "cost_hessian")
         if self.min_step_mult > self.max_step_mult:
@@ -109,10 +114,12 @@ class TrajectoryStepConfig:
     def solved_step_mult(self, step_mult: float, share: float | None) -> float:
         """The step multiplier of a step from a batch whose rollouts succeeded in the ``share``
         given (None: the task has no success test): at most ``solved_max_step_mult`` when the
-        share is at least ``solved_share``, and never below ``min_step_mult``."""
+        share is at least ``solved_share``, and never below ``min_step_mult`` unless
+        ``solved_below_floor``."""
         if share is None or share < self.solved_share:
             return step_mult
-        return min(step_mult, max(self.solved_max_step_mult, self.min_step_mult))
+        bound = self.solved_max_step_mult if self.solved_below_floor else max(self.solved_max_step_mult, self.min_step_mult)
+        return min(step_mult, bound)
 
     def shrinks(self, solved: bool, shrinks: int) -> bool:
         """Whether a step from a batch that is ``solved`` shrinks the covariance, after
