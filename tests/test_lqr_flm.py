@@ -282,6 +282,23 @@ def test_a_mostly_solved_batch_bounds_the_step_without_shrinking():
     np.testing.assert_array_equal(capped.controller.covar, plain.controller.covar)
 
 
+def test_a_fallback_after_a_small_solved_step_returns_to_the_floor():
+    """The small steps from a mostly-in batch go below the floor; a fallback after one halves
+    the smaller multiplier but never below min_step_mult, so the resampled batch starts again
+    from the floor (the solved bound narrows it again if that batch is mostly in)."""
+    from gpskit.algorithms.lqr_flm import fall_back
+    from gpskit.trajopt import BestController
+
+    task, state, _ = run_toy("gmm", 5, iterations=2)
+    cfg = LQRFLMConfig()
+    cs = replace(state.conditions[0], step_mult=0.15)
+    best = BestController(cs.controller, -1.0, 1, 10.0, 1.0, 1.0)
+    dropped, info = fall_back(cfg, cs, best, 0)
+    assert info["fallback"] and dropped.step_mult == cfg.step.min_step_mult == 0.3
+    wide = replace(cs, step_mult=2.0)
+    assert fall_back(cfg, wide, best, 0)[0].step_mult == 0.5
+
+
 def test_a_solved_batch_whose_step_fails_neither_shrinks_nor_counts(monkeypatch):
     """When no eta meets the bound on a solved batch, LQR-FLM keeps the controller as it is (no
     shrink) and the count of solved shrinks stays where it was."""

@@ -227,11 +227,15 @@ def test_a_run_directory_from_before_the_solved_rule_keeps_its_settings():
     old = from_dict(RunConfig, with_earlier_settings(data)).lqr_flm
     assert old.step.solved_share == 1.0 and LQRFLMConfig().step.solved_share == 0.6
     assert not old.step.solved_below_floor
-    # A config.json from before solved_below_floor (its bound written as 1) keeps the bound at 1.
+    # A config.json from before solved_below_floor keeps its bound at the floor at least: one
+    # written with the bound 1 steps at 1, and one with a bound below the floor steps at the floor.
     before = dict(data, lqr_flm={**data["lqr_flm"], "solved_max_step_mult": 1.0, "solved_share": 0.6,
                                  "min_step_mult": 0.3})
     kept = from_dict(RunConfig, with_earlier_settings(before)).lqr_flm.step
     assert kept.solved_step_mult(5.0, 0.6) == 1.0 and LQRFLMConfig().step.solved_step_mult(5.0, 0.6) == 0.15
+    before["lqr_flm"]["solved_max_step_mult"] = 0.15
+    floored = from_dict(RunConfig, with_earlier_settings(before)).lqr_flm.step
+    assert not floored.solved_below_floor and floored.solved_step_mult(5.0, 0.6) == 0.3
     assert old.step.solved_shrink == 1.0 and LQRFLMConfig().step.solved_shrink == 0.3
     # MDGPS (whose default has the step bound but no shrink) and GPS (neither) had no rule.
     old_md = from_dict(RunConfig, with_earlier_settings(data)).mdgps.step

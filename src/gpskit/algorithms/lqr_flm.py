@@ -114,7 +114,8 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
     try:
         result = trajectory_step(step, dyn, qc, cs.controller, step_mult, cs.eta, limits=limits, shrink=solved)
     except EtaSearchError as err:
-        # Keep the controller (a zero step) and shrink the next step; the next batch refits.
+        # Keep the controller (a zero step) and shrink the next step, to no less than the floor
+        # (the solved bound may take it below again); the next batch refits.
         log.warning("condition %d: %s; keeping the current controller and narrowing the step", batch.condition, err)
         result, failed = KLUpdate(cs.controller, cs.eta, 0.0, err.kl_bound, False, 0, 0, str(err)), True
         step_mult = max(step.min_step_mult, 0.1 * step_mult)
@@ -134,8 +135,10 @@ def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,
               condition: int) -> tuple[ConditionState, dict]:
     """Drop ``cs.controller``: the next batch comes from the best controller, its covariance
     times ``fallback_shrink`` (the batch said the task is sensitive here: explore less), with
-    half the smaller of the two step multipliers. No step is taken and the next iteration does
-    not adapt the step (there is no prediction of the resampled controller to check)."""
+    half the smaller of the two step multipliers, never below ``min_step_mult`` (after a small
+    step from a mostly-in batch, below the floor, that is the floor; the solved bound narrows
+    the step again if the resampled batch is mostly in). No step is taken and the next iteration
+    does not adapt the step (there is no prediction of the resampled controller to check)."""
     log.info("condition %d: the batch costs clearly more than the best controller's (%.4g); "
              "drawing the best controller again", condition, best.cost)
     again = scaled_covariance(best.controller, config.fallback_shrink)
