@@ -289,7 +289,7 @@ def test_a_fallback_after_a_small_solved_step_returns_to_the_floor():
     from gpskit.algorithms.lqr_flm import fall_back
     from gpskit.trajopt import BestController
 
-    task, state, _ = run_toy("gmm", 5, iterations=2)
+    _, state, _ = run_toy("gmm", 5, iterations=2)
     cfg = LQRFLMConfig()
     cs = replace(state.conditions[0], step_mult=0.15)
     best = BestController(cs.controller, -1.0, 1, 10.0, 1.0, 1.0)
