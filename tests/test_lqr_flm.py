@@ -299,6 +299,32 @@ def test_a_fallback_after_a_small_solved_step_returns_to_the_floor():
     assert fall_back(cfg, wide, best, 0)[0].step_mult == 0.5
 
 
+@pytest.mark.parametrize("share, keep, kept", [(1.0, True, True), (0.6, True, True), (0.4, True, False),
+                                               (None, True, False), (1.0, False, False)])
+def test_a_fallback_draws_a_mostly_solved_best_at_its_own_noise(share, keep, kept):
+    """A batch that costs clearly more than the best's drops its controller; the best is drawn
+    again at its own covariance when its batch had at least solved_share (0.6) of its rollouts
+    in and fallback_keeps_solved_noise is on, else at fallback_shrink (0.2) times it."""
+    task, state, _ = run_toy("gmm", 5, iterations=2)
+    cfg = LQRFLMConfig(fallback_keeps_solved_noise=keep)
+    sampler = Sampler(PointMass)
+    first = state.conditions[0].controller
+    batch = sampler.sample(first, 0, [61, 62, 63, 64, 65])
+    success = None if share is None else np.arange(batch.N) < round(share * batch.N)
+    state, row = iteration(cfg, state, [replace(batch, success=success)], [task.cost])
+    best = state.conditions[0].best
+    assert row["fallbacks"] == 0 and best.controller is first and best.share == (None if share is None else share)
+    # Far from the target every rollout costs much more than the best's batch.
+    worse = sampler.sample(state.conditions[0].controller, 0, [66, 67, 68, 69, 70])
+    worse = replace(worse, X=worse.X + 5.0, success=None if share is None else np.zeros(worse.N, dtype=bool))
+    state, row = iteration(cfg, state, [worse], [task.cost])
+    again = state.conditions[0]
+    assert row["fallbacks"] == 1 and again.resampled
+    np.testing.assert_array_equal(again.controller.K, first.K)
+    np.testing.assert_array_equal(again.controller.covar, first.covar if kept else first.covar * cfg.fallback_shrink)
+    assert again.best.share == best.share          # the dropped batch leaves the best as it was
+
+
 def test_a_solved_batch_whose_step_fails_neither_shrinks_nor_counts(monkeypatch):
     """When no eta meets the bound on a solved batch, LQR-FLM keeps the controller as it is (no
     shrink) and the count of solved shrinks stays where it was."""

@@ -157,7 +157,8 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
     assert d["lqr_flm"] == {**to_dict(TrajectoryStepConfig(min_step_mult=0.3, solved_share=0.6, solved_max_step_mult=0.15,
                                                            solved_below_floor=True)),
                             **to_dict(DynamicsConfig()), "fallback": True,
-                            "fallback_tolerance": 0.1, "fallback_shrink": 0.2, "fallback_noise": 2.0}
+                            "fallback_tolerance": 0.1, "fallback_shrink": 0.2,
+                            "fallback_keeps_solved_noise": True, "fallback_noise": 2.0}
     assert d["lqr_flm"]["solved_shrink"] == 0.3 and d["lqr_flm"]["solved_max_shrinks"] == 10
     assert from_dict(RunConfig, d) == cfg
     # A partial section keeps the section's own defaults (MDGPS's max_step_mult is 2).
@@ -227,6 +228,7 @@ def test_a_run_directory_from_before_the_solved_rule_keeps_its_settings():
     old = from_dict(RunConfig, with_earlier_settings(data)).lqr_flm
     assert old.step.solved_share == 1.0 and LQRFLMConfig().step.solved_share == 0.6
     assert not old.step.solved_below_floor
+    assert not old.fallback_keeps_solved_noise and LQRFLMConfig().fallback_keeps_solved_noise
     # A config.json from before solved_below_floor keeps its bound at the floor at least: one
     # written with the bound 1 steps at 1, and one with a bound below the floor steps at the floor.
     before = dict(data, lqr_flm={**data["lqr_flm"], "solved_max_step_mult": 1.0, "solved_share": 0.6,

@@ -49,13 +49,17 @@ class LQRFLMConfig:
     is dropped, as a fraction of the best's improvement over the first batch."""
     fallback_shrink: float = 0.2
     """Factor on the best controller's covariance when a step from it is dropped."""
+    fallback_keeps_solved_noise: bool = True
+    """A best controller whose batch had at least ``step.solved_share`` of its rollouts
+    succeeding is drawn again at its own covariance (no ``fallback_shrink``): that noise is part
+    of the distribution that succeeded, and a narrower one can miss where it hit."""
     fallback_noise: float = 2.0
     """A batch is dropped only if it also costs more than the best's mean by this many standard
     errors of the difference (from the best's own batch spread), so that sampling noise alone
     does not drop steps while little has been gained; 0: the tolerance alone."""
 
     def __post_init__(self):
-        check_bools(self, ("fallback",))
+        check_bools(self, ("fallback", "fallback_keeps_solved_noise"))
         check_nonnegative(self, ("fallback_tolerance", "fallback_noise"))
         check_fraction(self, "fallback_shrink")
 
@@ -101,7 +105,8 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
             totals = cost.evaluate(batch.X, batch.U).sum(axis=1)
         error = float(np.std(totals, ddof=1) / np.sqrt(len(totals))) if len(totals) > 1 else 0.0
         keep, best = judge_batch(cs.best, cs.controller, float(np.mean(totals)), cs.step_mult, cs.eta, cs.resampled,
-                                 config.fallback_tolerance, error if np.isfinite(error) else 0.0, config.fallback_noise)
+                                 config.fallback_tolerance, error if np.isfinite(error) else 0.0, config.fallback_noise,
+                                 batch.success_share)
         if not keep:
             return fall_back(config, cs, best, batch.condition)
     dyn = fit_dynamics(batch.X, batch.U, prior=prior, regularization=config.dynamics.regularization)
@@ -134,14 +139,17 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
 def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,
               condition: int) -> tuple[ConditionState, dict]:
     """Drop ``cs.controller``: the next batch comes from the best controller, its covariance
-    times ``fallback_shrink`` (the batch said the task is sensitive here: explore less), with
+    times ``fallback_shrink`` (the batch said the task is sensitive here: explore less; not
+    when ``fallback_keeps_solved_noise`` and the best's batch was mostly in), with
     half the smaller of the two step multipliers, never below ``min_step_mult`` (after a small
     step from a mostly-in batch, below the floor, that is the floor; the solved bound narrows
     the step again if the resampled batch is mostly in). No step is taken and the next iteration
     does not adapt the step (there is no prediction of the resampled controller to check)."""
     log.info("condition %d: the batch costs clearly more than the best controller's (%.4g); "
              "drawing the best controller again", condition, best.cost)
-    again = scaled_covariance(best.controller, config.fallback_shrink)
+    mostly_in = best.share is not None and best.share >= config.step.solved_share
+    keep_noise = config.fallback_keeps_solved_noise and mostly_in
+    again = best.controller if keep_noise else scaled_covariance(best.controller, config.fallback_shrink)
     best = replace(best, controller=again)
     # Without the adaptation the multiplier is 1, so the narrowed step is half of it.
     base = min(cs.step_mult, best.step_mult) if config.step.adaptive_step else 1.0

@@ -208,7 +208,8 @@ def config_file_dict(cfg) -> dict:
 #: runs written before the setting ran, so that they resume (and evaluate) as they were trained.
 EARLIER = {"lqr_flm": {"exploration_decay": 1.0, "fallback": False, "fallback_noise": 0.0,
                        "solved_shrink": 1.0, "solved_max_shrinks": 10**6, "solved_max_step_mult": 1e6,
-                       "cost_hessian": "exact", "solved_share": 1.0, "solved_below_floor": False},
+                       "cost_hessian": "exact", "solved_share": 1.0, "solved_below_floor": False,
+                       "fallback_keeps_solved_noise": False},
            "gps": {"solved_shrink": 1.0, "solved_max_step_mult": 1e6},
            "mdgps": {"solved_shrink": 1.0, "solved_max_step_mult": 1e6}}
 

@@ -163,8 +163,9 @@ def scaled_covariance(controller: LinearGaussianController, factor: float) -> Li
 class BestController:
     """The best controller measured so far on one condition: its mean batch cost over ``count``
     batches and the standard error of that mean (``error``, 0 where unknown), the step
-    multiplier and eta it was drawn with, and the first batch's mean cost (the scale of the
-    fallback tolerance)."""
+    multiplier and eta it was drawn with, the first batch's mean cost (the scale of the
+    fallback tolerance), and the share of the rollouts that succeeded in the batch that made it
+    the best (``share``; None for a task without a success test or where unknown)."""
 
     controller: LinearGaussianController
     cost: float
@@ -173,11 +174,12 @@ class BestController:
     step_mult: float
     eta: float
     error: float = 0.0
+    share: float | None = None
 
 
 def judge_batch(best: BestController | None, controller: LinearGaussianController, cost: float,
                 step_mult: float, eta: float, resampled: bool, tolerance: float,
-                error: float = 0.0, noise: float = 0.0) -> tuple[bool, BestController]:
+                error: float = 0.0, noise: float = 0.0, share: float | None = None) -> tuple[bool, BestController]:
     """Whether to step on from ``controller`` given its batch's mean ``cost``; returns
     ``(keep, best)``.
 
@@ -195,7 +197,7 @@ def judge_batch(best: BestController | None, controller: LinearGaussianControlle
     if best is None:
         if not np.isfinite(cost):
             raise ValueError(f"cost: expected a finite mean batch cost, got {cost!r}")
-        return True, BestController(controller, cost, 1, cost, step_mult, eta, error)
+        return True, BestController(controller, cost, 1, cost, step_mult, eta, error, share)
     if not np.isfinite(cost):
         return resampled, best          # no evidence for a controller whose batch cost overflowed
     if resampled:
@@ -203,7 +205,7 @@ def judge_batch(best: BestController | None, controller: LinearGaussianControlle
         joined = float(np.hypot(best.error * best.count, error) / n)
         return True, replace(best, cost=(best.cost * best.count + cost) / n, count=n, error=joined)
     if cost < best.cost:
-        return True, BestController(controller, cost, 1, best.first_cost, step_mult, eta, error)
+        return True, BestController(controller, cost, 1, best.first_cost, step_mult, eta, error, share)
     margin = max(tolerance * max(best.first_cost - best.cost, 0.0), noise * np.sqrt(2.0) * best.error)
     return cost <= best.cost + margin, best
 
