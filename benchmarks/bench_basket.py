@@ -39,6 +39,11 @@ TASKS = ("basket-in", "basket-out", "basket-in-via", "basket-out-via")
 TARGET_SAMPLES, TARGET_SEEDS = 200, 4
 
 
+def verdict(within: int, seeds: int) -> str:
+    """The target is a share, 4 of every 5 seeds: 9 of 15 is not met, 12 of 15 is."""
+    return "met" if 5 * within >= TARGET_SEEDS * seeds else "not met"
+
+
 def summarize(success: np.ndarray, samples_per_condition: np.ndarray) -> dict:
     """Samples per condition to the first iteration with a success share >= SHARE (None if never),
     the best and the last iteration's share."""
@@ -112,7 +117,7 @@ def main(argv=None) -> int:
         within = sum(f <= TARGET_SAMPLES for f in firsts)
         finals = np.array([r["final_distance"] for r in rs])
         med = f"{np.median(firsts):.0f}" if firsts else "never"
-        met = "met" if within >= TARGET_SEEDS else "not met"
+        met = verdict(within, len(rs))
         print(f"| {task} | {within}/{len(rs)} | {med} | {np.mean([r['eval_success'] for r in rs]):.0%} | "
               f"{np.median(finals):.3f} ({finals.max():.3f}) | >= {TARGET_SEEDS}/5: **{met}** |")
     return 0

@@ -68,6 +68,7 @@ def test_bench_basket_summary_and_a_tiny_run(tmp_path, capsys):
     r = bench.summarize(np.array([0.0, 0.4, 0.8, 0.6]), np.array([5, 10, 15, 20]))
     assert r == {"first": 15, "best": 0.8, "last": 0.6}
     assert bench.summarize(np.array([0.0, 0.2]), np.array([5, 10]))["first"] is None
+    assert [bench.verdict(w, n) for w, n in ((4, 5), (3, 5), (9, 15), (12, 15))] == ["met", "not met", "not met", "met"]
     out = tmp_path / "runs"
     assert bench.main(["--tasks", "basket-in", "--seeds", "0", "--iterations", "1", "--out", str(out)]) == 0
     text = capsys.readouterr().out
