@@ -325,6 +325,36 @@ def test_a_fallback_draws_a_mostly_solved_best_at_its_own_noise(share, keep, kep
     assert again.best.share == best.share          # the dropped batch leaves the best as it was
 
 
+def test_a_best_whose_redraws_miss_loses_its_noise_and_its_share_survives_a_checkpoint():
+    """The best's own batches join the mean of its success share: a 5-of-5 best whose re-draw
+    has none in is at 0.5, below solved_share, so the next fallback shrinks its covariance. The
+    share is in the checkpoint."""
+    from gpskit.algorithms.lqr_flm import LQRFLM
+
+    task, state, _ = run_toy("gmm", 5, iterations=2)
+    cfg = LQRFLMConfig()
+    sampler = Sampler(PointMass)
+    first = state.conditions[0].controller
+
+    def step(state, seeds, success, shift=0.0):
+        b = sampler.sample(state.conditions[0].controller, 0, seeds)
+        return iteration(cfg, state, [replace(b, X=b.X + shift, success=np.full(b.N, success))], [task.cost])
+
+    state, _ = step(state, [61, 62, 63, 64, 65], True)
+    state, row = step(state, [66, 67, 68, 69, 70], False, shift=5.0)
+    assert row["fallbacks"] == 1
+    np.testing.assert_array_equal(state.conditions[0].controller.covar, first.covar)   # its own noise
+    algo = LQRFLM(cfg, task)
+    assert algo.load_state(algo.state_arrays(state)).conditions[0].best.share == 1.0
+    state, row = step(state, [71, 72, 73, 74, 75], False)           # the re-draw: none in
+    best = state.conditions[0].best
+    assert row["fallbacks"] == 0 and best.count == 2 and best.share == 0.5
+    assert algo.load_state(algo.state_arrays(state)).conditions[0].best.share == 0.5
+    state, row = step(state, [76, 77, 78, 79, 80], False, shift=5.0)
+    assert row["fallbacks"] == 1
+    np.testing.assert_array_equal(state.conditions[0].controller.covar, first.covar * cfg.fallback_shrink)
+
+
 def test_a_solved_batch_whose_step_fails_neither_shrinks_nor_counts(monkeypatch):
     """When no eta meets the bound on a solved batch, LQR-FLM keeps the controller as it is (no
     shrink) and the count of solved shrinks stays where it was."""

@@ -358,6 +358,19 @@ def test_a_batch_is_judged_against_the_best_measured_controller():
     assert keep and again.controller is b and (again.cost, again.count) == (40.0, 2)
     keep, same = judge_batch(best, c, float("inf"), 1.0, 1.0, resampled=False, tolerance=tol)
     assert not keep and same is best
+    # The success share: a new best keeps its batch's; the best's own batches join its mean; a
+    # batch without a share (no success test) leaves it unknown.
+    _, first = judge_batch(None, a, 100.0, 1.0, 1.0, resampled=False, tolerance=tol, share=1.0)
+    assert first.share == 1.0
+    _, better = judge_batch(first, b, 20.0, 1.0, 1.0, resampled=False, tolerance=tol, share=0.6)
+    assert better.share == 0.6
+    _, joined = judge_batch(better, b, 30.0, 1.0, 1.0, resampled=True, tolerance=tol, share=0.0)
+    assert joined.share == pytest.approx(0.3) and joined.count == 2
+    _, thrice = judge_batch(joined, b, 30.0, 1.0, 1.0, resampled=True, tolerance=tol, share=0.6)
+    assert thrice.share == pytest.approx(0.4)
+    assert judge_batch(joined, b, float("inf"), 1.0, 1.0, resampled=True, tolerance=tol, share=1.0)[1] is joined
+    assert judge_batch(better, b, 30.0, 1.0, 1.0, resampled=True, tolerance=tol)[1].share is None
+    assert judge_batch(None, a, 100.0, 1.0, 1.0, resampled=False, tolerance=tol)[1].share is None
     with pytest.raises(ValueError, match="^cost: "):
         judge_batch(None, c, float("nan"), 1.0, 1.0, resampled=False, tolerance=tol)
     assert isinstance(again, BestController)

@@ -164,8 +164,8 @@ class BestController:
     """The best controller measured so far on one condition: its mean batch cost over ``count``
     batches and the standard error of that mean (``error``, 0 where unknown), the step
     multiplier and eta it was drawn with, the first batch's mean cost (the scale of the
-    fallback tolerance), and the share of the rollouts that succeeded in the batch that made it
-    the best (``share``; None for a task without a success test or where unknown)."""
+    fallback tolerance), and the mean over those batches of the share of their rollouts that
+    succeeded (``share``; None for a task without a success test or where unknown)."""
 
     controller: LinearGaussianController
     cost: float
@@ -192,7 +192,10 @@ def judge_batch(best: BestController | None, controller: LinearGaussianControlle
     the best's own (the new batch's spread is not used, since one missed rollout inflates it).
     One batch is weak evidence that a controller is better, and a single missed rollout is
     strong evidence that it is worse, so the test is asymmetric. A non-finite cost drops a new
-    controller (the best's own batches are kept, without joining its mean).
+    controller (the best's own batches are kept, without joining its mean). ``share``: the
+    batch's success share (None without a success test); a new best keeps it, and a batch of
+    the best itself joins the best's mean of it as it joins the mean cost, so one lucky batch
+    does not keep the best's noise on every later fallback after its re-draws miss.
     """
     if best is None:
         if not np.isfinite(cost):
@@ -203,7 +206,8 @@ def judge_batch(best: BestController | None, controller: LinearGaussianControlle
     if resampled:
         n = best.count + 1
         joined = float(np.hypot(best.error * best.count, error) / n)
-        return True, replace(best, cost=(best.cost * best.count + cost) / n, count=n, error=joined)
+        shared = None if best.share is None or share is None else (best.share * best.count + share) / n
+        return True, replace(best, cost=(best.cost * best.count + cost) / n, count=n, error=joined, share=shared)
     if cost < best.cost:
         return True, BestController(controller, cost, 1, best.first_cost, step_mult, eta, error, share)
     margin = max(tolerance * max(best.first_cost - best.cost, 0.0), noise * np.sqrt(2.0) * best.error)
