@@ -35,13 +35,13 @@ from bench_stability import parse_seeds  # noqa: E402
 SHARE = 0.8
 #: The tasks measured by default: the plain ones and their via-point variants (docs/tasks.md).
 TASKS = ("basket-in", "basket-out", "basket-in-via", "basket-out-via")
-#: The issue's target: samples per condition, and seeds out of 5.
-TARGET_SAMPLES, TARGET_SEEDS = 200, 4
+#: The issue's target: samples per condition, and TARGET_SEEDS of every OF_SEEDS seeds.
+TARGET_SAMPLES, TARGET_SEEDS, OF_SEEDS = 200, 4, 5
 
 
 def verdict(within: int, seeds: int) -> str:
     """The target is a share, 4 of every 5 seeds: 9 of 15 is not met, 12 of 15 is."""
-    return "met" if 5 * within >= TARGET_SEEDS * seeds else "not met"
+    return "met" if OF_SEEDS * within >= TARGET_SEEDS * seeds else "not met"
 
 
 def summarize(success: np.ndarray, samples_per_condition: np.ndarray) -> dict:
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
         med = f"{np.median(firsts):.0f}" if firsts else "never"
         met = verdict(within, len(rs))
         print(f"| {task} | {within}/{len(rs)} | {med} | {np.mean([r['eval_success'] for r in rs]):.0%} | "
-              f"{np.median(finals):.3f} ({finals.max():.3f}) | >= {TARGET_SEEDS}/5: **{met}** |")
+              f"{np.median(finals):.3f} ({finals.max():.3f}) | >= {TARGET_SEEDS}/{OF_SEEDS}: **{met}** |")
     return 0
 
 
