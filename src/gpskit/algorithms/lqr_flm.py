@@ -50,9 +50,9 @@ class LQRFLMConfig:
     fallback_shrink: float = 0.2
     """Factor on the best controller's covariance when a step from it is dropped."""
     fallback_keeps_solved_noise: bool = True
-    """A best controller whose batch had at least ``step.solved_share`` of its rollouts
-    succeeding is drawn again at its own covariance (no ``fallback_shrink``): that noise is part
-    of the distribution that succeeded, and a narrower one can miss where it hit."""
+    """A best controller whose batches had, on average, at least ``step.solved_share`` of their
+    rollouts succeeding is drawn again at its own covariance (no ``fallback_shrink``): that noise
+    is part of the distribution that succeeded, and a narrower one can miss where it hit."""
     fallback_noise: float = 2.0
     """A batch is dropped only if it also costs more than the best's mean by this many standard
     errors of the difference (from the best's own batch spread), so that sampling noise alone
@@ -140,7 +140,7 @@ def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,
               condition: int) -> tuple[ConditionState, dict]:
     """Drop ``cs.controller``: the next batch comes from the best controller, its covariance
     times ``fallback_shrink`` (the batch said the task is sensitive here: explore less; not
-    when ``fallback_keeps_solved_noise`` and the best's batch was mostly in), with
+    when ``fallback_keeps_solved_noise`` and the best's batches were mostly in), with
     half the smaller of the two step multipliers, never below ``min_step_mult`` (after a small
     step from a mostly-in batch, below the floor, that is the floor; the solved bound narrows
     the step again if the resampled batch is mostly in). No step is taken and the next iteration
