@@ -147,8 +147,7 @@ def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,
     does not adapt the step (there is no prediction of the resampled controller to check)."""
     log.info("condition %d: the batch costs clearly more than the best controller's (%.4g); "
              "drawing the best controller again", condition, best.cost)
-    mostly_in = best.share is not None and best.share >= config.step.solved_share
-    keep_noise = config.fallback_keeps_solved_noise and mostly_in
+    keep_noise = config.fallback_keeps_solved_noise and config.step.mostly_in(best.share)
     again = best.controller if keep_noise else scaled_covariance(best.controller, config.fallback_shrink)
     best = replace(best, controller=again)
     # Without the adaptation the multiplier is 1, so the narrowed step is half of it.

@@ -111,12 +111,17 @@ class TrajectoryStepConfig:
         """The KL bound of a step over T time steps."""
         return self.kl_step * T * step_mult
 
+    def mostly_in(self, share: float | None) -> bool:
+        """Whether a success share (None: the task has no success test) is at least
+        ``solved_share``."""
+        return share is not None and share >= self.solved_share
+
     def solved_step_mult(self, step_mult: float, share: float | None) -> float:
         """The step multiplier of a step from a batch whose rollouts succeeded in the ``share``
         given (None: the task has no success test): at most ``solved_max_step_mult`` when the
         share is at least ``solved_share``, and never below ``min_step_mult`` unless
         ``solved_below_floor``."""
-        if share is None or share < self.solved_share:
+        if not self.mostly_in(share):
             return step_mult
         bound = self.solved_max_step_mult if self.solved_below_floor else max(self.solved_max_step_mult, self.min_step_mult)
         return min(step_mult, bound)
