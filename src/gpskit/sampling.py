@@ -180,6 +180,14 @@ class Sampler:
                 self._pool = None
                 self.worker_lost(err, seeds)
 
+    def trial(self, actor, condition: int) -> Trajectory | None:
+        """One noiseless rollout (a line search's trial); None, logged, if it went unstable."""
+        r = self._run(actor, condition, [0], False, False)[0]
+        if isinstance(r, Trajectory):
+            return r
+        log.info("a trial rollout of condition %d went unstable (%s); scored as infinite cost", condition, r)
+        return None
+
     def worker_lost(self, err: BaseException, seeds) -> None:
         """Count a worker that died while running ``seeds``; stop the run past the limit."""
         self.worker_failures += 1

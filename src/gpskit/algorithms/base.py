@@ -80,6 +80,17 @@ class Algorithm(ABC):
         """The actors that drew the last batch, if the state keeps them (for evaluation)."""
         return None
 
+    def candidates(self, state) -> list[list[tuple[Any, Any]]] | None:
+        """After ``iteration``: per condition, ``(actor, candidate)`` pairs that the runner rolls
+        out once each without noise and hands back to :meth:`choose` (a sampled line search);
+        None (the default) for none."""
+        return None
+
+    def choose(self, state, candidates: list[list[tuple[Any, Any]]], trials: list[list]) -> tuple[Any, dict]:
+        """The state after :meth:`candidates`' trials (per condition, one rollout per candidate,
+        None for one that went unstable) and the entries they add to the iteration's metrics row."""
+        raise NotImplementedError(f"{self.name} proposes no candidates")
+
     @abstractmethod
     def iteration(self, state, batches: list[SampleBatch], extra: list[SampleBatch] | None = None) -> tuple[Any, dict]:
         """The next state and a metrics row from one batch per condition and, when

@@ -57,11 +57,31 @@ class LQRFLMConfig:
     """A batch is dropped only if it also costs more than the best's mean by this many standard
     errors of the difference (from the best's own batch spread), so that sampling noise alone
     does not drop steps while little has been gained; 0: the tolerance alone."""
+    line_search: str = ""
+    """A sampled line search over the step's size: multipliers of the step's KL bound, comma-separated
+    (e.g. 4,16,64,256). After each update the step is also taken at these multiples from the same
+    models; every candidate and the step itself get one noiseless rollout (counted as samples) and
+    the cheapest draws the next batch. Empty: off."""
 
     def __post_init__(self):
         check_bools(self, ("fallback", "fallback_keeps_solved_noise"))
         check_nonnegative(self, ("fallback_tolerance", "fallback_noise"))
         check_fraction(self, "fallback_shrink")
+        self.line_search_mults
+
+    @property
+    def line_search_mults(self) -> tuple[float, ...]:
+        """:attr:`line_search` as numbers (empty when off)."""
+        text = self.line_search
+        if not isinstance(text, str):
+            raise ValueError(f"line_search: expected comma-separated numbers, got {text!r}")
+        try:
+            mults = tuple(float(m) for m in text.split(",")) if text.strip() else ()
+        except ValueError:
+            raise ValueError(f"line_search: expected comma-separated numbers (e.g. 4,16,64), got {text!r}") from None
+        if any(not (np.isfinite(m) and m > 0) for m in mults):
+            raise ValueError(f"line_search: the multipliers must be positive and finite, got {text!r}")
+        return mults
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,6 +91,11 @@ class ConditionState(StepCondition):
     best: BestController | None = None
     resampled: bool = False
     """``controller`` is ``best.controller`` drawn again after a fallback."""
+    step_taken: float = 0.0
+    """The step multiplier of the update that made ``controller`` (0: no step was taken: the
+    first controller, a fallback or a failed eta search)."""
+    shrunk: bool = False
+    """That update also shrank the covariance as solved."""
 
 
 @dataclass(eq=False)
@@ -129,7 +154,8 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
     # applies to the one step that follows it, not to every later one.
     stored = step_mult if step.adaptive_step or failed else 1.0
     new = ConditionState(controller=result.controller, step_mult=stored, eta=result.eta, prev_controller=cs.controller,
-                         prev_dynamics=dyn, prev_cost=qc, best=best, solved_shrinks=cs.solved_shrinks + int(solved))
+                         prev_dynamics=dyn, prev_cost=qc, best=best, solved_shrinks=cs.solved_shrinks + int(solved),
+                         step_taken=0.0 if failed else step_mult, shrunk=solved)
     info = {"kl": result.kl, "kl_bound": result.kl_bound, "eta": result.eta, "step_mult": step_mult,
             "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed, "fallback": False,
             "solved": solved}
@@ -158,6 +184,53 @@ def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,
     info = {"kl": 0.0, "kl_bound": 0.0, "eta": best.eta, "step_mult": step_mult, "not_pd": 0,
             "kl_converged": True, "update_failed": False, "fallback": True, "solved": False}
     return new, info
+
+
+def line_search_candidates(config: LQRFLMConfig, cs: ConditionState, limits=None) -> list[ConditionState]:
+    """The step that made ``cs.controller`` taken again from the same models, controller and
+    cost at each of ``config.line_search``'s multiples of its step multiplier (each candidate's
+    ``step_taken`` says which); a multiple whose eta search fails is left out, and so is every
+    one when no step was taken. The adaptive ``step_mult`` stays the step's own."""
+    if cs.step_taken <= 0.0 or cs.prev_dynamics is None:
+        return []
+    out = []
+    for mult in config.line_search_mults:
+        try:
+            r = trajectory_step(config.step, cs.prev_dynamics, cs.prev_cost, cs.prev_controller,
+                                mult * cs.step_taken, cs.eta, limits=limits, shrink=cs.shrunk)
+        except EtaSearchError as err:
+            log.info("line search at %g times the step: %s; left out", mult, err)
+            continue
+        out.append(replace(cs, controller=r.controller, eta=r.eta, step_taken=mult * cs.step_taken))
+    return out
+
+
+def choose(state: LQRFLMState, candidates: list[list[ConditionState]],
+           trial_costs: list[list[float]]) -> tuple[LQRFLMState, dict]:
+    """Per condition, the candidate whose noiseless rollout cost the least (``inf`` for one that
+    went unstable; ties to the earlier, so to the step itself on equal cost); every trial counts
+    as a sample. ``candidates[c]`` is empty (no search: the condition is kept) or starts with
+    ``state.conditions[c]`` itself, the step as taken. ``line_search`` in the returned row: the
+    mean over conditions of the chosen multiple of the step (1: the step itself)."""
+    if len(candidates) != len(state.conditions) or len(trial_costs) != len(candidates):
+        raise ValueError(f"candidates, trial_costs: expected one list per condition ({len(state.conditions)}), "
+                         f"got {len(candidates)} and {len(trial_costs)}")
+    conditions, chosen, trials = [], [], 0
+    for cs, cands, tc in zip(state.conditions, candidates, trial_costs):
+        if len(cands) != len(tc):
+            raise ValueError(f"trial_costs: expected one per candidate ({len(cands)}), got {len(tc)}")
+        trials += len(tc)
+        if not cands:
+            conditions.append(cs)
+            chosen.append(1.0)
+            continue
+        costs = np.asarray(tc, dtype=float)
+        i = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
+        conditions.append(cands[i])
+        chosen.append(cands[i].step_taken / cs.step_taken if cs.step_taken > 0 else 1.0)
+    samples = state.samples + trials
+    info = {"samples": samples, "line_search": float(np.mean(chosen))}
+    return replace(state, samples=samples, conditions=conditions), info
 
 
 def iteration(config: LQRFLMConfig, state: LQRFLMState, batches: list[SampleBatch],
@@ -217,4 +290,23 @@ class LQRFLM(Algorithm):
     def iteration(self, state, batches, extra=None):
         self.check_no_extra(extra)
         costs = [self.task.cost_for(b.condition) for b in batches]
-        return iteration(self.config, state, batches, costs, (self.task.action_low, self.task.action_high))
+        return iteration(self.config, state, batches, costs, self._limits())
+
+    def _limits(self):
+        return self.task.action_low, self.task.action_high
+
+    def candidates(self, state: LQRFLMState):
+        """With ``line_search``: per condition the step as taken, then the larger ones."""
+        if not self.config.line_search_mults:
+            return None
+        out = []
+        for cs in state.conditions:
+            more = line_search_candidates(self.config, cs, self._limits())
+            out.append([(c.controller, c) for c in [cs, *more]] if more else [])
+        return out
+
+    def choose(self, state, candidates, trials):
+        """The cheapest trial by the task's cost (an unstable one, None, scores infinite)."""
+        costs = [[float(self.task.cost_for(c).evaluate(t.X, t.U).sum()) if t is not None else float("inf")
+                  for t in trajs] for c, trajs in enumerate(trials)]
+        return choose(state, [[c for _, c in cands] for cands in candidates], costs)

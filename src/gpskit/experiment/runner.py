@@ -316,6 +316,7 @@ class Run:
                                  for c, actor in enumerate(actors)]
                     t1 = time.perf_counter()
                     self.state, row = self.algo.iteration(self.state, batches, extra=extra)
+                    trials = self._line_search(sampler)
                     t2 = time.perf_counter()
                     row = with_success(row, batches)
                     returns = [b.returns for b in batches if b.returns is not None]
@@ -323,7 +324,10 @@ class Run:
                         row["return"] = float(np.mean(np.concatenate(returns)))
                     row["failed_rollouts"] = sum(len(b.failed_seeds) for b in batches + (extra or []))
                     row.update(time_sampling=round(t1 - t0, 4), time_update=round(t2 - t1, 4))
-                    self._save_iteration(it, batches, row, extra)
+                    if trials is not None:
+                        info, trials = trials
+                        row.update(info)
+                    self._save_iteration(it, batches, row, extra, trials)
                     bar.update(row)
         except WorkersLostError as err:
             where = (f"its checkpoint after iteration {self.iteration} is in {self.path}; `gpskit resume "
@@ -334,6 +338,17 @@ class Run:
                 sampler.close()
             self.lock.release()
         return self.rows
+
+    def _line_search(self, sampler) -> tuple[dict, list[SampleBatch]] | None:
+        """The algorithm's candidates rolled out once each without noise, the state set to its
+        choice; the metrics it adds and the trial rollouts per condition (None: no candidates)."""
+        plan = self.algo.candidates(self.state)
+        if plan is None:
+            return None
+        trials = [[sampler.trial(actor, c) for actor, _ in cands] for c, cands in enumerate(plan)]
+        kept = [SampleBatch.stack(good) for good in ([t for t in ts if t is not None] for ts in trials) if good]
+        self.state, info = self.algo.choose(self.state, plan, trials)
+        return info, kept
 
     def complete_metrics(self) -> None:
         """Write metrics.csv from the checkpoint's rows where it differs from them (a kill between
@@ -349,13 +364,14 @@ class Run:
             write_csv(path, self.rows)
 
     def _save_iteration(self, it: int, batches: list[SampleBatch], row: dict,
-                        extra: list[SampleBatch] | None = None) -> None:
+                        extra: list[SampleBatch] | None = None, trials: list[SampleBatch] | None = None) -> None:
         def arrays(b):      # save_npz drops the None entries (no success test, no env return)
             return {"X": b.X, "U": b.U, "distance": b.distance, "seeds": b.seeds, "success": b.success,
                     "return": b.returns}
 
         content = {f"cond{b.condition}": arrays(b) for b in batches}
         content.update({f"extra{b.condition}": arrays(b) for b in extra or []})
+        content.update({f"trial{b.condition}": arrays(b) for b in trials or []})
         save_npz(inside(self.path, self.path / "samples" / f"iter_{it:04d}.npz"), content)
         self.rows.append(row)
         save_npz(self.path / CHECKPOINT, {"state": self.algo.state_arrays(self.state)},
