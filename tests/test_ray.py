@@ -133,17 +133,19 @@ def test_serial_process_and_ray_samplers_give_bit_identical_batches(ray):
     calls = [(0, [3, 1, 4, 1, 5]), (0, [9, 2, 6]), (0, [5])]
     samplers = {"serial": Sampler(factory), "process": Sampler(factory, workers=2),
                 "ray": RaySampler(factory, workers=2)}
-    got = {}
+    got, trials = {}, {}
     try:
         pids = samplers["ray"].worker_pids()
         for name, s in samplers.items():
             got[name] = [s.sample(ctrl, c, seeds) for c, seeds in calls]
+            trials[name] = s.trial(ctrl, 0)     # the line search's noiseless rollout
         # The same two actors ran every batch: each built its simulator once.
         assert samplers["ray"].worker_pids() == pids and len(set(pids)) == 2
     finally:
         for s in samplers.values():
             s.close()
     for name in ("process", "ray"):
+        np.testing.assert_array_equal(trials["serial"].X, trials[name].X, err_msg=f"{name} trial")
         for a, b in zip(got["serial"], got[name]):
             for field in ("X", "U", "O", "distance", "seeds"):
                 np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=f"{name} {field}")
