@@ -150,3 +150,23 @@ def test_the_adapter_scores_trials_by_the_task_cost_and_an_unstable_one_loses():
     rest = [i for i in range(3) if i != best]
     picked, _ = algo.choose(state, plan, trials)
     assert picked.conditions[0] is plan[0][min(rest, key=lambda i: costs[i])][1]
+
+
+def test_trials_that_go_unstable_are_counted_as_failed_rollouts_and_not_saved(tmp_path, monkeypatch):
+    from gpskit import sampling
+
+    real, calls = sampling.Sampler.trial, []
+
+    def every_other_unstable(self, actor, condition):
+        calls.append(condition)
+        return None if len(calls) % 2 == 0 else real(self, actor, condition)
+
+    monkeypatch.setattr(sampling.Sampler, "trial", every_other_unstable)
+    d = tmp_path / "r"
+    assert main(["--quiet", "train", "pointmass", "--iterations", "1", "--out", str(d), "--samples", "3",
+                 "--line-search", "4,16,64"]) == 0
+    row = read_csv(d / "metrics.csv")[0]
+    assert len(calls) == 4 and int(row["failed_rollouts"]) == 2
+    assert int(row["samples"]) == 3 + 4       # an unstable trial is still a rollout drawn
+    with np.load(d / "samples" / "iter_0000.npz") as z:
+        assert z["trial0/X"].shape[0] == 2

@@ -13,8 +13,8 @@ from gpskit.experiment.runner import CHECKPOINT, Run
 from gpskit.experiment.storage import flatten, load_npz
 
 OLD = Path(__file__).parent / "data" / "runs-f45c94f"
-#: State fields added after f45c94f, each with the default 0.
-ADDED = {"solved_shrinks"}
+#: State fields added after f45c94f, each with the default 0 (False).
+ADDED = {"solved_shrinks", "step_taken", "shrunk"}
 
 
 @pytest.mark.parametrize("algo", sorted(p.name for p in OLD.iterdir()))

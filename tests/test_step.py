@@ -158,7 +158,7 @@ def test_step_settings_are_written_flat_into_each_algorithms_section():
                                                            solved_below_floor=True)),
                             **to_dict(DynamicsConfig()), "fallback": True,
                             "fallback_tolerance": 0.1, "fallback_shrink": 0.2,
-                            "fallback_keeps_solved_noise": True, "fallback_noise": 2.0}
+                            "fallback_keeps_solved_noise": True, "fallback_noise": 2.0, "line_search": ""}
     assert d["lqr_flm"]["solved_shrink"] == 0.3 and d["lqr_flm"]["solved_max_shrinks"] == 10
     assert from_dict(RunConfig, d) == cfg
     # A partial section keeps the section's own defaults (MDGPS's max_step_mult is 2).

@@ -185,7 +185,7 @@ class Sampler:
         r = self._run(actor, condition, [0], False, False)[0]
         if isinstance(r, Trajectory):
             return r
-        log.info("a trial rollout of condition %d went unstable (%s); scored as infinite cost", condition, r)
+        log.warning("a trial rollout of condition %d went unstable (%s); scored as infinite cost", condition, r)
         return None
 
     def worker_lost(self, err: BaseException, seeds) -> None:

@@ -59,7 +59,7 @@ class LQRFLMConfig:
     does not drop steps while little has been gained; 0: the tolerance alone."""
     line_search: str = ""
     """A sampled line search over the step's size: multipliers of the step's KL bound, comma-separated
-    (e.g. 4,16,64,256). After each update the step is also taken at these multiples from the same
+    (e.g. 4,16,64,256,1024). After each update the step is also taken at these multiples from the same
     models; every candidate and the step itself get one noiseless rollout (counted as samples) and
     the cheapest draws the next batch. Empty: off."""
 
@@ -67,7 +67,7 @@ class LQRFLMConfig:
         check_bools(self, ("fallback", "fallback_keeps_solved_noise"))
         check_nonnegative(self, ("fallback_tolerance", "fallback_noise"))
         check_fraction(self, "fallback_shrink")
-        self.line_search_mults
+        _ = self.line_search_mults      # a bad value is refused here, by name
 
     @property
     def line_search_mults(self) -> tuple[float, ...]:

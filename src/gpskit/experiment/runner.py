@@ -325,8 +325,9 @@ class Run:
                     row["failed_rollouts"] = sum(len(b.failed_seeds) for b in batches + (extra or []))
                     row.update(time_sampling=round(t1 - t0, 4), time_update=round(t2 - t1, 4))
                     if trials is not None:
-                        info, trials = trials
+                        info, trials, unstable = trials
                         row.update(info)
+                        row["failed_rollouts"] += unstable
                     self._save_iteration(it, batches, row, extra, trials)
                     bar.update(row)
         except WorkersLostError as err:
@@ -339,16 +340,17 @@ class Run:
             self.lock.release()
         return self.rows
 
-    def _line_search(self, sampler) -> tuple[dict, list[SampleBatch]] | None:
+    def _line_search(self, sampler) -> tuple[dict, list[SampleBatch], int] | None:
         """The algorithm's candidates rolled out once each without noise, the state set to its
-        choice; the metrics it adds and the trial rollouts per condition (None: no candidates)."""
+        choice; the metrics it adds, the trial rollouts per condition and how many went unstable
+        (None: no candidates)."""
         plan = self.algo.candidates(self.state)
         if plan is None:
             return None
         trials = [[sampler.trial(actor, c) for actor, _ in cands] for c, cands in enumerate(plan)]
         kept = [SampleBatch.stack(good) for good in ([t for t in ts if t is not None] for ts in trials) if good]
         self.state, info = self.algo.choose(self.state, plan, trials)
-        return info, kept
+        return info, kept, sum(t is None for ts in trials for t in ts)
 
     def complete_metrics(self) -> None:
         """Write metrics.csv from the checkpoint's rows where it differs from them (a kill between
