@@ -172,6 +172,23 @@ def test_a_comparison_refuses_methods_whose_rollouts_the_budget_does_not_count()
     assert run_config(spec, parse_methods("mdgps@5")[0], 0, 400).iterations == 80
 
 
+def test_a_line_search_s_trials_count_against_the_budget(tmp_path, capsys):
+    """LQR-FLM with a line search of two multiples draws 5 + 3 rollouts per iteration on the one
+    condition, so a budget of 400 is 50 iterations, not 80; and every run stays within it."""
+    spec = CompareSpec(task="pointmass", methods=[])
+    method = parse_methods("lqr-flm@5:line_search=4 16")[0]
+    assert method.slug == "lqr-flm_line_search-4-16@5"
+    cfg = run_config(spec, method, 0, 400)
+    assert cfg.lqr_flm.line_search_mults == (4.0, 16.0) and cfg.iterations == 50
+    assert main(["--quiet", "compare", "pointmass", "--algos", "lqr-flm@5:line_search=4 16", "--budget", "7",
+                 "--out", str(tmp_path / "c")]) == 2
+    assert "--budget 7 is smaller than one iteration of lqr-flm:line_search=4 16@5 (8 samples)" in capsys.readouterr().err
+    assert main(["--quiet", "compare", "pointmass", "--algos", "lqr-flm@5:line_search=4 16", "--budget", "40",
+                 "--seeds", "1", "--out", str(tmp_path / "c")]) == 0
+    rows = read_csv(next((tmp_path / "c" / "runs").glob("lqr-flm_line_search-4-16@5/seed0/metrics.csv")))
+    assert len(rows) == 5 and int(rows[-1]["samples"]) <= 40
+
+
 def test_comparison_figure_marks_the_task_s_own_levels(monkeypatch, tmp_path):
     """The peg lines ("peg in hole", "inserted") are the peg tasks' levels; a basket comparison
     is drawn with its own axis label and no peg lines."""

@@ -39,6 +39,11 @@ def test_off_by_default_and_the_runner_gets_no_candidates():
     assert LQRFLM(cfg, task).candidates(state) is None
 
 
+def test_multipliers_are_separated_by_commas_or_spaces():
+    assert LQRFLMConfig(line_search=" 4, 16 64 ").line_search_mults == (4.0, 16.0, 64.0)
+    assert LQRFLMConfig(line_search="4,16").line_search_mults == LQRFLMConfig(line_search="4 16").line_search_mults
+
+
 @pytest.mark.parametrize("text", ["4,x", "4;16", "0", "-2", "inf", "nan", 4])
 def test_bad_multipliers_name_the_field(text):
     with pytest.raises(ValueError, match="^line_search: "):

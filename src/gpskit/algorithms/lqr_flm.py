@@ -12,6 +12,7 @@ dataclass and the sample batches; nothing here touches a simulator or a file.
 from __future__ import annotations
 
 import logging
+import re
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -58,10 +59,11 @@ class LQRFLMConfig:
     errors of the difference (from the best's own batch spread), so that sampling noise alone
     does not drop steps while little has been gained; 0: the tolerance alone."""
     line_search: str = ""
-    """A sampled line search over the step's size: multipliers of the step's KL bound, comma-separated
-    (e.g. 4,16,64,256,1024). After each update the step is also taken at these multiples from the same
-    models; every candidate and the step itself get one noiseless rollout (counted as samples) and
-    the cheapest draws the next batch. Empty: off."""
+    """A sampled line search over the step's size: multipliers of the step's KL bound, separated by
+    commas or spaces (e.g. 4,16,64,256,1024; spaces in gpskit compare's method list). After each
+    update the step is also taken at these multiples from the same models; every candidate and the
+    step itself get one noiseless rollout (counted as samples) and the cheapest draws the next
+    batch. Empty: off."""
 
     def __post_init__(self):
         check_bools(self, ("fallback", "fallback_keeps_solved_noise"))
@@ -76,9 +78,10 @@ class LQRFLMConfig:
         if not isinstance(text, str):
             raise ValueError(f"line_search: expected comma-separated numbers, got {text!r}")
         try:
-            mults = tuple(float(m) for m in text.split(",")) if text.strip() else ()
+            mults = tuple(float(m) for m in re.split(r"[,\s]+", text.strip())) if text.strip() else ()
         except ValueError:
-            raise ValueError(f"line_search: expected comma-separated numbers (e.g. 4,16,64), got {text!r}") from None
+            raise ValueError(f"line_search: expected numbers separated by commas or spaces (e.g. 4,16,64), "
+                             f"got {text!r}") from None
         if any(not (np.isfinite(m) and m > 0) for m in mults):
             raise ValueError(f"line_search: the multipliers must be positive and finite, got {text!r}")
         return mults

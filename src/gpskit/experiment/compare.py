@@ -70,7 +70,8 @@ def run_config(spec: CompareSpec, method: Method, seed: int, budget: int) -> Run
         if getattr(section, "policy_samples", 0):
             raise ValueError("policy_samples: must be 0 in a comparison (the sample budget counts "
                              f"{method.samples} rollouts per condition per iteration), got {section.policy_samples}")
-        iterations = spec.ilqg_iterations if method.algo == "ilqg" else budget // (method.samples * _n_conditions(spec))
+        per_iteration = rollouts_per_iteration(method.samples, section)
+        iterations = spec.ilqg_iterations if method.algo == "ilqg" else budget // (per_iteration * _n_conditions(spec))
         kwargs = dict(spec.base)
         kwargs.update(task=spec.task, algo=method.algo, iterations=max(iterations, 1), samples=method.samples,
                       seed=seed, workers=spec.workers)
@@ -78,6 +79,14 @@ def run_config(spec: CompareSpec, method: Method, seed: int, budget: int) -> Run
         return RunConfig(**kwargs)
     except (TypeError, ValueError) as err:
         raise CompareError(f"{method.label}: {err}") from None
+
+
+def rollouts_per_iteration(samples: int, section) -> int:
+    """Real rollouts per condition per iteration: the batch and, with LQR-FLM's line search, its
+    noiseless trials (the step and each multiple; fewer after a fallback, so a run stays within
+    its budget)."""
+    mults = getattr(section, "line_search_mults", ())
+    return samples + (1 + len(mults) if mults else 0)
 
 
 _NCOND: dict[str, int] = {}
@@ -105,10 +114,14 @@ def check_budget(spec: CompareSpec) -> None:
         checks = [(spec.count("budget", m), "--budget")]
         if m.section in spec.sweeps:
             checks.append((spec.count("sweep_budget", m), "--sweep-budget"))
+        try:
+            per_iteration = rollouts_per_iteration(m.samples, from_dict(section_class(m.section), dict(m.overrides)))
+        except (TypeError, ValueError) as err:
+            raise CompareError(f"{m.label}: {err}") from None
         for budget, what in checks:
-            if budget < m.samples * n_cond:
+            if budget < per_iteration * n_cond:
                 raise CompareError(f"{what} {budget} is smaller than one iteration of {m.label} "
-                                   f"({m.samples * n_cond} samples)")
+                                   f"({per_iteration * n_cond} samples)")
 
 
 def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:

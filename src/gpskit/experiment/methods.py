@@ -81,7 +81,7 @@ class Method:
 
     @property
     def slug(self) -> str:
-        return self.label.replace(":", "_").replace("=", "-").replace("/", "-")
+        return self.label.replace(":", "_").replace("=", "-").replace("/", "-").replace(" ", "-")
 
     @property
     def section(self) -> str:
