@@ -22,13 +22,13 @@ from gpskit.trajopt.lqr import forward_pass
 TIMING = ("time_sampling", "time_update")
 
 
-def _updated(cfg: LQRFLMConfig, seed: int = 0):
+def _updated(cfg: LQRFLMConfig, seed: int = 0, limits=None):
     """A point-mass LQR-FLM state after one update, and its task."""
     task = PointMass()
     ctrl = init_pd(task.x0(0), task.q_index, task.qdot_index, task.T, kp=2.0, kd=0.5, init_var=1.0)
     state = init_state(cfg, [ctrl], seed)
     batch = Sampler(PointMass).sample(ctrl, 0, sample_seeds(seed, 0, 0, 5))
-    new, row = iteration(cfg, state, [batch], [task.cost])
+    new, row = iteration(cfg, state, [batch], [task.cost], limits)
     return task, new, row
 
 
@@ -74,12 +74,41 @@ def test_the_candidates_are_the_step_itself_at_larger_bounds():
         assert c.step_mult == cs.step_mult
 
 
-def test_no_candidates_without_a_step():
+def test_no_candidates_without_a_step_or_after_a_mostly_in_batch():
     cfg = LQRFLMConfig(line_search="4")
     task, state, _ = _updated(cfg)
     cs = state.conditions[0]
+    assert not cs.mostly_in and len(line_search_candidates(cfg, cs)) == 1
     assert line_search_candidates(cfg, replace(cs, step_taken=0.0)) == []
     assert line_search_candidates(cfg, replace(cs, prev_dynamics=None)) == []
+    assert line_search_candidates(cfg, replace(cs, mostly_in=True)) == []
+
+
+def test_an_update_records_whether_its_batch_was_mostly_in():
+    from gpskit.algorithms.lqr_flm import update_condition
+
+    cfg = LQRFLMConfig(line_search="4")
+    task, state, _ = _updated(cfg)
+    batch = Sampler(PointMass).sample(state.conditions[0].controller, 0, [1, 2, 3, 4, 5])
+    for hits, want in (([1, 1, 1, 0, 0], True), ([1, 1, 0, 0, 0], False)):      # solved_share 0.6
+        marked = replace(batch, success=np.array(hits, dtype=bool))
+        new, info = update_condition(cfg, replace(state.conditions[0], best=None), marked, task.cost, None)
+        assert new.mostly_in is want and not info["fallback"]
+
+
+def test_the_candidates_keep_the_action_limits():
+    """With action limits on, each candidate is the limited step (at multiple 1: the step as
+    taken), and without the limits none can be made."""
+    step = replace(LQRFLMConfig().step, action_limits=True)
+    cfg = LQRFLMConfig(step=step, line_search="1")
+    task = PointMass()
+    limits = (task.action_low, task.action_high)
+    _, state, _ = _updated(cfg, limits=limits)
+    cs = state.conditions[0]
+    same = line_search_candidates(cfg, cs, limits)[0].controller
+    np.testing.assert_allclose(same.k, cs.controller.k, rtol=1e-3, atol=1e-3 * np.abs(cs.controller.k).max())
+    with pytest.raises(ValueError, match="^limits: "):
+        line_search_candidates(cfg, cs)
 
 
 def test_choose_keeps_the_cheapest_counts_every_trial_and_skips_what_went_unstable():
@@ -130,6 +159,7 @@ def test_a_run_with_the_line_search_counts_saves_and_resumes_exactly(tmp_path):
     assert all(float(r["line_search"]) in (1.0, 4.0, 16.0) for r in rows)
     with np.load(full / "samples" / "iter_0000.npz") as z:
         assert z["trial0/X"].shape[0] == 3 and z["cond0/X"].shape[0] == 3
+        assert list(z["trial0/candidate"]) == [0, 1, 2] and set(z["trial0/seeds"]) == {-1}
     assert main(["--quiet", "train", "pointmass", "--iterations", "2", "--out", str(part), *args]) == 0
     assert main(["--quiet", "resume", str(part), "--iterations", "4"]) == 0
 
@@ -174,4 +204,4 @@ def test_trials_that_go_unstable_are_counted_as_failed_rollouts_and_not_saved(tm
     assert len(calls) == 4 and int(row["failed_rollouts"]) == 2
     assert int(row["samples"]) == 3 + 4       # an unstable trial is still a rollout drawn
     with np.load(d / "samples" / "iter_0000.npz") as z:
-        assert z["trial0/X"].shape[0] == 2
+        assert list(z["trial0/candidate"]) == [0, 2]      # the second and fourth calls went unstable

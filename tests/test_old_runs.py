@@ -14,7 +14,7 @@ from gpskit.experiment.storage import flatten, load_npz
 
 OLD = Path(__file__).parent / "data" / "runs-f45c94f"
 #: State fields added after f45c94f, each with the default 0 (False).
-ADDED = {"solved_shrinks", "step_taken", "shrunk"}
+ADDED = {"solved_shrinks", "step_taken", "mostly_in"}
 
 
 @pytest.mark.parametrize("algo", sorted(p.name for p in OLD.iterdir()))

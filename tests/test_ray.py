@@ -144,8 +144,9 @@ def test_serial_process_and_ray_samplers_give_bit_identical_batches(ray):
     finally:
         for s in samplers.values():
             s.close()
+    # A trial is one rollout: the process pool runs it in this process, Ray on an actor.
+    np.testing.assert_array_equal(trials["serial"].X, trials["ray"].X, err_msg="ray trial")
     for name in ("process", "ray"):
-        np.testing.assert_array_equal(trials["serial"].X, trials[name].X, err_msg=f"{name} trial")
         for a, b in zip(got["serial"], got[name]):
             for field in ("X", "U", "O", "distance", "seeds"):
                 np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=f"{name} {field}")

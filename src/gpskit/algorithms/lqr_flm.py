@@ -97,8 +97,9 @@ class ConditionState(StepCondition):
     step_taken: float = 0.0
     """The step multiplier of the update that made ``controller`` (0: no step was taken: the
     first controller, a fallback or a failed eta search)."""
-    shrunk: bool = False
-    """That update also shrank the covariance as solved."""
+    mostly_in: bool = False
+    """That update's batch had at least ``step.solved_share`` of its rollouts succeeding, so its
+    step was a small one (``solved_max_step_mult``), which the line search leaves as it is."""
 
 
 @dataclass(eq=False)
@@ -158,7 +159,7 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
     stored = step_mult if step.adaptive_step or failed else 1.0
     new = ConditionState(controller=result.controller, step_mult=stored, eta=result.eta, prev_controller=cs.controller,
                          prev_dynamics=dyn, prev_cost=qc, best=best, solved_shrinks=cs.solved_shrinks + int(solved),
-                         step_taken=0.0 if failed else step_mult, shrunk=solved)
+                         step_taken=0.0 if failed else step_mult, mostly_in=step.mostly_in(batch.success_share))
     info = {"kl": result.kl, "kl_bound": result.kl_bound, "eta": result.eta, "step_mult": step_mult,
             "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed, "fallback": False,
             "solved": solved}
@@ -192,15 +193,17 @@ def fall_back(config: LQRFLMConfig, cs: ConditionState, best: BestController,
 def line_search_candidates(config: LQRFLMConfig, cs: ConditionState, limits=None) -> list[ConditionState]:
     """The step that made ``cs.controller`` taken again from the same models, controller and
     cost at each of ``config.line_search``'s multiples of its step multiplier (each candidate's
-    ``step_taken`` says which); a multiple whose eta search fails is left out, and so is every
-    one when no step was taken. The adaptive ``step_mult`` stays the step's own."""
-    if cs.step_taken <= 0.0 or cs.prev_dynamics is None:
+    ``step_taken`` says which); a multiple whose eta search fails is left out. None when no step
+    was taken, or when the batch was mostly in: its small step is the one wanted there (a solved
+    batch, whose step also shrinks the covariance, is mostly in). The adaptive ``step_mult``
+    stays the step's own."""
+    if cs.step_taken <= 0.0 or cs.prev_dynamics is None or cs.mostly_in:
         return []
     out = []
     for mult in config.line_search_mults:
         try:
             r = trajectory_step(config.step, cs.prev_dynamics, cs.prev_cost, cs.prev_controller,
-                                mult * cs.step_taken, cs.eta, limits=limits, shrink=cs.shrunk)
+                                mult * cs.step_taken, cs.eta, limits=limits)
         except EtaSearchError as err:
             log.info("line search at %g times the step: %s; left out", mult, err)
             continue
@@ -214,7 +217,8 @@ def choose(state: LQRFLMState, candidates: list[list[ConditionState]],
     went unstable; ties to the earlier, so to the step itself on equal cost); every trial counts
     as a sample. ``candidates[c]`` is empty (no search: the condition is kept) or starts with
     ``state.conditions[c]`` itself, the step as taken. ``line_search`` in the returned row: the
-    mean over conditions of the chosen multiple of the step (1: the step itself)."""
+    mean over conditions of the chosen multiple of the step (1: the step itself, and a
+    condition without a search)."""
     if len(candidates) != len(state.conditions) or len(trial_costs) != len(candidates):
         raise ValueError(f"candidates, trial_costs: expected one list per condition ({len(state.conditions)}), "
                          f"got {len(candidates)} and {len(trial_costs)}")

@@ -316,14 +316,15 @@ class Run:
                                  for c, actor in enumerate(actors)]
                     t1 = time.perf_counter()
                     self.state, row = self.algo.iteration(self.state, batches, extra=extra)
-                    trials = self._line_search(sampler)
                     t2 = time.perf_counter()
+                    trials = self._line_search(sampler)
+                    searching = time.perf_counter() - t2    # mostly its rollouts: counted as sampling
                     row = with_success(row, batches)
                     returns = [b.returns for b in batches if b.returns is not None]
                     if returns:     # the env's own return, beside the task's distance
                         row["return"] = float(np.mean(np.concatenate(returns)))
                     row["failed_rollouts"] = sum(len(b.failed_seeds) for b in batches + (extra or []))
-                    row.update(time_sampling=round(t1 - t0, 4), time_update=round(t2 - t1, 4))
+                    row.update(time_sampling=round(t1 - t0 + searching, 4), time_update=round(t2 - t1, 4))
                     if trials is not None:
                         info, trials, unstable = trials
                         row.update(info)
@@ -340,15 +341,20 @@ class Run:
             self.lock.release()
         return self.rows
 
-    def _line_search(self, sampler) -> tuple[dict, list[SampleBatch], int] | None:
+    def _line_search(self, sampler) -> tuple[dict, list[tuple[SampleBatch, np.ndarray]], int] | None:
         """The algorithm's candidates rolled out once each without noise, the state set to its
-        choice; the metrics it adds, the trial rollouts per condition and how many went unstable
-        (None: no candidates)."""
+        choice; the metrics it adds, per condition the trial rollouts that stayed stable with
+        their candidates' indices (0: the step itself), and how many went unstable (None: no
+        candidates)."""
         plan = self.algo.candidates(self.state)
         if plan is None:
             return None
         trials = [[sampler.trial(actor, c) for actor, _ in cands] for c, cands in enumerate(plan)]
-        kept = [SampleBatch.stack(good) for good in ([t for t in ts if t is not None] for ts in trials) if good]
+        kept = []
+        for ts in trials:
+            good = [(i, t) for i, t in enumerate(ts) if t is not None]
+            if good:
+                kept.append((SampleBatch.stack([t for _, t in good]), np.array([i for i, _ in good])))
         self.state, info = self.algo.choose(self.state, plan, trials)
         return info, kept, sum(t is None for ts in trials for t in ts)
 
@@ -366,14 +372,18 @@ class Run:
             write_csv(path, self.rows)
 
     def _save_iteration(self, it: int, batches: list[SampleBatch], row: dict,
-                        extra: list[SampleBatch] | None = None, trials: list[SampleBatch] | None = None) -> None:
+                        extra: list[SampleBatch] | None = None,
+                        trials: list[tuple[SampleBatch, np.ndarray]] | None = None) -> None:
         def arrays(b):      # save_npz drops the None entries (no success test, no env return)
             return {"X": b.X, "U": b.U, "distance": b.distance, "seeds": b.seeds, "success": b.success,
                     "return": b.returns}
 
         content = {f"cond{b.condition}": arrays(b) for b in batches}
         content.update({f"extra{b.condition}": arrays(b) for b in extra or []})
-        content.update({f"trial{b.condition}": arrays(b) for b in trials or []})
+        # A trial's seed means nothing (no noise): -1, as a noiseless rollout's; "candidate" says
+        # which candidate each row is.
+        content.update({f"trial{b.condition}": {**arrays(b), "seeds": np.full(b.N, -1), "candidate": index}
+                        for b, index in trials or []})
         save_npz(inside(self.path, self.path / "samples" / f"iter_{it:04d}.npz"), content)
         self.rows.append(row)
         save_npz(self.path / CHECKPOINT, {"state": self.algo.state_arrays(self.state)},
