@@ -5,11 +5,13 @@ rollouts and one noiseless per condition) and the final distance; then a summary
 against the issue's target (success in at least 4 of 5 seeds within 200 samples per condition).
 
     python benchmarks/bench_basket.py [--tasks basket-in basket-out basket-in-via basket-out-via] [--seeds 0-4] \\
-        [--iterations 40] [--workers 1] [--out runs/bench_basket] [--reuse] [-- extra train options]
+        [--iterations N] [--workers 1] [--out runs/bench_basket] [--reuse] [-- extra train options]
 
-Each run is ``gpskit train TASK --iterations N --seed S`` with the defaults (LQR-FLM, GMM prior,
-5 samples per condition per iteration; plus the options after ``--``), in its own process and
-run directory, then ``gpskit eval``. Prints markdown.
+Each run is ``gpskit train TASK --seed S`` with the task's recommended settings (LQR-FLM, GMM prior,
+5 samples per condition per iteration; the plain tasks with the line search, 18 iterations, the
+via-point variants without, 40; ``--iterations`` for all; plus the options after ``--``, e.g.
+``-- --line-search ""`` for plain LQR-FLM), in its own process and run directory, then
+``gpskit eval``. Prints markdown.
 """
 
 from __future__ import annotations
@@ -84,14 +86,17 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", nargs="+", default=list(TASKS),
                    help="the plain tasks and their via-point variants by default")
     p.add_argument("--seeds", type=parse_seeds, default=parse_seeds("0-4"))
-    p.add_argument("--iterations", type=int, default=40)
+    p.add_argument("--iterations", type=int, default=None, help="default: each task's recommendation")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", type=Path, default=Path("runs/bench_basket"))
     p.add_argument("--reuse", action="store_true", help="use finished runs in --out instead of retraining")
     p.add_argument("--json", type=Path, help="also write the per-run results here")
     args = p.parse_args(argv)
 
-    jobs = [(t, s, args.iterations, str(args.out), extra, args.reuse) for t in args.tasks for s in args.seeds]
+    from gpskit.experiment.config import recommended_settings
+
+    iterations = {t: args.iterations or recommended_settings(t)["iterations"] for t in args.tasks}
+    jobs = [(t, s, iterations[t], str(args.out), extra, args.reuse) for t in args.tasks for s in args.seeds]
     if args.workers > 1:
         with ProcessPoolExecutor(args.workers) as pool:
             results = list(pool.map(_train, jobs))
@@ -100,7 +105,8 @@ def main(argv=None) -> int:
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
 
-    print(f"{args.iterations} iterations, seeds {args.seeds[0]}-{args.seeds[-1]} {' '.join(extra)}\n")
+    its = ", ".join(f"{t} {n}" for t, n in iterations.items())
+    print(f"iterations: {its}; seeds {args.seeds[0]}-{args.seeds[-1]} {' '.join(extra)}\n")
     print(f"| task | seed | samples / condition to >= {SHARE:.0%} succeeding | best iteration | last iteration | "
           "final distance | eval success noisy / noiseless | wall (s) |")
     print("|---|---|---|---|---|---|---|---|")

@@ -384,7 +384,8 @@ def test_train_help_shows_the_chosen_algorithms_options_only(argv, shown, hidden
     (["peg2d"], ("lqr-flm", 20, 5)),
     (["peg3d"], ("lqr-flm", 40, 5)),
     (["peg2d", "--prior", "none"], ("lqr-flm", 20, 20)),
-    (["basket-out"], ("lqr-flm", 40, 5)),
+    (["basket-out"], ("lqr-flm", 18, 5)),
+    (["basket-out-via"], ("lqr-flm", 40, 5)),
     (["pointmass", "--algo", "cem"], ("cem", 20, 20)),
     (["--algo", "gps", "hole2d", "--algo=cem"], ("cem", 80, 20))])
 def test_train_starts_from_the_tasks_recommended_settings(argv, want):
@@ -395,6 +396,31 @@ def test_train_starts_from_the_tasks_recommended_settings(argv, want):
     argv = ["train", *argv]
     cfg = _build_config(_parser(argv).parse_args(argv))
     assert (cfg.algo, cfg.iterations, cfg.samples_per_iteration) == want
+
+
+@pytest.mark.parametrize("argv, want", [
+    (["basket-in"], "4,16,64,256,1024"), (["basket-out"], "4,16,64,256,1024"),
+    (["basket-in", "--line-search", ""], ""), (["basket-out", "--line-search", "8 64"], "8 64"),
+    (["basket-in-via"], ""), (["basket-out-via"], ""), (["peg2d"], "")])
+def test_a_task_s_recommended_algorithm_settings_are_defaults_that_an_option_overrides(argv, want):
+    """The plain basket tasks train with LQR-FLM's line search unless told otherwise; their
+    via-point variants and the peg tasks without it."""
+    from gpskit.cli import _build_config, _parser
+
+    argv = ["train", *argv]
+    assert _build_config(_parser(argv).parse_args(argv)).lqr_flm.line_search == want
+
+
+def test_recommended_settings_of_one_algorithm_stay_out_of_another_s_run(tmp_path):
+    d = tmp_path / "cem"
+    assert main(["--quiet", "train", "basket-in", "--algo", "cem", "--iterations", "1", "--samples", "3",
+                 "--out", str(d)]) == 0
+    config = json.loads((d / "config.json").read_text())
+    assert config["algo"] == "cem" and "lqr_flm" not in config
+    d = tmp_path / "lqr"
+    assert main(["--quiet", "train", "basket-in", "--iterations", "1", "--out", str(d)]) == 0
+    assert json.loads((d / "config.json").read_text())["lqr_flm"]["line_search"] == "4,16,64,256,1024"
+    assert "line_search" in read_csv(d / "metrics.csv")[0]
 
 
 @pytest.mark.slow

@@ -82,7 +82,7 @@ def _add_option(parser, flag: str, dest: str, hint, helptext: str, **kw) -> None
 
 
 #: RunConfig fields whose defaults are the task's (Task.recommended).
-RECOMMENDED = tuple(f.name for f in dataclasses.fields(Recommended))
+RECOMMENDED = tuple(f.name for f in dataclasses.fields(Recommended) if f.name != "settings")
 
 
 def add_run_options(parser, names, defaults: RunConfig | None = None, recommended_for: str | None = None) -> None:

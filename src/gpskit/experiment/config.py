@@ -146,8 +146,15 @@ class RunConfig:
 
 def recommended_settings(task: str) -> dict:
     """The run settings ``task`` recommends (:attr:`gpskit.tasks.base.Task.recommended`: algo,
-    iterations, samples) as RunConfig fields; none for a gym:ENV_ID task (RunConfig's defaults)."""
-    return {} if is_gym_task(task) else dataclasses.asdict(task_class(task).recommended)
+    iterations, samples, and settings of that algorithm as its config section) as RunConfig
+    fields; none for a gym:ENV_ID task (RunConfig's defaults)."""
+    if is_gym_task(task):
+        return {}
+    rec = task_class(task).recommended
+    out = {"algo": rec.algo, "iterations": rec.iterations, "samples": rec.samples}
+    if rec.settings:
+        out[ALGORITHMS[rec.algo].config_field] = dict(rec.settings)
+    return out
 
 
 @lru_cache(maxsize=None)

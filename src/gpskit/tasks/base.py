@@ -32,6 +32,9 @@ class Recommended:
     """Iterations."""
     samples: int = 0
     """Rollouts per condition per iteration; 0: the algorithm's choice (5 with the GMM prior)."""
+    settings: tuple[tuple[str, object], ...] = ()
+    """Settings of ``algo``, as (field, value) pairs of its config section (e.g.
+    ``(("line_search", "4,16,64,256,1024"),)`` for LQR-FLM); they apply only to that algorithm."""
 
 
 class Task(ABC):

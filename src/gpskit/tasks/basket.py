@@ -37,8 +37,10 @@ class BasketTask(MujocoTask):
     xml = "basket2d.xml"
     render_camera = "side"
     distance_label = "ball to target at the last step"
-    #: LQR-FLM with the GMM prior, 200 samples per condition (BENCHMARKS.md, "Ball into and out of a basket").
-    recommended = Recommended(algo="lqr-flm", iterations=40)
+    #: LQR-FLM with the GMM prior and its sampled line search, whose noiseless trials judge larger
+    #: steps on the simulator: 18 iterations of 5 + 6 rollouts, 198 samples per condition
+    #: (BENCHMARKS.md, "Ball into and out of a basket").
+    recommended = Recommended(algo="lqr-flm", iterations=18, settings=(("line_search", "4,16,64,256,1024"),))
     basket_body = "basket"
 
     def __init__(self, basket_x: float | Sequence[float] = BASKETS, T: int = 50, name: str | None = None):
@@ -235,6 +237,9 @@ class ViaPointMixin:
     VIA_WINDOW = (0.15, 0.65)
     #: 3x the place term's L2 weight, so that the via-point wins inside its window.
     VIA_WEIGHT = 30.0
+    #: Plain LQR-FLM with the GMM prior, 40 iterations of 5: 200 samples per condition (the
+    #: via-point takes the ball over the wall without a line search).
+    recommended = Recommended(algo="lqr-flm", iterations=40)
 
     def via_point(self, condition: int) -> np.ndarray:
         """The ball's via-point (x, z) for ``condition``: above the basket's centre."""
