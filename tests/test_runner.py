@@ -423,6 +423,21 @@ def test_recommended_settings_of_one_algorithm_stay_out_of_another_s_run(tmp_pat
     assert "line_search" in read_csv(d / "metrics.csv")[0]
 
 
+def test_a_basket_run_written_before_the_line_search_resumes_without_it(tmp_path):
+    """A config.json without line_search (as every basket run's before the task recommended it)
+    loads and trains as plain LQR-FLM: a task's recommendation applies to `gpskit train` only,
+    never to a run directory's own config."""
+    d = tmp_path / "old"
+    Run.create(d, RunConfig(task="basket-out", iterations=1, samples=3)).lock.release()
+    config = json.loads((d / "config.json").read_text())
+    del config["lqr_flm"]["line_search"]
+    (d / "config.json").write_text(json.dumps(config))
+    run = Run.load(d)
+    assert run.cfg.lqr_flm.line_search == "" and run.cfg.iterations == 1
+    rows = run.train(progress=False)
+    assert "line_search" not in rows[0] and rows[0]["samples"] == 9
+
+
 @pytest.mark.slow
 def test_cli_smoke_every_command(tmp_path, capsys):
     d = tmp_path / "peg"
