@@ -528,3 +528,20 @@ def test_via_variant_cli_smoke_run(tmp_path, name):
     rows = read_csv(out / "metrics.csv")
     assert len(rows) == 2 and all(0.0 <= r["success"] <= 1.0 for r in rows)
     assert json.loads((out / "task.json").read_text())["name"] == name
+
+
+def test_the_trace_figure_draws_every_basket_and_is_not_a_sliver(monkeypatch, tmp_path):
+    """The rollouts of all three conditions share a panel, so all three baskets are drawn; a ball
+    that never leaves the basket still gets a panel at least a third as high as it is wide."""
+    import gpskit.plots as plots
+
+    task = make_task("basket-out")
+    figures = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path: figures.append(fig) or path)
+    X = np.stack([np.tile(task.x0(c), (task.T, 1)) for c in range(task.n_conditions)])     # nothing moves
+    plots.plot_traces(task, [("still", X)], tmp_path / "t.png")
+    ax = figures[0].axes[0]
+    walls = [line.get_xdata() for line in ax.lines if len(line.get_xdata()) == 8]
+    assert sorted(round(float(np.mean(w)), 3) for w in walls) == [0.9, 1.05, 1.2]
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    assert y1 - y0 >= (x1 - x0) / 3 - 1e-9

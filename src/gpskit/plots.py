@@ -85,8 +85,9 @@ def plot_traces(task, traces: Sequence[tuple[str, np.ndarray]], path: Path, titl
     obj = task.object_trace_index()    # a manipulated object (the ball), drawn dashed in the same colour
     fig, axes = plt.subplots(1, len(traces), figsize=(3.2 * len(traces), 3.4), squeeze=False, sharex=True, sharey=True)
     for ax, (label, X) in zip(axes[0], traces):
-        for line in task.outline():
-            ax.plot(line[:, 0], line[:, 1], color="0.3", lw=1.5)
+        for c in range(task.n_conditions):     # the rows of X are every condition's rollouts
+            for line in task.outline(c):
+                ax.plot(line[:, 0], line[:, 1], color="0.3", lw=1.5)
         for x in X:
             line, = ax.plot(x[:, idx[0]], x[:, idx[1]], lw=0.8, alpha=0.8)
             ax.plot(x[-1, idx[0]], x[-1, idx[1]], "k.", ms=3)
@@ -95,6 +96,11 @@ def plot_traces(task, traces: Sequence[tuple[str, np.ndarray]], path: Path, titl
                 ax.plot(x[-1, obj[0]], x[-1, obj[1]], "o", mfc="none", mec="k", ms=4)
         ax.set_title(label, fontsize=9)
         ax.set_aspect("equal")
+    # At equal aspect a flat scene (a ball that stays near the table) would draw as a sliver:
+    # the shared height is at least a third of the width.
+    (x0, x1), (y0, y1) = axes[0, 0].get_xlim(), axes[0, 0].get_ylim()
+    if y1 - y0 < (x1 - x0) / 3:
+        axes[0, 0].set_ylim(y0, y0 + (x1 - x0) / 3)
     if title:
         fig.suptitle(title, fontsize=10)
     return save_figure(fig, path)

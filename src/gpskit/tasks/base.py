@@ -149,8 +149,9 @@ class Task(ABC):
         (e.g. a ball's x and z), or ``None`` (the default) for a task without such an object."""
         return None
 
-    def outline(self) -> list[np.ndarray]:
-        """Polylines [n, 2] of the scene in the plotting plane (walls, hole), for trace plots."""
+    def outline(self, condition: int = 0) -> list[np.ndarray]:
+        """Polylines [n, 2] of ``condition``'s scene in the plotting plane (walls, hole), for trace
+        plots (which draw every condition's)."""
         return []
 
     def sample_holes(self, K: int, rng: np.random.Generator | int | None = None) -> np.ndarray:

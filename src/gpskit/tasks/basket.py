@@ -156,10 +156,11 @@ class BasketTask(MujocoTask):
         return self.ball_index.copy()
 
     def outline(self, condition: int = 0) -> list[np.ndarray]:
-        """The table's top and the basket (floor and walls) in (x, z)."""
+        """The table's top around the basket and its target spot, and the basket (floor and
+        walls), in (x, z)."""
         bx = self.basket_x(condition)
         w, t = INNER_HALF_WIDTH, WALL_THICKNESS
-        table = np.array([[-0.3, 0.0], [2.0, 0.0]])
+        table = np.array([[bx - 0.75, 0.0], [bx + 0.35, 0.0]])
         basket = np.array([[bx - w - t, 0.0], [bx - w - t, RIM], [bx - w, RIM], [bx - w, FLOOR_TOP],
                            [bx + w, FLOOR_TOP], [bx + w, RIM], [bx + w + t, RIM], [bx + w + t, 0.0]])
         return [table, basket]
