@@ -10,8 +10,9 @@ against the issue's target (success in at least 4 of 5 seeds within 200 samples 
 Each run is ``gpskit train TASK --seed S`` with the task's recommended settings (LQR-FLM, GMM prior,
 5 samples per condition per iteration; the plain tasks with the line search, 18 iterations, the
 via-point variants without, 40; ``--iterations`` for all; plus the options after ``--``, e.g.
-``-- --line-search ""`` for plain LQR-FLM), in its own process and run directory, then
-``gpskit eval``. Prints markdown.
+``--iterations 40 -- --line-search ""`` for plain LQR-FLM), in its own process and run
+directory, then ``gpskit eval``. ``--reuse`` keeps a finished run only if it was trained with
+the settings this command would train it with. Prints markdown.
 """
 
 from __future__ import annotations
@@ -54,17 +55,32 @@ def summarize(success: np.ndarray, samples_per_condition: np.ndarray) -> dict:
             "best": float(success.max()), "last": float(success[-1])}
 
 
+def _same_run(path: Path, argv: list[str], iterations: int) -> bool:
+    """Whether ``path`` holds a finished run of at least ``iterations`` trained with the settings
+    ``gpskit train`` would use for ``argv`` (the config's digest, iterations aside)."""
+    from gpskit.cli import _build_config, _parser
+    from gpskit.experiment.config import config_digest, config_file_dict
+    from gpskit.experiment.runner import CHECKPOINT, Run
+    from gpskit.experiment.storage import read_json
+
+    if not (path / CHECKPOINT).exists() or Run.load(path).iteration < iterations:
+        return False
+    want = config_file_dict(_build_config(_parser(argv).parse_args(argv)))
+    return config_digest(read_json(path / "config.json", "a run config")) == config_digest(want)
+
+
 def _train(job) -> dict:
     task, seed, iterations, out, extra, reuse = job
     from gpskit.cli import main as gpskit
     from gpskit.experiment.evaluate import evaluate_run
-    from gpskit.experiment.runner import CHECKPOINT, Run
+    from gpskit.experiment.runner import Run
 
     path = Path(out) / f"{task}-seed{seed}"
     t0 = time.perf_counter()
-    if not (reuse and (path / CHECKPOINT).exists() and Run.load(path).iteration >= iterations):
-        rc = gpskit(["--quiet", "train", task, "--iterations", str(iterations), "--seed", str(seed),
-                     "--out", str(path), "--overwrite", "--algo", "lqr-flm", *extra])
+    argv = ["train", task, "--iterations", str(iterations), "--seed", str(seed), "--out", str(path),
+            "--overwrite", "--algo", "lqr-flm", *extra]
+    if not (reuse and _same_run(path, argv, iterations)):
+        rc = gpskit(["--quiet", *argv])
         if rc:
             raise SystemExit(f"{task} seed {seed}: gpskit train exited {rc}")
     run = Run.load(path)

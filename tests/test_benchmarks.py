@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gpskit.experiment.storage import read_csv
+
 REPO = Path(__file__).resolve().parents[1]
 BENCH = REPO / "benchmarks" / "bench_stability.py"
 #: A small policy, so that the GPS and MDGPS runs below take seconds.
@@ -73,6 +75,15 @@ def test_bench_basket_summary_and_a_tiny_run(tmp_path, capsys):
     assert bench.main(["--tasks", "basket-in", "--seeds", "0", "--iterations", "1", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "| basket-in | 0 |" in text and (out / "basket-in-seed0" / "eval.json").exists()
+    # --reuse keeps a run trained with the same settings, and retrains one trained with others.
+    checkpoint = out / "basket-in-seed0" / "checkpoint.npz"
+    written = checkpoint.stat().st_mtime_ns
+    assert bench.main(["--tasks", "basket-in", "--seeds", "0", "--iterations", "1", "--out", str(out), "--reuse"]) == 0
+    assert checkpoint.stat().st_mtime_ns == written
+    assert bench.main(["--tasks", "basket-in", "--seeds", "0", "--iterations", "1", "--out", str(out), "--reuse",
+                       "--", "--line-search", ""]) == 0
+    assert checkpoint.stat().st_mtime_ns != written
+    assert "line_search" not in read_csv(out / "basket-in-seed0" / "metrics.csv")[0]
 
 
 def test_bench_cli_times_a_tiny_train_command(capsys):

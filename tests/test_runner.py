@@ -411,12 +411,22 @@ def test_a_task_s_recommended_algorithm_settings_are_defaults_that_an_option_ove
     assert _build_config(_parser(argv).parse_args(argv)).lqr_flm.line_search == want
 
 
-def test_recommended_settings_of_one_algorithm_stay_out_of_another_s_run(tmp_path):
+def test_another_algorithm_on_a_basket_task_trains_with_the_task_s_iterations_only(tmp_path, capsys):
+    """The recommended iterations apply to any --algo (as every task's do); the LQR-FLM settings
+    do not, and the help says which defaults are the task's."""
+    from gpskit.cli import _build_config, _parser
+
+    argv = ["train", "basket-in", "--algo", "cem"]
+    cfg = _build_config(_parser(argv).parse_args(argv))
+    assert (cfg.algo, cfg.iterations) == ("cem", 18)
     d = tmp_path / "cem"
     assert main(["--quiet", "train", "basket-in", "--algo", "cem", "--iterations", "1", "--samples", "3",
                  "--out", str(d)]) == 0
     config = json.loads((d / "config.json").read_text())
     assert config["algo"] == "cem" and "lqr_flm" not in config
+    with pytest.raises(SystemExit):
+        main(["train", "basket-in", "--help"])
+    assert "(default for basket-in: 4,16,64,256,1024)" in " ".join(capsys.readouterr().out.split())
     d = tmp_path / "lqr"
     assert main(["--quiet", "train", "basket-in", "--iterations", "1", "--out", str(d)]) == 0
     assert json.loads((d / "config.json").read_text())["lqr_flm"]["line_search"] == "4,16,64,256,1024"

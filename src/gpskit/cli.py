@@ -137,13 +137,17 @@ def add_train_options(parser, task: str | None, algo: str, algo_given: bool) -> 
     own = ALGORITHMS[algo].config_field
     group = parser.add_argument_group(f"options of --algo {algo}", docs[own])
     own_names = set()
+    task_own = recommended.get(own, {})      # settings of this algorithm that the task recommends
     for dest, hint, default, doc in _leaves(hints[own], getattr(defaults, own), f"{own}."):
         name = dest.split(".", 1)[1]
+        helptext = _help(doc, default)
+        if name in task_own:
+            helptext = helptext.replace("(default: ", f"(default for {task}: ")
         if name in run_names:
-            _add_option(group, _flag(dest), dest, hint, _help(doc, default))
+            _add_option(group, _flag(dest), dest, hint, helptext)
             continue
         own_names.add(name)
-        _add_option(group, _flag(name), dest, hint, _help(doc, default))
+        _add_option(group, _flag(name), dest, hint, helptext)
         _add_option(group, _flag(dest), dest, hint, argparse.SUPPRESS)
     why = "" if algo_given else f" ({task}'s recommendation)" if recommended else " (the default)"
     others: dict[str, tuple[list[str], bool]] = {}

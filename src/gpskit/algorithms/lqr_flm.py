@@ -98,8 +98,8 @@ class ConditionState(StepCondition):
     """The step multiplier of the update that made ``controller`` (0: no step was taken: the
     first controller, a fallback or a failed eta search)."""
     mostly_in: bool = False
-    """That update's batch had at least ``step.solved_share`` of its rollouts succeeding, so its
-    step was a small one (``solved_max_step_mult``), which the line search leaves as it is."""
+    """That update's batch had at least ``step.solved_share`` of its rollouts succeeding: its step
+    took the mostly-in bound (``solved_max_step_mult``), and the line search leaves it as it is."""
 
 
 @dataclass(eq=False)

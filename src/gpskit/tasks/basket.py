@@ -38,8 +38,9 @@ class BasketTask(MujocoTask):
     render_camera = "side"
     distance_label = "ball to target at the last step"
     #: LQR-FLM with the GMM prior and its sampled line search, whose noiseless trials judge larger
-    #: steps on the simulator: 18 iterations of 5 + 6 rollouts, 198 samples per condition
-    #: (BENCHMARKS.md, "Ball into and out of a basket").
+    #: steps on the simulator: 18 iterations of 5 + 6 rollouts, at most 198 samples per condition
+    #: (BENCHMARKS.md, "Ball into and out of a basket"). The iterations apply to any --algo, as
+    #: every task's do.
     recommended = Recommended(algo="lqr-flm", iterations=18, settings=(("line_search", "4,16,64,256,1024"),))
     basket_body = "basket"
 
