@@ -65,6 +65,12 @@ class Algorithm(ABC):
         """Rollouts per condition per iteration when the run does not set them (the paper's 5)."""
         return 5
 
+    @staticmethod
+    def rollouts_per_iteration(config, samples: int) -> int:
+        """The most real rollouts per condition one iteration draws with ``samples`` per batch
+        (what a comparison's budget plans with): the batch, unless an algorithm draws more."""
+        return samples
+
     @abstractmethod
     def init_state(self, initial_controllers: list[LinearGaussianController], seed: int) -> Any: ...
 

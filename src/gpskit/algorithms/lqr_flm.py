@@ -282,6 +282,13 @@ class LQRFLM(Algorithm):
         """The paper's: 5 with the GMM prior, 20 without."""
         return 5 if config.dynamics.prior == "gmm" else 20
 
+    @staticmethod
+    def rollouts_per_iteration(config: LQRFLMConfig, samples: int) -> int:
+        """The batch and, with ``line_search``, its noiseless trials: the step and each multiple
+        (none after a fallback or once mostly in, so this is the most)."""
+        mults = config.line_search_mults
+        return samples + (1 + len(mults) if mults else 0)
+
     def init_state(self, initial_controllers, seed):
         return init_state(self.config, initial_controllers, seed)
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gpskit.algorithms import ALGORITHMS
 from gpskit.experiment.config import RunConfig, from_dict, is_gym_task, relevant_config, to_dict, with_earlier_settings
 from gpskit.experiment.methods import CompareError, Method, section_class
 from gpskit.experiment.runner import CHECKPOINT, CONFIG, Run
@@ -70,7 +71,7 @@ def run_config(spec: CompareSpec, method: Method, seed: int, budget: int) -> Run
         if getattr(section, "policy_samples", 0):
             raise ValueError("policy_samples: must be 0 in a comparison (the sample budget counts "
                              f"{method.samples} rollouts per condition per iteration), got {section.policy_samples}")
-        per_iteration = rollouts_per_iteration(method.samples, section)
+        per_iteration = ALGORITHMS[method.algo].rollouts_per_iteration(section, method.samples)
         iterations = spec.ilqg_iterations if method.algo == "ilqg" else budget // (per_iteration * _n_conditions(spec))
         kwargs = dict(spec.base)
         kwargs.update(task=spec.task, algo=method.algo, iterations=max(iterations, 1), samples=method.samples,
@@ -79,14 +80,6 @@ def run_config(spec: CompareSpec, method: Method, seed: int, budget: int) -> Run
         return RunConfig(**kwargs)
     except (TypeError, ValueError) as err:
         raise CompareError(f"{method.label}: {err}") from None
-
-
-def rollouts_per_iteration(samples: int, section) -> int:
-    """Real rollouts per condition per iteration: the batch and, with LQR-FLM's line search, its
-    noiseless trials (the step and each multiple; fewer after a fallback, so a run stays within
-    its budget)."""
-    mults = getattr(section, "line_search_mults", ())
-    return samples + (1 + len(mults) if mults else 0)
 
 
 _NCOND: dict[str, int] = {}
@@ -115,7 +108,8 @@ def check_budget(spec: CompareSpec) -> None:
         if m.section in spec.sweeps:
             checks.append((spec.count("sweep_budget", m), "--sweep-budget"))
         try:
-            per_iteration = rollouts_per_iteration(m.samples, from_dict(section_class(m.section), dict(m.overrides)))
+            section = from_dict(section_class(m.section), dict(m.overrides))
+            per_iteration = ALGORITHMS[m.algo].rollouts_per_iteration(section, m.samples)
         except (TypeError, ValueError) as err:
             raise CompareError(f"{m.label}: {err}") from None
         for budget, what in checks:
