@@ -143,3 +143,22 @@ def log_evidence(Zn, Yn, log_ell, log_sf, log_sn):
     fit = -0.5 * (y * torch.cholesky_solve(y, L)).sum((1, 2))
     logdet = torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum(-1)
     return (fit - logdet - 0.5 * n * np.log(2 * np.pi)).sum()
+
+
+def quadratic_expansion(d, X, U):
+    """The expansion of derivatives ``d`` around samples X [N, T, dX], U [N, T, dU]: the whole H
+    assembled, then symmetrised as a whole (gpskit.costs.base.quadratic_expansion)."""
+    dX = X.shape[-1]
+    Z = np.concatenate([X, U], axis=-1)
+    N, T, dZ = Z.shape
+    H = np.empty((N, T, dZ, dZ))
+    H[..., :dX, :dX] = d.lxx
+    H[..., dX:, dX:] = d.luu
+    H[..., dX:, :dX] = d.lux
+    H[..., :dX, dX:] = np.swapaxes(d.lux, -1, -2)
+    H = 0.5 * (H + np.swapaxes(H, -1, -2))
+    g = np.concatenate([d.lx, d.lu], axis=-1)
+    Hz = np.einsum("ntij,ntj->nti", H, Z)
+    cv = g - Hz
+    cc = d.l - np.einsum("nti,nti->nt", g, Z) + 0.5 * np.einsum("nti,nti->nt", Z, Hz)
+    return H.mean(axis=0), cv.mean(axis=0), cc.mean(axis=0)

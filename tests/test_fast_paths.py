@@ -7,6 +7,8 @@ import pytest
 
 import plain
 from helpers import explosive_dynamics, random_problem
+from gpskit.costs import ActionCost, Cost, CostSum, DistanceCost, StateTargetCost, quadratic_expansion
+from gpskit.costs.base import CostDerivatives
 from gpskit.dynamics import GaussianMixture
 from gpskit.dynamics import gmm as gmm_module
 from gpskit.trajopt import kl_augmented_cost, lqr_backward
@@ -194,3 +196,87 @@ def test_check_pd_cholesky_shortcut_never_accepts_what_the_eigenvalues_refuse(se
             accepted += fast
             refused += not exact
     assert accepted >= 10 and refused >= 3          # both sides of the bound were exercised
+
+
+# --------------------------------------------------------------------------- costs
+
+
+class _Given(Cost):
+    """A cost whose derivatives are given arrays, handed back as they are on every call (as a
+    user's cost that caches them may): not fresh, so a sum must not add into them."""
+
+    def __init__(self, d: CostDerivatives):
+        self.d = d
+
+    def derivatives(self, X, U):
+        return self.d
+
+
+def _random_derivatives(rng, N, T, dX, dU):
+    shapes = {"l": (), "lx": (dX,), "lu": (dU,), "lxx": (dX, dX), "luu": (dU, dU), "lux": (dU, dX)}
+    return CostDerivatives(**{k: rng.normal(size=(N, T) + s) for k, s in shapes.items()})
+
+
+def test_quadratic_expansion_matches_plain_bit_for_bit():
+    """Diagonal blocks symmetrised in place, the mixed ones as they stand: the whole-H
+    symmetrisation's numbers exactly, with asymmetric lxx and luu."""
+    rng = np.random.default_rng(0)
+    N, T, dX, dU = 4, 6, 5, 3
+    d = _random_derivatives(rng, N, T, dX, dU)
+    X, U = rng.normal(size=(N, T, dX)), rng.normal(size=(N, T, dU))
+    fast = quadratic_expansion(_Given(d), X, U)
+    for got, want in zip((fast.Cm, fast.cv, fast.cc), plain.quadratic_expansion(d, X, U)):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(fast.Cm, np.swapaxes(fast.Cm, 1, 2))
+
+
+def _terms():
+    T = 7
+    ramp = np.linspace(0.0, 2.0, T)
+    return [ActionCost(np.array([1e-3, 2e-3])), StateTargetCost([[0, 1], [2, 3]], [[0.1, 0.2], [0.3, -0.1]], ramp=ramp),
+            DistanceCost([0, 1], [2, 3], weight=0.7, smooth=0.01, ramp=ramp), ActionCost(0.5, ramp=ramp)]
+
+
+@pytest.mark.parametrize("weights", [None, [1.0, 2.0, 0.5, 1.0], [3.0, 1.0, 1.0, 1.0]])
+@pytest.mark.parametrize("gauss_newton", [False, True])
+def test_cost_sum_in_place_matches_the_plain_sum_bit_for_bit(weights, gauss_newton):
+    rng = np.random.default_rng(1)
+    X, U = rng.normal(size=(3, 7, 4)), rng.normal(size=(3, 7, 2))
+    terms = _terms()
+    total = CostSum(terms, weights)
+    got = total.gauss_newton_derivatives(X, U) if gauss_newton else total.derivatives(X, U)
+    w = np.ones(len(terms)) if weights is None else np.asarray(weights)
+    want = None
+    for wi, c in zip(w, terms):
+        v = c.gauss_newton_derivatives(X, U) if gauss_newton else c.derivatives(X, U)
+        v = v if wi == 1.0 else v.scale(wi)
+        want = v if want is None else want + v
+    for name in ("l", "lx", "lu", "lxx", "luu", "lux"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+
+
+def test_cost_sum_leaves_a_terms_own_arrays_alone():
+    """A term whose derivatives are not fresh (a cached set): the sum adds into arrays of its
+    own, so the term's arrays are unchanged and each call gives the same numbers."""
+    rng = np.random.default_rng(2)
+    X, U = rng.normal(size=(3, 7, 4)), rng.normal(size=(3, 7, 2))
+    cached = _random_derivatives(rng, 3, 7, 4, 2)
+    before = {k: getattr(cached, k).copy() for k in ("l", "lx", "lu", "lxx", "luu", "lux")}
+    total = CostSum([_Given(cached)] + _terms())
+    first, second = total.derivatives(X, U), total.derivatives(X, U)
+    for name, arr in before.items():
+        np.testing.assert_array_equal(getattr(cached, name), arr)
+        np.testing.assert_array_equal(getattr(first, name), getattr(second, name))
+        assert not np.shares_memory(getattr(first, name), arr)
+
+
+def test_a_ramp_weights_the_unramped_derivatives_bit_for_bit():
+    rng = np.random.default_rng(3)
+    X, U = rng.normal(size=(3, 7, 4)), rng.normal(size=(3, 7, 2))
+    ramp = np.linspace(0.0, 2.0, 7)
+    plain_cost = StateTargetCost([[0, 1]], [[0.1, 0.2]])
+    ramped = StateTargetCost([[0, 1]], [[0.1, 0.2]], ramp=ramp)
+    got, want = ramped.derivatives(X, U), plain_cost.derivatives(X, U).scale(ramp)
+    for name in ("l", "lx", "lu", "lxx", "luu", "lux"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    np.testing.assert_array_equal(ramped.evaluate(X, U), plain_cost.evaluate(X, U) * ramp)

@@ -12,6 +12,8 @@ from gpskit.costs.ramps import _check_nonneg, _check_ramp, _check_xu, _ramped, _
 class ActionCost(Cost):
     """``l_t = ramp_t · ½ Σ_i w_i u_i²``: weights a scalar or a vector [dU], all >= 0; ramp optional [T]."""
 
+    _fresh_derivatives = True
+
     def __init__(self, weights, ramp=None):
         w = as_array("weights", weights)
         if w.ndim > 1 or w.size == 0:

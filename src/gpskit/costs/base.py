@@ -35,9 +35,31 @@ class CostDerivatives:
                                self.lxx * w[..., None, None], self.luu * w[..., None, None],
                                self.lux * w[..., None, None])
 
+    def _add_in_place(self, other: "CostDerivatives") -> "CostDerivatives":
+        """``self + other`` written into these arrays (as :meth:`_scale_in_place`: only for
+        derivatives that nothing else holds); fields of other shapes are added anew."""
+        fields = {}
+        for name in ("l", "lx", "lu", "lxx", "luu", "lux"):
+            a, b = getattr(self, name), getattr(other, name)
+            fields[name] = np.add(a, b, out=a) if np.shape(b) == a.shape or np.ndim(b) == 0 else a + b
+        return CostDerivatives(**fields)
+
+    def _scale_in_place(self, w: np.ndarray) -> "CostDerivatives":
+        """:meth:`scale` by per-step weights ``w`` [T] written into these arrays (the same
+        products, no new arrays): only for derivatives that nothing else holds, as a cost's
+        own freshly built ones."""
+        for a, wa in ((self.l, w), (self.lx, w[..., None]), (self.lu, w[..., None]), (self.lxx, w[..., None, None]),
+                      (self.luu, w[..., None, None]), (self.lux, w[..., None, None])):
+            np.multiply(a, wa, out=a)
+        return self
+
 
 class Cost(ABC):
     """A differentiable per-step cost on (x_t, u_t)."""
+
+    #: Whether :meth:`derivatives` returns arrays that nothing else holds (built afresh per call),
+    #: so that a :class:`~gpskit.costs.CostSum` may add the next terms into them in place.
+    _fresh_derivatives = False
 
     @abstractmethod
     def derivatives(self, X: np.ndarray, U: np.ndarray) -> CostDerivatives:
@@ -76,14 +98,17 @@ def quadratic_expansion(cost: Cost, X: np.ndarray, U: np.ndarray, gauss_newton: 
     dX = X.shape[-1]
     Z = np.concatenate([X, U], axis=-1)
     N, T, dZ = Z.shape
+    # Only the symmetric part of H enters ½ zᵀHz; use it in the linear term too, so the model's
+    # gradient at z₀ is g even when a cost hands back a (slightly) asymmetric lxx or luu. The
+    # mixed blocks are lux and its transpose, symmetric as they stand, so only the diagonal
+    # blocks take ½ (A + Aᵀ), each in its place in H (a whole-H sum would allocate and fault in
+    # two more arrays of H's size).
     H = np.empty((N, T, dZ, dZ))
-    H[..., :dX, :dX] = d.lxx
-    H[..., dX:, dX:] = d.luu
+    for block, A in ((np.s_[..., :dX, :dX], d.lxx), (np.s_[..., dX:, dX:], d.luu)):
+        np.add(A, np.swapaxes(A, -1, -2), out=H[block])
+        H[block] *= 0.5
     H[..., dX:, :dX] = d.lux
     H[..., :dX, dX:] = np.swapaxes(d.lux, -1, -2)
-    # Only the symmetric part of H enters ½ zᵀHz; use it in the linear term too, so the model's
-    # gradient at z₀ is g even when a cost hands back a (slightly) asymmetric lxx or luu.
-    H = 0.5 * (H + np.swapaxes(H, -1, -2))
     g = np.concatenate([d.lx, d.lu], axis=-1)
     Hz = np.einsum("ntij,ntj->nti", H, Z)
     cv = g - Hz

@@ -34,22 +34,31 @@ class CostSum(Cost):
             return NotImplemented
         return CostSum(self.costs + [other], np.append(self.weights, 1.0))
 
-    def _sum(self, part: Callable, scale: Callable):
-        """Σ_i weights_i · part(costs_i) in cost order, ``scale(value, w)`` applied where w != 1."""
-        total = None
+    def _sum(self, part: Callable, scale: Callable, in_place: Callable | None = None):
+        """Σ_i weights_i · part(costs_i) in cost order, ``scale(value, w)`` applied where w != 1.
+        ``in_place(total, value)``: adds into ``total``, used once ``total`` is arrays of this
+        sum's own (a term's fresh derivatives, a scaled copy or an earlier sum), so that a sum
+        of large derivative arrays allocates no more of them than its first term did."""
+        total, owned = None, False
         for w, c in zip(self.weights, self.costs):
             v = part(c) if w == 1.0 else scale(part(c), w)
-            total = v if total is None else total + v
+            if total is None:
+                total, owned = v, w != 1.0 or c._fresh_derivatives
+            elif owned and in_place is not None:
+                total = in_place(total, v)
+            else:
+                total, owned = total + v, True
         return total
 
     def evaluate(self, X, U) -> np.ndarray:
         return self._sum(lambda c: c.evaluate(X, U), lambda l, w: w * l)
 
     def derivatives(self, X, U) -> CostDerivatives:
-        return self._sum(lambda c: c.derivatives(X, U), lambda d, w: d.scale(w))
+        return self._sum(lambda c: c.derivatives(X, U), lambda d, w: d.scale(w), CostDerivatives._add_in_place)
 
     def gauss_newton_derivatives(self, X, U) -> CostDerivatives:
-        return self._sum(lambda c: c.gauss_newton_derivatives(X, U), lambda d, w: d.scale(w))
+        return self._sum(lambda c: c.gauss_newton_derivatives(X, U), lambda d, w: d.scale(w),
+                         CostDerivatives._add_in_place)
 
 
 def _takes_time(fn: Callable) -> bool:

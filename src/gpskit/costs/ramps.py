@@ -84,7 +84,11 @@ def _ramped(value, ramp: np.ndarray | None, T: int):
         return value
     if ramp.shape[0] != T:
         raise ValueError(f"ramp: has length {ramp.shape[0]} but the trajectories have T={T} steps")
-    return value.scale(ramp) if hasattr(value, "scale") else value * ramp
+    # ``value`` is the cost's own, just built: weighted in place, without a second set of arrays.
+    if hasattr(value, "scale"):
+        return value._scale_in_place(ramp)
+    value *= ramp
+    return value
 
 
 def _check_xu(X, U, dX: int | None = None, dU: int | None = None) -> tuple[np.ndarray, np.ndarray]:

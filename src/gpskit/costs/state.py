@@ -58,6 +58,8 @@ class StateTargetCost(Cost):
     the negative part, −w_log·2 r rᵀ/(d² + alpha)², and keeps value and gradient. ``dX``, if
     given, is checked against the indices and against X."""
 
+    _fresh_derivatives = True
+
     def __init__(self, points: Sequence, targets: Sequence, w_l2=1.0, w_log=1.0, alpha=1e-5,
                  ramp=None, dX: int | None = None, gauss_newton: bool = False):
         if dX is not None and (isinstance(dX, bool) or not isinstance(dX, (int, np.integer)) or dX < 1):
@@ -132,6 +134,8 @@ class StateQuadraticCost(Cost):
     """``l_t = ramp_t · ½ (x_t − x*_t)ᵀ Q (x_t − x*_t)``: Q [dX, dX] positive semi-definite, target [dX]
     or [T, dX], ramp optional [T]."""
 
+    _fresh_derivatives = True
+
     def __init__(self, Q, target, ramp=None):
         Q = as_array("Q", Q, 2)
         if Q.shape[0] != Q.shape[1] or Q.shape[0] == 0:
@@ -168,6 +172,8 @@ class DistanceCost(Cost):
     distance terms of gymnasium's MuJoCo rewards. ``smooth = 0`` is |r| itself with its exact
     derivatives (curvature unbounded as |r| → 0; at r = 0 the gradient 0 and the curvature of
     ``smooth = 1e-9``); ``smooth > 0`` rounds the cone's tip into a paraboloid of curvature w/smooth."""
+
+    _fresh_derivatives = True
 
     def __init__(self, a, b=None, target=None, weight=1.0, smooth=0.0, ramp=None, dX: int | None = None):
         if dX is not None and (isinstance(dX, bool) or not isinstance(dX, (int, np.integer)) or dX < 1):
@@ -227,6 +233,8 @@ class QuadraticObsCost(Cost):
     """``l_t = ramp_t · ½ (o_t − o*_t)ᵀ Q (o_t − o*_t) + ½ u_tᵀ R u_t`` (docs/gym.md): Q [dO, dO] PSD or
     diagonal weights [dO], target [dO] or [T, dO], R a scalar, [dU] or [dU, dU] PSD; the ramp
     multiplies the observation term only."""
+
+    _fresh_derivatives = True
 
     def __init__(self, Q, target, R=0.0, ramp=None):
         Q = as_array("Q", Q)
