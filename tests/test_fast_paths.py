@@ -120,7 +120,7 @@ def test_fit_with_the_bound_matches_dense_fit(monkeypatch):
     fast_one, fast = (GaussianMixture.from_state_dict(start.state_dict()) for _ in range(2))
     fast_one.fit(pts, n_components=8, max_iter=1)
     fast.fit(pts, n_components=8, max_iter=30)
-    monkeypatch.setattr(GaussianMixture, "_log_joint_bounded", lambda self, Xa: self._log_joint(Xa, None))
+    monkeypatch.setattr(GaussianMixture, "_log_joint_bounded", lambda self, Xa, cut=None: self._log_joint(Xa, None))
     dense_one, dense = (GaussianMixture.from_state_dict(start.state_dict()) for _ in range(2))
     dense_one.fit(pts, n_components=8, max_iter=1)
     dense.fit(pts, n_components=8, max_iter=30)
@@ -148,6 +148,34 @@ def test_bounded_e_step_with_a_component_of_zero_weight():
     ok = np.isfinite(fast)
     assert_roundoff(fast[ok], dense[ok], 1e-13)
     assert gmm_module._UNDERFLOW > -np.log(np.nextafter(0.0, 1.0))   # below it exp() is exactly 0
+
+
+def test_em_cut_keeps_every_responsibility_that_counts_to_the_bit():
+    """EM's E-steps leave out pairs more than _EM_CUT below the best: the log-likelihoods and
+    every responsibility the M-step uses are those of the E-step without the cut, bit for bit."""
+    pts = trajectory_points(0)
+    gmm = GaussianMixture(seed=0).fit(pts, n_components=8, max_iter=20)
+    Xa = gmm._augmented(pts)
+    r_cut, lp_cut = gmm._e_step(Xa, None, gmm_module._EM_CUT)
+    r_all, lp_all = gmm._e_step(Xa, None)
+    np.testing.assert_array_equal(lp_cut, lp_all)
+    used = r_all > gmm_module._SKIP
+    np.testing.assert_array_equal(r_cut[used], r_all[used])
+    assert np.all(r_cut[~used] <= gmm_module._SKIP)
+    dropped = (r_cut == 0) & (r_all > 0)
+    assert dropped.sum() > 0.05 * r_all.size                    # the cut left out pairs
+    assert r_all[dropped].max() < np.exp(-gmm_module._EM_CUT)
+
+
+def test_fit_with_the_em_cut_matches_the_fit_without(monkeypatch):
+    pts = trajectory_points(1)
+    start = GaussianMixture(seed=0).fit(pts, n_components=8, max_iter=3)
+    cut = GaussianMixture.from_state_dict(start.state_dict()).fit(pts, n_components=8, max_iter=30)
+    monkeypatch.setattr(gmm_module, "_EM_CUT", gmm_module._UNDERFLOW)
+    full = GaussianMixture.from_state_dict(start.state_dict()).fit(pts, n_components=8, max_iter=30)
+    assert cut.n_iter_ == full.n_iter_ and cut.lower_bound_ == full.lower_bound_
+    for name in ("weights_", "means_", "covars_"):
+        np.testing.assert_array_equal(getattr(cut, name), getattr(full, name))
 
 
 @pytest.mark.parametrize("n", [1, 5, 8, 13])

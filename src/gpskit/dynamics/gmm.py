@@ -3,7 +3,7 @@
 Per EM iteration the E-step multiplies the shifted, augmented points ``[x - shift, 1]``
 [n, D+1] by the K whitening maps ``[[L_k^{-T}], [-(mu_k - shift) L_k^{-T}]]`` [D+1, D] and takes
 a row-wise sum of squares and a log-sum-exp over K (with several components only for the pairs
-whose responsibility is not exactly 0: ``_log_joint_bounded``); the M-step accumulates
+whose responsibility can matter: ``_log_joint_bounded``); the M-step accumulates
 ``G_k = Σ_i w_i r_ik [x_i; 1][x_i; 1]ᵀ`` (mass, first and second moments at once); then one
 batched Cholesky of the K covariances and K triangular inversions prepare the next E-step.
 
@@ -27,6 +27,12 @@ _SKIP = 1e-15  # M-step: responsibilities at or below this are treated as 0
 # (float64 underflows to 0 below exp(-745.2)); the margin, widened by 1e-12 of the best's size,
 # covers the rounding of the bound.
 _UNDERFLOW = 800.0
+# EM's own E-steps cut closer: a pair this far below its point's best has a responsibility below
+# exp(-60) ~ 9e-27 of the best's. The M-step skips it (below _SKIP), and in a sum it enters (the
+# point's normaliser, at least 1; the dense M-step's moments) it is about 1e-10 of the last bit,
+# so it is left out uncomputed. log_likelihood and responsibilities (what the dynamics prior's
+# moments use) keep _UNDERFLOW's exact zeros.
+_EM_CUT = 60.0
 _ROW_TILE = 8  # rows per tile of the BLAS kernels' blocking that the bounded E-step keeps whole
 
 
@@ -162,7 +168,7 @@ class GaussianMixture:
         prev = -np.inf
         self.converged_ = False
         for it in range(1, max_iter + 1):
-            resp, log_p = self._e_step(Xa, buf)
+            resp, log_p = self._e_step(Xa, buf, _EM_CUT)
             ll = float(w @ log_p) / w_sum
             self._m_step(Xa, resp, w, shift, buf)
             self.n_iter_, self.lower_bound_ = it, ll
@@ -252,15 +258,16 @@ class GaussianMixture:
         Y = np.matmul(Xa, self._Pa, out=out).reshape(n, K, D)
         return self._log_norm - 0.5 * np.vecdot(Y, Y)
 
-    def _log_joint_bounded(self, Xa: np.ndarray) -> np.ndarray:
-        """The log joint of :meth:`_log_joint`, with -inf for the pairs whose responsibility is
-        exactly 0 in float64 (those more than ``_UNDERFLOW`` below the point's best).
+    def _log_joint_bounded(self, Xa: np.ndarray, cut: float = _UNDERFLOW) -> np.ndarray:
+        """The log joint of :meth:`_log_joint`, with -inf for the pairs more than ``cut`` below
+        the point's best: with the default ``_UNDERFLOW`` those whose responsibility is exactly
+        0 in float64.
 
         Those pairs are found without computing them: the squared whitened distance over the
         first c = ``_bound_dims`` coordinates (the marginal Mahalanobis distance, as P_k is
         triangular) is at most the full one, so ``log_norm_k - ½ partial`` bounds the log joint
         from above. The pair with the highest bound is computed exactly per point, then every
-        pair whose bound is within ``_UNDERFLOW`` of it. On peg data (the points of one time
+        pair whose bound is within ``cut`` of it. On peg data (the points of one time
         step close together, components that own stretches of time) 2 to 3 of 8 pairs remain.
 
         The computed pairs are the dense product's to the bit with OpenBLAS, whose kernels give
@@ -301,7 +308,7 @@ class GaussianMixture:
             if idx.size:
                 exact(idx, k)
         best_lj = lj[rows, best]
-        need = bound >= (best_lj - (_UNDERFLOW + 1e-12 * np.abs(best_lj)))[:, None]
+        need = bound >= (best_lj - (cut + 1e-12 * np.abs(best_lj)))[:, None]
         need[rows, best] = False
         for k in range(K):
             idx = np.flatnonzero(need[:, k])
@@ -309,10 +316,12 @@ class GaussianMixture:
                 exact(idx, k)
         return log_joint
 
-    def _e_step(self, Xa: np.ndarray, buf: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Responsibilities [n, K] and log p(x) [n] for augmented points Xa [n, D+1]."""
+    def _e_step(self, Xa: np.ndarray, buf: np.ndarray | None,
+                cut: float = _UNDERFLOW) -> tuple[np.ndarray, np.ndarray]:
+        """Responsibilities [n, K] and log p(x) [n] for augmented points Xa [n, D+1]; pairs more
+        than ``cut`` below their point's best get responsibility 0 (see ``_EM_CUT``)."""
         if self.n_components > 1 and self._bound_dims < self.dim:
-            log_joint = self._log_joint_bounded(Xa)
+            log_joint = self._log_joint_bounded(Xa, cut)
         else:
             log_joint = self._log_joint(Xa, buf)
         top = log_joint.max(axis=1, keepdims=True)
