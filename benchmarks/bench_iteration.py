@@ -37,6 +37,7 @@ import argparse
 import contextlib
 import copy
 import os
+import pickle
 import sys
 import tempfile
 import time
@@ -54,28 +55,63 @@ PARTS = ("mixture", "dynamics fit", "cost", "eta search", "bookkeeping")
 # --------------------------------------------------------------------------- two gpskits
 
 
+def _gpskit_modules() -> dict:
+    return {k: v for k, v in sys.modules.items() if k == "gpskit" or k.startswith("gpskit.")}
+
+
+def _import_all(names) -> dict:
+    """Import ``names`` and every other module of the gpskit package found first on sys.path (those
+    whose optional dependencies are missing aside), so that nothing of it is imported later."""
+    import importlib
+    import pkgutil
+
+    mods = {n.split(".")[-1]: importlib.import_module(n) for n in names}
+    for info in pkgutil.walk_packages(sys.modules["gpskit"].__path__, "gpskit."):
+        try:
+            importlib.import_module(info.name)
+        except ImportError:
+            pass
+    return mods
+
+
 def load_gpskit(src: str | None) -> types.SimpleNamespace:
     """The modules this benchmark drives, from the gpskit on sys.path (``src`` None) or from the
-    source tree ``src``, loaded under its own module objects so both can run in one process."""
+    source tree ``src``, loaded under its own module objects so both can run in one process.
+    ``modules``: all of that gpskit's modules, which :func:`active` puts in sys.modules while its
+    code runs (a checkpoint's loader resolves its classes there, by module name)."""
     names = ("gpskit.algorithms.lqr_flm", "gpskit.dynamics", "gpskit.dynamics.prior", "gpskit.trajopt",
              "gpskit.trajopt.lqr", "gpskit.trajopt.step", "gpskit.costs", "gpskit.types", "gpskit.sampling")
-    import importlib
-
     if src is None:
-        return types.SimpleNamespace(**{n.split(".")[-1]: importlib.import_module(n) for n in names},
-                                     label="this tree")
-    ours = {k: v for k, v in sys.modules.items() if k == "gpskit" or k.startswith("gpskit.")}
+        mods = _import_all(names)
+        return types.SimpleNamespace(**mods, label="this tree", modules=_gpskit_modules())
+    ours = _gpskit_modules()
     for k in ours:
         del sys.modules[k]
     sys.path.insert(0, src)
     try:
-        mods = {n.split(".")[-1]: importlib.import_module(n) for n in names}
+        mods = _import_all(names)
+        theirs = _gpskit_modules()
     finally:
         sys.path.remove(src)
-        for k in [k for k in sys.modules if k == "gpskit" or k.startswith("gpskit.")]:
+        for k in _gpskit_modules():
             del sys.modules[k]
         sys.modules.update(ours)
-    return types.SimpleNamespace(**mods, label=src)
+    return types.SimpleNamespace(**mods, label=src, modules=theirs)
+
+
+@contextlib.contextmanager
+def active(gp):
+    """``gp``'s modules in sys.modules, for code of that gpskit that looks itself up there."""
+    saved = _gpskit_modules()
+    for k in saved:
+        del sys.modules[k]
+    sys.modules.update(gp.modules)
+    try:
+        yield
+    finally:
+        for k in _gpskit_modules():
+            del sys.modules[k]
+        sys.modules.update(saved)
 
 
 # --------------------------------------------------------------------------- problems
@@ -133,6 +169,11 @@ class Problem:
     """One timed iteration: ``fresh()`` a state, ``call(state)`` the iteration on it."""
 
     def __init__(self, gp, cost, arrays, batch, limits):
+        # The cost and the batch as objects of gp's own classes (a pickle round trip resolves
+        # them in sys.modules), so that a baseline runs its own cost code.
+        data = pickle.dumps((cost, batch))
+        with active(gp):
+            cost, batch = pickle.loads(data)
         self.gp, self.cost, self.arrays, self.batch, self.limits = gp, cost, arrays, batch, limits
         self.config = replace(gp.lqr_flm.LQRFLMConfig(), fallback=False)
         self.algo = gp.lqr_flm.LQRFLM(self.config, None)
@@ -220,18 +261,20 @@ class Split:
 def time_iterations(problems: list[Problem], repeats: int) -> list[dict]:
     """Per problem: median total and median of each part in ms, interleaved call by call."""
     for p in problems:                                  # warm-up, and the step must be taken
-        _, row = p.call(p.fresh())
+        with active(p.gp):
+            _, row = p.call(p.fresh())
         if row["fallbacks"] or row["update_failed"]:
             raise RuntimeError(f"{p.gp.label}: the timed iteration did not take a step ({row})")
     samples = [[] for _ in problems]
     for _ in range(repeats):
         for i, p in enumerate(problems):
-            state = p.fresh()
-            split = Split(p.gp)
-            with split.installed(p.cost):
-                t0 = time.perf_counter()
-                p.call(state)
-                total = time.perf_counter() - t0
+            with active(p.gp):
+                state = p.fresh()
+                split = Split(p.gp)
+                with split.installed(p.cost):
+                    t0 = time.perf_counter()
+                    p.call(state)
+                    total = time.perf_counter() - t0
             parts = dict(split.times)
             parts["bookkeeping"] = total - sum(v for k, v in parts.items() if k != "bookkeeping")
             samples[i].append({"total": total, **parts})
@@ -245,8 +288,9 @@ def time_iterations(problems: list[Problem], repeats: int) -> list[dict]:
 
 def em_count(p: Problem) -> tuple[int, int]:
     """(EM iterations of the timed call's mixture refit, mixture components)."""
-    state = p.fresh()
-    p.call(state)
+    with active(p.gp):
+        state = p.fresh()
+        p.call(state)
     gmm = state.priors[0].gmm
     return gmm.n_iter_, gmm.n_components
 
@@ -291,12 +335,13 @@ def parts(args, gps) -> None:
         backward, em1, em11, labels, sizes = [], [], [], [], ""
         for gp in gps:
             p = make_problem(gp, args, N, cache=cache)
-            state = p.fresh()
-            new, _ = p.call(state)
-            prior, cs = state.priors[0], state.conditions[0]
-            dyn = gp.dynamics.fit_dynamics(p.batch.X, p.batch.U, prior=prior)
-            qc = gp.costs.quadratic_expansion(p.cost, p.batch.X, p.batch.U)
-            aug = gp.trajopt.kl_augmented_cost(qc, cs.controller, new.conditions[0].eta)
+            with active(gp):
+                state = p.fresh()
+                new, _ = p.call(state)
+                prior, cs = state.priors[0], state.conditions[0]
+                dyn = gp.dynamics.fit_dynamics(p.batch.X, p.batch.U, prior=prior)
+                qc = gp.costs.quadratic_expansion(p.cost, p.batch.X, p.batch.U)
+                aug = gp.trajopt.kl_augmented_cost(qc, cs.controller, new.conditions[0].eta)
             backward.append(lambda gp=gp, dyn=dyn, aug=aug: gp.trajopt.lqr_backward(dyn, aug))
             pts = prior._buffer.reshape(-1, prior._buffer.shape[2])
             K = prior.gmm.n_components

@@ -253,6 +253,35 @@ def test_bench_iteration_times_every_part_on_a_small_synthetic_problem(capsys):
     assert "N=3 this tree: lqr_backward" in capsys.readouterr().out
 
 
+def test_bench_iteration_baseline_runs_its_own_code(tmp_path):
+    """A --baseline tree's state, cost and batch are of its own classes (its checkpoint loader
+    resolves classes in sys.modules by name), and this tree's modules are back afterwards."""
+    import argparse
+    import shutil
+
+    import gpskit
+    from gpskit.dynamics.gmm import GaussianMixture
+
+    bench = _load("bench_iteration")
+    shutil.copytree(Path(gpskit.__file__).parent, tmp_path / "src" / "gpskit")
+    args = argparse.Namespace(data="synthetic", warmup=1)
+    base = bench.load_gpskit(str(tmp_path / "src"))
+    ours = bench.load_gpskit(None)
+    cache: dict = {}
+    pb = bench.make_problem(base, args, 3, T=10, dX=8, dU=2, cache=cache)
+    po = bench.make_problem(ours, args, 3, T=10, dX=8, dU=2, cache=cache)
+    with bench.active(base):
+        state = pb.fresh()
+    for obj in (state.priors[0].gmm, pb.cost, pb.batch, state, state.conditions[0].controller):
+        cls = type(obj)
+        assert cls is getattr(base.modules[cls.__module__], cls.__name__), cls
+        assert cls is not getattr(ours.modules[cls.__module__], cls.__name__), cls
+    assert type(po.cost) is getattr(ours.modules[type(po.cost).__module__], type(po.cost).__name__)
+    assert sys.modules["gpskit.dynamics.gmm"].GaussianMixture is GaussianMixture
+    (rb, ro) = bench.time_iterations([pb, po], 1)
+    assert rb["mixture"] > 0 and ro["mixture"] > 0
+
+
 def test_bench_pilco_times_each_part_on_the_point_mass(capsys):
     pytest.importorskip("torch")
     bench = _load("bench_pilco")
