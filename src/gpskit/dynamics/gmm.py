@@ -324,12 +324,18 @@ class GaussianMixture:
             log_joint = self._log_joint_bounded(Xa, cut)
         else:
             log_joint = self._log_joint(Xa, buf)
-        top = log_joint.max(axis=1, keepdims=True)
+        # The row maxima component by component (a max is exact in any order; a reduction over
+        # the K-long rows is several times slower), then the responsibilities in the log joint's
+        # own array, which is this call's.
+        top = log_joint[:, 0].copy()
+        for k in range(1, log_joint.shape[1]):
+            np.maximum(top, log_joint[:, k], out=top)
         top[~np.isfinite(top)] = 0.0
-        resp = np.exp(log_joint - top)
-        total = resp.sum(axis=1, keepdims=True)
-        resp /= total
-        return resp, np.log(total[:, 0]) + top[:, 0]
+        resp = np.subtract(log_joint, top[:, None], out=log_joint)
+        np.exp(resp, out=resp)
+        total = resp.sum(axis=1)
+        resp /= total[:, None]
+        return resp, np.log(total) + top
 
     def _m_step(self, Xa: np.ndarray, resp: np.ndarray, w: np.ndarray, shift: np.ndarray, buf: np.ndarray) -> None:
         """Weighted M-step from responsibilities [n, K] and point weights [n].
