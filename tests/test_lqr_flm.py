@@ -399,3 +399,31 @@ def test_the_best_controller_survives_a_checkpoint(tmp_path):
         assert getattr(a.best, name) == getattr(b.best, name)
     np.testing.assert_array_equal(a.best.controller.covar, b.best.controller.covar)
     assert a.resampled == b.resampled
+
+
+def test_the_step_adaptation_reuses_the_cost_it_measured_to_the_bit():
+    """Each iteration keeps E[controller | new models] for the next adaptation, where it is the
+    cost of the controller that step starts from; without it (an older checkpoint) the next
+    iteration computes it again and gives the same state."""
+    from gpskit.trajopt.step import expected_cost
+
+    task = PointMass()
+    config = LQRFLMConfig()
+    ctrl = init_pd(task.x0(0), task.q_index, task.qdot_index, task.T, kp=2.0, kd=0.5, init_var=1.0)
+    state = init_state(config, [ctrl], 0)
+    cost = task.cost
+    sampler = Sampler(PointMass)
+    for it in range(3):
+        batch = sampler.sample(state.conditions[0].controller, 0, sample_seeds(0, it, 0, 5))
+        before = copy.deepcopy(state)
+        state, _ = iteration(config, state, [batch], [cost])
+        cs = state.conditions[0]
+        assert cs.measured_cost == expected_cost(cs.prev_controller, cs.prev_dynamics, cs.prev_cost) or (
+            it == 0 and cs.measured_cost is None)
+        if it == 2:
+            forgot = replace(before, conditions=[replace(c, measured_cost=None) for c in before.conditions])
+            again, _ = iteration(config, forgot, [batch], [cost])
+            a, b = again.conditions[0], state.conditions[0]
+            assert a.step_mult == b.step_mult and a.eta == b.eta
+            np.testing.assert_array_equal(a.controller.K, b.controller.K)
+            np.testing.assert_array_equal(a.controller.covar, b.controller.covar)

@@ -126,6 +126,31 @@ def test_step_adaptation():
     assert adapt_step_mult(one, 0.7, prev, new, before, after, measured=other) == want
 
 
+def test_step_adaptation_takes_a_known_previous_cost_and_hands_back_the_measured_one():
+    rng = np.random.default_rng(5)
+    T, dX, dU = 10, 3, 2
+    old_dyn, old_cost, before = random_problem(rng, T, dX, dU)
+    new_dyn, new_cost = random_dynamics(rng, T, dX, dU), random_cost(rng, T, dX, dU)
+    after = random_controller(rng, T, dX, dU)
+    cfg = TrajectoryStepConfig(min_step_mult=0.2, max_step_mult=3.0)
+    prev, new = (old_dyn, old_cost), (new_dyn, new_cost)
+    known = {"previous": None}
+    plain = adapt_step_mult(cfg, 0.7, prev, new, before, after, known=known)
+    assert plain == adapt_step_mult(cfg, 0.7, prev, new, before, after)
+    assert known["measured"] == expected_cost(after, *new)
+    # What the caller knows is used in place of E[before | prev]: the exact value gives the same
+    # multiplier, another value another one.
+    assert adapt_step_mult(cfg, 0.7, prev, new, before, after, known={"previous": expected_cost(before, *prev)}) == plain
+    other = expected_cost(before, *prev) + 10.0 * abs(expected_cost(before, *prev) - expected_cost(after, *prev))
+    want = StepAdaptation(mult_min=0.2, mult_max=3.0).update(0.7, other, expected_cost(after, *prev),
+                                                             expected_cost(after, *new))
+    assert adapt_step_mult(cfg, 0.7, prev, new, before, after, known={"previous": other}) == want != plain
+    # Nothing is measured without an adaptation.
+    skipped = {"previous": None}
+    adapt_step_mult(cfg, 0.7, (None, None), new, None, after, known=skipped)
+    assert "measured" not in skipped
+
+
 def test_step_adaptation_keeps_the_multiplier_when_a_models_cost_overflows(caplog):
     """A fitted model whose closed loop explodes (here A = 1e40 I) gives an infinite expected
     cost: the multiplier is kept and the skip is logged, instead of an error or a NaN step."""

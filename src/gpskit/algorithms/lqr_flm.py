@@ -100,6 +100,10 @@ class ConditionState(StepCondition):
     mostly_in: bool = False
     """That update's batch had at least ``step.solved_share`` of its rollouts succeeding: its step
     took the mostly-in bound (``solved_max_step_mult``), and the line search leaves it as it is."""
+    measured_cost: float | None = None
+    """E[prev_controller] under (prev_dynamics, prev_cost), as the step adaptation that ran with
+    them measured it: the next adaptation's cost of the controller it starts from (None: not
+    computed, as after a fallback or in a checkpoint without it; then computed again, to the bit)."""
 
 
 @dataclass(eq=False)
@@ -140,8 +144,9 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
             return fall_back(config, cs, best, batch.condition)
     dyn = fit_dynamics(batch.X, batch.U, prior=prior, regularization=config.dynamics.regularization)
     qc = step.expand(cost, batch.X, batch.U)
+    known = {"previous": cs.measured_cost}
     step_mult = adapt_step_mult(step, cs.step_mult, (cs.prev_dynamics, cs.prev_cost), (dyn, qc),
-                                cs.prev_controller, cs.controller)
+                                cs.prev_controller, cs.controller, known=known)
     step_mult = step.solved_step_mult(step_mult, batch.success_share)
     solved = step.shrinks(batch.solved, cs.solved_shrinks)
     failed = False
@@ -159,7 +164,8 @@ def update_condition(config: LQRFLMConfig, cs: ConditionState, batch: SampleBatc
     stored = step_mult if step.adaptive_step or failed else 1.0
     new = ConditionState(controller=result.controller, step_mult=stored, eta=result.eta, prev_controller=cs.controller,
                          prev_dynamics=dyn, prev_cost=qc, best=best, solved_shrinks=cs.solved_shrinks + int(solved),
-                         step_taken=0.0 if failed else step_mult, mostly_in=step.mostly_in(batch.success_share))
+                         step_taken=0.0 if failed else step_mult, mostly_in=step.mostly_in(batch.success_share),
+                         measured_cost=known.get("measured"))
     info = {"kl": result.kl, "kl_bound": result.kl_bound, "eta": result.eta, "step_mult": step_mult,
             "not_pd": result.not_pd, "kl_converged": result.converged, "update_failed": failed, "fallback": False,
             "solved": solved}

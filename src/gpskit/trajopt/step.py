@@ -221,7 +221,8 @@ def judge_batch(best: BestController | None, controller: LinearGaussianControlle
 
 def adapt_step_mult(config: TrajectoryStepConfig, step_mult: float, prev_model, new_model,
                     previous: LinearGaussianController, stepped: LinearGaussianController,
-                    measured: LinearGaussianController | None = None) -> float:
+                    measured: LinearGaussianController | None = None, *,
+                    known: dict | None = None) -> float:
     """The step multiplier for the next step (unchanged unless ``config.adaptive_step`` and there
     was a previous step).
 
@@ -234,6 +235,10 @@ def adapt_step_mult(config: TrajectoryStepConfig, step_mult: float, prev_model, 
     shift of the new fit's estimates as a whole does not read as a worse step), adapted by
     :class:`StepAdaptation` within the config's clips.
 
+    ``known``: expected costs the caller has already, ``{"previous": E[previous | prev_model]}``
+    (the ``"measured"`` of the adaptation before, when ``previous`` and ``prev_model`` are what
+    that one measured); the call adds ``"measured"``, E[measured | new_model], when it computes it.
+
     Two fits to two batches of five rollouts can disagree about every controller's cost by more
     than a small step improves it. Across the models, that noise narrows the step as often as it
     widens it, and by more (a noisy "worse" reads as a factor near 0.1, a noisy "better" as at
@@ -243,9 +248,11 @@ def adapt_step_mult(config: TrajectoryStepConfig, step_mult: float, prev_model, 
         return step_mult
     adapt = StepAdaptation(mult_min=config.min_step_mult, mult_max=config.max_step_mult)
     measured = stepped if measured is None else measured
+    known = {} if known is None else known
     with np.errstate(over="ignore", invalid="ignore"):
-        costs = (expected_cost(previous, *prev_model), expected_cost(stepped, *prev_model),
-                 expected_cost(measured, *new_model))
+        before = known["previous"] if known.get("previous") is not None else expected_cost(previous, *prev_model)
+        known["measured"] = expected_cost(measured, *new_model)
+        costs = (before, expected_cost(stepped, *prev_model), known["measured"])
         if config.actual_improvement == "new-model":
             costs = (costs[0], costs[1], costs[0] - (expected_cost(previous, *new_model) - costs[2]))
     if not np.all(np.isfinite(costs)):
