@@ -178,6 +178,56 @@ def test_fit_with_the_em_cut_matches_the_fit_without(monkeypatch):
         np.testing.assert_array_equal(getattr(cut, name), getattr(full, name))
 
 
+def test_em_cut_leaves_the_dense_m_step_as_it_was(monkeypatch):
+    """Where the M-step weighs every pair (most responsibilities above _SKIP), a dying
+    component's moments are made of responsibilities the cut would zero: that iteration's
+    E-step is taken without the cut, and the fit is the uncut one to the bit."""
+    rng = np.random.default_rng(0)
+    D = 3
+    pts = rng.normal(size=(96, D))
+    means = np.array([[0.0, 0, 0], [0.3, 0, 0], [11.5, 0, 0]])
+    covars = np.stack([np.eye(D) * 1.5, np.eye(D), np.eye(D)])
+    weights = np.array([0.5, 0.5 - 1e-9, 1e-9])
+    start = GaussianMixture.from_params(weights, means, covars)
+    Xa = start._augmented(pts)
+    cut, _ = start._e_step(Xa, None, gmm_module._EM_CUT)
+    uncut, _ = start._e_step(Xa, None)
+    assert gmm_module._dense_m_step(cut) and gmm_module._dense_m_step(uncut)
+    assert (cut[:, 2] > 0).sum() < (uncut[:, 2] > 0).sum()        # the cut drops the dying one's pairs
+    fits = []
+    for em_cut in (gmm_module._EM_CUT, gmm_module._UNDERFLOW):
+        monkeypatch.setattr(gmm_module, "_EM_CUT", em_cut)
+        g = GaussianMixture.from_params(weights, means, covars)
+        fits.append(g.fit(pts, n_components=3, max_iter=1))
+    a, b = fits
+    assert a.lower_bound_ == b.lower_bound_
+    for name in ("weights_", "means_", "covars_"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+@pytest.mark.parametrize("seed", [1, 39])
+def test_em_cut_leaves_a_warm_refit_after_a_cluster_leaves_as_it_was(monkeypatch, seed):
+    """The prior's case: a mixture of 8 refitted, warm, after the points of one of its clusters
+    left the buffer; its component there dies on the dense M-step. The same fit with the cut
+    as without, bit for bit."""
+    rng = np.random.default_rng(seed)
+    D = 6
+    far = np.zeros(D)
+    far[0] = 5.0 + rng.uniform(0, 4)
+    near = [0.2 * j + rng.normal(size=(60, D)) for j in range(7)]
+    before = np.concatenate(near + [far + 0.5 * rng.normal(size=(60, D))])
+    after = np.concatenate(near)
+    fits = []
+    for em_cut in (gmm_module._EM_CUT, gmm_module._UNDERFLOW):
+        monkeypatch.setattr(gmm_module, "_EM_CUT", em_cut)
+        g = GaussianMixture(seed=0).fit(before, n_components=8, max_iter=30)
+        fits.append(g.fit(after, n_components=8, max_iter=30))
+    a, b = fits
+    assert a.n_iter_ == b.n_iter_ and a.lower_bound_ == b.lower_bound_
+    for name in ("weights_", "means_", "covars_"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
 @pytest.mark.parametrize("n", [1, 5, 8, 13])
 def test_bounded_e_step_on_fewer_points_than_a_tile(n):
     """Points past the last whole tile (all of them when n < 8) are computed densely."""

@@ -28,12 +28,20 @@ _SKIP = 1e-15  # M-step: responsibilities at or below this are treated as 0
 # covers the rounding of the bound.
 _UNDERFLOW = 800.0
 # EM's own E-steps cut closer: a pair this far below its point's best has a responsibility below
-# exp(-60) ~ 9e-27 of the best's. The M-step skips it (below _SKIP), and in a sum it enters (the
-# point's normaliser, at least 1; the dense M-step's moments) it is about 1e-10 of the last bit,
-# so it is left out uncomputed. log_likelihood and responsibilities (what the dynamics prior's
-# moments use) keep _UNDERFLOW's exact zeros.
+# exp(-60) ~ 9e-27 of the best's, which the sparse M-step skips (below _SKIP) and which in the
+# point's normaliser (at least 1, the best's term) is about 1e-10 of its last bit, so it is left
+# out uncomputed. The dense M-step weighs every responsibility (a dying component's moments are
+# made of such tiny ones), so an iteration that takes it has its E-step redone with
+# _UNDERFLOW; so do log_likelihood and responsibilities (what the dynamics prior's moments use).
 _EM_CUT = 60.0
 _ROW_TILE = 8  # rows per tile of the BLAS kernels' blocking that the bounded E-step keeps whole
+
+
+def _dense_m_step(resp: np.ndarray, active: np.ndarray | None = None) -> bool:
+    """Whether the M-step accumulates every pair (more than half of the responsibilities [n, K]
+    above _SKIP) rather than each component's points above it."""
+    active = resp > _SKIP if active is None else active
+    return np.count_nonzero(active) > 0.5 * resp.size
 
 
 def _augment(X: np.ndarray, shift: np.ndarray) -> np.ndarray:
@@ -169,6 +177,8 @@ class GaussianMixture:
         self.converged_ = False
         for it in range(1, max_iter + 1):
             resp, log_p = self._e_step(Xa, buf, _EM_CUT)
+            if _dense_m_step(resp):      # the cut leaves the count of responsibilities above _SKIP as it is
+                resp, log_p = self._e_step(Xa, buf)
             ll = float(w @ log_p) / w_sum
             self._m_step(Xa, resp, w, shift, buf)
             self.n_iter_, self.lower_bound_ = it, ll
@@ -348,7 +358,7 @@ class GaussianMixture:
         D, K = D1 - 1, resp.shape[1]
         rw = resp * w[:, None]
         active = resp > _SKIP
-        if np.count_nonzero(active) > 0.5 * n * K:
+        if _dense_m_step(resp, active):
             W = buf.reshape(n, K, D1)
             np.multiply(rw[:, :, None], Xa[:, None, :], out=W)
             G = (Xa.T @ buf).reshape(D1, K, D1).transpose(1, 0, 2)
