@@ -358,3 +358,38 @@ def test_a_ramp_weights_the_unramped_derivatives_bit_for_bit():
     for name in ("l", "lx", "lu", "lxx", "luu", "lux"):
         np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
     np.testing.assert_array_equal(ramped.evaluate(X, U), plain_cost.evaluate(X, U) * ramp)
+
+
+def test_a_subclass_that_caches_is_not_written_into():
+    """Freshness is each class's own word: a user's subclass of a fresh cost that hands back the
+    same derivatives every call keeps them."""
+
+    class Cached(ActionCost):
+        def derivatives(self, X, U):
+            if not hasattr(self, "_d"):
+                self._d = super().derivatives(X, U)
+            return self._d
+
+    rng = np.random.default_rng(4)
+    X, U = rng.normal(size=(3, 7, 4)), rng.normal(size=(3, 7, 2))
+    term = Cached(np.array([1e-3, 2e-3]))
+    total = CostSum([term, StateTargetCost([[0, 1]], [[0.1, 0.2]])])
+    first = total.derivatives(X, U)
+    kept = {k: getattr(term._d, k).copy() for k in ("l", "lx", "lu", "lxx", "luu", "lux")}
+    second = total.derivatives(X, U)
+    for name, arr in kept.items():
+        np.testing.assert_array_equal(getattr(term._d, name), arr)
+        np.testing.assert_array_equal(getattr(first, name), getattr(second, name))
+
+
+def test_quadratic_expansion_takes_broadcast_blocks():
+    """A cost may hand back a block shared by every step, or a scalar 0, as the plain assembly
+    accepted."""
+    rng = np.random.default_rng(5)
+    N, T, dX, dU = 2, 4, 3, 2
+    d = _random_derivatives(rng, N, T, dX, dU)
+    d = CostDerivatives(d.l, d.lx, d.lu, rng.normal(size=(dX, dX)), np.float64(0.0), d.lux)
+    X, U = rng.normal(size=(N, T, dX)), rng.normal(size=(N, T, dU))
+    fast = quadratic_expansion(_Given(d), X, U)
+    for got, want in zip((fast.Cm, fast.cv, fast.cc), plain.quadratic_expansion(d, X, U)):
+        np.testing.assert_array_equal(got, want)

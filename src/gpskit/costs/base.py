@@ -37,11 +37,13 @@ class CostDerivatives:
 
     def _add_in_place(self, other: "CostDerivatives") -> "CostDerivatives":
         """``self + other`` written into these arrays (as :meth:`_scale_in_place`: only for
-        derivatives that nothing else holds); fields of other shapes are added anew."""
+        derivatives that nothing else holds); fields whose sum has another shape or type are
+        added anew."""
         fields = {}
         for name in ("l", "lx", "lu", "lxx", "luu", "lux"):
             a, b = getattr(self, name), getattr(other, name)
-            fields[name] = np.add(a, b, out=a) if np.shape(b) == a.shape or np.ndim(b) == 0 else a + b
+            same = (np.shape(b) == a.shape or np.ndim(b) == 0) and np.result_type(a, b) == a.dtype
+            fields[name] = np.add(a, b, out=a) if same else a + b
         return CostDerivatives(**fields)
 
     def _scale_in_place(self, w: np.ndarray) -> "CostDerivatives":
@@ -57,8 +59,10 @@ class CostDerivatives:
 class Cost(ABC):
     """A differentiable per-step cost on (x_t, u_t)."""
 
-    #: Whether :meth:`derivatives` returns arrays that nothing else holds (built afresh per call),
-    #: so that a :class:`~gpskit.costs.CostSum` may add the next terms into them in place.
+    #: Whether :meth:`derivatives` and :meth:`gauss_newton_derivatives` return arrays that nothing
+    #: else holds (built afresh per call), so that a :class:`~gpskit.costs.CostSum` may add the
+    #: next terms into them in place. Read from the cost's own class only: a subclass that does
+    #: not set it (one that caches its derivatives, say) counts as False.
     _fresh_derivatives = False
 
     @abstractmethod
@@ -105,6 +109,7 @@ def quadratic_expansion(cost: Cost, X: np.ndarray, U: np.ndarray, gauss_newton: 
     # two more arrays of H's size).
     H = np.empty((N, T, dZ, dZ))
     for block, A in ((np.s_[..., :dX, :dX], d.lxx), (np.s_[..., dX:, dX:], d.luu)):
+        A = np.broadcast_to(A, H[block].shape)          # a cost may hand back a shared block or a scalar
         np.add(A, np.swapaxes(A, -1, -2), out=H[block])
         H[block] *= 0.5
     H[..., dX:, :dX] = d.lux

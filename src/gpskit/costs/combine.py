@@ -43,7 +43,7 @@ class CostSum(Cost):
         for w, c in zip(self.weights, self.costs):
             v = part(c) if w == 1.0 else scale(part(c), w)
             if total is None:
-                total, owned = v, w != 1.0 or c._fresh_derivatives
+                total, owned = v, w != 1.0 or vars(type(c)).get("_fresh_derivatives", False)
             elif owned and in_place is not None:
                 total = in_place(total, v)
             else:
