@@ -8,7 +8,7 @@ state (the prior is updated in place). The split wraps the functions the iterati
 * dynamics fit: ``fit_dynamics`` (the prior's per-step moments included);
 * cost: the cost's values and its quadratic expansion (``evaluate``, ``quadratic_expansion``);
 * eta search: ``trajectory_step`` (the KL-constrained update: backward and forward passes);
-* bookkeeping: the rest (step adaptation's three forward passes, the batch judgement, metrics).
+* bookkeeping: the rest (the step adaptation's forward passes, the batch judgement, metrics).
 
 Data (``--data``):
 
