@@ -427,3 +427,26 @@ def test_the_step_adaptation_reuses_the_cost_it_measured_to_the_bit():
             assert a.step_mult == b.step_mult and a.eta == b.eta
             np.testing.assert_array_equal(a.controller.K, b.controller.K)
             np.testing.assert_array_equal(a.controller.covar, b.controller.covar)
+
+
+def test_line_search_candidates_and_fallbacks_keep_the_measured_cost_right():
+    """A candidate keeps the step's previous controller and models, so their measured cost; a
+    fallback has no models, so none."""
+    from gpskit.algorithms.lqr_flm import fall_back, line_search_candidates
+    from gpskit.trajopt.step import expected_cost
+
+    task = PointMass()
+    config = LQRFLMConfig(line_search="4,16")
+    ctrl = init_pd(task.x0(0), task.q_index, task.qdot_index, task.T, kp=2.0, kd=0.5, init_var=1.0)
+    state = init_state(config, [ctrl], 0)
+    sampler = Sampler(PointMass)
+    for it in range(2):
+        batch = sampler.sample(state.conditions[0].controller, 0, sample_seeds(0, it, 0, 5))
+        state, _ = iteration(config, state, [batch], [task.cost])
+    cs = state.conditions[0]
+    candidates = line_search_candidates(config, cs)
+    assert candidates and cs.measured_cost is not None
+    for c in candidates:
+        assert c.measured_cost == expected_cost(c.prev_controller, c.prev_dynamics, c.prev_cost)
+    back, _ = fall_back(config, cs, cs.best, 0)
+    assert back.measured_cost is None and back.prev_dynamics is None
