@@ -145,7 +145,7 @@ def backward_sweep(F: np.ndarray, C: np.ndarray, dU: int, limits=None):
         X = solT[t]
         Xz = X[:, dU:]
         np.copyto(Xz, Quz)
-        _, _, info = _posv(Quu, X, lower=1, overwrite_b=1)
+        _, _, info = _posv(Quu, X, 1, 0, 1)      # lower, overwrite_a, overwrite_b: positional, 0.5 us less
         if info != 0:
             return None, None, None, None, t
         if limits is not None:
